@@ -1,0 +1,123 @@
+"""The contract between the orchestration and a stage.
+
+A stage is a plain function of a :class:`StageContext` plus a declaration
+(:class:`Stage`) of what it needs: upstream stage names, a frozen params
+dataclass, its backends, a version.  The orchestration decides where the
+inputs and outputs live, whether the artifact is stale and where the task runs;
+the stage only sees readers and a writer, never a storage path or Dask.
+
+Why a writer object instead of returning outputs: the `frames` stage streams a
+long video into Zarr chunk by chunk, and a return value would have to hold the
+whole clip in memory.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping, Protocol, Sequence
+
+SOURCE = "source"  # pseudo-upstream: the clip's source files (root of every DAG)
+ALL_CLIPS = "_all"  # clip id under which a fan-in stage stores its one artifact
+
+
+@dataclass(frozen=True)
+class NoParams:
+    """Params for stages that take none."""
+
+
+@dataclass(frozen=True)
+class Clip:
+    """One caching unit: a contiguous piece of a session.
+
+    ``identity`` is the root fingerprint of everything computed from this clip
+    (source files' content hashes, clip bounds, source params).  ``meta`` is
+    JSON-serialisable and holds whatever the source's stages need (paths,
+    first/last source frame, fps ...).
+    """
+
+    clip_id: str
+    session: str
+    source: str
+    split: str
+    identity: str
+    meta: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Stage:
+    """Declaration of one stage; see module docstring."""
+
+    name: str
+    run: Callable[["StageContext"], Mapping[str, Any] | None]
+    version: str = "1"
+    inputs: tuple[str, ...] = ()
+    params: type = NoParams
+    backends: tuple[str, ...] = ()  # allowed backend names, first is the default
+    fan_in: bool = False  # one task over every clip selected by `splits`
+    splits: tuple[str, ...] | None = None  # clip splits this stage runs on; None = all
+    schema_version: str = "1"
+    code: tuple[str, ...] = ()  # extra modules whose source is part of the fingerprint
+    gpu: bool = False  # honours `device: cuda` in the catalog
+    description: str = ""
+
+    def __post_init__(self) -> None:
+        if not dataclasses.is_dataclass(self.params):
+            raise TypeError(f"stage {self.name!r}: params must be a dataclass, got {self.params!r}")
+
+    @property
+    def default_backend(self) -> str | None:
+        return self.backends[0] if self.backends else None
+
+
+class ArtifactReader(Protocol):
+    """Read access to one committed artifact (never a path)."""
+
+    stage: str
+    clip_id: str
+    fingerprint: str
+    manifest: Mapping[str, Any]
+
+    def table(self, name: str, columns: Sequence[str] | None = None): ...  # -> pyarrow.Table
+    def array(self, name: str): ...  # -> zarr.Array (lazy)
+    def attrs(self) -> Mapping[str, Any]: ...  # Zarr group attributes
+    def json(self, name: str) -> Any: ...
+    def open(self, name: str): ...  # binary file object
+    def local_path(self, name: str) -> str: ...  # a local copy of a file (e.g. a checkpoint)
+    def exists(self, name: str) -> bool: ...
+
+
+class ArtifactWriter(Protocol):
+    """Write access to the artifact being built; committed only when the stage returns."""
+
+    def write_table(self, name: str, table, schema=None) -> None: ...
+    def write_array(self, name: str, data, chunks=None, attrs: Mapping | None = None) -> None: ...
+    def create_array(self, name: str, shape, dtype, chunks, fill_value=0, attrs: Mapping | None = None): ...
+    def set_attrs(self, **attrs: Any) -> None: ...
+    def write_json(self, name: str, obj: Any) -> None: ...
+    def write_bytes(self, name: str, data: bytes) -> None: ...
+    def write_file(self, name: str, local_path: str) -> None: ...
+
+
+@dataclass
+class StageContext:
+    """Everything a stage function sees.
+
+    For a per-clip stage ``clip`` is set and ``inputs[name]`` is one reader
+    (for a fan-in upstream: its single artifact).  For a fan-in stage ``clip``
+    is None, ``clips`` lists the selected clips and ``inputs[name]`` maps
+    clip_id -> reader.
+    """
+
+    stage: str
+    fingerprint: str
+    params: Any
+    backend: str | None
+    device: str
+    inputs: Mapping[str, Any]
+    out: ArtifactWriter
+    scratch: str  # local directory that survives a failed attempt (checkpoints); removed on success
+    clip: Clip | None = None
+    clips: tuple[Clip, ...] = ()
+    log: logging.Logger = field(default_factory=lambda: logging.getLogger("pipeline.stage"))
+    show_progress: bool = True

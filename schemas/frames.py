@@ -1,0 +1,28 @@
+"""`frames` artifact: sampled RGB at perception and model size, plus the frame index.
+
+Zarr arrays (one artifact = one clip; axis 0 = sampled frame index within the clip):
+  RGB_PERCEPTION  (F, Hp, Wp, 3) uint8   perception size (default 640x360, aspect kept)
+  RGB_MODEL       (F, 224, 224, 3) uint8 model size
+Group attrs: ATTR_* keys below.
+Parquet table INDEX_TABLE with INDEX_COLUMNS.
+"""
+from __future__ import annotations
+
+SCHEMA_VERSION = "1"
+
+RGB_PERCEPTION = "rgb_perception"
+RGB_MODEL = "rgb_model"
+WINDOW_CHUNK = 20  # frames per chunk along axis 0: one T=20 window touches at most 2 chunks
+
+INDEX_TABLE = "index"
+COL_SAMPLED_IDX = "sampled_idx"      # int32, 0..F-1 within the clip
+COL_SESSION_IDX = "session_idx"      # int32, sampled index within the session
+COL_SOURCE_FRAME = "source_frame"    # int64, frame number in the source video
+COL_TIMESTAMP_MS = "timestamp_ms"    # int64
+INDEX_COLUMNS = (COL_SAMPLED_IDX, COL_SESSION_IDX, COL_SOURCE_FRAME, COL_TIMESTAMP_MS)
+
+ATTR_SOURCE_SIZE = "source_size"          # [W, H] of the source video
+ATTR_PERCEPTION_SIZE = "perception_size"  # [W, H]
+ATTR_MODEL_SIZE = "model_size"            # [W, H]
+ATTR_FPS = "fps"                          # sampling rate
+ATTR_LOST_FRAMES = "lost_frames"          # frames that could not be decoded

@@ -1,0 +1,62 @@
+"""The DROID project as the orchestration sees it: stages, source kinds, CLI commands.
+
+`pipeline` is generic; it loads this module (``PROJECT_MODULE``) to learn what
+to run.  Order of STAGE_MODULES is the natural pipeline order (used for
+display only; the DAG comes from each stage's declared inputs).
+"""
+from __future__ import annotations
+
+import importlib
+
+STAGE_MODULES = (
+    "stages.frames",
+    "stages.labels",
+    "stages.tracks",
+    "stages.segmentation",
+    "stages.depth",
+    "stages.unproject",
+    "stages.graphs",
+    "stages.train",
+    "stages.score",
+    "stages.evaluate",
+)
+SOURCE_MODULES = (
+    "stages.sources.synth",
+    "stages.sources.hdd",
+    "stages.sources.videos",
+)
+COMMAND_MODULES = (
+    "stages.synth.cli",
+    "stages.sources.cli",
+    "stages.report.cli",
+)
+
+
+def _import_all(names, attr):
+    found = []
+    for name in names:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            # TEMPORARY while stages land in parallel: a module that does not
+            # exist yet is skipped; any other import error propagates.
+            if exc.name == name:
+                continue
+            raise
+        found.append(getattr(module, attr))
+    return found
+
+
+def stages():
+    """Every registered stage (pipeline.stage.Stage)."""
+    return _import_all(STAGE_MODULES, "STAGE")
+
+
+def sources():
+    """Source kinds: kind -> class (pipeline.source.Source)."""
+    return {cls.kind: cls for cls in _import_all(SOURCE_MODULES, "SOURCE")}
+
+
+def commands():
+    """Extra click commands added to the `pipeline` CLI."""
+    return [cmd for cmds in _import_all(COMMAND_MODULES, "COMMANDS") for cmd in cmds]
