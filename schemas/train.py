@@ -1,0 +1,60 @@
+"""`train` artifact (fan-in, one per project): the trained driver model and its logs.
+
+Files:
+  CHECKPOINT_FILE   safetensors weights; metadata holds the ModelConfig JSON and
+                    `extra` (see stages.driver_model.checkpoint.save_checkpoint);
+                    EXTRA_* keys below are what the train stage puts in `extra`.
+  TRAIN_LOG_TABLE   Parquet, one row per optimisation step (TRAIN_LOG_COLUMNS).
+  VALIDATION_TABLE  Parquet, long format, one row per metric (VALIDATION_COLUMNS),
+                    computed on the test1 windows after training.
+Group attrs: ATTR_* below.
+"""
+from __future__ import annotations
+
+SCHEMA_VERSION = "1"
+
+CHECKPOINT_FILE = "model.safetensors"
+TRAIN_LOG_TABLE = "train_log"
+VALIDATION_TABLE = "validation"
+
+# TRAIN_LOG_TABLE columns
+COL_STEP = "step"                    # int64, 1-based step within its training stage
+COL_GLOBAL_STEP = "global_step"      # int64, 1-based over both stages
+COL_STAGE = "stage"                  # int8: 1 backbone on intention, 2 full model
+COL_LOSS = "loss"                    # float64, total loss of the batch
+COL_RESPONSE_LOSS = "response_loss"  # float64, NaN in stage 1
+COL_INTENTION_LOSS = "intention_loss"  # float64, NaN when the variant has no intention loss
+COL_LR = "lr"                        # float64
+COL_WINDOWS_PER_S = "windows_per_s"  # float64, batch size / step wall time
+COL_AUGMENTED = "augmented"          # int32, windows of the batch with a tracklet removed
+COL_BATCH_SIZE = "batch_size"        # int32
+TRAIN_LOG_COLUMNS = (COL_STEP, COL_GLOBAL_STEP, COL_STAGE, COL_LOSS, COL_RESPONSE_LOSS,
+                     COL_INTENTION_LOSS, COL_LR, COL_WINDOWS_PER_S, COL_AUGMENTED, COL_BATCH_SIZE)
+
+# VALIDATION_TABLE columns
+COL_METRIC = "metric"      # string, see METRIC_* (per-class APs: f"{METRIC_INTENTION_AP}/{class name}")
+COL_VALUE = "value"        # float64 (fractions, perplexity in nats); NaN = undefined (class absent)
+COL_SPLIT = "split"        # string, window split evaluated (test1)
+COL_VARIANT = "variant"    # string, model variant (ModelConfig.variant)
+COL_COUNT = "count"        # int64, windows that entered the metric
+VALIDATION_COLUMNS = (COL_METRIC, COL_VALUE, COL_SPLIT, COL_VARIANT, COL_COUNT)
+
+METRIC_PERPLEXITY = "perplexity"            # mean NLL of the true response (paper's "perplexity")
+METRIC_PERPLEXITY_EXP = "perplexity_exp"    # exp(mean NLL)
+METRIC_MACRO_ACCURACY = "macro_accuracy"
+METRIC_MICRO_ACCURACY = "micro_accuracy"
+METRIC_RESPONSE_MAP = "response_map"
+METRIC_INTENTION_MAP = "intention_map"              # 12 classes, background included
+METRIC_INTENTION_MAP_NO_BG = "intention_map_no_bg"  # 11 goal classes
+METRIC_INTENTION_AP = "intention_ap"                # prefix of the per-class rows
+METRIC_MAJORITY_ACCURACY = "majority_micro_accuracy"  # baseline: always the train majority response
+
+# keys of the checkpoint's `extra`
+EXTRA_PARAMS = "train_params"     # the TrainParams as a dict
+EXTRA_STEPS = "steps"             # {"stage1": n, "stage2": n}
+EXTRA_TRAIN_WINDOWS = "train_windows"
+EXTRA_FINGERPRINT = "fingerprint"
+
+ATTR_VARIANT = "variant"
+ATTR_CONFIG = "config"            # ModelConfig.to_dict()
+ATTR_DEVICE = "device"

@@ -1,0 +1,161 @@
+"""Window assembly: cached `frames` + `graphs` artifacts -> `WindowBatch`.
+
+A window is T sampled frames ending at `end_idx` (sampled index within the
+clip); its labels are those of the windows table row (the last frame's
+label, SPEC 3).  Everything is read from the cached Zarr arrays through the
+artifact readers, never from the video, so a training epoch costs one Zarr
+slice per array per window.
+
+Windows near a clip start (end_idx < T-1): the labels stage only emits
+windows with end_idx >= T-1, but scoring or ad-hoc inspection may ask for an
+earlier one.  The missing leading frames are filled by repeating frame 0 and
+its graph (edge padding), so the model sees a still scene rather than a black
+one; the mask stays 1 there because nothing was removed.
+
+`WindowDataset` is what a torch DataLoader iterates: it holds only readers
+and small refs, so it pickles cheaply into worker processes; the opened Zarr
+arrays are cached per clip inside each process and dropped when pickled.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from schemas import frames as FS
+from schemas import graphs as GS
+from schemas import labels as LS
+from stages.driver_model.batch import WindowBatch
+
+GRAPH_ARRAYS = (GS.NODE_TRACK_ID, GS.NODE_VALID, GS.NODE_BOX, GS.THING_ADJ, GS.STUFF_MASK, GS.STUFF_ADJ)
+
+
+class WindowError(ValueError):
+    """A window cannot be assembled from the cached artifacts (message names clip and array)."""
+
+
+@dataclass(frozen=True)
+class WindowRef:
+    """One row of a windows table, reduced to what assembly needs."""
+
+    clip_id: str
+    end_idx: int
+    intention: int = -1  # -1 = unlabelled
+    response: int = -1
+
+
+def window_refs(labels_reader, split: str | None = None) -> list[WindowRef]:
+    """Rows of one clip's windows table (optionally only `split`) as WindowRefs."""
+    cols = [LS.COL_CLIP_ID, LS.COL_WINDOW_END_IDX, LS.COL_INTENTION, LS.COL_RESPONSE, LS.COL_SPLIT]
+    table = labels_reader.table(LS.WINDOWS_TABLE, columns=cols).to_pydict()
+    refs = []
+    for clip_id, end, intent, resp, sp in zip(*(table[c] for c in cols)):
+        if split is None or sp == split:
+            refs.append(WindowRef(str(clip_id), int(end), int(intent), int(resp)))
+    return refs
+
+
+def _window_rows(end_idx: int, T: int, n_frames: int, where: str) -> tuple[int, int]:
+    """(first row to read, number of padding rows in front) for a window ending at end_idx."""
+    if not 0 <= end_idx < n_frames:
+        raise WindowError(f"{where}: window end index {end_idx} outside the clip's {n_frames} sampled frames")
+    start = end_idx - T + 1
+    return max(start, 0), max(-start, 0)
+
+
+def _read(arr, first: int, end_idx: int, pad: int) -> np.ndarray:
+    data = np.asarray(arr[first:end_idx + 1])
+    if pad:
+        data = np.concatenate([np.repeat(data[:1], pad, axis=0), data], axis=0)
+    return data
+
+
+def assemble_window(frames_arr, graph_arrs: Mapping[str, Any], end_idx: int, T: int = LS.WINDOW_LENGTH,
+                    labels: tuple[int, int] | None = None, where: str = "window") -> WindowBatch:
+    """Build a B=1 WindowBatch from opened arrays (zarr or numpy); see module doc."""
+    n_frames = frames_arr.shape[0]
+    for name, arr in graph_arrs.items():
+        if arr.shape[0] != n_frames:
+            raise WindowError(f"{where}: graphs array {name!r} has {arr.shape[0]} frames, "
+                              f"frames artifact has {n_frames}")
+    first, pad = _window_rows(end_idx, T, n_frames, where)
+    rgb = _read(frames_arr, first, end_idx, pad)  # (T, H, W, 3) uint8
+    if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
+        raise WindowError(f"{where}: {FS.RGB_MODEL} must be (F, H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
+    g = {name: _read(arr, first, end_idx, pad) for name, arr in graph_arrs.items()}
+    T_, H, W = rgb.shape[:3]
+    intention, response = labels if labels is not None else (-1, -1)
+    return WindowBatch(
+        frames=torch.from_numpy(np.ascontiguousarray(rgb))[None],                        # (1, T, H, W, 3) uint8
+        mask=torch.ones(1, T_, H, W, dtype=torch.float32),                                # (1, T, H, W) 1 = keep
+        node_box=torch.from_numpy(g[GS.NODE_BOX].astype(np.float32))[None],               # (1, T, N, 4) model px
+        node_valid=torch.from_numpy(g[GS.NODE_VALID] != 0)[None],                         # (1, T, N) bool
+        node_track_id=torch.from_numpy(g[GS.NODE_TRACK_ID].astype(np.int64))[None],       # (1, T, N)
+        thing_adj=torch.from_numpy(g[GS.THING_ADJ].astype(np.float32))[None],             # (1, T, N, N)
+        # the schema stores binary 28x28 masks (0/1); anything non-zero counts as inside
+        stuff_mask=torch.from_numpy((g[GS.STUFF_MASK] != 0).astype(np.float32))[None],    # (1, T, S, 28, 28)
+        stuff_adj=torch.from_numpy(g[GS.STUFF_ADJ].astype(np.float32))[None],             # (1, T, S)
+        intention=torch.tensor([intention], dtype=torch.int64),
+        response=torch.tensor([response], dtype=torch.int64),
+    )
+
+
+def _open_arrays(frames_reader, graphs_reader, where: str):
+    try:
+        frames_arr = frames_reader.array(FS.RGB_MODEL)
+        graph_arrs = {name: graphs_reader.array(name) for name in GRAPH_ARRAYS}
+    except (KeyError, FileNotFoundError) as exc:
+        raise WindowError(f"{where}: cached artifact lacks an array needed for windows: {exc}") from exc
+    return frames_arr, graph_arrs
+
+
+def load_window(frames_reader, graphs_reader, end_idx: int, T: int = LS.WINDOW_LENGTH,
+                labels: tuple[int, int] | None = None) -> WindowBatch:
+    """The window of T frames ending at `end_idx`, from a clip's frames and graphs readers.
+
+    `labels` = (intention, response) or None (both -1).  Returns B = 1.
+    """
+    where = f"clip {getattr(graphs_reader, 'clip_id', '?')}"
+    frames_arr, graph_arrs = _open_arrays(frames_reader, graphs_reader, where)
+    return assemble_window(frames_arr, graph_arrs, end_idx, T, labels, where)
+
+
+def collate(windows: Sequence[WindowBatch]) -> WindowBatch:
+    """Concatenate single windows (or batches) into one batch."""
+    return WindowBatch.cat(list(windows))
+
+
+class WindowDataset(Dataset):
+    """Windows of many clips; item i is a B=1 WindowBatch (use `collate` in the loader).
+
+    `clips` maps clip_id -> (frames_reader, graphs_reader).
+    """
+
+    def __init__(self, clips: Mapping[str, tuple[Any, Any]], refs: Sequence[WindowRef],
+                 T: int = LS.WINDOW_LENGTH):
+        missing = sorted({r.clip_id for r in refs} - set(clips))
+        if missing:
+            raise WindowError(f"windows refer to clips without frames/graphs artifacts: {missing[:5]}")
+        self.clips = dict(clips)
+        self.refs = list(refs)
+        self.T = T
+        self._open: dict[str, tuple[Any, dict]] = {}  # per-process cache of opened arrays
+
+    def __len__(self) -> int:
+        return len(self.refs)
+
+    def __getitem__(self, i: int) -> WindowBatch:
+        ref = self.refs[i]
+        where = f"clip {ref.clip_id}"
+        if ref.clip_id not in self._open:
+            self._open[ref.clip_id] = _open_arrays(*self.clips[ref.clip_id], where)
+        frames_arr, graph_arrs = self._open[ref.clip_id]
+        return assemble_window(frames_arr, graph_arrs, ref.end_idx, self.T, (ref.intention, ref.response), where)
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["_open"] = {}  # zarr handles are re-opened in the worker
+        return state
