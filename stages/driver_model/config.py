@@ -1,0 +1,168 @@
+"""`ModelConfig`: every hyper-parameter of the driver behavior model (SPEC 7).
+
+Two named configs run the same code:
+
+* `paper` — every number of paper §4, §6.1: 20 frames of 224x224, I3D at full width,
+  D = 512, K = 20 Thing nodes + ego, 8 Stuff classes, a 2-layer Ego-Thing GCN and a
+  1-layer Ego-Stuff GCN, TRN decoder length 3 with 1024 hidden cells.
+* `tiny` — the same graph at width 0.25, 112 px input and small hidden sizes, so it trains
+  on the SynthHDD demo data on 2 CPU cores in minutes.
+
+Mixed_3c temporal stride (SPEC 7).  Standard I3D halves time in Conv3d_1a (20 frames ->
+10 steps at Mixed_3c).  We default to `temporal_stride_before_mixed3c = 1`: Conv3d_1a keeps
+time, so Mixed_3c has one step per sampled frame and the Ego-Thing/Ego-Stuff graphs are
+built per frame exactly as the paper describes (K boxes of *that* frame).  Cost: every
+layer up to Mixed_4a runs on twice as many time steps (the whole backbone does roughly
+1.8x the FLOPs of the stride-2 network; see bench/bench_model.py for the measured time)
+and Mixed_5c has 5 instead of 3 steps.  Stride 2 is supported: graphs are then built at
+the feature rate on the last frame of each pair of frames (frames 1, 3, ..., 19), which
+keeps the model causal within a feature step.  The pretrained weights are the same
+either way (stride is not a weight).
+
+Variants (paper Table 2/3 ablations), `variant`:
+
+  i3d_lstm       no graphs: whole-frame (ego box) feature -> LSTM -> Go/Stop
+  gcn            graph ego features -> LSTM -> Go/Stop (no intention)
+  gcn_multihead  gcn + intention head trained jointly; response reads the intention too
+  gcn_trn        gcn + TRN head (decoder initialised from the intention); flags honoured
+  droid          gcn_trn with Ego-Thing + Ego-Stuff (the full model)
+
+`use_thing` / `use_stuff` pick the graphs (Ego-Thing only, Ego-Stuff only), `use_spatial`
+= False drops the spatial indicator (f_s = 1 between valid nodes).
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, fields
+from typing import Any, Mapping
+
+VARIANTS = ("i3d_lstm", "gcn", "gcn_multihead", "gcn_trn", "droid")
+BORDERS = ("ones", "zeros")
+
+
+class ModelConfigError(ValueError):
+    """A model config that cannot be built; the message says which field and why."""
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    variant: str = "droid"
+    use_thing: bool = True
+    use_stuff: bool = True
+    use_spatial: bool = True
+    # backbone
+    width: float = 1.0                 # I3D channel multiplier (1.0 = pytorch-i3d layout)
+    input_size: int = 224              # px; batches hold 224 frames, smaller = resized
+    frames: int = 20                   # T sampled frames per window (3 fps, ~6.7 s)
+    temporal_stride_before_mixed3c: int = 1   # 1 = graphs per frame (see module note)
+    border: str = "ones"               # partial-conv mask padding; ones keeps I3D numerics
+    # graphs
+    top_k: int = 20                    # K Thing nodes; N = K + 1 with the ego in slot 0
+    num_stuff: int = 8                 # S Stuff classes (labelspace.STUFF_CLASSES)
+    d_model: int = 512                 # D, node feature size after the 1x1 projection
+    roi_size: int = 7                  # RoIAlign output grid before the max pool
+    gcn_thing_layers: int = 2
+    gcn_stuff_layers: int = 1
+    # heads
+    intention_dim: int = 512           # 1x1x1 conv on Mixed_5c (paper: 512)
+    lstm_hidden: int = 512             # encoder LSTM of the LSTM / multi-head variants (= D)
+    trn_hidden: int = 1024             # TRN encoder and decoder cells (paper: 1024, TRN: 2000)
+    dec_steps: int = 3                 # TRN decoder length
+    num_intentions: int = 12           # HDD goal classes incl. background (0)
+    num_responses: int = 2             # 0 go, 1 stop
+    dropout: float = 0.1               # TRN default; the paper states none
+
+    def __post_init__(self) -> None:
+        def bad(name: str, why: str) -> None:
+            raise ModelConfigError(f"ModelConfig.{name}={getattr(self, name)!r}: {why}")
+
+        if self.variant not in VARIANTS:
+            bad("variant", f"expected one of {VARIANTS}")
+        if self.border not in BORDERS:
+            bad("border", f"expected one of {BORDERS}")
+        if self.variant == "droid" and not (self.use_thing and self.use_stuff):
+            bad("variant", "'droid' uses both graphs; use variant='gcn_trn' with "
+                "use_thing/use_stuff for the Ego-Thing-only / Ego-Stuff-only ablations")
+        if self.uses_graphs and not (self.use_thing or self.use_stuff):
+            bad("use_thing", "a graph variant needs at least one of use_thing / use_stuff")
+        if not self.width > 0:
+            bad("width", "must be > 0")
+        if self.input_size % 8 or self.input_size < 32:
+            bad("input_size", "must be a multiple of 8 (Mixed_3c has stride 8) and >= 32")
+        if self.temporal_stride_before_mixed3c not in (1, 2):
+            bad("temporal_stride_before_mixed3c", "must be 1 or 2")
+        if self.frames % self.temporal_stride_before_mixed3c:
+            bad("frames", "must be divisible by temporal_stride_before_mixed3c")
+        for name in ("frames", "top_k", "num_stuff", "d_model", "roi_size", "intention_dim",
+                     "lstm_hidden", "trn_hidden", "dec_steps", "num_intentions"):
+            if getattr(self, name) < 1:
+                bad(name, "must be >= 1")
+        if self.num_responses != 2:
+            bad("num_responses", "the response head is Go/Stop (2 classes)")
+        if self.gcn_thing_layers < 1 or self.gcn_stuff_layers < 1:
+            bad("gcn_thing_layers", "each graph needs >= 1 GCN layer")
+        if not 0.0 <= self.dropout < 1.0:
+            bad("dropout", "must be in [0, 1)")
+
+    # -- derived -----------------------------------------------------------------------
+    @property
+    def uses_graphs(self) -> bool:
+        return self.variant != "i3d_lstm"
+
+    @property
+    def graph_thing(self) -> bool:
+        return self.uses_graphs and self.use_thing
+
+    @property
+    def graph_stuff(self) -> bool:
+        return self.uses_graphs and self.use_stuff
+
+    @property
+    def head(self) -> str:
+        """'lstm', 'multihead' or 'trn' — which projection head reads the ego features."""
+        return {"i3d_lstm": "lstm", "gcn": "lstm", "gcn_multihead": "multihead"}.get(
+            self.variant, "trn")
+
+    @property
+    def joint_intention(self) -> bool:
+        """True when the intention loss belongs in the stage-2 objective (multi-head, TRN)."""
+        return self.head != "lstm"
+
+    @property
+    def num_nodes(self) -> int:
+        return self.top_k + 1
+
+    @property
+    def graph_steps(self) -> int:
+        """Time steps at Mixed_3c = number of per-step graphs."""
+        return self.frames // self.temporal_stride_before_mixed3c
+
+    # -- builders ----------------------------------------------------------------------
+    @classmethod
+    def paper(cls, **overrides: Any) -> "ModelConfig":
+        return cls(**overrides)
+
+    @classmethod
+    def tiny(cls, **overrides: Any) -> "ModelConfig":
+        base = dict(width=0.25, input_size=112, d_model=64, intention_dim=64,
+                    lstm_hidden=64, trn_hidden=128, dropout=0.1, roi_size=4)
+        base.update(overrides)
+        return cls(**base)
+
+    @classmethod
+    def named(cls, name: str, **overrides: Any) -> "ModelConfig":
+        builders = {"paper": cls.paper, "tiny": cls.tiny}
+        if name not in builders:
+            raise ModelConfigError(f"unknown model config {name!r}; expected one of {sorted(builders)}")
+        return builders[name](**overrides)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "ModelConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ModelConfigError(f"unknown ModelConfig keys {unknown}; known: {sorted(known)}")
+        return cls(**dict(d))

@@ -1,0 +1,73 @@
+"""Intervention: remove a tracklet from a window (paper §5, SPEC 7) — ONE function for
+training-time augmentation and for DROID scoring, so the two can never drift apart.
+
+Removing tracklet k from a window, in every frame where k is one of the nodes:
+* the partial-conv mask and the pixels are zeroed inside its box, so the backbone treats
+  the region as a hole (not as a black object);
+* its node is dropped from the graphs: node_valid False, track id EMPTY_TRACK_ID.
+
+Box rasterisation (boxes are xyxy in model px, continuous; pixel i covers [i, i+1)):
+columns floor(x1) .. ceil(x2)-1 and rows floor(y1) .. ceil(y2)-1, after clamping to
+[0, W] x [0, H] — every pixel the box touches is removed, none it does not touch.
+The input batch is never modified.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import torch
+
+from schemas.graphs import EMPTY_TRACK_ID
+
+from .batch import WindowBatch
+
+
+def box_pixels(box: torch.Tensor, height: int, width: int) -> tuple[int, int, int, int]:
+    """xyxy float box (model px) -> (x1, y1, x2, y2) integer pixel slice bounds."""
+    x1, y1, x2, y2 = (float(v) for v in box)
+    cx = lambda v: min(max(v, 0.0), float(width))   # noqa: E731
+    cy = lambda v: min(max(v, 0.0), float(height))  # noqa: E731
+    return (int(math.floor(cx(x1))), int(math.floor(cy(y1))),
+            int(math.ceil(cx(x2))), int(math.ceil(cy(y2))))
+
+
+def remove_tracklet(batch: WindowBatch, track_ids: torch.Tensor) -> WindowBatch:
+    """For each row b with track_ids[b] >= 0, remove that tracklet (see module note).
+
+    track_ids: (B,) int64; a negative id leaves the row untouched.
+    """
+    track_ids = torch.as_tensor(track_ids, dtype=torch.int64).reshape(-1)
+    if track_ids.shape[0] != batch.batch_size:
+        raise ValueError(f"remove_tracklet: {track_ids.shape[0]} track ids for a batch of {batch.batch_size}")
+    frames, mask = batch.frames.clone(), batch.mask.clone()
+    valid, tid = batch.node_valid.clone(), batch.node_track_id.clone()
+    h, w = frames.shape[2:4]
+    boxes = batch.node_box.detach().cpu()
+    for b, k in enumerate(track_ids.tolist()):
+        if k < 0:
+            continue
+        hits = (batch.node_track_id[b] == k).nonzero().tolist()              # [(t, n), ...]
+        for t, n in hits:
+            x1, y1, x2, y2 = box_pixels(boxes[b, t, n], h, w)
+            mask[b, t, y1:y2, x1:x2] = 0
+            frames[b, t, y1:y2, x1:x2] = 0
+            valid[b, t, n] = False
+            tid[b, t, n] = EMPTY_TRACK_ID
+    return replace(batch, frames=frames, mask=mask, node_valid=valid, node_track_id=tid)
+
+
+def window_track_ids(window: WindowBatch) -> torch.Tensor:
+    """Distinct tracklet ids (>= 0) among the valid nodes of a one-window batch, sorted."""
+    ids = window.node_track_id[0][window.node_valid[0]]
+    return torch.unique(ids[ids >= 0], sorted=True)
+
+
+def intervention_batch(window: WindowBatch) -> tuple[WindowBatch, torch.Tensor]:
+    """(B=1 window) -> (1+N rows, track_ids (1+N,)): row 0 untouched (id -1), row i removes
+    the i-th tracklet of the window in ascending track-id order."""
+    if window.batch_size != 1:
+        raise ValueError(f"intervention_batch expects one window, got a batch of {window.batch_size}")
+    ids = window_track_ids(window)
+    track_ids = torch.cat([torch.tensor([-1], dtype=torch.int64, device=ids.device), ids.to(torch.int64)])
+    return remove_tracklet(window.repeat(len(track_ids)), track_ids), track_ids

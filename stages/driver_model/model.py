@@ -1,0 +1,202 @@
+"""`DriverModel`: partial-conv I3D -> Ego-Thing / Ego-Stuff graphs -> projection head.
+
+forward(batch: WindowBatch) -> ModelOutput, reading top-down:
+
+1. frames (B,T,224,224,3) uint8 -> (B,3,T,S,S) in [-1,1] (pytorch-i3d's input range),
+   resized to `input_size` (area) if smaller; the mask is resized conservatively (a pixel
+   stays valid only if every source pixel was), boxes are scaled by the same factor.
+2. I3D with the mask -> Mixed_3c (B,C3,T',S/8,S/8) + mask, Mixed_5c + mask.
+3. Intention representation = masked mean of a 1x1x1 conv on Mixed_5c -> (B, I);
+   intention head Linear -> 12 classes.  This is all that stage 1 trains
+   (`forward_backbone_intention`, `backbone_parameters`).
+4. Per graph step t (T' = T / temporal stride; one per frame at stride 1): Thing/ego
+   node features by RoIAlign + max pool on the 1x1-projected Mixed_3c (holes are 0 there),
+   Stuff features by MaskAlign; Ego-Thing and Ego-Stuff GCNs; their updated ego features
+   summed -> (B, T', D).  I3D+LSTM uses the ego (whole-frame) feature without graphs.
+5. Head by variant: LSTM (i3d_lstm, gcn), LSTM + intention (gcn_multihead), TRN
+   (gcn_trn, droid) -> Go/Stop logits.
+
+ego_attention is G(ego, j) of the Ego-Thing graph (one G shared by its layers, see
+graphs.py), (B, T', N): a distribution over the valid nodes of each step (ego included
+through its self-loop), 0 on invalid nodes; all zeros without an Ego-Thing graph.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Iterator, Optional
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .batch import WindowBatch
+from .config import ModelConfig
+from .graphs import EgoStuffGraph, EgoThingGraph, mask_align, roi_max_features
+from .i3d import I3DBackbone
+from .trn import LSTMHead, TRNHead
+
+
+class BatchShapeError(ValueError):
+    """A WindowBatch whose shapes do not fit the model config."""
+
+
+@dataclass
+class ModelOutput:
+    response_logits: torch.Tensor                  # (B, 2) [go, stop]
+    intention_logits: torch.Tensor                 # (B, num_intentions)
+    ego_attention: torch.Tensor                    # (B, T', N) G(ego, j), 0 on invalid nodes
+    future_logits: Optional[torch.Tensor] = None   # (B, dec_steps, 2) TRN decoder, else None
+
+    @property
+    def go_score(self) -> torch.Tensor:
+        """(B,) P(go) = softmax(response_logits)[:, 0]."""
+        return torch.softmax(self.response_logits.float(), dim=-1)[:, 0]
+
+
+def check_batch(batch: WindowBatch, config: ModelConfig) -> None:
+    b, t, h, w, c = batch.frames.shape
+    expect = {
+        "frames": ((b, config.frames, h, w, 3), batch.frames.shape),
+        "mask": ((b, config.frames, h, w), batch.mask.shape),
+        "node_box": ((b, config.frames, config.num_nodes, 4), batch.node_box.shape),
+        "node_valid": ((b, config.frames, config.num_nodes), batch.node_valid.shape),
+        "node_track_id": ((b, config.frames, config.num_nodes), batch.node_track_id.shape),
+        "thing_adj": ((b, config.frames, config.num_nodes, config.num_nodes), batch.thing_adj.shape),
+        "stuff_mask": ((b, config.frames, config.num_stuff) + tuple(batch.stuff_mask.shape[3:]),
+                       batch.stuff_mask.shape),
+        "stuff_adj": ((b, config.frames, config.num_stuff), batch.stuff_adj.shape),
+    }
+    for name, (want, got) in expect.items():
+        if tuple(got) != tuple(want):
+            raise BatchShapeError(
+                f"WindowBatch.{name} has shape {tuple(got)}, the model config expects {tuple(want)} "
+                f"(frames T={config.frames}, top_k K={config.top_k} -> N={config.num_nodes}, "
+                f"num_stuff S={config.num_stuff})")
+    if h != w or h < config.input_size:
+        raise BatchShapeError(f"WindowBatch frames are {h}x{w}; the model needs square frames "
+                              f">= input_size {config.input_size}")
+    if batch.frames.dtype != torch.uint8:
+        raise BatchShapeError(f"WindowBatch.frames must be uint8, got {batch.frames.dtype}")
+
+
+class DriverModel(nn.Module):
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        cfg = config
+        self.backbone = I3DBackbone(cfg.width, cfg.temporal_stride_before_mixed3c, cfg.border)
+        c3, c5, d = self.backbone.channels_3c, self.backbone.channels_5c, cfg.d_model
+        self.intention_conv = nn.Conv3d(c5, cfg.intention_dim, kernel_size=1)
+        self.intention_fc = nn.Linear(cfg.intention_dim, cfg.num_intentions)
+        self.drop = nn.Dropout(cfg.dropout)
+        self.thing_proj = nn.Conv3d(c3, d, kernel_size=1)   # Thing + ego nodes
+        self.thing_graph = EgoThingGraph(d, cfg.gcn_thing_layers, cfg.use_spatial) if cfg.graph_thing else None
+        if cfg.graph_stuff:
+            self.stuff_proj = nn.Conv3d(c3, d, kernel_size=1)
+            self.stuff_graph = EgoStuffGraph(d, cfg.gcn_stuff_layers)
+        else:
+            self.stuff_proj, self.stuff_graph = None, None
+        if cfg.head == "trn":
+            self.head = TRNHead(d, cfg.intention_dim, cfg.trn_hidden, cfg.dec_steps,
+                                cfg.num_responses, cfg.dropout)
+        else:
+            self.head = LSTMHead(d, cfg.lstm_hidden, cfg.num_responses,
+                                 cfg.intention_dim if cfg.head == "multihead" else None, cfg.dropout)
+
+    # -- parameter groups for the two training stages ---------------------------------
+    def _backbone_modules(self) -> list[nn.Module]:
+        return [self.backbone, self.intention_conv, self.intention_fc]
+
+    def backbone_parameters(self) -> Iterator[nn.Parameter]:
+        for m in self._backbone_modules():
+            yield from m.parameters()
+
+    def head_parameters(self) -> Iterator[nn.Parameter]:
+        own = {id(p) for p in self.backbone_parameters()}
+        return (p for p in self.parameters() if id(p) not in own)
+
+    # -- forward pieces ----------------------------------------------------------------
+    def _inputs(self, batch: WindowBatch) -> tuple[torch.Tensor, torch.Tensor, float]:
+        """-> x (B,3,T,S,S) in [-1,1], mask (B,1,T,S,S), box scale (model px per batch px)."""
+        check_batch(batch, self.config)
+        b, t, h, w, _ = batch.frames.shape
+        dtype = self.intention_fc.weight.dtype
+        x = batch.frames.permute(0, 4, 1, 2, 3).to(dtype) / 127.5 - 1.0       # (B,3,T,H,W)
+        m = batch.mask.to(dtype)[:, None]                                     # (B,1,T,H,W)
+        s = self.config.input_size
+        if s != h:
+            x = F.interpolate(x.reshape(b, 3 * t, h, w), size=(s, s), mode="area").view(b, 3, t, s, s)
+            m = F.interpolate(m.reshape(b, t, h, w), size=(s, s), mode="area").view(b, 1, t, s, s)
+            m = (m >= 1.0 - 1e-4).to(dtype)   # any hole pixel under a target pixel makes a hole
+        return x, m, s / w
+
+    def _intention(self, feats: dict[str, torch.Tensor]) -> torch.Tensor:
+        z = self.intention_conv(feats["mixed_5c"])                            # (B,I,T5,h5,w5)
+        m = feats["mask_5c"]
+        return (z * m).sum(dim=(2, 3, 4)) / m.sum(dim=(2, 3, 4)).clamp_min(1e-6)   # (B, I)
+
+    def forward_backbone_intention(self, batch: WindowBatch) -> torch.Tensor:
+        """Stage 1: intention logits (B, num_intentions) from the backbone alone."""
+        x, m, _ = self._inputs(batch)
+        rep = self._intention(self.backbone(x, m))
+        return self.intention_fc(self.drop(rep))
+
+    def _ego_features(self, batch: WindowBatch, feats: dict[str, torch.Tensor],
+                      box_scale: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> ego (B, T', D), ego_attention (B, T', N)."""
+        cfg = self.config
+        x3, m3 = feats["mixed_3c"], feats["mask_3c"]
+        b, _, t3, fh, fw = x3.shape
+        stride = cfg.temporal_stride_before_mixed3c
+        if t3 * stride != cfg.frames:
+            raise BatchShapeError(f"Mixed_3c has {t3} steps for {cfg.frames} frames at temporal "
+                                  f"stride {stride}; frames must be divisible by the stride")
+        idx = torch.arange(stride - 1, cfg.frames, stride, device=x3.device)  # frame of each step
+        size = (cfg.input_size, cfg.input_size)
+
+        def per_step(f: torch.Tensor) -> torch.Tensor:                        # (B,D,T',h,w) -> (BT',D,h,w)
+            return f.permute(0, 2, 1, 3, 4).reshape(b * t3, f.shape[1], fh, fw)
+
+        thing_map = per_step(self.thing_proj(x3) * m3)                        # holes stay 0
+        boxes = batch.node_box[:, idx].to(thing_map.dtype) * box_scale       # (B,T',N,4)
+        n = boxes.shape[2]
+        attention = thing_map.new_zeros(b, t3, n)
+        if not cfg.uses_graphs:                                               # I3D+LSTM
+            ego = roi_max_features(thing_map, boxes[:, :, :1].reshape(b * t3, 1, 4), size, cfg.roi_size)
+            return ego.view(b, t3, -1), attention
+        nodes = roi_max_features(thing_map, boxes.reshape(b * t3, n, 4), size, cfg.roi_size)   # (BT',N,D)
+        valid = batch.node_valid[:, idx].reshape(b * t3, n).clone()
+        valid[:, 0] = True                                                    # slot 0 is the ego
+        ego = torch.zeros_like(nodes[:, 0])
+        if self.thing_graph is not None:
+            adj = batch.thing_adj[:, idx].reshape(b * t3, n, n)
+            ego_thing, g = self.thing_graph(nodes, valid, adj)
+            ego = ego + ego_thing
+            attention = g[:, 0].view(b, t3, n)
+        if self.stuff_graph is not None:
+            stuff_map = per_step(self.stuff_proj(x3) * m3)
+            smask = batch.stuff_mask[:, idx].to(stuff_map.dtype)
+            smask = smask.reshape(b * t3, *smask.shape[2:])                   # (BT',S,28,28)
+            stuff, present = mask_align(stuff_map, smask)
+            edge = present
+            if cfg.use_spatial:
+                edge = edge & (batch.stuff_adj[:, idx].reshape(b * t3, -1) > 0.5)
+            ego = ego + self.stuff_graph(nodes[:, 0], stuff, edge)
+        return ego.view(b, t3, -1), attention
+
+    def forward(self, batch: WindowBatch) -> ModelOutput:
+        x, m, box_scale = self._inputs(batch)
+        feats = self.backbone(x, m)
+        intention = self._intention(feats)                                    # (B, I)
+        intention_logits = self.intention_fc(self.drop(intention))
+        ego, attention = self._ego_features(batch, feats, box_scale)         # (B,T',D), (B,T',N)
+        future = None
+        if isinstance(self.head, TRNHead):
+            response, future = self.head(ego, intention)
+        else:
+            response = self.head(ego, intention)
+        return ModelOutput(response, intention_logits, attention, future)
+
+
+def build_model(config: ModelConfig) -> DriverModel:
+    return DriverModel(config)

@@ -1,0 +1,139 @@
+"""3D partial convolution (Liu et al. 2018) with a one-channel mask (SPEC 7).
+
+For input X (B, C, T, H, W) and mask M (B, 1, T, H, W), 1 = keep:
+
+    raw   = conv(M, ones kernel)                      # valid inputs under each window
+    ratio = k_volume / (raw + 1e-8) * clamp(raw, 0, 1)
+    out   = (conv(X * M) - b) * ratio + b,  then * clamp(raw, 0, 1)
+    new M = clamp(raw, 0, 1)
+
+We compute conv(X * M) without the bias and add b after the rescale, which is the same
+formula and keeps an all-ones mask bit-compatible with `nn.Conv3d` (no `- b + b`).
+
+`border` says how the *mask* is padded (X is always zero-padded, like nn.Conv3d):
+
+* "ones"  — the padding counts as valid, so an all-ones mask gives ratio 1 everywhere and
+  the layer equals `nn.Conv3d`; pretrained I3D weights keep their numerics.
+* "zeros" — NVIDIA's partial-conv padding: border windows are renormalised (3x3, pad 1:
+  ratio 1 inside, 1.5 on edges, 2.25 in corners).
+
+In both modes a window that sees no valid input outputs exactly 0, bias included.  The
+ratio is recomputed on every call (a 1-channel conv, cheap next to the C-channel one), so
+there is no cached state to go stale when the mask or the input shape changes.
+
+`padding` accepts an int / 3-tuple (symmetric, like nn.Conv3d) or "same" (TensorFlow
+SAME: out = ceil(in / stride), extra pad at the end), which is what the public pytorch-i3d
+Unit3D computes from the input shape; the I3D backbone uses "same" so that loaded weights
+see exactly the padding they were trained with.
+"""
+from __future__ import annotations
+
+import math
+from typing import Sequence, Union
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+_Triple = Union[int, Sequence[int]]
+
+
+def _triple(v: _Triple, name: str) -> tuple[int, int, int]:
+    if isinstance(v, int):
+        return (v, v, v)
+    t = tuple(int(x) for x in v)
+    if len(t) != 3:
+        raise ValueError(f"PartialConv3d {name} must be an int or 3 ints, got {v!r}")
+    return t  # type: ignore[return-value]
+
+
+def same_pads(size: Sequence[int], kernel: Sequence[int], stride: Sequence[int]) -> tuple[int, ...]:
+    """F.pad tuple (w_lo, w_hi, h_lo, h_hi, t_lo, t_hi) for TF SAME on (T, H, W) `size`."""
+    pads: list[int] = []
+    for s, k, st in zip(size, kernel, stride):
+        total = max(k - st, 0) if s % st == 0 else max(k - s % st, 0)
+        pads.append(total)
+    out: list[int] = []
+    for total in reversed(pads):  # F.pad lists the last dim first
+        out += [total // 2, total - total // 2]
+    return tuple(out)
+
+
+class PartialConv3d(nn.Module):
+    """`nn.Conv3d`'s signature plus a mask: forward(x, mask) -> (out, new_mask)."""
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: _Triple,
+                 stride: _Triple = 1, padding: Union[_Triple, str] = 0, bias: bool = True,
+                 border: str = "ones") -> None:
+        super().__init__()
+        if border not in ("ones", "zeros"):
+            raise ValueError(f"PartialConv3d border must be 'ones' or 'zeros', got {border!r}")
+        self.in_channels, self.out_channels = in_channels, out_channels
+        self.kernel_size = _triple(kernel_size, "kernel_size")
+        self.stride = _triple(stride, "stride")
+        if isinstance(padding, str):
+            if padding != "same":
+                raise ValueError(f"PartialConv3d padding must be ints or 'same', got {padding!r}")
+            self.padding: Union[str, tuple[int, int, int]] = "same"
+        else:
+            self.padding = _triple(padding, "padding")
+        self.border = border
+        self.weight = nn.Parameter(torch.empty(out_channels, in_channels, *self.kernel_size))
+        self.bias = nn.Parameter(torch.empty(out_channels)) if bias else None
+        # one-channel all-ones kernel; a buffer so .to(device/dtype) moves it, not saved
+        self.register_buffer("_ones", torch.ones(1, 1, *self.kernel_size), persistent=False)
+        self.k_volume = float(math.prod(self.kernel_size))
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        # nn.Conv3d's default init, so a fresh layer behaves like a fresh conv
+        nn.init.kaiming_uniform_(self.weight, a=math.sqrt(5))
+        if self.bias is not None:
+            fan_in = self.in_channels * self.k_volume
+            bound = 1 / math.sqrt(fan_in) if fan_in > 0 else 0
+            nn.init.uniform_(self.bias, -bound, bound)
+
+    def extra_repr(self) -> str:
+        return (f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, "
+                f"stride={self.stride}, padding={self.padding}, bias={self.bias is not None}, "
+                f"border={self.border!r}")
+
+    def _pads(self, x: torch.Tensor) -> tuple[int, ...]:
+        if self.padding == "same":
+            return same_pads(x.shape[2:], self.kernel_size, self.stride)
+        pt, ph, pw = self.padding  # type: ignore[misc]
+        return (pw, pw, ph, ph, pt, pt)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if x.dim() != 5 or mask.dim() != 5 or mask.shape[1] != 1:
+            raise ValueError(f"PartialConv3d expects x (B,C,T,H,W) and mask (B,1,T,H,W), "
+                             f"got {tuple(x.shape)} and {tuple(mask.shape)}")
+        if mask.shape[0] != x.shape[0] or mask.shape[2:] != x.shape[2:]:
+            raise ValueError(f"PartialConv3d mask {tuple(mask.shape)} does not match x {tuple(x.shape)}")
+        mask = mask.to(x.dtype)
+        pads = self._pads(x)
+        xm = F.pad(x * mask, pads)                                     # x zero-padded
+        mp = F.pad(mask, pads, value=1.0 if self.border == "ones" else 0.0)
+        with torch.no_grad():
+            raw = F.conv3d(mp, self._ones.to(x.dtype), stride=self.stride)   # (B,1,T',H',W')
+            new_mask = raw.clamp(0, 1)
+            ratio = self.k_volume / (raw + 1e-8) * new_mask
+        out = F.conv3d(xm, self.weight, None, stride=self.stride)      # (B,O,T',H',W')
+        out = out * ratio
+        if self.bias is not None:
+            out = out + self.bias.view(1, -1, 1, 1, 1)
+        return out * new_mask, new_mask
+
+
+def masked_max_pool3d(x: torch.Tensor, mask: torch.Tensor, kernel_size: _Triple,
+                      stride: _Triple) -> tuple[torch.Tensor, torch.Tensor]:
+    """TF-SAME max pool of features and mask (the mask grows like the valid region).
+
+    Features are zero-padded like pytorch-i3d's MaxPool3dSamePadding (inputs are
+    post-ReLU, >= 0, and holes are exactly 0, so zeros never win over a valid value).
+    """
+    k, s = _triple(kernel_size, "kernel_size"), _triple(stride, "stride")
+    pads = same_pads(x.shape[2:], k, s)
+    out = F.max_pool3d(F.pad(x, pads), k, s)
+    new_mask = F.max_pool3d(F.pad(mask.to(x.dtype), pads), k, s)
+    return out, new_mask
