@@ -1,0 +1,1 @@
+"""Perception backends: detection (`detection`) and tracking (`deepsort`)."""
