@@ -1,0 +1,249 @@
+"""`train` stage (fan-in): the two-stage fit of the driver behavior model.
+
+Inputs: `graphs`, `frames` and `labels` of every clip.  The stage declares
+`splits=None` (all clips) and selects windows by the *window* split column of
+the labels windows table: `train` windows are fitted, `test1` windows are the
+validation set whose metrics (paper Table 1) go into the VALIDATION table.
+Selecting by window split rather than by clip split keeps the stage correct
+for sources whose clips mix splits, and makes the fingerprint cover the test
+clips the validation reads.
+
+Params (every training number of paper section 6.1 is a default, iteration
+counts and batch size come from the named config when left None):
+  paper: stage1 50 000 iters @ 1e-3, stage2 20 000 iters @ 2e-4, batch 32.
+  tiny:  stage1 150, stage2 300, batch 8 (trains on SynthHDD on 2 CPU cores).
+
+Stop imbalance: the paper is silent (Go:Stop ~ 4:1 on HDDS) and reports
+perplexity and micro accuracy, which reward calibrated probabilities, so the
+default is plain cross-entropy (`response_weighting="none"`);
+`"balanced"` weights Go/Stop by inverse train frequency (n / (2 n_c)).
+
+Outputs: CHECKPOINT_FILE via `checkpoint.save_checkpoint`, TRAIN_LOG_TABLE,
+VALIDATION_TABLE (schemas/train.py).  Resumable from ctx.scratch after a kill.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+import pyarrow as pa
+import torch
+
+from pipeline.stage import Stage, StageContext
+from schemas import graphs as GS
+from schemas import hdd_layout as HL
+from schemas import labels as LS
+from schemas import train as TS
+from stages.driver_model.windows import WindowDataset, window_refs
+from stages.metrics import response as RM
+from stages.training.loop import LoopSettings, predict, response_counts, run_training
+
+# (stage1_iters, stage2_iters, batch_size) per named model config
+PRESETS = {"paper": (50_000, 20_000, 32), "tiny": (150, 300, 8)}
+WEIGHTINGS = ("none", "balanced")
+
+
+@dataclass(frozen=True)
+class TrainParams:
+    config: str = "tiny"                       # ModelConfig.named(...)
+    model_overrides: Mapping[str, Any] = field(default_factory=dict)  # ModelConfig fields
+    variant: str | None = None                 # ModelConfig.variant (None = the config's)
+    stage1_iters: int | None = None            # paper 50 000 (None = preset of `config`)
+    stage1_lr: float = 1e-3                    # paper
+    stage2_iters: int | None = None            # paper 20 000
+    stage2_lr: float = 2e-4                    # paper
+    batch_size: int | None = None              # paper 32
+    augment: bool = True                       # intervention augmentation (paper Algorithm 1)
+    augment_prob: float = 1.0                  # Algorithm 1 removes one from *every* eligible Go window
+    intention_loss_weight: float = 1.0         # stage 2, variants with joint intention
+    response_weighting: str = "none"           # "none" | "balanced" (see module doc)
+    seed: int = 0
+    num_workers: int = 2                       # DataLoader worker processes (0 = in-process)
+    checkpoint_every: int = 50                 # steps between resumable checkpoints
+    amp: bool = True                           # mixed precision, cuda only
+    train_split: str = "train"                 # window split fitted
+    val_split: str = "test1"                   # window split validated
+    val_batch_size: int = 16
+    max_val_windows: int | None = None         # evenly spaced subset for a quick validation
+
+    def resolved(self) -> tuple[int, int, int]:
+        preset = PRESETS.get(self.config, PRESETS["paper"])
+        pick = lambda v, d: d if v is None else int(v)  # noqa: E731
+        return pick(self.stage1_iters, preset[0]), pick(self.stage2_iters, preset[1]), pick(self.batch_size, preset[2])
+
+
+def model_config(params: TrainParams):
+    from stages.driver_model.config import ModelConfig
+    overrides = dict(params.model_overrides)
+    if params.variant is not None:
+        overrides["variant"] = params.variant
+    return ModelConfig.named(params.config, **overrides)
+
+
+def _check_params(p: TrainParams) -> None:
+    s1, s2, bs = p.resolved()
+    if p.response_weighting not in WEIGHTINGS:
+        raise ValueError(f"train.params.response_weighting={p.response_weighting!r}: expected one of {WEIGHTINGS}")
+    if s1 < 0 or s2 < 0 or bs < 1 or p.checkpoint_every < 1:
+        raise ValueError(f"train.params: iterations must be >= 0, batch_size and checkpoint_every >= 1 "
+                         f"(got stage1_iters={s1}, stage2_iters={s2}, batch_size={bs}, "
+                         f"checkpoint_every={p.checkpoint_every})")
+    if not 0.0 <= p.augment_prob <= 1.0:
+        raise ValueError(f"train.params.augment_prob={p.augment_prob}: must be in [0, 1]")
+
+
+def _collect(ctx: StageContext, split: str):
+    """(clip readers for clips that hold `split` windows, window refs) over all clips."""
+    clips, refs = {}, []
+    for clip in ctx.clips:
+        cid = clip.clip_id
+        for name in ("labels", "frames", "graphs"):
+            if cid not in ctx.inputs[name]:
+                raise KeyError(f"train: clip {cid} has no {name} artifact")
+        clip_refs = window_refs(ctx.inputs["labels"][cid], split=split)
+        if clip_refs:
+            clips[cid] = (ctx.inputs["frames"][cid], ctx.inputs["graphs"][cid])
+            refs.extend(clip_refs)
+    return clips, refs
+
+
+def _check_graphs(clips: Mapping, config) -> None:
+    for cid, (_, graphs) in clips.items():
+        top_k = graphs.attrs().get(GS.ATTR_TOP_K)
+        if top_k is not None and int(top_k) != config.top_k:
+            raise ValueError(f"train: graphs of clip {cid} have top_k={top_k} but the model config has "
+                             f"top_k={config.top_k}; set train.params.model_overrides.top_k")
+
+
+def validation_rows(pred: Mapping[str, np.ndarray], split: str, variant: str, majority: int) -> dict[str, list]:
+    """Long-format VALIDATION rows from `loop.predict` output."""
+    rows = {c: [] for c in TS.VALIDATION_COLUMNS}
+
+    def add(metric, value, count):
+        rows[TS.COL_METRIC].append(metric)
+        rows[TS.COL_VALUE].append(float(value))
+        rows[TS.COL_SPLIT].append(split)
+        rows[TS.COL_VARIANT].append(variant)
+        rows[TS.COL_COUNT].append(int(count))
+
+    y_r, y_i = pred["response_label"], pred["intention_label"]
+    n_r, n_i = int((y_r >= 0).sum()), int((y_i >= 0).sum())
+    for metric, value in RM.response_metrics(pred["response"], y_r).items():
+        add(metric, value, n_r)
+    add(TS.METRIC_MAJORITY_ACCURACY, np.mean(y_r[y_r >= 0] == majority) if n_r else np.nan, n_r)
+    full = RM.intention_map(pred["intention"], y_i, include_background=True)
+    add(TS.METRIC_INTENTION_MAP, full.value, n_i)
+    add(TS.METRIC_INTENTION_MAP_NO_BG, RM.intention_map(pred["intention"], y_i, include_background=False).value, n_i)
+    for c, name in enumerate(HL.INTENTION_CLASSES[:pred["intention"].shape[1]]):
+        # absent classes get a NaN row so the table says which were skipped
+        add(f"{TS.METRIC_INTENTION_AP}/{name}", full.per_class.get(c, np.nan), int((y_i == c).sum()))
+    return rows
+
+
+def run(ctx: StageContext) -> dict:
+    from stages.driver_model.checkpoint import save_checkpoint
+    from stages.driver_model.model import build_model
+
+    p: TrainParams = ctx.params
+    _check_params(p)
+    s1, s2, bs = p.resolved()
+    config = model_config(p)
+    train_clips, train_refs = _collect(ctx, p.train_split)
+    if not train_refs:
+        raise ValueError(f"train: no windows with split {p.train_split!r} in the labels of "
+                         f"{len(ctx.clips)} clips")
+    val_clips, val_refs = _collect(ctx, p.val_split)
+    if p.max_val_windows is not None and len(val_refs) > p.max_val_windows:
+        keep = np.linspace(0, len(val_refs) - 1, p.max_val_windows).round().astype(int)
+        val_refs = [val_refs[i] for i in keep]
+    _check_graphs({**train_clips, **val_clips}, config)
+
+    go, stop = response_counts(train_refs)
+    class_weights = None
+    if p.response_weighting == "balanced":
+        if not (go and stop):
+            raise ValueError(f"train: response_weighting='balanced' needs both classes; train has go={go}, stop={stop}")
+        n = go + stop
+        class_weights = (n / (2 * go), n / (2 * stop))
+    majority = LS.RESPONSE_GO if go >= stop else LS.RESPONSE_STOP
+
+    torch.manual_seed(p.seed)  # model init
+    model = build_model(config)
+    settings = LoopSettings(
+        stage1_iters=s1, stage1_lr=p.stage1_lr, stage2_iters=s2, stage2_lr=p.stage2_lr, batch_size=bs,
+        seed=p.seed, augment=p.augment, augment_prob=p.augment_prob,
+        intention_loss_weight=p.intention_loss_weight, response_class_weights=class_weights,
+        num_workers=p.num_workers, checkpoint_every=p.checkpoint_every, amp=p.amp,
+        fingerprint=ctx.fingerprint)
+    dataset = WindowDataset(train_clips, train_refs, T=config.frames)
+
+    from tqdm.auto import tqdm
+    with tqdm(total=s1 + s2, desc="train", unit="step", disable=not ctx.show_progress) as bar:
+        result = run_training(model, config, dataset, settings, device=ctx.device, scratch=ctx.scratch,
+                              progress=bar.update)
+
+    pred = predict(model, WindowDataset(val_clips, val_refs, T=config.frames), device=ctx.device,
+                   batch_size=p.val_batch_size, num_workers=p.num_workers, amp=p.amp)
+    val = validation_rows(pred, p.val_split, config.variant, majority)
+
+    ckpt = os.path.join(ctx.scratch, TS.CHECKPOINT_FILE)
+    extra = {
+        TS.EXTRA_PARAMS: _jsonable(dataclasses.asdict(p)),
+        TS.EXTRA_STEPS: result.steps,
+        TS.EXTRA_TRAIN_WINDOWS: len(train_refs),
+        TS.EXTRA_FINGERPRINT: ctx.fingerprint,
+    }
+    save_checkpoint(ckpt, model.cpu(), config, extra)
+    ctx.out.write_file(TS.CHECKPOINT_FILE, ckpt)
+    ctx.out.write_table(TS.TRAIN_LOG_TABLE, pa.table(result.log_rows))
+    ctx.out.write_table(TS.VALIDATION_TABLE, pa.table(val))
+    ctx.out.set_attrs(**{TS.ATTR_VARIANT: config.variant, TS.ATTR_CONFIG: config.to_dict(),
+                         TS.ATTR_DEVICE: ctx.device})
+    metrics = dict(zip(val[TS.COL_METRIC], val[TS.COL_VALUE]))
+    return {
+        "train_windows": len(train_refs), "val_windows": len(val_refs), "go": go, "stop": stop,
+        "steps": result.steps, "resumed_from": list(result.resumed_from) if result.resumed_from else None,
+        **{k: metrics[k] for k in (TS.METRIC_PERPLEXITY, TS.METRIC_MICRO_ACCURACY, TS.METRIC_MACRO_ACCURACY,
+                                   TS.METRIC_RESPONSE_MAP, TS.METRIC_INTENTION_MAP,
+                                   TS.METRIC_MAJORITY_ACCURACY)},
+    }
+
+
+def _jsonable(obj):
+    if isinstance(obj, Mapping):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    return obj
+
+
+STAGE = Stage(
+    name="train",
+    run=run,
+    version="1",
+    inputs=("graphs", "frames", "labels"),
+    params=TrainParams,
+    fan_in=True,
+    splits=None,  # all clips: train windows are fitted, test1 windows validated (see module doc)
+    schema_version=TS.SCHEMA_VERSION,
+    code=(
+        "stages.driver_model.batch",
+        "stages.driver_model.config",
+        "stages.driver_model.partial_conv",
+        "stages.driver_model.i3d",
+        "stages.driver_model.graphs",
+        "stages.driver_model.trn",
+        "stages.driver_model.model",
+        "stages.driver_model.intervention",
+        "stages.driver_model.checkpoint",
+        "stages.driver_model.windows",
+        "stages.training.schedule",
+        "stages.training.loop",
+        "stages.metrics.response",
+    ),
+    gpu=True,
+    description="two-stage fit of the driver behavior model + validation metrics on test1",
+)

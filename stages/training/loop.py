@@ -1,0 +1,318 @@
+"""The two-stage optimisation of the driver model (paper section 6.1, SPEC 7).
+
+Stage 1 fits the backbone on intention (cross-entropy on the intention logits
+that `DriverModel.forward_backbone_intention` computes from Mixed_5c; GCN and
+TRN are not involved).  Stage 2 fits the whole model on the response, plus
+the intention loss for the variants whose head reads the intention
+(`ModelConfig.joint_intention`), with intervention augmentation: every Go
+window with more than one tracklet loses one tracklet chosen at random
+(paper Algorithm 1), through `intervention.remove_tracklet`, the same
+function scoring uses.
+
+Both stages optimise `model.parameters()` with Adam (defaults β = (0.9,
+0.999), ε = 1e-8, as the paper): in stage 1 the graph/head parameters get no
+gradient, and Adam leaves parameters without a gradient untouched, so this
+equals optimising the backbone alone.  Stage 2 fine-tunes everything ("we
+finetune the network", paper).
+
+Reproducibility: see schedule.py.  On CPU, deterministic algorithms are
+switched on for the duration of training.  A checkpoint (model, optimizer,
+AMP scaler, torch RNG state, stage, step, log so far) is written atomically to
+the scratch directory every `checkpoint_every` steps and at the end of stage
+1; a new run with the same fingerprint resumes from it and produces the same
+weights as an uninterrupted run.
+
+Mixed precision (cuda only): bfloat16 autocast when the GPU supports it (no
+loss scaling needed), else float16 with a GradScaler.  Losses are computed in
+float32.
+"""
+from __future__ import annotations
+
+import contextlib
+import logging
+import multiprocessing
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.data import DataLoader
+
+from schemas import labels as LS
+from schemas import train as TS
+from stages.driver_model.batch import WindowBatch
+from stages.driver_model.windows import WindowDataset, collate
+from stages.training.schedule import StepBatchSampler, step_rng, torch_seed
+
+CHECKPOINT_NAME = "train_state.pt"
+log = logging.getLogger("stages.train")
+
+
+@dataclass(frozen=True)
+class LoopSettings:
+    """What the loop needs from the stage params, resolved (no Nones)."""
+
+    stage1_iters: int
+    stage1_lr: float
+    stage2_iters: int
+    stage2_lr: float
+    batch_size: int
+    seed: int = 0
+    augment: bool = True
+    augment_prob: float = 1.0
+    intention_loss_weight: float = 1.0
+    response_class_weights: tuple[float, float] | None = None  # (go, stop); None = plain CE
+    num_workers: int = 0
+    checkpoint_every: int = 50
+    amp: bool = True
+    fingerprint: str = ""
+
+
+@dataclass
+class LoopResult:
+    log_rows: dict[str, list] = field(default_factory=dict)
+    resumed_from: tuple[int, int] | None = None  # (stage, step) of the checkpoint used
+    steps: dict[str, int] = field(default_factory=dict)
+
+
+# -- losses and augmentation ---------------------------------------------------------
+
+def masked_cross_entropy(logits: torch.Tensor, target: torch.Tensor, weight: torch.Tensor | None = None):
+    """Mean CE over rows with target >= 0 (0 with a graph when none is labelled)."""
+    logits = logits.float()
+    keep = target >= 0
+    if not bool(keep.any()):
+        return logits.sum() * 0.0
+    return F.cross_entropy(logits[keep], target[keep], weight=weight)
+
+
+def choose_interventions(batch: WindowBatch, rng: np.random.Generator, prob: float = 1.0) -> torch.Tensor:
+    """Track id to remove per row (B,) int64, -1 = none (paper Algorithm 1).
+
+    A row qualifies when its response is Go and more than one distinct
+    tracklet appears among its valid Thing nodes (ego and empty slots excluded).
+    The draw order is fixed (rows in order, one uniform then one choice per
+    qualifying row) so the choice is a function of the step's rng alone.
+    """
+    B = batch.batch_size
+    chosen = torch.full((B,), -1, dtype=torch.int64)
+    for b in range(B):
+        if int(batch.response[b]) != LS.RESPONSE_GO:
+            continue
+        ids = batch.node_track_id[b][batch.node_valid[b] & (batch.node_track_id[b] >= 0)]
+        tracks = torch.unique(ids)  # sorted
+        if tracks.numel() <= 1:
+            continue
+        if rng.random() >= prob:
+            continue
+        chosen[b] = tracks[int(rng.integers(tracks.numel()))]
+    return chosen
+
+
+# -- checkpoints ------------------------------------------------------------------------
+
+def _ckpt_path(scratch: str) -> str:
+    return os.path.join(scratch, CHECKPOINT_NAME)
+
+
+def save_state(scratch: str, *, model, optimizer, scaler, stage: int, step: int, log_rows, fingerprint: str):
+    """Atomic write of the resumable training state (loadable with weights_only=True)."""
+    os.makedirs(scratch, exist_ok=True)
+    state = {
+        "fingerprint": fingerprint,
+        "stage": stage,
+        "step": step,
+        "model": model.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "scaler": scaler.state_dict() if scaler is not None else {},
+        "torch_rng": torch.get_rng_state(),
+        "log": log_rows,
+    }
+    tmp = _ckpt_path(scratch) + ".tmp"
+    torch.save(state, tmp)
+    os.replace(tmp, _ckpt_path(scratch))
+
+
+def load_state(scratch: str, fingerprint: str) -> dict | None:
+    """The checkpoint in `scratch` if it belongs to this fingerprint, else None."""
+    path = _ckpt_path(scratch)
+    if not os.path.exists(path):
+        return None
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    if state.get("fingerprint") != fingerprint:
+        log.warning("ignoring checkpoint %s: it belongs to fingerprint %s, not %s",
+                    path, str(state.get("fingerprint"))[:12], fingerprint[:12])
+        return None
+    return state
+
+
+# -- the loop -----------------------------------------------------------------------------
+
+@contextlib.contextmanager
+def _deterministic(enabled: bool):
+    before = torch.are_deterministic_algorithms_enabled()
+    before_warn = torch.is_deterministic_algorithms_warn_only_enabled()
+    if enabled:
+        torch.use_deterministic_algorithms(True, warn_only=True)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(before, warn_only=before_warn)
+
+
+def _amp(device: str, enabled: bool):
+    """(autocast context factory, GradScaler or None) for the device."""
+    if not (enabled and device.startswith("cuda")):
+        return contextlib.nullcontext, None
+    if torch.cuda.is_bf16_supported():
+        return (lambda: torch.autocast("cuda", dtype=torch.bfloat16)), None
+    return (lambda: torch.autocast("cuda", dtype=torch.float16)), torch.amp.GradScaler("cuda")
+
+
+def _workers(requested: int) -> int:
+    # a daemonic process (e.g. a Dask worker) may not fork DataLoader workers
+    if requested and multiprocessing.current_process().daemon:
+        log.warning("running inside a daemonic process: DataLoader workers disabled (num_workers=0)")
+        return 0
+    return requested
+
+
+def _new_log() -> dict[str, list]:
+    return {c: [] for c in TS.TRAIN_LOG_COLUMNS}
+
+
+def run_training(model, config, dataset: WindowDataset, settings: LoopSettings, *, device: str,
+                 scratch: str, progress: Callable[[int], Any] | None = None) -> LoopResult:
+    """Train `model` in place through both stages; see module doc.
+
+    `progress(n)` is called with the number of steps done after each step.
+    """
+    result = LoopResult(log_rows=_new_log())
+    state = load_state(scratch, settings.fingerprint)
+    start_stage, start_step = 1, 0
+    if state is not None:
+        model.load_state_dict(state["model"])
+        start_stage, start_step = int(state["stage"]), int(state["step"])
+        result.log_rows = {c: list(state["log"].get(c, [])) for c in TS.TRAIN_LOG_COLUMNS}
+        result.resumed_from = (start_stage, start_step)
+        log.info("resuming training from stage %d step %d", start_stage, start_step)
+        if progress:
+            progress(start_step + (settings.stage1_iters if start_stage == 2 else 0))
+    model.to(device)
+    autocast, scaler = _amp(device, settings.amp)
+    weight = (torch.tensor(settings.response_class_weights, dtype=torch.float32, device=device)
+              if settings.response_class_weights is not None else None)
+    joint_intention = bool(getattr(config, "joint_intention", True))
+    workers = _workers(settings.num_workers)
+
+    stages = ((1, settings.stage1_iters, settings.stage1_lr), (2, settings.stage2_iters, settings.stage2_lr))
+    with _deterministic(not device.startswith("cuda")):
+        for stage, iters, lr in stages:
+            if stage < start_stage:
+                continue
+            first = start_step if stage == start_stage else 0
+            optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+            if state is not None and stage == start_stage:
+                optimizer.load_state_dict(state["optimizer"])
+                if scaler is not None and state.get("scaler"):
+                    scaler.load_state_dict(state["scaler"])
+                torch.set_rng_state(state["torch_rng"])
+            if first >= iters:
+                continue
+            sampler = StepBatchSampler(len(dataset), settings.batch_size, settings.seed, stage, first, iters)
+            loader = DataLoader(dataset, batch_sampler=sampler, collate_fn=collate, num_workers=workers,
+                                pin_memory=device.startswith("cuda"))
+            model.train()
+            step = first
+            t0 = time.perf_counter()
+            for batch in loader:
+                step += 1  # 1-based step that this batch completes
+                torch.manual_seed(torch_seed(settings.seed, stage, step))
+                n_aug = 0
+                if stage == 2 and settings.augment:
+                    track_ids = choose_interventions(batch, step_rng(settings.seed, stage, step),
+                                                     settings.augment_prob)
+                    n_aug = int((track_ids >= 0).sum())
+                    if n_aug:
+                        from stages.driver_model.intervention import remove_tracklet
+                        batch = remove_tracklet(batch, track_ids)
+                batch = batch.to(device, non_blocking=True)
+                optimizer.zero_grad(set_to_none=True)
+                with autocast():
+                    if stage == 1:
+                        intention_loss = masked_cross_entropy(model.forward_backbone_intention(batch),
+                                                              batch.intention)
+                        response_loss = torch.tensor(float("nan"))
+                        loss = intention_loss
+                    else:
+                        out = model(batch)
+                        response_loss = masked_cross_entropy(out.response_logits, batch.response, weight)
+                        loss = response_loss
+                        if joint_intention and settings.intention_loss_weight:
+                            intention_loss = masked_cross_entropy(out.intention_logits, batch.intention)
+                            loss = loss + settings.intention_loss_weight * intention_loss
+                        else:
+                            intention_loss = torch.tensor(float("nan"))
+                if not torch.isfinite(loss.detach()):
+                    raise FloatingPointError(f"training stage {stage} step {step}: loss is {loss.item()}")
+                if scaler is not None:
+                    scaler.scale(loss).backward()
+                    scaler.step(optimizer)
+                    scaler.update()
+                else:
+                    loss.backward()
+                    optimizer.step()
+                now = time.perf_counter()
+                rows = result.log_rows
+                rows[TS.COL_STEP].append(step)
+                rows[TS.COL_GLOBAL_STEP].append(step + (settings.stage1_iters if stage == 2 else 0))
+                rows[TS.COL_STAGE].append(stage)
+                rows[TS.COL_LOSS].append(loss.item())
+                rows[TS.COL_RESPONSE_LOSS].append(response_loss.item())
+                rows[TS.COL_INTENTION_LOSS].append(intention_loss.item())
+                rows[TS.COL_LR].append(lr)
+                rows[TS.COL_WINDOWS_PER_S].append(batch.batch_size / max(now - t0, 1e-9))
+                rows[TS.COL_AUGMENTED].append(n_aug)
+                rows[TS.COL_BATCH_SIZE].append(batch.batch_size)
+                t0 = now
+                if progress:
+                    progress(1)
+                if step % settings.checkpoint_every == 0 or step == iters:
+                    save_state(scratch, model=model, optimizer=optimizer, scaler=scaler, stage=stage,
+                               step=step, log_rows=rows, fingerprint=settings.fingerprint)
+            result.steps[f"stage{stage}"] = step
+            state = None  # the next stage starts fresh
+    return result
+
+
+@torch.no_grad()
+def predict(model, dataset: WindowDataset, *, device: str, batch_size: int, num_workers: int = 0,
+            amp: bool = True) -> dict[str, np.ndarray]:
+    """Softmax outputs over `dataset` in order: response (n, 2), intention (n, C), labels."""
+    model.eval()
+    autocast, _ = _amp(device, amp)
+    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate,
+                        num_workers=_workers(num_workers))
+    resp, intent, y_r, y_i = [], [], [], []
+    for batch in loader:
+        gpu_batch = batch.to(device, non_blocking=True)
+        with autocast():
+            out = model(gpu_batch)
+        resp.append(torch.softmax(out.response_logits.float(), dim=1).cpu())
+        intent.append(torch.softmax(out.intention_logits.float(), dim=1).cpu())
+        y_r.append(batch.response)
+        y_i.append(batch.intention)
+    if not resp:
+        return {"response": np.zeros((0, 2)), "intention": np.zeros((0, 12)),
+                "response_label": np.zeros(0, np.int64), "intention_label": np.zeros(0, np.int64)}
+    return {"response": torch.cat(resp).numpy(), "intention": torch.cat(intent).numpy(),
+            "response_label": torch.cat(y_r).numpy(), "intention_label": torch.cat(y_i).numpy()}
+
+
+def response_counts(refs: Sequence) -> tuple[int, int]:
+    """(go, stop) counts of labelled windows."""
+    r = np.array([ref.response for ref in refs], dtype=np.int64)
+    return int((r == LS.RESPONSE_GO).sum()), int((r == LS.RESPONSE_STOP).sum())
