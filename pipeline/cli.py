@@ -1,0 +1,183 @@
+"""`pipeline` command line: parse, call the library (pipeline.api), print.
+
+A user error is one short red line and exit code 1; a run with failed tasks
+prints a table of them and exits 2.
+"""
+from __future__ import annotations
+
+import importlib
+import json
+import sys
+
+import click
+
+from pipeline.api import PROJECT_MODULE, Project
+from pipeline.errors import PipelineError
+from pipeline.executor import DONE, FAILED, REUSED, SKIPPED
+
+CATALOG = click.option("--catalog", "catalog_path", default="data_catalog.yaml", show_default=True,
+                       type=click.Path(dir_okay=False), help="Data catalog (YAML).")
+
+
+def load_project(catalog_path: str) -> Project:
+    return Project.load(catalog_path)
+
+
+class PipelineGroup(click.Group):
+    """Turns PipelineError into a short message and exit 1."""
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except PipelineError as exc:
+            click.secho(f"error: {exc}", fg="red", err=True)
+            sys.exit(1)
+
+
+@click.group(cls=PipelineGroup)
+def cli() -> None:
+    """DROID pipeline: cached, fingerprinted stages from driving video to risk scores."""
+
+
+def table(rows: list[list], header: list[str]) -> str:
+    rows = [[str(c) for c in r] for r in rows]
+    widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(header)]
+    line = lambda r: "  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip()  # noqa: E731
+    return "\n".join([line(header), line(["-" * w for w in widths])] + [line(r) for r in rows])
+
+
+@cli.command()
+@CATALOG
+@click.option("--until", help="Run this stage and everything it needs.")
+@click.option("--from", "from_", help="Run this stage and everything downstream of it.")
+@click.option("--only", multiple=True, help="Run only these stages (repeatable).")
+@click.option("--clips", help="Glob over clip ids, e.g. '201706*'.")
+@click.option("--scheduler", default="local", show_default=True,
+              help="sync (in-process), local (LocalCluster sized to the machine) or tcp://HOST:PORT.")
+@click.option("--workers", type=int, help="Workers of the local cluster (default: one per core).")
+@click.option("--dry-run", is_flag=True, help="Print the plan (from manifests alone) and stop.")
+@click.option("--force", multiple=True, help="Rebuild this stage even if fresh (repeatable).")
+def run(catalog_path, until, from_, only, clips, scheduler, workers, dry_run, force) -> None:
+    """Run the stale (stage, clip) tasks."""
+    project = load_project(catalog_path)
+    if dry_run:
+        plan = project.plan(until, from_, only, clips, force)
+        click.echo(table([[s, plan.counts()[s], sum(1 for n in plan.fresh if n.stage == s)] for s in plan.stages],
+                         ["stage", "to run", "fresh"]))
+        for task in plan.tasks[:20]:
+            click.echo(f"  {task.key}")
+        if len(plan.tasks) > 20:
+            click.echo(f"  ... {len(plan.tasks) - 20} more")
+        return
+    bars = {}
+
+    def on_start(plan, dashboard):
+        if dashboard:
+            click.echo(f"Dask dashboard: {dashboard}")
+        if not plan.tasks:
+            click.echo(f"Nothing to do: all {len(plan.fresh)} artifacts of {', '.join(plan.stages)} are fresh.")
+            return
+        from tqdm import tqdm
+        for i, (stage, n) in enumerate((s, n) for s, n in plan.counts().items() if n):
+            bars[stage] = tqdm(total=n, desc=f"{stage:<13}", position=i, leave=True, file=sys.stderr,
+                               disable=None, dynamic_ncols=True)
+
+    def on_result(result):
+        bar = bars.get(result["stage"])
+        if bar is not None:
+            bar.update(1)
+            if result["status"] in (FAILED, SKIPPED):
+                bar.set_postfix_str("failures", refresh=True)
+
+    report = project.run(until, from_, only, clips, force, scheduler=scheduler, workers=workers,
+                         progress=False, on_result=on_result, on_start=on_start)
+    for bar in bars.values():
+        bar.close()
+    counts = {k: len(report.by_status(k)) for k in (DONE, REUSED, FAILED, SKIPPED)}
+    if report.results:
+        click.echo(f"Ran {counts[DONE]} task(s), reused {counts[REUSED]}, failed {counts[FAILED]}, "
+                   f"skipped {counts[SKIPPED]}; store: {project.store.url}")
+    if report.failures:
+        rows = [[r["clip_id"], r["stage"], r["status"],
+                 f"{r['error']['type']}: {r['error']['message']}"[:160]] for r in report.failures]
+        click.echo(table(rows, ["clip", "stage", "status", "error"]), err=True)
+        sys.exit(2)
+
+
+@cli.command()
+@CATALOG
+@click.option("--clips", help="Glob over clip ids.")
+def status(catalog_path, clips) -> None:
+    """Per stage: fresh / stale / missing / failed clips (no data is read)."""
+    project = load_project(catalog_path)
+    counts = project.status(clips)
+    click.echo(table([[s, c["fresh"], c["stale"], c["missing"], c["failed"]] for s, c in counts.items()],
+                     ["stage", "fresh", "stale", "missing", "failed"]))
+
+
+@cli.command()
+@CATALOG
+@click.argument("stage")
+@click.argument("clip", required=False)
+def explain(catalog_path, stage, clip) -> None:
+    """Why STAGE for CLIP is stale (fan-in stages need no CLIP)."""
+    for line in load_project(catalog_path).explain(stage, clip):
+        click.echo(line)
+
+
+@cli.command()
+@CATALOG
+@click.option("--dry-run", is_flag=True, help="List what would be removed.")
+def gc(catalog_path, dry_run) -> None:
+    """Remove artifacts whose fingerprint is no longer current."""
+    garbage = load_project(catalog_path).gc(dry_run=dry_run)
+    verb = "would remove" if dry_run else "removed"
+    for stage, clip_id, fp, size in garbage:
+        click.echo(f"{verb} {stage}/{clip_id}/{fp[:12]} ({size / 1e6:.1f} MB)")
+    click.echo(f"{verb} {len(garbage)} artifact(s), {sum(g[3] for g in garbage) / 1e6:.1f} MB")
+
+
+@cli.command(name="ls")
+@CATALOG
+@click.argument("stage")
+def ls_command(catalog_path, stage) -> None:
+    """List the clips of STAGE with their current fingerprint and state."""
+    project = load_project(catalog_path)
+    plan = project.plan(only=[stage])
+    nodes = plan.nodes  # type: ignore[attr-defined]
+    rows = [[c, n.fingerprint[:12], plan.states[(s, c)]] for (s, c), n in sorted(nodes.items()) if s == stage]
+    click.echo(table(rows, ["clip", "fingerprint", "state"]))
+
+
+@cli.command()
+@CATALOG
+@click.argument("stage")
+@click.argument("clip", required=False)
+def show(catalog_path, stage, clip) -> None:
+    """Where the current artifact of STAGE/CLIP is, and its manifest."""
+    project = load_project(catalog_path)
+    node = project.current_node(stage, clip)
+    path = project.store.full_url(project.store.artifact_dir(stage, node.clip_id, node.fingerprint))
+    click.echo(f"artifact: {path}")
+    manifest = project.store.manifest(stage, node.clip_id, node.fingerprint)
+    if manifest is None:
+        click.echo("state: not built (no manifest)")
+        return
+    click.echo(json.dumps({k: v for k, v in manifest.items() if k != "inputs"}, indent=1, sort_keys=True))
+
+
+def _add_project_commands() -> None:
+    module = importlib.import_module(PROJECT_MODULE)
+    for command in module.commands():
+        cli.add_command(command)
+
+
+_add_project_commands()
+
+
+def main() -> None:
+    cli()
+
+
+if __name__ == "__main__":
+    main()

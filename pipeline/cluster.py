@@ -1,0 +1,58 @@
+"""Connecting to Dask: a local cluster sized to the machine, or an existing scheduler.
+
+``local`` (default) starts a ``LocalCluster`` with one single-threaded worker
+process per core (stages release the GIL poorly, processes scale), and gives
+each worker a ``GPU`` resource when CUDA is visible.  ``tcp://host:port`` (or
+any scheduler address) connects to a running cluster, e.g. one started with
+dask-jobqueue on SLURM.  Tasks that need a GPU fail fast if no worker
+advertises one, instead of waiting forever.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+from typing import Iterator
+
+from pipeline.errors import PipelineError
+
+
+@contextlib.contextmanager
+def connect(scheduler: str, workers: int | None = None, needs_gpu: bool = False) -> Iterator["object"]:
+    from distributed import Client, LocalCluster
+
+    if scheduler == "local":
+        n = workers or os.cpu_count() or 1
+        resources = {"GPU": 1} if _cuda_available() else None
+        with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
+                          resources=resources, silence_logs=40) as cluster, Client(cluster) as client:
+            _check_gpu(client, needs_gpu)
+            yield client
+        return
+    if "://" not in scheduler:
+        raise PipelineError(f"--scheduler {scheduler!r}: expected sync, local or a scheduler address like tcp://host:8786")
+    try:
+        client = Client(scheduler, timeout="20s")
+    except OSError as exc:
+        raise PipelineError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
+    try:
+        _check_gpu(client, needs_gpu)
+        yield client
+    finally:
+        client.close()
+
+
+def _check_gpu(client, needs_gpu: bool) -> None:
+    if not needs_gpu:
+        return
+    workers = client.scheduler_info().get("workers", {})
+    if not any((w.get("resources") or {}).get("GPU") for w in workers.values()):
+        raise PipelineError("the catalog puts a stage on device cuda, but no Dask worker advertises a GPU; "
+                            "start GPU workers with `dask worker ... --resources GPU=1` or set device: cpu")
+
+
+def _cuda_available() -> bool:
+    try:
+        import torch
+        return bool(torch.cuda.is_available())
+    except ImportError:
+        return False

@@ -1,0 +1,172 @@
+"""Fingerprints you can trust (SPEC 5).
+
+fingerprint = sha256(canonical JSON of {stage, stage version, hash of the
+stage's own source, normalised params, backend, schema version, sorted
+upstream fingerprints}).
+
+- Canonical JSON goes through one hasher per type; a value we cannot hash
+  reproducibly is an error, never a random id.
+- Source code is hashed from its AST with docstrings removed (comments never
+  reach the AST), so a docstring or comment edit does not make a stage stale.
+- Source files are identified by (path, size, mtime or ETag) and
+  content-hashed once; the digest is cached under that identity.
+"""
+from __future__ import annotations
+
+import ast
+import dataclasses
+import enum
+import hashlib
+import importlib
+import json
+import math
+import os
+import threading
+from pathlib import PurePath
+from typing import Any, Iterable, Mapping, MutableMapping
+
+import fsspec
+
+from pipeline.errors import FingerprintError
+
+
+def normalize(value: Any, where: str = "value") -> Any:
+    """Turn `value` into plain JSON types deterministically, or raise FingerprintError."""
+    if value is None or isinstance(value, (bool, str)):
+        return value
+    if isinstance(value, int):
+        return value
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            raise FingerprintError(f"{where}: cannot fingerprint non-finite float {value!r}")
+        return value  # json writes repr(): shortest round-trip form, deterministic
+    if isinstance(value, enum.Enum):
+        return normalize(value.value, where)
+    if isinstance(value, PurePath):
+        return str(value)
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: normalize(getattr(value, f.name), f"{where}.{f.name}") for f in dataclasses.fields(value)}
+    if isinstance(value, Mapping):
+        out = {}
+        for k in value:
+            if not isinstance(k, str):
+                raise FingerprintError(f"{where}: mapping keys must be strings, found {k!r}")
+            out[k] = normalize(value[k], f"{where}.{k}")
+        return dict(sorted(out.items()))
+    if isinstance(value, (list, tuple)):
+        return [normalize(v, f"{where}[{i}]") for i, v in enumerate(value)]
+    if isinstance(value, (set, frozenset)):
+        items = [normalize(v, where) for v in value]
+        return sorted(items, key=lambda x: json.dumps(x, sort_keys=True))
+    raise FingerprintError(f"{where}: cannot fingerprint a value of type {type(value).__name__}: {value!r}")
+
+
+def canonical_json(value: Any) -> str:
+    return json.dumps(normalize(value), sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+
+
+def digest(value: Any) -> str:
+    return hashlib.sha256(canonical_json(value).encode()).hexdigest()
+
+
+_code_cache: dict[str, str] = {}
+
+
+def code_hash(module_names: Iterable[str]) -> str:
+    """Hash of the named modules' source, docstrings and comments excluded."""
+    parts = []
+    for name in sorted(set(module_names)):
+        if name not in _code_cache:
+            module = importlib.import_module(name)
+            try:
+                with open(module.__file__, encoding="utf-8") as f:  # the file itself, not a stale linecache
+                    source = f.read()
+            except (OSError, TypeError) as exc:
+                raise FingerprintError(f"cannot read the source of module {name!r}: {exc}") from None
+            _code_cache[name] = hashlib.sha256(_strip_docstrings(source).encode()).hexdigest()
+        parts.append(f"{name}:{_code_cache[name]}")
+    return hashlib.sha256("\n".join(parts).encode()).hexdigest()
+
+
+def forget_code(module_names: Iterable[str] | None = None) -> None:
+    """Drop cached code hashes (after editing a module in a running process, e.g. in tests)."""
+    if module_names is None:
+        _code_cache.clear()
+    for name in module_names or ():
+        _code_cache.pop(name, None)
+
+
+def _strip_docstrings(source: str) -> str:
+    tree = ast.parse(source)
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)):
+            body = node.body
+            if body and isinstance(body[0], ast.Expr) and isinstance(getattr(body[0], "value", None), ast.Constant) \
+                    and isinstance(body[0].value.value, str):
+                node.body = body[1:] or [ast.Pass()]
+    return ast.dump(tree, annotate_fields=False, include_attributes=False)
+
+
+def fingerprint_inputs(*, stage: str, version: str, code: str, params: Any, backend: str | None,
+                       schema_version: str, upstream: Iterable[tuple[str, str, str]]) -> dict:
+    """The dict that is hashed; it is stored in the manifest so `explain` can diff it."""
+    return {
+        "stage": stage,
+        "version": version,
+        "code": code,
+        "params": normalize(params, f"{stage}.params"),
+        "backend": backend,
+        "schema_version": schema_version,
+        "upstream": sorted([list(u) for u in upstream]),
+    }
+
+
+def fingerprint_of(inputs: Mapping[str, Any]) -> str:
+    return digest(inputs)
+
+
+class FileIdentity:
+    """Content digests of source files, cached by (path, size, mtime or ETag).
+
+    The cache is a dict persisted by the caller (JSON-able); identity lookups
+    are thread-safe so Dask threads can share one instance.
+    """
+
+    BLOCK = 8 << 20
+
+    def __init__(self, cache: MutableMapping[str, str] | None = None, storage_options: Mapping | None = None):
+        self.cache = cache if cache is not None else {}
+        self.storage_options = dict(storage_options or {})
+        self._lock = threading.Lock()
+
+    def __call__(self, path: str) -> str:
+        fs, p = fsspec.core.url_to_fs(str(path), **self.storage_options)
+        try:
+            info = fs.info(p)
+        except FileNotFoundError:
+            raise FileNotFoundError(f"source file not found: {path}") from None
+        stamp = info.get("ETag") or info.get("mtime") or info.get("LastModified") or info.get("created")
+        key = f"{path}|{info.get('size')}|{stamp}"
+        with self._lock:
+            cached = self.cache.get(key)
+        if cached:
+            return cached
+        h = hashlib.sha256()
+        with fs.open(p, "rb") as f:
+            while chunk := f.read(self.BLOCK):
+                h.update(chunk)
+        value = h.hexdigest()
+        with self._lock:
+            self.cache[key] = value
+        return value
+
+
+def stable_seed(*parts: Any) -> int:
+    """A 32-bit seed from values (never Python's randomised hash())."""
+    return int(hashlib.sha256(canonical_json(list(parts)).encode()).hexdigest()[:8], 16)
+
+
+def host_identity() -> dict:
+    import platform
+    import socket
+    return {"host": socket.gethostname(), "pid": os.getpid(), "python": platform.python_version()}

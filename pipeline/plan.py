@@ -1,0 +1,210 @@
+"""The stage graph, fingerprints of every (stage, clip) and the plan of stale tasks.
+
+Fingerprints are computed from the catalog and the clips alone, top-down in
+topological order: a stage's fingerprint needs only its upstream
+fingerprints, never their data.  Staleness is then one listing per stage
+(`Store.scan_stage`).  The plan holds only the stale (stage, clip) tasks of the
+selected stages.
+"""
+from __future__ import annotations
+
+import fnmatch
+from dataclasses import dataclass, field
+from typing import Iterable, Mapping, Sequence
+
+from pipeline.catalog import Catalog
+from pipeline.errors import StageGraphError, UnknownStageError
+from pipeline.fingerprint import code_hash, fingerprint_inputs, fingerprint_of
+from pipeline.stage import ALL_CLIPS, SOURCE, Clip, Stage
+from pipeline.store import Store
+
+FRESH, STALE, MISSING, FAILED = "fresh", "stale", "missing", "failed"
+
+
+class StageGraph:
+    """Stages checked when the graph is built: unique names, known inputs, no cycles."""
+
+    def __init__(self, stages: Sequence[Stage]):
+        self.stages: dict[str, Stage] = {}
+        for s in stages:
+            if s.name in self.stages:
+                raise StageGraphError(f"two stages are named {s.name!r}")
+            if s.name == SOURCE:
+                raise StageGraphError(f"{SOURCE!r} is reserved for the clip's source files")
+            self.stages[s.name] = s
+        for s in stages:
+            for inp in s.inputs:
+                if inp != SOURCE and inp not in self.stages:
+                    raise StageGraphError(f"stage {s.name!r} needs unknown stage {inp!r}")
+        self.order = self._topological()
+
+    def _topological(self) -> list[str]:
+        order, state = [], {}
+
+        def visit(name: str, path: list[str]) -> None:
+            if state.get(name) == "done":
+                return
+            if state.get(name) == "visiting":
+                raise StageGraphError("stage graph has a cycle: " + " -> ".join(path + [name]))
+            state[name] = "visiting"
+            for inp in self.stages[name].inputs:
+                if inp != SOURCE:
+                    visit(inp, path + [name])
+            state[name] = "done"
+            order.append(name)
+
+        for name in self.stages:
+            visit(name, [])
+        return order
+
+    def __getitem__(self, name: str) -> Stage:
+        if name not in self.stages:
+            raise UnknownStageError(name, self.stages)
+        return self.stages[name]
+
+    def check(self, name: str) -> str:
+        self[name]
+        return name
+
+    def ancestors(self, name: str) -> set[str]:
+        out, todo = set(), [name]
+        while todo:
+            for inp in self[todo.pop()].inputs:
+                if inp != SOURCE and inp not in out:
+                    out.add(inp)
+                    todo.append(inp)
+        return out
+
+    def descendants(self, name: str) -> set[str]:
+        self.check(name)
+        out = set()
+        for other in self.order:
+            if name in self.ancestors(other):
+                out.add(other)
+        return out
+
+    def select(self, until: str | None = None, from_: str | None = None, only: Sequence[str] = ()) -> list[str]:
+        """Stages a run covers, in topological order."""
+        chosen = set(self.order)
+        if only:
+            chosen = {self.check(n) for n in only}
+        if until:
+            chosen &= {self.check(until)} | self.ancestors(until)
+        if from_:
+            chosen &= {self.check(from_)} | self.descendants(from_)
+        return [n for n in self.order if n in chosen]
+
+
+@dataclass(frozen=True)
+class Node:
+    """One (stage, clip) with its fingerprint; fan-in nodes have clip_id == ALL_CLIPS."""
+
+    stage: str
+    clip_id: str
+    fingerprint: str
+    inputs: Mapping  # what was hashed (stored in the manifest for `explain`)
+    upstream: tuple[tuple[str, str], ...]  # (stage, clip_id) nodes this one reads
+    clip: Clip | None = None
+    clips: tuple[Clip, ...] = ()
+
+    @property
+    def key(self) -> str:
+        return f"{self.stage}-{self.clip_id}-{self.fingerprint[:12]}"
+
+
+def compute_nodes(graph: StageGraph, catalog: Catalog, clips: Sequence[Clip],
+                  stages: Iterable[str] | None = None) -> dict[tuple[str, str], Node]:
+    """Fingerprint every (stage, clip); `stages` limits which stages (their ancestors are added)."""
+    wanted = set(graph.order)
+    if stages is not None:
+        wanted = set()
+        for s in stages:
+            wanted |= {s} | graph.ancestors(s)
+    nodes: dict[tuple[str, str], Node] = {}
+    for name in graph.order:
+        if name not in wanted:
+            continue
+        stage = graph[name]
+        config = catalog.stages[name]
+        code = code_hash([stage.run.__module__, *stage.code])
+        selected = [c for c in clips if stage.splits is None or c.split in stage.splits]
+
+        def make(clip_id: str, upstream_fps: list[tuple[str, str, str]], upstream: list[tuple[str, str]],
+                 clip: Clip | None = None, fan: tuple[Clip, ...] = ()) -> None:
+            inputs = fingerprint_inputs(stage=name, version=stage.version, code=code, params=config.params,
+                                        backend=config.backend, schema_version=stage.schema_version,
+                                        upstream=upstream_fps)
+            nodes[(name, clip_id)] = Node(name, clip_id, fingerprint_of(inputs), inputs, tuple(upstream), clip, fan)
+
+        if stage.fan_in:
+            if not selected:
+                continue
+            fps, ups = [], []
+            for inp in stage.inputs:
+                for c in selected:
+                    if inp == SOURCE:
+                        fps.append((SOURCE, c.clip_id, c.identity))
+                        continue
+                    up = nodes.get((inp, ALL_CLIPS)) or nodes.get((inp, c.clip_id))
+                    if up is not None:
+                        fps.append((inp, up.clip_id, up.fingerprint))
+                        ups.append((inp, up.clip_id))
+            make(ALL_CLIPS, sorted(set(fps)), sorted(set(ups)), fan=tuple(selected))
+            continue
+        for c in selected:
+            fps, ups, complete = [], [], True
+            for inp in stage.inputs:
+                if inp == SOURCE:
+                    fps.append((SOURCE, c.clip_id, c.identity))
+                    continue
+                up = nodes.get((inp, ALL_CLIPS)) if graph[inp].fan_in else nodes.get((inp, c.clip_id))
+                if up is None:
+                    complete = False  # upstream does not cover this clip (split filter)
+                    break
+                fps.append((inp, up.clip_id, up.fingerprint))
+                ups.append((inp, up.clip_id))
+            if complete:
+                make(c.clip_id, fps, ups, clip=c)
+    return nodes
+
+
+def filter_clips(clips: Sequence[Clip], pattern: str | None) -> list[Clip]:
+    if not pattern:
+        return list(clips)
+    return [c for c in clips if fnmatch.fnmatchcase(c.clip_id, pattern)]
+
+
+def node_states(nodes: Mapping[tuple[str, str], Node], store: Store,
+                stages: Iterable[str]) -> dict[tuple[str, str], str]:
+    """fresh / stale / missing / failed for each node of `stages`, one listing per stage."""
+    states = {}
+    for stage in stages:
+        listing = store.scan_stage(stage)
+        for (s, clip_id), node in nodes.items():
+            if s != stage:
+                continue
+            found = listing.get(clip_id, {})
+            kinds = found.get(node.fingerprint, set())
+            if "manifest" in kinds:
+                states[(s, clip_id)] = FRESH
+            elif "failure" in kinds:
+                states[(s, clip_id)] = FAILED
+            elif any("manifest" in k for k in found.values()):
+                states[(s, clip_id)] = STALE
+            else:
+                states[(s, clip_id)] = MISSING
+    return states
+
+
+@dataclass
+class Plan:
+    stages: list[str]  # selected stages, topological order
+    tasks: list[Node]  # stale nodes to run, topological order
+    fresh: list[Node] = field(default_factory=list)
+    states: dict = field(default_factory=dict)
+
+    def counts(self) -> dict[str, int]:
+        out = {s: 0 for s in self.stages}
+        for t in self.tasks:
+            out[t.stage] += 1
+        return out

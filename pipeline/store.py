@@ -1,0 +1,458 @@
+"""The artifact store: ``{root}/{stage}/{clip_id}/{fingerprint}/`` on any fsspec filesystem.
+
+Layout of one artifact::
+
+    {fingerprint}/
+      <name>.parquet ...      tables (schema metadata: fingerprint, stage, schema_version)
+      data.zarr/              one Zarr v3 group: arrays with explicit chunks + zstd, group attrs
+      <name>.json, files ...  small JSON documents and opaque files (checkpoints)
+      _manifest.json          written LAST: the commit marker
+      _failure.json           instead of a manifest when the stage raised
+    {fingerprint}.lock        held while an artifact is being built
+
+No manifest = no artifact: readers refuse to open an artifact without one, so
+a writer killed half-way is invisible.  Manifests are written atomically
+(rename on local disk, one PUT on object stores).  A lock file per artifact
+keeps two concurrent runs from building the same artifact; a lock whose owner
+process is gone (same host) or that is older than ``stale_after_s`` is broken.
+"""
+from __future__ import annotations
+
+import json
+import os
+import socket
+import tempfile
+import time
+import uuid
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import fsspec
+import pyarrow as pa
+import pyarrow.parquet as pq
+from fsspec.implementations.local import LocalFileSystem
+
+from pipeline.errors import ArtifactMissingError, LockError, PipelineError
+
+MANIFEST = "_manifest.json"
+FAILURE = "_failure.json"
+ZARR_GROUP = "data.zarr"
+LOCK_SUFFIX = ".lock"
+
+
+def zarr_compressor():
+    import zarr
+    return zarr.codecs.BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle")
+
+
+class Store:
+    """Root of the artifact store.  Picklable (the filesystem is re-created on unpickle)."""
+
+    def __init__(self, url: str, options: Mapping[str, Any] | None = None):
+        self.url = url.rstrip("/")
+        self.options = dict(options or {})
+        self._connect()
+
+    def _connect(self) -> None:
+        self.fs, self.root = fsspec.core.url_to_fs(self.url, **self.options)
+        self.root = self.root.rstrip("/")
+        self.is_local = isinstance(self.fs, LocalFileSystem)
+
+    def __getstate__(self):
+        return {"url": self.url, "options": self.options}
+
+    def __setstate__(self, state):
+        self.url, self.options = state["url"], state["options"]
+        self._connect()
+
+    # ---- paths (private to pipeline/) -------------------------------------------------
+    def path(self, *parts: str) -> str:
+        return "/".join([self.root, *parts])
+
+    def full_url(self, path: str) -> str:
+        if self.is_local:
+            return path
+        protocol = self.url.split("://", 1)[0]
+        return f"{protocol}://{path}"
+
+    def artifact_dir(self, stage: str, clip_id: str, fingerprint: str) -> str:
+        return self.path(stage, clip_id, fingerprint)
+
+    # ---- JSON helpers ---------------------------------------------------------------
+    def read_json(self, path: str) -> Any | None:
+        try:
+            with self.fs.open(path, "rb") as f:
+                return json.loads(f.read().decode())
+        except FileNotFoundError:
+            return None
+        except json.JSONDecodeError as exc:
+            raise PipelineError(f"{self.full_url(path)}: corrupt JSON ({exc})") from None
+
+    def write_json(self, path: str, obj: Any) -> None:
+        data = json.dumps(obj, indent=1, sort_keys=True, default=str).encode()
+        if self.is_local:
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            tmp = f"{path}.tmp-{uuid.uuid4().hex}"
+            with open(tmp, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)  # atomic: a reader sees the old file or the new one
+        else:
+            self.fs.pipe_file(path, data)  # one PUT: atomic on object stores
+
+    # ---- listing (never reads data) ---------------------------------------------------
+    def scan_stage(self, stage: str) -> dict[str, dict[str, set[str]]]:
+        """clip_id -> fingerprint -> {"manifest", "failure", "lock"} from one listing of the stage."""
+        out: dict[str, dict[str, set[str]]] = {}
+        base = self.path(stage)
+        if self.is_local:
+            try:
+                clips = list(os.scandir(base))
+            except FileNotFoundError:
+                return out
+            for clip in clips:
+                if not clip.is_dir():
+                    continue
+                entries = out.setdefault(clip.name, {})
+                for entry in os.scandir(clip.path):
+                    if entry.name.endswith(LOCK_SUFFIX):
+                        entries.setdefault(entry.name[: -len(LOCK_SUFFIX)], set()).add("lock")
+                    elif entry.is_dir() and not entry.name.startswith("."):
+                        kinds = entries.setdefault(entry.name, set())
+                        if os.path.exists(os.path.join(entry.path, MANIFEST)):
+                            kinds.add("manifest")
+                        if os.path.exists(os.path.join(entry.path, FAILURE)):
+                            kinds.add("failure")
+            return out
+        try:
+            paths = self.fs.find(base)
+        except FileNotFoundError:
+            return out
+        prefix = base.rstrip("/") + "/"
+        for p in paths:
+            rel = p[len(prefix):] if p.startswith(prefix) else p
+            parts = rel.split("/")
+            if len(parts) == 2 and parts[1].endswith(LOCK_SUFFIX):
+                out.setdefault(parts[0], {}).setdefault(parts[1][: -len(LOCK_SUFFIX)], set()).add("lock")
+            elif len(parts) == 3 and parts[2] in (MANIFEST, FAILURE):
+                kind = "manifest" if parts[2] == MANIFEST else "failure"
+                out.setdefault(parts[0], {}).setdefault(parts[1], set()).add(kind)
+        return out
+
+    def manifest(self, stage: str, clip_id: str, fingerprint: str) -> dict | None:
+        return self.read_json(f"{self.artifact_dir(stage, clip_id, fingerprint)}/{MANIFEST}")
+
+    def failure(self, stage: str, clip_id: str, fingerprint: str) -> dict | None:
+        return self.read_json(f"{self.artifact_dir(stage, clip_id, fingerprint)}/{FAILURE}")
+
+    def manifests(self, stage: str, clip_id: str) -> list[dict]:
+        """Every committed manifest of (stage, clip), newest first."""
+        found = []
+        for fp, kinds in self.scan_stage_clip(stage, clip_id).items():
+            if "manifest" in kinds:
+                m = self.manifest(stage, clip_id, fp)
+                if m:
+                    found.append(m)
+        return sorted(found, key=lambda m: m.get("created", 0), reverse=True)
+
+    def scan_stage_clip(self, stage: str, clip_id: str) -> dict[str, set[str]]:
+        base = self.path(stage, clip_id)
+        out: dict[str, set[str]] = {}
+        try:
+            names = self.fs.ls(base, detail=False)
+        except FileNotFoundError:
+            return out
+        for p in names:
+            name = p.rstrip("/").rsplit("/", 1)[-1]
+            if name.endswith(LOCK_SUFFIX) or name.startswith("."):
+                continue
+            kinds = out.setdefault(name, set())
+            if self.fs.exists(f"{base}/{name}/{MANIFEST}"):
+                kinds.add("manifest")
+            if self.fs.exists(f"{base}/{name}/{FAILURE}"):
+                kinds.add("failure")
+        return out
+
+    # ---- artifacts ------------------------------------------------------------------
+    def reader(self, stage: str, clip_id: str, fingerprint: str) -> "Reader":
+        manifest = self.manifest(stage, clip_id, fingerprint)
+        if manifest is None:
+            raise ArtifactMissingError(stage, clip_id, fingerprint)
+        return Reader(self, stage, clip_id, fingerprint, manifest)
+
+    def writer(self, stage: str, clip_id: str, fingerprint: str, schema_version: str) -> "Writer":
+        return Writer(self, stage, clip_id, fingerprint, schema_version)
+
+    def clear(self, stage: str, clip_id: str, fingerprint: str) -> None:
+        """Remove an artifact directory (leftovers of a killed attempt, or gc)."""
+        d = self.artifact_dir(stage, clip_id, fingerprint)
+        if self.fs.exists(d):
+            self.fs.rm(d, recursive=True)
+
+    def size(self, stage: str, clip_id: str, fingerprint: str) -> int:
+        try:
+            return int(self.fs.du(self.artifact_dir(stage, clip_id, fingerprint)))
+        except FileNotFoundError:
+            return 0
+
+    def write_failure(self, stage: str, clip_id: str, fingerprint: str, record: Mapping) -> None:
+        self.write_json(f"{self.artifact_dir(stage, clip_id, fingerprint)}/{FAILURE}", dict(record))
+
+    # ---- locks ------------------------------------------------------------------------
+    def acquire(self, stage: str, clip_id: str, fingerprint: str, *, wait_s: float = 3600.0,
+                stale_after_s: float = 12 * 3600.0, poll_s: float = 0.25) -> "ArtifactLock | None":
+        """Lock the artifact for building.  Returns None if it got committed while we waited."""
+        path = f"{self.artifact_dir(stage, clip_id, fingerprint)}{LOCK_SUFFIX}"
+        token = {"host": socket.gethostname(), "pid": os.getpid(), "time": time.time(), "token": uuid.uuid4().hex}
+        deadline = time.monotonic() + wait_s
+        while True:
+            if self._try_create(path, token):
+                return ArtifactLock(self, path, token)
+            if self.manifest(stage, clip_id, fingerprint) is not None:
+                return None
+            holder = self.read_json(path)
+            if holder is not None and _lock_is_stale(holder, stale_after_s):
+                self._remove_if_same(path, holder)
+                continue
+            if time.monotonic() > deadline:
+                who = f"host {holder.get('host')} pid {holder.get('pid')}" if holder else "another run"
+                raise LockError(f"{stage}/{clip_id}: artifact {fingerprint[:12]} is being built by {who} "
+                                f"for more than {wait_s:.0f} s; if that run is dead, delete {self.full_url(path)}")
+            time.sleep(poll_s)
+
+    def _try_create(self, path: str, token: dict) -> bool:
+        data = json.dumps(token).encode()
+        if self.is_local:
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            try:
+                fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                return False
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+            return True
+        # object stores have no O_EXCL: write, then read back to see who won the race
+        if self.fs.exists(path):
+            return False
+        self.fs.pipe_file(path, data)
+        time.sleep(0.05)
+        return (self.read_json(path) or {}).get("token") == token["token"]
+
+    def _remove_if_same(self, path: str, holder: dict) -> None:
+        current = self.read_json(path)
+        if current and current.get("token") == holder.get("token"):
+            try:
+                self.fs.rm(path)
+            except FileNotFoundError:
+                pass
+
+
+def _lock_is_stale(holder: Mapping, stale_after_s: float) -> bool:
+    if time.time() - float(holder.get("time", 0)) > stale_after_s:
+        return True
+    if holder.get("host") == socket.gethostname():
+        try:
+            os.kill(int(holder.get("pid", -1)), 0)
+        except ProcessLookupError:
+            return True  # owner died (e.g. a killed worker)
+        except (PermissionError, ValueError):
+            return False
+    return False
+
+
+@dataclass
+class ArtifactLock:
+    store: Store
+    path: str
+    token: dict
+
+    def release(self) -> None:
+        self.store._remove_if_same(self.path, self.token)
+
+
+class Reader:
+    """ArtifactReader over a committed artifact.  Picklable."""
+
+    def __init__(self, store: Store, stage: str, clip_id: str, fingerprint: str, manifest: Mapping):
+        self.store, self.stage, self.clip_id, self.fingerprint = store, stage, clip_id, fingerprint
+        self.manifest = dict(manifest)
+        self._group = None
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_group"] = None
+        return state
+
+    def __repr__(self) -> str:
+        return f"Reader({self.stage}/{self.clip_id}/{self.fingerprint[:12]})"
+
+    @property
+    def _dir(self) -> str:
+        return self.store.artifact_dir(self.stage, self.clip_id, self.fingerprint)
+
+    def _file(self, name: str) -> str:
+        return f"{self._dir}/{name}"
+
+    def exists(self, name: str) -> bool:
+        files = self.manifest.get("files", {})
+        return name in files or f"{name}.parquet" in files or name in self.manifest.get("arrays", {}) \
+            or f"{name}.json" in files
+
+    def table(self, name: str, columns=None) -> pa.Table:
+        path = self._file(f"{name}.parquet")
+        if self.store.is_local:
+            return pq.read_table(path, columns=columns)
+        return pq.read_table(path, columns=columns, filesystem=self.store.fs)
+
+    def _zarr(self):
+        if self._group is None:
+            import zarr
+            self._group = zarr.open_group(_zarr_store(self.store, self._file(ZARR_GROUP), read_only=True), mode="r")
+        return self._group
+
+    def array(self, name: str):
+        try:
+            return self._zarr()[name]
+        except KeyError:
+            raise PipelineError(f"{self!r}: no array {name!r}; arrays: {sorted(self.manifest.get('arrays', {}))}") from None
+
+    def attrs(self) -> dict:
+        if not self.manifest.get("arrays") and not self.manifest.get("attrs"):
+            return {}
+        return dict(self._zarr().attrs)
+
+    def json(self, name: str) -> Any:
+        return self.store.read_json(self._file(f"{name}.json"))
+
+    def open(self, name: str):
+        return self.store.fs.open(self._file(name), "rb")
+
+    def local_path(self, name: str) -> str:
+        if self.store.is_local:
+            return self._file(name)
+        cache = os.path.join(tempfile.gettempdir(), "pipeline-artifacts", self.stage, self.clip_id, self.fingerprint)
+        target = os.path.join(cache, name)
+        if not os.path.exists(target):
+            os.makedirs(os.path.dirname(target), exist_ok=True)
+            self.store.fs.get_file(self._file(name), target + ".part")
+            os.replace(target + ".part", target)
+        return target
+
+
+class Writer:
+    """ArtifactWriter into the artifact directory; `commit` writes the manifest last."""
+
+    def __init__(self, store: Store, stage: str, clip_id: str, fingerprint: str, schema_version: str):
+        self.store, self.stage, self.clip_id, self.fingerprint = store, stage, clip_id, fingerprint
+        self.schema_version = schema_version
+        self.dir = store.artifact_dir(stage, clip_id, fingerprint)
+        self.files: dict[str, dict] = {}
+        self.arrays: dict[str, Any] = {}
+        self._group = None
+        if store.is_local:
+            os.makedirs(self.dir, exist_ok=True)
+
+    def _meta(self) -> dict[bytes, bytes]:
+        return {b"fingerprint": self.fingerprint.encode(), b"stage": self.stage.encode(),
+                b"clip_id": self.clip_id.encode(), b"schema_version": self.schema_version.encode()}
+
+    def write_table(self, name: str, table: pa.Table, schema: pa.Schema | None = None) -> None:
+        if schema is not None:
+            missing = [n for n in schema.names if n not in table.column_names]
+            if missing:
+                raise PipelineError(f"{self.stage}/{self.clip_id}: table {name!r} lacks columns {missing} "
+                                    f"required by its schema")
+            extra = [n for n in table.column_names if n not in schema.names]
+            table = table.select(schema.names + extra)
+            try:
+                table = table.cast(pa.schema(list(schema) + [table.schema.field(n) for n in extra],
+                                             metadata=schema.metadata))
+            except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as exc:
+                raise PipelineError(f"{self.stage}/{self.clip_id}: table {name!r} does not match its schema: {exc}") from None
+        metadata = dict(table.schema.metadata or {})
+        metadata.update(self._meta())
+        table = table.replace_schema_metadata(metadata)
+        path = f"{self.dir}/{name}.parquet"
+        with self.store.fs.open(path, "wb") as f:
+            pq.write_table(table, f, compression="zstd")
+        self.files[f"{name}.parquet"] = {"rows": table.num_rows, "columns": table.column_names}
+
+    def _zarr(self):
+        if self._group is None:
+            import zarr
+            self._group = zarr.open_group(_zarr_store(self.store, f"{self.dir}/{ZARR_GROUP}"), mode="w")
+            self._group.attrs.update({"fingerprint": self.fingerprint, "stage": self.stage,
+                                      "schema_version": self.schema_version})
+        return self._group
+
+    def create_array(self, name: str, shape, dtype, chunks, fill_value=0, attrs: Mapping | None = None):
+        arr = self._zarr().create_array(name=name, shape=tuple(int(s) for s in shape), dtype=dtype,
+                                        chunks=tuple(int(c) for c in chunks), fill_value=fill_value,
+                                        compressors=zarr_compressor())
+        if attrs:
+            arr.attrs.update(dict(attrs))
+        self.arrays[name] = arr
+        return arr
+
+    def write_array(self, name: str, data, chunks=None, attrs: Mapping | None = None) -> None:
+        import numpy as np
+        data = np.asarray(data)
+        if chunks is None:
+            chunks = data.shape if data.ndim else ()
+        chunks = tuple(max(1, min(int(c), int(s))) if s else 1 for c, s in zip(chunks, data.shape))
+        arr = self.create_array(name, data.shape, data.dtype, chunks, attrs=attrs)
+        if data.size:
+            arr[...] = data
+
+    def set_attrs(self, **attrs: Any) -> None:
+        self._zarr().attrs.update(json.loads(json.dumps(attrs, default=_json_default)))
+
+    def write_json(self, name: str, obj: Any) -> None:
+        path = f"{self.dir}/{name}.json"
+        self.store.fs.pipe_file(path, json.dumps(obj, indent=1, sort_keys=True, default=_json_default).encode())
+        self.files[f"{name}.json"] = {}
+
+    def write_bytes(self, name: str, data: bytes) -> None:
+        self.store.fs.pipe_file(f"{self.dir}/{name}", bytes(data))
+        self.files[name] = {}
+
+    def write_file(self, name: str, local_path: str) -> None:
+        self.store.fs.put_file(local_path, f"{self.dir}/{name}")
+        self.files[name] = {}
+
+    def describe(self) -> tuple[dict, dict]:
+        """(files, arrays) for the manifest, with sizes."""
+        files = {}
+        for name, info in self.files.items():
+            try:
+                size = int(self.store.fs.size(f"{self.dir}/{name}"))
+            except FileNotFoundError:
+                size = 0
+            files[name] = {**info, "bytes": size}
+        arrays = {n: {"shape": list(a.shape), "dtype": str(a.dtype), "chunks": list(a.chunks)}
+                  for n, a in self.arrays.items()}
+        return files, arrays
+
+    def commit(self, manifest: Mapping) -> None:
+        self.store.write_json(f"{self.dir}/{MANIFEST}", dict(manifest))
+
+
+def _zarr_store(store: Store, path: str, read_only: bool = False):
+    import zarr
+    if store.is_local:
+        return zarr.storage.LocalStore(path, read_only=read_only)
+    return zarr.storage.FsspecStore.from_url(store.full_url(path), storage_options=store.options,
+                                             read_only=read_only)
+
+
+def _json_default(value: Any) -> Any:
+    import numpy as np
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, tuple):
+        return list(value)
+    raise TypeError(f"not JSON-serialisable: {type(value).__name__}")
+

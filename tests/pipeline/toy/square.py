@@ -1,0 +1,14 @@
+"""The `square` toy stage, in its own module so tests can edit its source."""
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class SquareParams:
+    offset: float = 0.0
+    chunk: int = 4
+
+
+def square(ctx):
+    values = ctx.inputs["parse"].table("values").column("value").to_numpy()
+    ctx.out.write_array("squares", values ** 2 + ctx.params.offset, chunks=(ctx.params.chunk,))
+    ctx.out.set_attrs(count=len(values))
