@@ -1,0 +1,208 @@
+"""The static HTML report: metric tables and figures in one self-contained file.
+
+No server and no external assets: figures are embedded as PNG data URIs (and
+also returned as bytes so that the caller can write them beside the HTML).
+Every table and figure has a stable ``id`` (``table-<name>``, ``fig-<name>``)
+listed in REPORT_TABLES / the returned figure names, which is what the tests
+check and what a reader can link to.
+
+Layout:
+1. Driver response (Test1) — paper Table 2 columns; PR curves; confusion matrices.
+2. Risk object identification (Test2) — paper Tables 4/5 layout (rows = method,
+   column groups = scenario x {Acc@0.5, Acc@0.75, mAcc}); accuracy vs IoU.
+3. Counterfactual agreement (SynthHDD only).
+4. Sample windows — Fig. 8 (risk-score bars, no-intervention Go line) and
+   Fig. 7 (Causation vs Correlation picks vs ground truth).
+
+Sample windows: up to ``samples`` Test2 windows that have scored tracklets,
+evenly spaced over the (clip, window end frame) order — deterministic, and not
+cherry-picked.
+"""
+from __future__ import annotations
+
+import base64
+import html
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import pandas as pd
+
+from schemas import evaluation as EV
+from schemas import labels as LB
+from schemas import scores as SC
+from schemas.hdd_layout import INTENTION_CLASSES, RESPONSE_CLASSES
+from stages.report import figures
+
+REPORT_TABLES = (EV.RESPONSE_TABLE, EV.DROID_TABLE, EV.AGREEMENT_TABLE)
+FIG_ACCURACY_CURVES = "accuracy_vs_iou"
+FIG_RESPONSE_PR = "response_pr"
+FIG_CONFUSION_RESPONSE = "confusion_response"
+FIG_CONFUSION_INTENTION = "confusion_intention"
+FIG_RISK_PREFIX = "risk_scores_"   # + sample number (Fig. 8)
+FIG_PICKS_PREFIX = "picks_"        # + sample number (Fig. 7)
+
+# frame_getter(clip_id, sampled_idx) -> (image (H, W, 3) uint8, scale (2,) source px -> image px) or None
+FrameGetter = Callable[[str, int], "tuple[np.ndarray, np.ndarray] | None"]
+
+
+@dataclass
+class Report:
+    html: str
+    figures: dict[str, bytes] = field(default_factory=dict)  # name -> PNG
+
+
+def _fmt(value) -> str:
+    if isinstance(value, (float, np.floating)):
+        return "—" if not np.isfinite(value) else f"{value:.3f}"
+    return html.escape(str(value))
+
+
+def _table_html(df: pd.DataFrame, table_id: str, caption: str) -> str:
+    if df is None or df.empty:
+        body = "<p><em>no rows</em></p>"
+    else:
+        head = "".join(f"<th>{html.escape(str(c))}</th>" for c in df.columns)
+        rows = "".join("<tr>" + "".join(f"<td>{_fmt(v)}</td>" for v in row) + "</tr>"
+                       for row in df.itertuples(index=False))
+        body = f"<table><thead><tr>{head}</tr></thead><tbody>{rows}</tbody></table>"
+    return f'<section id="table-{table_id}"><h3>{html.escape(caption)}</h3>{body}</section>'
+
+
+def _figure_html(name: str, png: bytes, caption: str) -> str:
+    data = base64.b64encode(png).decode()
+    return (f'<figure id="fig-{name}"><img alt="{html.escape(name)}" src="data:image/png;base64,{data}">'
+            f"<figcaption>{html.escape(caption)}</figcaption></figure>")
+
+
+def droid_paper_layout(droid: pd.DataFrame) -> pd.DataFrame:
+    """DROID_TABLE pivoted as the paper's Tables 4/5: one row per (variant, method)."""
+    if droid is None or droid.empty:
+        return pd.DataFrame()
+    wide = droid.pivot_table(index=[EV.COL_VARIANT, EV.COL_METHOD], columns=EV.COL_SCENARIO,
+                             values=[EV.COL_ACC_50, EV.COL_ACC_75, EV.COL_MACC, EV.COL_WINDOWS], sort=False)
+    scenarios = list(dict.fromkeys(droid[EV.COL_SCENARIO]))
+    out = pd.DataFrame(index=wide.index)
+    for s in scenarios:
+        for metric, label in ((EV.COL_WINDOWS, "n"), (EV.COL_ACC_50, "Acc@0.5"), (EV.COL_ACC_75, "Acc@0.75"),
+                              (EV.COL_MACC, "mAcc")):
+            if (metric, s) in wide.columns:
+                out[f"{s} {label}"] = wide[(metric, s)].to_numpy()
+    return out.reset_index()
+
+
+def _confusion_matrix(confusion: pd.DataFrame, task: str, n: int) -> np.ndarray:
+    m = np.zeros((n, n), np.int64)
+    if confusion is None or confusion.empty:
+        return m
+    sub = confusion[confusion[EV.COL_TASK] == task]
+    for t, p, c in zip(sub[EV.COL_TRUE], sub[EV.COL_PRED], sub[EV.COL_COUNT]):
+        if 0 <= t < n and 0 <= p < n:
+            m[int(t), int(p)] += int(c)
+    return m
+
+
+def sample_windows(risk: pd.DataFrame, samples: int) -> list[tuple[str, int]]:
+    """Up to ``samples`` (clip_id, window_end_frame) Test2 windows, evenly spaced."""
+    if risk is None or risk.empty or samples <= 0:
+        return []
+    test2 = risk[risk[SC.COL_TEST2]]
+    keys = sorted(set(zip(test2[SC.COL_CLIP_ID], test2[SC.COL_WINDOW_END_FRAME].astype(int))))
+    if not keys:
+        return []
+    picks = np.unique(np.linspace(0, len(keys) - 1, num=min(samples, len(keys))).round().astype(int))
+    return [keys[i] for i in picks]
+
+
+def _sample_sections(risk, windows, frame_getter, samples, figs) -> list[str]:
+    parts = []
+    for n, (clip_id, end_frame) in enumerate(sample_windows(risk, samples)):
+        rows = risk[(risk[SC.COL_CLIP_ID] == clip_id) & (risk[SC.COL_WINDOW_END_FRAME] == end_frame)]
+        causation = rows[rows[SC.COL_METHOD] == SC.METHOD_CAUSATION].sort_values(SC.COL_TRACK_ID)
+        correlation = rows[rows[SC.COL_METHOD] == SC.METHOD_CORRELATION]
+        end_idx = int(causation[SC.COL_WINDOW_END_IDX].iloc[0])
+        got = frame_getter(clip_id, end_idx) if frame_getter else None
+        if got is None:
+            continue
+        image, scale = got
+        gt = None
+        if windows is not None and not windows.empty:
+            w = windows[(windows[LB.COL_CLIP_ID] == clip_id) & (windows[LB.COL_WINDOW_END_FRAME] == end_frame)]
+            if len(w):
+                gt = w[list(LB.RISK_BOX)].to_numpy(float)[0]
+                cause = str(w[LB.COL_CAUSE].iloc[0])
+            else:
+                cause = ""
+        else:
+            cause = ""
+        boxes = causation[list(SC.BOX)].to_numpy(float)
+        title = f"{clip_id} frame {end_frame} {cause}"
+        name = f"{FIG_RISK_PREFIX}{n}"
+        figs[name] = figures.risk_score_figure(
+            image, scale, causation[SC.COL_TRACK_ID].to_numpy(), boxes,
+            causation[SC.COL_GO_REMOVED].to_numpy(float), float(causation[SC.COL_GO_BASELINE].iloc[0]), gt, title)
+        parts.append(_figure_html(name, figs[name], f"Risk scores (Fig. 8 style): {title}"))
+
+        def top(df):
+            best = df[df[SC.COL_RANK] == 1]
+            return best[list(SC.BOX)].to_numpy(float)[0] if len(best) else None
+
+        name = f"{FIG_PICKS_PREFIX}{n}"
+        figs[name] = figures.picks_figure(image, scale, gt, top(causation), top(correlation), title)
+        parts.append(_figure_html(name, figs[name],
+                                  f"Causation (green) vs Correlation (blue) vs ground truth (red): {title}"))
+    return parts
+
+
+def build_report(tables: dict[str, pd.DataFrame], risk: pd.DataFrame, predictions: pd.DataFrame,
+                 windows: pd.DataFrame | None, frame_getter: FrameGetter | None, samples: int = 6,
+                 title: str = "DROID report") -> Report:
+    """Render the report.
+
+    tables: EV table name -> DataFrame; risk: all risk_scores rows; predictions:
+    all PREDICTIONS_TABLE rows; windows: the labels windows (for GT boxes and causes).
+    """
+    figs: dict[str, bytes] = {}
+    parts = [f"<h1>{html.escape(title)}</h1>"]
+
+    parts.append("<h2>Driver response prediction (Test1)</h2>")
+    parts.append(_table_html(tables.get(EV.RESPONSE_TABLE), EV.RESPONSE_TABLE,
+                             "Response and intention metrics (paper Table 2 columns; perplexity = mean NLL, nats)"))
+    test1 = predictions
+    if predictions is not None and not predictions.empty:
+        test1 = predictions[(predictions[SC.COL_SPLIT] == "test1") & (predictions[SC.COL_RESPONSE] >= 0)]
+    if test1 is not None and not test1.empty:
+        figs[FIG_RESPONSE_PR] = figures.pr_curves_figure(test1[SC.COL_P_GO], test1[SC.COL_P_STOP],
+                                                         test1[SC.COL_RESPONSE])
+        parts.append(_figure_html(FIG_RESPONSE_PR, figs[FIG_RESPONSE_PR], "Response precision-recall (Test1)"))
+    confusion = tables.get(EV.CONFUSION_TABLE)
+    for name, task, labels in ((FIG_CONFUSION_RESPONSE, EV.TASK_RESPONSE, RESPONSE_CLASSES),
+                               (FIG_CONFUSION_INTENTION, EV.TASK_INTENTION, INTENTION_CLASSES)):
+        m = _confusion_matrix(confusion, task, len(labels))
+        if m.sum():
+            figs[name] = figures.confusion_figure(m, labels, f"{task} confusion (Test1)")
+            parts.append(_figure_html(name, figs[name], f"{task} confusion matrix, rows = truth (Test1)"))
+
+    parts.append("<h2>Risk object identification (Test2)</h2>")
+    parts.append(_table_html(droid_paper_layout(tables.get(EV.DROID_TABLE)), EV.DROID_TABLE,
+                             "Accuracy per scenario (paper Tables 4/5 layout); correct = IoU > threshold"))
+    curves = tables.get(EV.DROID_CURVE_TABLE)
+    if curves is not None and not curves.empty:
+        figs[FIG_ACCURACY_CURVES] = figures.accuracy_curves_figure(curves)
+        parts.append(_figure_html(FIG_ACCURACY_CURVES, figs[FIG_ACCURACY_CURVES],
+                                  "Accuracy vs IoU threshold per scenario"))
+
+    parts.append("<h2>Counterfactual agreement (SynthHDD)</h2>")
+    parts.append(_table_html(tables.get(EV.AGREEMENT_TABLE), EV.AGREEMENT_TABLE,
+                             "Ranking vs counterfactual ground truth (top-1, precision/recall of the causal set)"))
+
+    parts.append("<h2>Sample windows</h2>")
+    samples_html = _sample_sections(risk, windows, frame_getter, samples, figs)
+    parts.extend(samples_html or ["<p><em>no scored Test2 window</em></p>"])
+
+    style = ("body{font-family:sans-serif;max-width:1200px;margin:auto}table{border-collapse:collapse;"
+             "font-size:12px}td,th{border:1px solid #ccc;padding:2px 6px;text-align:right}"
+             "figure{display:inline-block;margin:6px}img{max-width:100%}")
+    doc = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
+           f"<style>{style}</style></head><body>{''.join(parts)}</body></html>")
+    return Report(html=doc, figures=figs)

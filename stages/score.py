@@ -1,0 +1,277 @@
+"""`score` stage (per test clip): DROID risk scores, the baselines, and per-window predictions.
+
+Inputs: the trained model (`train`, fan-in), the clip's `graphs`, `frames` and
+`labels`.  Outputs (schemas/scores.py):
+
+- RISK_SCORES_TABLE: for each scored window, every tracklet present in it,
+  once per method (causation / correlation / random).
+- PREDICTIONS_TABLE: the un-intervened P(go/stop) and intention probabilities
+  of every window of the clip (what `evaluate` needs for the Test1 metrics and
+  the response PR curves; one forward per window, cheap next to 1 + N).
+
+Which windows get the 1 + N interventions (param `windows`):
+``test2`` (default) the Test2 windows; ``predicted_stop`` the windows the model
+predicts Stop (P(go) < 0.5, Algorithm 2 runs "given a Stop scenario");
+``all`` every window.  A clip without labels (windows table absent or empty,
+or no window with a response label) is scored on every window whatever the
+param says: there is no Test2 flag to select by.
+
+Boxes: the graphs hold node boxes at model size; frames attrs give the source
+size, so a box is scaled by source/model per axis (the model frame is the whole
+source frame resized, aspect not kept).  The box of a tracklet is the one at
+the last frame of the window where it is a valid node.
+
+Memory: the 1 + N rows of a window go through the model `chunk_size` rows at a
+time; the baseline predictions of all windows go `chunk_size` windows at a time.
+"""
+from __future__ import annotations
+
+import functools
+import importlib.metadata
+import os
+import subprocess
+from dataclasses import dataclass
+
+import numpy as np
+import pyarrow as pa
+import torch
+
+from pipeline.stage import Stage, StageContext
+from schemas import frames as FR
+from schemas import graphs as GR
+from schemas import labels as LB
+from schemas import scores as SC
+from schemas import train as TR
+from schemas.labelspace import THING_CLASSES
+from stages.driver_model.batch import WindowBatch
+from stages.driver_model.checkpoint import load_checkpoint
+from stages.driver_model.windows import load_window
+from stages.metrics.droid import box_iou
+from stages.scoring.baselines import random_scores, ranks
+from stages.scoring.droid import DEFAULT_CHUNK_SIZE, WindowScores, score_window_batched
+
+WINDOW_MODES = ("test2", "predicted_stop", "all")
+
+
+@dataclass(frozen=True)
+class ScoreParams:
+    windows: str = "test2"              # see module docstring
+    chunk_size: int = DEFAULT_CHUNK_SIZE  # rows per forward (interventions and baseline predictions)
+    predict_all: bool = True           # baseline prediction for every window (Test1 metrics)
+
+    def __post_init__(self):
+        if self.windows not in WINDOW_MODES:
+            raise ValueError(f"score: windows must be one of {WINDOW_MODES}, got {self.windows!r}")
+        if self.chunk_size < 1:
+            raise ValueError(f"score: chunk_size must be >= 1, got {self.chunk_size}")
+
+
+@functools.lru_cache(maxsize=1)
+def code_version() -> str:
+    """Package version, plus ``git describe`` of the checkout when there is one."""
+    try:
+        version = importlib.metadata.version("droid-pipeline")
+    except importlib.metadata.PackageNotFoundError:
+        version = "unknown"
+    try:
+        here = os.path.dirname(os.path.abspath(__file__))
+        described = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=here, capture_output=True,
+                                   text=True, timeout=5)
+        if described.returncode == 0 and described.stdout.strip():
+            version += "+" + described.stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return version
+
+
+def _windows_rows(ctx: StageContext, T: int) -> tuple[dict[str, np.ndarray], bool]:
+    """Column arrays of the windows to consider and whether the clip is labelled."""
+    labels = ctx.inputs.get("labels")
+    table = labels.table(LB.WINDOWS_TABLE) if labels is not None and labels.exists(LB.WINDOWS_TABLE) else None
+    if table is not None and table.num_rows:
+        cols = {name: table.column(name).to_numpy(zero_copy_only=False) for name in table.column_names}
+        labelled = bool(np.any(cols[LB.COL_RESPONSE] >= 0))
+        return cols, labelled
+    # unlabelled: every full window of the clip
+    index = ctx.inputs["frames"].table(FR.INDEX_TABLE)
+    n = index.num_rows
+    ends = np.arange(T - 1, n, dtype=np.int32)
+    source_frame = index.column(FR.COL_SOURCE_FRAME).to_numpy()
+    timestamp = index.column(FR.COL_TIMESTAMP_MS).to_numpy()
+    nan = np.full(len(ends), np.nan, np.float32)
+    cols = {
+        LB.COL_SESSION: np.full(len(ends), ctx.clip.session, object),
+        LB.COL_CLIP_ID: np.full(len(ends), ctx.clip.clip_id, object),
+        LB.COL_WINDOW_END_IDX: ends,
+        LB.COL_WINDOW_END_FRAME: source_frame[ends].astype(np.int64),
+        LB.COL_TIMESTAMP_MS: timestamp[ends].astype(np.int64),
+        LB.COL_INTENTION: np.full(len(ends), -1, np.int8),
+        LB.COL_RESPONSE: np.full(len(ends), -1, np.int8),
+        LB.COL_SPLIT: np.full(len(ends), "", object),
+        LB.COL_TEST2: np.zeros(len(ends), bool),
+        **{c: nan for c in LB.RISK_BOX},
+    }
+    return cols, False
+
+
+def _box_scale(ctx: StageContext) -> np.ndarray:
+    """(4,) multiplier from model px to source px for xyxy."""
+    frames_attrs = ctx.inputs["frames"].attrs()
+    graphs_attrs = ctx.inputs["graphs"].attrs()
+    try:
+        sw, sh = frames_attrs[FR.ATTR_SOURCE_SIZE]
+        mw, mh = graphs_attrs.get(GR.ATTR_MODEL_SIZE) or frames_attrs[FR.ATTR_MODEL_SIZE]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"score: clip {ctx.clip.clip_id}: frames/graphs attrs lack source_size/model_size "
+                         f"({exc!r})") from exc
+    return np.array([sw / mw, sh / mh, sw / mw, sh / mh], np.float32)
+
+
+def _node_classes(graphs, end_idx: int, T: int, scores: WindowScores,
+                  node_tid: np.ndarray, node_class: np.ndarray) -> list[str]:
+    out = []
+    for tid, t in zip(scores.track_ids, scores.last_frame):
+        f = end_idx - T + 1 + int(t)
+        slot = np.flatnonzero(node_tid[f] == tid)
+        c = int(node_class[f, slot[0]]) if len(slot) else -1
+        out.append(THING_CLASSES[c] if 0 <= c < len(THING_CLASSES) else "unknown")
+    return out
+
+
+def _predict(model, windows: list[WindowBatch], device) -> list[tuple]:
+    """Baseline outputs of windows stacked as one batch: [(p (2,), intention (C,), ego_attn (T, N))]."""
+    with torch.inference_mode():
+        out = model(WindowBatch.cat(windows).to(device))
+        probs = torch.softmax(out.response_logits.float(), -1).cpu().numpy()
+        intention = torch.softmax(out.intention_logits.float(), -1).cpu().numpy()
+        attention = out.ego_attention.float().cpu().numpy()
+    return [(probs[i], intention[i], attention[i]) for i in range(len(windows))]
+
+
+def run(ctx: StageContext) -> dict:
+    params: ScoreParams = ctx.params
+    clip = ctx.clip
+    train, frames, graphs = ctx.inputs["train"], ctx.inputs["frames"], ctx.inputs["graphs"]
+    model, config, _extra = load_checkpoint(train.local_path(TR.CHECKPOINT_FILE), device=ctx.device)
+    model.eval()
+    fingerprint = train.fingerprint
+    version = code_version()
+    T = config.frames
+
+    cols, labelled = _windows_rows(ctx, T)
+    n_windows = len(cols[LB.COL_WINDOW_END_IDX])
+    mode = params.windows if labelled else "all"
+    if mode == "test2":
+        selected = np.asarray(cols[LB.COL_TEST2], bool)
+    else:
+        selected = np.ones(n_windows, bool)  # predicted_stop narrows after the baseline pass
+    predict = np.ones(n_windows, bool) if params.predict_all else selected
+
+    scale = _box_scale(ctx)
+    node_tid = np.asarray(graphs.array(GR.NODE_TRACK_ID)[:])    # (F, K+1)
+    node_class = np.asarray(graphs.array(GR.NODE_CLASS)[:])     # (F, K+1)
+    if node_tid.shape[0] < int(np.max(cols[LB.COL_WINDOW_END_IDX], initial=-1)) + 1:
+        raise ValueError(f"score: clip {clip.clip_id}: graphs has {node_tid.shape[0]} frames but a window "
+                         f"ends at sampled idx {int(np.max(cols[LB.COL_WINDOW_END_IDX]))}")
+
+    pred_rows: dict[str, list] = {c: [] for c in SC.PREDICTIONS_COLUMNS}
+    risk_rows: dict[str, list] = {c: [] for c in SC.RISK_SCORES_COLUMNS}
+    n_scored = 0
+    todo = np.flatnonzero(predict)
+    for start in range(0, len(todo), params.chunk_size):
+        idxs = todo[start:start + params.chunk_size]
+        windows = [load_window(frames, graphs, int(cols[LB.COL_WINDOW_END_IDX][i]), T, None) for i in idxs]
+        baselines = _predict(model, windows, ctx.device)
+        for i, window, base in zip(idxs, windows, baselines):
+            p, intention, _ = base
+            _append_prediction(pred_rows, cols, i, p, intention, fingerprint)
+            go_baseline = float(p[0])
+            if not selected[i] or (mode == "predicted_stop" and go_baseline >= 0.5):
+                continue
+            scores = score_window_batched(model, window, params.chunk_size, ctx.device, baseline=base)
+            end_idx = int(cols[LB.COL_WINDOW_END_IDX][i])
+            classes = _node_classes(graphs, end_idx, T, scores, node_tid, node_class)
+            _append_risk(risk_rows, cols, i, scores, classes, scale, end_idx, T, fingerprint, version, clip.clip_id)
+            n_scored += 1
+
+    ctx.out.write_table(SC.RISK_SCORES_TABLE, pa.table(risk_rows, schema=SC.risk_scores_schema(fingerprint)))
+    ctx.out.write_table(SC.PREDICTIONS_TABLE, pa.table(pred_rows, schema=SC.predictions_schema(fingerprint)))
+    ctx.out.set_attrs(model_fingerprint=fingerprint, code_version=version, windows_mode=mode,
+                      labelled=labelled, variant=config.variant)
+    return {"windows": int(len(todo)), "scored": n_scored, "risk_rows": len(risk_rows[SC.COL_TRACK_ID])}
+
+
+def _append_prediction(rows, cols, i, p, intention, fingerprint) -> None:
+    rows[SC.COL_SESSION].append(str(cols[LB.COL_SESSION][i]))
+    rows[SC.COL_CLIP_ID].append(str(cols[LB.COL_CLIP_ID][i]))
+    rows[SC.COL_WINDOW_END_IDX].append(int(cols[LB.COL_WINDOW_END_IDX][i]))
+    rows[SC.COL_WINDOW_END_FRAME].append(int(cols[LB.COL_WINDOW_END_FRAME][i]))
+    rows[SC.COL_TIMESTAMP_MS].append(int(cols[LB.COL_TIMESTAMP_MS][i]))
+    rows[SC.COL_SPLIT].append(str(cols[LB.COL_SPLIT][i] or ""))
+    rows[SC.COL_TEST2].append(bool(cols[LB.COL_TEST2][i]))
+    rows[SC.COL_RESPONSE].append(int(cols[LB.COL_RESPONSE][i]))
+    rows[SC.COL_INTENTION].append(int(cols[LB.COL_INTENTION][i]))
+    rows[SC.COL_P_GO].append(float(p[0]))
+    rows[SC.COL_P_STOP].append(float(p[1]))
+    rows[SC.COL_INTENTION_PROB].append([float(v) for v in intention])
+    rows[SC.COL_MODEL_FINGERPRINT].append(fingerprint)
+
+
+def _append_risk(rows, cols, i, scores: WindowScores, classes, scale, end_idx, T, fingerprint, version,
+                 clip_id) -> None:
+    n = len(scores.track_ids)
+    if n == 0:
+        return
+    boxes = scores.box_model * scale                                       # (n, 4) source px
+    gt = np.array([cols[c][i] for c in LB.RISK_BOX], np.float64)          # (4,) source px, NaN if none
+    gt_iou = box_iou(boxes, gt[None])[:, 0] if np.all(np.isfinite(gt)) else np.full(n, np.nan)
+    end_frame = int(cols[LB.COL_WINDOW_END_FRAME][i])
+    method_scores = {
+        SC.METHOD_CAUSATION: scores.go_removed,
+        SC.METHOD_CORRELATION: scores.attention,
+        SC.METHOD_RANDOM: random_scores(clip_id, end_frame, n),
+    }
+    delta = scores.go_removed - scores.go_baseline
+    for method, value in method_scores.items():
+        rank = ranks(value, scores.track_ids)
+        for k in range(n):
+            rows[SC.COL_SESSION].append(str(cols[LB.COL_SESSION][i]))
+            rows[SC.COL_CLIP_ID].append(str(cols[LB.COL_CLIP_ID][i]))
+            rows[SC.COL_WINDOW_END_FRAME].append(end_frame)
+            rows[SC.COL_TIMESTAMP_MS].append(int(cols[LB.COL_TIMESTAMP_MS][i]))
+            rows[SC.COL_TRACK_ID].append(int(scores.track_ids[k]))
+            rows[SC.COL_CLASS].append(classes[k])
+            for c, v in zip(SC.BOX, boxes[k]):
+                rows[c].append(float(v))
+            rows[SC.COL_GO_BASELINE].append(scores.go_baseline)
+            rows[SC.COL_GO_REMOVED].append(float(scores.go_removed[k]))
+            rows[SC.COL_RISK_SCORE].append(float(value[k]))
+            rows[SC.COL_DELTA].append(float(delta[k]))
+            rows[SC.COL_RANK].append(int(rank[k]))
+            rows[SC.COL_METHOD].append(method)
+            rows[SC.COL_MODEL_FINGERPRINT].append(fingerprint)
+            rows[SC.COL_CODE_VERSION].append(version)
+            rows[SC.COL_WINDOW_END_IDX].append(end_idx)
+            rows[SC.COL_SPLIT].append(str(cols[LB.COL_SPLIT][i] or ""))
+            rows[SC.COL_TEST2].append(bool(cols[LB.COL_TEST2][i]))
+            rows[SC.COL_PREDICTED_STOP].append(scores.go_baseline < 0.5)
+            rows[SC.COL_ATTENTION].append(float(scores.attention[k]))
+            rows[SC.COL_FRAMES_PRESENT].append(int(scores.frames_present[k]))
+            rows[SC.COL_LAST_FRAME_IDX].append(end_idx - T + 1 + int(scores.last_frame[k]))
+            rows[SC.COL_GT_IOU].append(float(gt_iou[k]))
+
+
+STAGE = Stage(
+    name="score",
+    run=run,
+    version="1",
+    inputs=("train", "graphs", "frames", "labels"),
+    params=ScoreParams,
+    splits=("test",),
+    schema_version=SC.SCHEMA_VERSION,
+    code=("stages.scoring.droid", "stages.scoring.baselines", "stages.driver_model.intervention",
+          "stages.driver_model.model", "stages.driver_model.windows", "stages.driver_model.checkpoint",
+          "stages.metrics.droid"),
+    gpu=True,
+    description="DROID risk scores (1+N interventions per window), correlation and random baselines",
+)

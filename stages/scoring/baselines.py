@@ -1,0 +1,52 @@
+"""Baselines that share the `risk_scores` table with DROID's causal inference.
+
+- Correlation (paper §6.4 "Correlation vs. Causation"): the object sending the
+  highest attention weight to ego in the Ego-Thing graph.  The model exposes
+  ``ego_attention (T, N)`` = G(ego, j) of the last Ego-Thing GCN layer for the
+  un-intervened window; a tracklet's score is the *mean over the frames of the
+  window where it is a valid node*.  Chosen over "last frame only" because a
+  risk object often leaves the top-K or is occluded at the labelled frame, and
+  over "sum" because that would favour long tracklets rather than attended ones.
+- Random (paper §6.3): uniform over the window's detections.  The draw is
+  seeded by sha256 of (clip id, window end frame) — never Python's ``hash()``,
+  which is salted per process — so re-scoring a clip reproduces it.
+"""
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+
+
+def tracklet_attention(ego_attention: np.ndarray, node_track_id: np.ndarray, node_valid: np.ndarray,
+                       track_ids: np.ndarray) -> np.ndarray:
+    """Mean ego attention of each tracklet over the frames where it is a valid node.
+
+    ego_attention (T, N) float, node_track_id (T, N) int64, node_valid (T, N) bool,
+    track_ids (K,) -> (K,) float32 (0 for a tracklet never valid).
+    """
+    out = np.zeros(len(track_ids), dtype=np.float32)
+    for i, tid in enumerate(track_ids):
+        present = (node_track_id == tid) & node_valid
+        if present.any():
+            out[i] = float(ego_attention[present].mean())
+    return out
+
+
+def window_seed(clip_id: str, window_end_frame: int) -> int:
+    """A stable 64-bit seed for one window."""
+    digest = hashlib.sha256(f"{clip_id}/{int(window_end_frame)}".encode()).digest()
+    return int.from_bytes(digest[:8], "little")
+
+
+def random_scores(clip_id: str, window_end_frame: int, n: int) -> np.ndarray:
+    """``(n,)`` uniform [0, 1) scores; the argmax is a uniform pick over the n detections."""
+    return np.random.default_rng(window_seed(clip_id, window_end_frame)).random(n).astype(np.float32)
+
+
+def ranks(scores: np.ndarray, track_ids: np.ndarray) -> np.ndarray:
+    """1-based rank by descending score, ties broken by ascending track id -> ``(n,)`` int32."""
+    order = np.lexsort((np.asarray(track_ids), -np.asarray(scores, dtype=np.float64)))
+    rank = np.empty(len(order), dtype=np.int32)
+    rank[order] = np.arange(1, len(order) + 1, dtype=np.int32)
+    return rank

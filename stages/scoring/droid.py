@@ -1,0 +1,133 @@
+"""DROID causal inference (paper Algorithm 2): Go score after removing each tracklet.
+
+For one window the model sees 1 + N inputs: the window untouched (row 0) and,
+for each of the N distinct tracklets present in any frame, the window with that
+tracklet removed.  ``intervention_batch`` (stages.driver_model.intervention —
+the same function training uses, so train- and test-time interventions cannot
+drift apart) builds the 1 + N rows; they go through the model in chunks of
+``chunk_size`` rows so that memory is bounded whatever N is.
+
+``score_window_sequential`` is the slow reference — one forward per
+intervention through ``remove_tracklet`` — that the batched path must match to
+floating-point tolerance (tests/stages/test_score.py).  Chunk size on CPU: see
+bench/bench_score.py; the default is the one for which the batched path was
+never slower than the loop there.
+
+The risk object is argmax_k go_removed[k]; the correlation baseline uses the
+row-0 ego attention (stages/scoring/baselines.py).  Boxes are reported at the
+last frame of the window in which the tracklet is a valid node, at model size;
+the score stage scales them to source pixels.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from stages.driver_model.batch import WindowBatch
+from stages.driver_model.intervention import intervention_batch, remove_tracklet
+from stages.scoring.baselines import tracklet_attention
+
+DEFAULT_CHUNK_SIZE = 8  # rows per forward; see bench/bench_score.py
+
+
+@dataclass(frozen=True)
+class WindowScores:
+    """Model outputs for one window and its interventions (N = tracklets present)."""
+
+    track_ids: np.ndarray        # (N,) int64, ascending
+    go_baseline: float           # P(go), no intervention
+    p_stop_baseline: float
+    intention_prob: np.ndarray   # (C_int,) float32, no intervention
+    go_removed: np.ndarray       # (N,) float32, P(go) with tracklet k removed
+    attention: np.ndarray        # (N,) float32, correlation score (mean ego attention)
+    box_model: np.ndarray        # (N, 4) float32 xyxy model px, last frame where present
+    last_frame: np.ndarray       # (N,) int32, window frame (0..T-1) the box comes from
+    frames_present: np.ndarray   # (N,) int16
+
+    @property
+    def risk_index(self) -> int | None:
+        """Index of the DROID risk object (argmax of go_removed), None if no tracklet."""
+        return int(np.argmax(self.go_removed)) if len(self.go_removed) else None
+
+
+def present_tracklets(window: WindowBatch) -> np.ndarray:
+    """Distinct track ids (>= 0) that are valid nodes in some frame of the window, ascending."""
+    tid = window.node_track_id[0]  # (T, N)
+    valid = window.node_valid[0] & (tid >= 0)
+    return np.unique(tid[valid].cpu().numpy()).astype(np.int64)
+
+
+def _tracklet_geometry(window: WindowBatch, track_ids: np.ndarray):
+    tid = window.node_track_id[0].cpu().numpy()      # (T, N)
+    valid = window.node_valid[0].cpu().numpy()       # (T, N)
+    box = window.node_box[0].cpu().numpy()           # (T, N, 4)
+    boxes = np.zeros((len(track_ids), 4), np.float32)
+    last = np.zeros(len(track_ids), np.int32)
+    count = np.zeros(len(track_ids), np.int16)
+    for i, k in enumerate(track_ids):
+        t_idx, n_idx = np.nonzero((tid == k) & valid)
+        j = int(np.argmax(t_idx))  # latest frame; a tracklet occupies one slot per frame
+        boxes[i], last[i], count[i] = box[t_idx[j], n_idx[j]], t_idx[j], len(t_idx)
+    return boxes, last, count, tid, valid
+
+
+def _finish(window, track_ids, go, p_stop0, intention0, attention0) -> WindowScores:
+    boxes, last, count, tid, valid = _tracklet_geometry(window, track_ids)
+    attention = tracklet_attention(attention0, tid, valid, track_ids)
+    return WindowScores(
+        track_ids=track_ids, go_baseline=float(go[0]), p_stop_baseline=float(p_stop0),
+        intention_prob=intention0.astype(np.float32), go_removed=go[1:].astype(np.float32),
+        attention=attention, box_model=boxes, last_frame=last, frames_present=count,
+    )
+
+
+def _forward(model, batch: WindowBatch, device):
+    out = model(batch.to(device))
+    probs = torch.softmax(out.response_logits.float(), dim=-1)          # (B, 2)
+    intention = torch.softmax(out.intention_logits.float(), dim=-1)      # (B, C_int)
+    return probs.cpu().numpy(), intention.cpu().numpy(), out.ego_attention.float().cpu().numpy()
+
+
+@torch.inference_mode()
+def score_baseline(model, window: WindowBatch, device="cpu"):
+    """Row 0 only: (p (2,), intention (C,), ego_attention (T, N))."""
+    probs, intention, attention = _forward(model, window, device)
+    return probs[0], intention[0], attention[0]
+
+
+@torch.inference_mode()
+def score_window_batched(model, window: WindowBatch, chunk_size: int = DEFAULT_CHUNK_SIZE,
+                         device="cpu", baseline=None) -> WindowScores:
+    """All 1 + N rows in chunks of ``chunk_size``.
+
+    ``baseline`` = a previous ``score_baseline`` result: row 0 is then not
+    recomputed (the predicted-Stop mode computes it first to decide).
+    """
+    if chunk_size < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    batch, track_ids = intervention_batch(window)
+    track_ids_np = track_ids[1:].cpu().numpy().astype(np.int64)
+    first = 1 if baseline is not None else 0
+    go_parts, row0 = [], baseline
+    for start in range(first, batch.batch_size, chunk_size):
+        probs, intention, attention = _forward(model, batch.select(slice(start, start + chunk_size)), device)
+        if row0 is None:
+            row0 = (probs[0], intention[0], attention[0])
+        go_parts.append(probs[:, 0])
+    go_rows = np.concatenate(go_parts) if go_parts else np.zeros(0, np.float32)
+    go = np.concatenate([[row0[0][0]], go_rows]) if first else go_rows  # (1 + N,)
+    return _finish(window, track_ids_np, go, row0[0][1], row0[1], row0[2])
+
+
+@torch.inference_mode()
+def score_window_sequential(model, window: WindowBatch, device="cpu") -> WindowScores:
+    """Reference: one forward for the window, then one per removed tracklet."""
+    probs0, intention0, attention0 = _forward(model, window, device)
+    track_ids = present_tracklets(window)
+    go = [probs0[0, 0]]
+    for k in track_ids:
+        removed = remove_tracklet(window, torch.tensor([k], dtype=torch.int64))
+        go.append(_forward(model, removed, device)[0][0, 0])
+    return _finish(window, track_ids, np.asarray(go), probs0[0, 1], intention0[0], attention0[0])

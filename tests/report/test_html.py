@@ -1,0 +1,79 @@
+"""The HTML report renders every table and figure from hand-made evaluation inputs."""
+import base64
+import re
+
+import numpy as np
+import pandas as pd
+
+from schemas import evaluation as EV
+from schemas import labels as LB
+from schemas import scores as SC
+from stages.evaluate import compute_tables
+from stages.report import html as H
+from tests.stages.test_evaluate import _risk_rows, _window
+
+
+def _inputs():
+    windows = pd.DataFrame([_window("c1", 200, "crossing pedestrian", (0, 0, 100, 100)),
+                            _window("c1", 300, "congestion", (200, 0, 300, 100))])
+    tracks = {1: (0, 0, 100, 100), 2: (200, 0, 300, 100), 3: (0, 0, 60, 100)}
+    risk = pd.DataFrame(_risk_rows("c1", 200, tracks, [0.9, 0.1, 0.3], [0.1, 0.2, 0.7])
+                        + _risk_rows("c1", 300, tracks, [0.8, 0.5, 0.1], [0.1, 0.9, 0.0]))
+    rng = np.random.default_rng(0)
+    p_go = rng.random(40)
+    preds = pd.DataFrame({SC.COL_SPLIT: "test1", SC.COL_RESPONSE: (p_go + rng.normal(0, 0.3, 40) < 0.5).astype(int),
+                          SC.COL_P_GO: p_go, SC.COL_P_STOP: 1 - p_go,
+                          SC.COL_INTENTION: rng.integers(0, 12, 40),
+                          SC.COL_INTENTION_PROB: list(rng.dirichlet(np.ones(12), 40))})
+    return risk, preds, windows
+
+
+def test_report_has_every_table_and_figure():
+    risk, preds, windows = _inputs()
+    tables = compute_tables(risk, preds, windows, None, "droid")
+    image = np.full((180, 320, 3), 90, np.uint8)
+    got = []
+
+    def frames(clip_id, idx):
+        got.append((clip_id, idx))
+        return image, np.array([0.5, 0.5])  # source 640x360 -> image 320x180
+
+    report = H.build_report(tables, risk, preds, windows, frames, samples=2)
+    doc = report.html
+    for name in H.REPORT_TABLES:
+        assert f'id="table-{name}"' in doc
+    expected = {H.FIG_ACCURACY_CURVES, H.FIG_RESPONSE_PR, H.FIG_CONFUSION_RESPONSE, H.FIG_CONFUSION_INTENTION,
+                f"{H.FIG_RISK_PREFIX}0", f"{H.FIG_RISK_PREFIX}1", f"{H.FIG_PICKS_PREFIX}0", f"{H.FIG_PICKS_PREFIX}1"}
+    assert set(report.figures) == expected
+    for name, png in report.figures.items():
+        assert png[:8] == b"\x89PNG\r\n\x1a\n"
+        assert f'id="fig-{name}"' in doc
+    # figures are embedded, not linked: the report is one self-contained file
+    embedded = re.findall(r'src="data:image/png;base64,([^"]+)"', doc)
+    assert len(embedded) == len(expected)
+    assert base64.b64decode(embedded[0])[:4] == b"\x89PNG"
+    assert got == [("c1", 20), ("c1", 30)]
+    # the Tables 4/5 layout: one row per method, scenario column groups
+    layout = H.droid_paper_layout(tables[EV.DROID_TABLE])
+    assert list(layout[EV.COL_METHOD]) == list(SC.METHODS)
+    assert "congestion mAcc" in layout.columns and "all Acc@0.5" in layout.columns
+
+
+def test_report_without_frames_or_test2_still_renders():
+    risk, preds, windows = _inputs()
+    empty_risk = risk.iloc[0:0]
+    tables = compute_tables(empty_risk, preds, windows.iloc[0:0], None, "droid")
+    report = H.build_report(tables, empty_risk, preds, None, None)
+    assert "no scored Test2 window" in report.html
+    assert H.FIG_RESPONSE_PR in report.figures
+
+
+def test_sample_windows_are_evenly_spaced_and_deterministic():
+    rows = []
+    for f in range(10):
+        rows += _risk_rows("c1", 100 * f, {1: (0, 0, 1, 1)}, [0.5], [0.5])
+    risk = pd.DataFrame(rows)
+    picks = H.sample_windows(risk, 3)
+    assert picks == [("c1", 0), ("c1", 400), ("c1", 900)]  # linspace 0, 4.5, 9 rounds half to even
+    assert H.sample_windows(risk, 3) == picks
+    assert LB.COL_CLIP_ID == SC.COL_CLIP_ID
