@@ -1,0 +1,227 @@
+"""`graphs` stage: per-sampled-frame Ego-Thing and Ego-Stuff graph inputs (schemas/graphs.py).
+
+Per frame: node slot 0 is the ego (box = the whole frame at model size),
+slots 1..K the frame's top-K tracked Things by detection score (ties: lower
+track id first, so the order is deterministic); a Thing keeps its track id in
+every frame, which is what lets the model and the interventions follow a
+tracklet through a window.  Windows are assembled later from `labels`, so the
+inputs are frames-derived only and a label change never invalidates graphs.
+
+Spatial indicators (paper eq. 4): ``THING_ADJ[i, j] = 1[||p_i - p_j|| <= mu_thing]``
+over valid nodes including the ego row/column, with self-loops for every
+valid node (a node whose depth was invalid keeps only its self-loop), and
+``STUFF_ADJ[s] = 1[STUFF_DIST[s] <= mu_stuff]`` for present Stuff classes.
+
+Thresholds follow the depth artifact's kind:
+
+- relative depth: the paper's mu_thing = 3.0 and mu_stuff = 0.6, in the
+  relative unit of stages/unproject.py (depth of the ground at the ego pixel);
+- metric depth: mu_thing = 10 m and mu_stuff = 2 m.  The relative unit is
+  about 3.2 m for an HDD-like camera (80 deg HFOV, 1.5 m high, level:
+  f h / (H / 2) = 0.596 W * 1.5 / (0.281 W)), so 3.0 and 0.6 relative units are
+  9.5 m and 1.9 m; rounded, these are the metric defaults.  On SynthHDD the
+  two settings connect a similar fraction of node pairs (see the tests).
+
+The summary (stored in the manifest) reports the fraction of connected node
+pairs so a user can see what a threshold does.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from pipeline.stage import Stage, StageContext
+from schemas import depth as D
+from schemas import frames as F
+from schemas import tracks as T
+from schemas import graphs as G
+from schemas import unproject as U
+from schemas.labelspace import STUFF_CLASSES
+
+
+@dataclass(frozen=True)
+class GraphsParams:
+    top_k: int = 20  # paper: most HDDS frames have no more than 20 objects
+    mu_thing: float | None = None  # None = by depth kind (below)
+    mu_stuff: float | None = None
+    mu_thing_relative: float = 3.0  # paper
+    mu_stuff_relative: float = 0.6  # paper
+    mu_thing_metric: float = 10.0  # m; see module doc
+    mu_stuff_metric: float = 2.0  # m
+
+
+def thresholds(params: GraphsParams, depth_kind: str) -> tuple[float, float]:
+    """(mu_thing, mu_stuff) for a depth kind, explicit params winning."""
+    metric = depth_kind == D.KIND_METRIC
+    mu_t = params.mu_thing if params.mu_thing is not None else (
+        params.mu_thing_metric if metric else params.mu_thing_relative)
+    mu_s = params.mu_stuff if params.mu_stuff is not None else (
+        params.mu_stuff_metric if metric else params.mu_stuff_relative)
+    return float(mu_t), float(mu_s)
+
+
+def select_top_k(frame: np.ndarray, track_id: np.ndarray, score: np.ndarray, n_frames: int,
+                 k: int) -> np.ndarray:
+    """(F, K) row indices of each frame's top-K detections by score, -1 for empty slots."""
+    slots = np.full((n_frames, k), -1, dtype=np.int64)
+    if frame.size == 0 or k == 0:
+        return slots
+    # sort by frame, then score descending, then track id ascending
+    order = np.lexsort((track_id, -score.astype(np.float64), frame))
+    f_sorted = frame[order]
+    starts = np.searchsorted(f_sorted, np.arange(n_frames))
+    rank = np.arange(len(order)) - starts[f_sorted]
+    keep = rank < k
+    slots[f_sorted[keep], rank[keep]] = order[keep]
+    return slots
+
+
+def adjacency(pos: np.ndarray, valid: np.ndarray, mu: float) -> np.ndarray:
+    """(F, N, N) uint8 spatial indicator from positions (F, N, 3) and validity (F, N).
+
+    Pairs of valid nodes with finite positions within ``mu`` are 1; every valid
+    node has its self-loop; invalid nodes have an all-zero row and column.
+    """
+    diff = pos[:, :, None, :] - pos[:, None, :, :]
+    dist = np.sqrt((diff.astype(np.float64) ** 2).sum(-1))  # (F, N, N), NaN if a position is unknown
+    with np.errstate(invalid="ignore"):
+        adj = (dist <= mu) & valid[:, :, None] & valid[:, None, :]
+    n = pos.shape[1]
+    eye = np.eye(n, dtype=bool)[None]
+    adj = np.where(eye, valid[:, :, None] & eye, adj)
+    return adj.astype(np.uint8)
+
+
+def connected_pair_fraction(adj: np.ndarray, valid: np.ndarray) -> tuple[float, int]:
+    """Fraction of unordered pairs of valid nodes (i < j) that are connected, and the pair count."""
+    iu = np.triu_indices(adj.shape[1], k=1)
+    both = valid[:, iu[0]] & valid[:, iu[1]]
+    pairs = int(both.sum())
+    linked = int((adj[:, iu[0], iu[1]].astype(bool) & both).sum())
+    return (linked / pairs if pairs else 0.0), pairs
+
+
+def run(ctx: StageContext) -> dict:
+    p: GraphsParams = ctx.params
+    if p.top_k < 0:
+        raise ValueError(f"graphs: top_k must be >= 0, got {p.top_k}")
+    clip_id = ctx.clip.clip_id if ctx.clip else "?"
+    un, frames = ctx.inputs["unproject"], ctx.inputs["frames"]
+    uattrs, fattrs = un.attrs(), frames.attrs()
+    kind = uattrs[U.ATTR_DEPTH_KIND]
+    mu_t, mu_s = thresholds(p, kind)
+    n = frames.table(F.INDEX_TABLE).num_rows
+    perception = [int(x) for x in fattrs[F.ATTR_PERCEPTION_SIZE]]
+    model_size = [int(x) for x in fattrs.get(F.ATTR_MODEL_SIZE, (224, 224))]
+    sx, sy = model_size[0] / perception[0], model_size[1] / perception[1]
+
+    # Thing rows come from unproject (one per tracks row, with 3D position); the
+    # tracks table is an input so that node boxes are the tracker's own boxes.
+    things = un.table(U.THINGS_TABLE).to_pandas()
+    tracks = ctx.inputs["tracks"].table(T.TRACKS_TABLE, columns=[T.COL_FRAME, T.COL_TRACK_ID, *T.BOX_COLUMNS])
+    tracks = tracks.to_pandas().rename(columns={T.COL_FRAME: U.COL_FRAME, T.COL_TRACK_ID: U.COL_TRACK_ID})
+    try:
+        things = things.merge(tracks, on=[U.COL_FRAME, U.COL_TRACK_ID], how="left", validate="one_to_one")
+    except pd.errors.MergeError:
+        raise ValueError(f"clip {clip_id}: the tracks table has a track twice in one frame") from None
+    if len(things) and things[list(T.BOX_COLUMNS)].isna().any().any():
+        raise ValueError(f"clip {clip_id}: unproject rows without a tracks row; the artifacts are inconsistent")
+    if len(things) and (things[U.COL_FRAME].max() >= n):
+        raise ValueError(f"clip {clip_id}: unproject has frame {things[U.COL_FRAME].max()} but frames has {n}")
+
+    frame = things[U.COL_FRAME].to_numpy(np.int64)
+    tid = things[U.COL_TRACK_ID].to_numpy(np.int64)
+    score = things[U.COL_SCORE].to_numpy(np.float32)
+    k = int(p.top_k)
+    slots = select_top_k(frame, tid, score, n, k)  # (F, K)
+    filled = slots >= 0
+    rows = np.where(filled, slots, 0)
+    nn = k + 1
+
+    node_tid = np.full((n, nn), G.EMPTY_TRACK_ID, dtype=np.int64)
+    node_valid = np.zeros((n, nn), dtype=bool)
+    node_class = np.full((n, nn), -1, dtype=np.int8)
+    node_score = np.zeros((n, nn), dtype=np.float32)
+    node_box = np.zeros((n, nn, 4), dtype=np.float32)
+    node_pos = np.zeros((n, nn, 3), dtype=np.float32)
+
+    node_tid[:, 0] = G.EGO_TRACK_ID
+    node_valid[:, 0] = True
+    node_score[:, 0] = 1.0
+    node_box[:, 0] = [0.0, 0.0, model_size[0], model_size[1]]
+    node_pos[:, 0] = np.asarray(un.array(U.EGO_POS)[:], dtype=np.float32)
+    if len(things) and k:
+        box = things[list(T.BOX_COLUMNS)].to_numpy(np.float64) * np.array([sx, sy, sx, sy])
+        box[:, [0, 2]] = np.clip(box[:, [0, 2]], 0, model_size[0])
+        box[:, [1, 3]] = np.clip(box[:, [1, 3]], 0, model_size[1])
+        pos = things[list(U.POS_COLUMNS)].to_numpy(np.float32)
+        pos = np.where(things[U.COL_VALID].to_numpy(bool)[:, None], pos, np.nan)
+        node_tid[:, 1:] = np.where(filled, tid[rows], G.EMPTY_TRACK_ID)
+        node_valid[:, 1:] = filled
+        node_class[:, 1:] = np.where(filled, things[U.COL_CLASS_ID].to_numpy(np.int8)[rows], -1)
+        node_score[:, 1:] = np.where(filled, score[rows], 0.0)
+        node_box[:, 1:] = np.where(filled[..., None], box[rows], 0.0)
+        node_pos[:, 1:] = np.where(filled[..., None], pos[rows], 0.0)  # NaN: detected, depth invalid
+    thing_adj = adjacency(node_pos, node_valid, mu_t)  # (F, N, N)
+
+    stuff_present = np.asarray(un.array(U.STUFF_PRESENT)[:], dtype=np.uint8)
+    stuff_dist = np.asarray(un.array(U.STUFF_DIST)[:], dtype=np.float32)
+    stuff_adj = ((stuff_dist <= mu_s) & stuff_present.astype(bool)).astype(np.uint8)
+
+    chunk = max(1, min(n, F.WINDOW_CHUNK))
+    out = ctx.out
+    out.write_array(G.NODE_TRACK_ID, node_tid, chunks=(chunk, nn))
+    out.write_array(G.NODE_VALID, node_valid.astype(np.uint8), chunks=(chunk, nn))
+    out.write_array(G.NODE_CLASS, node_class, chunks=(chunk, nn))
+    out.write_array(G.NODE_SCORE, node_score, chunks=(chunk, nn))
+    out.write_array(G.NODE_BOX, node_box, chunks=(chunk, nn, 4))
+    out.write_array(G.NODE_POS, node_pos, chunks=(chunk, nn, 3))
+    out.write_array(G.THING_ADJ, thing_adj, chunks=(chunk, nn, nn))
+    s = len(STUFF_CLASSES)
+    masks = out.create_array(G.STUFF_MASK, shape=(n, s, G.MASK_SIZE, G.MASK_SIZE), dtype="uint8",
+                             chunks=(chunk, s, G.MASK_SIZE, G.MASK_SIZE))
+    src = un.array(U.STUFF_MASK)
+    for start in range(0, n, F.WINDOW_CHUNK):
+        masks[start:start + F.WINDOW_CHUNK] = np.asarray(src[start:start + F.WINDOW_CHUNK])
+    out.write_array(G.STUFF_PRESENT, stuff_present, chunks=(chunk, s))
+    out.write_array(G.STUFF_DIST, stuff_dist, chunks=(chunk, s))
+    out.write_array(G.STUFF_ADJ, stuff_adj, chunks=(chunk, s))
+    out.set_attrs(**{
+        G.ATTR_TOP_K: k,
+        G.ATTR_MU_THING: mu_t,
+        G.ATTR_MU_STUFF: mu_s,
+        G.ATTR_DEPTH_KIND: kind,
+        G.ATTR_MODEL_SIZE: model_size,
+        G.ATTR_PERCEPTION_SIZE: perception,
+        G.ATTR_STUFF_CLASSES: list(STUFF_CLASSES),
+    })
+
+    frac, pairs = connected_pair_fraction(thing_adj, node_valid)
+    n_things = node_valid[:, 1:].sum()
+    per_frame = np.bincount(frame, minlength=n) if len(frame) else np.zeros(n, dtype=np.int64)
+    present = stuff_present.astype(bool)
+    return {
+        "frames": n,
+        "depth_kind": kind,
+        "mu_thing": mu_t,
+        "mu_stuff": mu_s,
+        "connected_pair_fraction": round(frac, 4),
+        "node_pairs": pairs,
+        "ego_thing_connected_fraction": round(float(thing_adj[:, 0, 1:].sum() / n_things), 4) if n_things else 0.0,
+        "stuff_connected_fraction": round(float(stuff_adj[present].mean()), 4) if present.any() else 0.0,
+        "mean_thing_nodes": round(float(n_things / n), 3) if n else 0.0,
+        "frames_over_top_k": int((per_frame > k).sum()),
+    }
+
+
+STAGE = Stage(
+    name="graphs",
+    run=run,
+    version="1",
+    inputs=("unproject", "tracks", "frames"),
+    params=GraphsParams,
+    schema_version=G.SCHEMA_VERSION,
+    description="per-frame top-K Thing nodes + ego, spatial indicators, 28x28 Stuff masks",
+)

@@ -1,0 +1,320 @@
+"""`unproject` stage: Things and ego in 3D, Ego-Stuff 28x28 masks and distances to ego.
+
+Paper (sec. 4.2): a Thing's 3D position is its box centre unprojected with the
+depth at that pixel, ``[x y z]^T = depth(u, v) K^-1 [u v 1]^T``; the ego is the
+unprojected middle-bottom pixel; for each Stuff class the binary mask is
+downsampled to 28x28, every mask cell is unprojected, and the minimum 3D
+distance to the ego is kept.
+
+Choices where the paper is silent:
+
+- Maps: depth and labels are read at the depth map's size (labels resized with
+  nearest neighbour if they differ); boxes (perception px) are scaled to it.
+  The camera is the one the `depth` stage recorded (attr ``camera``), so both
+  stages always agree on intrinsics.
+- ``position``: ``center`` (paper), ``median`` (median depth over the box's
+  pixels that segmentation labels with the detection's class, or over the whole
+  box when fewer than ``median_min_pixels`` are; robust to a centre pixel that
+  hits the background between a pedestrian's legs), ``bottom`` (depth at the
+  box's bottom-centre pixel, i.e. where the object stands on the road: the only
+  correct choice for `ground-plane` depth), ``auto`` = ``bottom`` for
+  `ground-plane` depth, ``center`` otherwise.  The unprojected pixel is always
+  the box centre.
+- Relative depth (MiDaS-like inverse depth ``inv``, unknown scale and shift):
+  the relative depth is ``inv_ego / inv`` where ``inv_ego`` is the median of
+  ``inv`` over a small patch around the ego pixel, so the ego pixel sits at
+  relative depth 1 (the ground just in front of the car; about 3 m for an
+  HDD-like camera) and positions are in those units.  This keeps the paper's
+  thresholds (mu 3.0 / 0.6) meaningful whatever the model's output scale.
+- 28x28 grid: it covers the whole frame (the model sees the frame squashed to
+  224x224 and Mixed_3c is 28x28 over it).  A cell belongs to a class's mask
+  when at least ``mask_threshold`` of its pixels have that class (0.1 keeps
+  thin lane markings and small traffic lights, drops boundary noise).  The 3D
+  point of a mask cell is the mean of the 3D points of that class's pixels in
+  the cell (exact, one bincount per coordinate), not the cell centre, which may
+  lie on another class.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import pyarrow as pa
+
+from pipeline.stage import Stage, StageContext
+from schemas import depth as D
+from schemas import frames as F
+from schemas import segmentation as S
+from schemas import tracks as T
+from schemas import unproject as U
+from schemas.labelspace import LABEL_INDEX, LABELS, STUFF_CLASSES, STUFF_INDEX, THING_CLASSES
+from stages.perception.camera import Camera, camera_from_dict
+
+POSITIONS = ("auto", "center", "median", "bottom")
+
+
+@dataclass(frozen=True)
+class UnprojectParams:
+    position: str = "auto"  # center (paper) | median | bottom | auto (see module doc)
+    median_min_pixels: int = 4  # fewer class pixels in the box -> median over the whole box
+    mask_threshold: float = 0.1  # fraction of a 28x28 cell's pixels for the class to own it
+    relative_patch: float = 0.03  # half-size (fraction of W and of H) of the ego patch for relative depth
+
+
+# -- pure functions ------------------------------------------------------------
+def relative_depth(inv: np.ndarray, patch: float = 0.03) -> np.ndarray:
+    """(H, W) relative inverse depth -> relative depth with the ego patch at 1.
+
+    Non-positive inverse depth (behind the far field after an unknown shift)
+    becomes ``inf``.
+    """
+    h, w = inv.shape
+    ph, pw = max(1, int(round(patch * h))), max(1, int(round(patch * w)))
+    region = inv[h - ph:, max(0, w // 2 - pw): w // 2 + pw]
+    ref = float(np.median(region))
+    if not np.isfinite(ref) or ref <= 0:
+        ref = float(np.nanmax(inv)) if np.isfinite(inv).any() else 1.0
+    inv = inv.astype(np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(inv > 0, ref / inv, np.inf)
+
+
+def ego_pixel(size: tuple[int, int]) -> tuple[float, float]:
+    """Middle-bottom pixel centre (u, v) of a (W, H) map."""
+    w, h = size
+    return (w // 2) + 0.5, h - 0.5
+
+
+def _pix(coord: np.ndarray, limit: int) -> np.ndarray:
+    return np.clip(np.floor(coord).astype(np.int64), 0, limit - 1)
+
+
+def thing_depths(depth: np.ndarray, labels: np.ndarray | None, boxes: np.ndarray, class_names,
+                 mode: str, median_min_pixels: int = 4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Depth per box and the pixel it is attached to.
+
+    ``depth`` (H, W) depth-like map, ``labels`` (H, W) uint8 or None, ``boxes``
+    (N, 4) xyxy in map px.  Returns ``u, v`` (N,) box centres and ``z`` (N,).
+    """
+    h, w = depth.shape
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    u = (boxes[:, 0] + boxes[:, 2]) / 2.0
+    v = (boxes[:, 1] + boxes[:, 3]) / 2.0
+    if mode == "center":
+        z = depth[_pix(v, h), _pix(u, w)].astype(np.float64)
+    elif mode == "bottom":
+        vb = np.maximum(boxes[:, 3] - 0.5, boxes[:, 1])  # last pixel row inside the box
+        z = depth[_pix(vb, h), _pix(u, w)].astype(np.float64)
+    elif mode == "median":
+        z = np.empty(len(boxes))
+        for i, (x1, y1, x2, y2) in enumerate(boxes):
+            c0, c1 = int(np.clip(np.floor(x1), 0, w - 1)), int(np.clip(np.ceil(x2), 1, w))
+            r0, r1 = int(np.clip(np.floor(y1), 0, h - 1)), int(np.clip(np.ceil(y2), 1, h))
+            patch = depth[r0:max(r1, r0 + 1), c0:max(c1, c0 + 1)]
+            if labels is not None:
+                own = labels[r0:max(r1, r0 + 1), c0:max(c1, c0 + 1)] == LABEL_INDEX.get(class_names[i], 255)
+                if own.sum() >= median_min_pixels:
+                    patch = patch[own]
+            vals = patch[np.isfinite(patch)]
+            z[i] = float(np.median(vals)) if vals.size else np.inf
+    else:
+        raise ValueError(f"unproject: position must be one of {POSITIONS[1:]}, got {mode!r}")
+    return u, v, z
+
+
+class StuffGrid:
+    """Precomputed 28x28 cell index of every pixel of an (H, W) map."""
+
+    def __init__(self, size: tuple[int, int], cells: int = U.MASK_SIZE):
+        w, h = size
+        self.size = (w, h)
+        self.cells = cells
+        rows = (np.arange(h) * cells) // h
+        cols = (np.arange(w) * cells) // w
+        self.cell = (rows[:, None] * cells + cols[None, :]).ravel()  # (H*W,) int64 cell id
+        self.n_cells = cells * cells
+        self.pixels_per_cell = np.bincount(self.cell, minlength=self.n_cells).astype(np.float64)
+        self.n_labels = len(LABELS)
+
+    def stuff(self, labels: np.ndarray, points: np.ndarray, ego: np.ndarray, threshold: float):
+        """Masks (S, 28, 28) uint8, present (S,) uint8, min distance to ego (S,) float32.
+
+        ``labels`` (H, W) uint8, ``points`` (H, W, 3) 3D points of every pixel
+        (non-finite where depth is invalid), ``ego`` (3,).
+        """
+        lab = labels.ravel().astype(np.int64)
+        lab = np.where(lab < self.n_labels, lab, 0)
+        key = lab * self.n_cells + self.cell  # (H*W,) joint (label, cell) id
+        n = self.n_labels * self.n_cells
+        pts = points.reshape(-1, 3)
+        finite = np.isfinite(pts).all(axis=1)
+        count = np.bincount(key, minlength=n).reshape(self.n_labels, self.n_cells)
+        fcount = np.bincount(key[finite], minlength=n).reshape(self.n_labels, self.n_cells)
+        sums = np.stack([np.bincount(key[finite], weights=pts[finite, k], minlength=n) for k in range(3)], axis=-1)
+        sums = sums.reshape(self.n_labels, self.n_cells, 3)
+        s_idx = np.asarray(STUFF_INDEX)
+        frac = count[s_idx] / self.pixels_per_cell[None, :]  # (S, cells)
+        mask = frac >= threshold
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = sums[s_idx] / fcount[s_idx][..., None]  # (S, cells, 3)
+        dist = np.linalg.norm(mean - ego[None, None, :], axis=-1)
+        dist = np.where(mask & (fcount[s_idx] > 0), dist, np.inf)
+        present = mask.any(axis=1)
+        min_dist = dist.min(axis=1) if dist.size else np.full(len(s_idx), np.inf)
+        masks = mask.reshape(len(s_idx), self.cells, self.cells).astype(np.uint8)
+        return masks, present.astype(np.uint8), min_dist.astype(np.float32)
+
+
+def pixel_points(camera: Camera, depth: np.ndarray) -> np.ndarray:
+    """(H, W, 3) 3D points of every pixel centre of a depth-like map."""
+    h, w = depth.shape
+    us, vs = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    return camera.unproject(us, vs, depth)
+
+
+# -- stage ---------------------------------------------------------------------
+def _resolve_position(position: str, depth_backend: str) -> str:
+    if position not in POSITIONS:
+        raise ValueError(f"unproject: params.position must be one of {POSITIONS}, got {position!r}")
+    if position == "auto":
+        return "bottom" if depth_backend == "ground-plane" else "center"
+    return position
+
+
+def _tracks_frame(tracks) -> dict:
+    """frame -> row indices into the tracks table, plus numpy columns."""
+    cols = {
+        "frame": tracks[T.COL_FRAME].to_numpy(zero_copy_only=False).astype(np.int64),
+        "track_id": tracks[T.COL_TRACK_ID].to_numpy(zero_copy_only=False).astype(np.int64),
+        "class_id": tracks[T.COL_CLASS_ID].to_numpy(zero_copy_only=False).astype(np.int64),
+        "score": tracks[T.COL_SCORE].to_numpy(zero_copy_only=False).astype(np.float32),
+        "box": np.stack([tracks[c].to_numpy(zero_copy_only=False).astype(np.float64) for c in T.BOX_COLUMNS],
+                        axis=1).reshape(-1, 4),
+    }
+    return cols
+
+
+def run(ctx: StageContext) -> dict:
+    p: UnprojectParams = ctx.params
+    clip_id = ctx.clip.clip_id if ctx.clip else "?"
+    depth_r, seg_r, tracks_r = ctx.inputs["depth"], ctx.inputs["segmentation"], ctx.inputs["tracks"]
+    dattrs, sattrs = depth_r.attrs(), seg_r.attrs()
+    kind = dattrs[D.ATTR_KIND]
+    quantity = dattrs.get(D.ATTR_QUANTITY, D.QUANTITY_DEPTH if kind == D.KIND_METRIC else D.QUANTITY_INVERSE_DEPTH)
+    position = _resolve_position(p.position, dattrs.get(D.ATTR_BACKEND, ""))
+    if not dattrs.get(D.ATTR_CAMERA):
+        raise ValueError(f"clip {clip_id}: depth artifact has no '{D.ATTR_CAMERA}' attr; rebuild it")
+    camera = camera_from_dict(dattrs[D.ATTR_CAMERA], where=f"depth artifact of clip {clip_id}")
+    depth_arr, label_arr = depth_r.array(D.DEPTH), seg_r.array(S.LABEL_MAP)
+    n, h, w = depth_arr.shape
+    if label_arr.shape[0] != n:
+        raise ValueError(f"clip {clip_id}: depth has {n} frames but segmentation has {label_arr.shape[0]}")
+    if tuple(camera.size) != (w, h):
+        camera = camera.scaled((w, h))
+    perception = tuple(int(x) for x in dattrs.get(D.ATTR_PERCEPTION_SIZE, sattrs.get(S.ATTR_PERCEPTION_SIZE)))
+    sx, sy = w / perception[0], h / perception[1]
+
+    cols = _tracks_frame(tracks_r.table(T.TRACKS_TABLE))
+    if len(cols["frame"]) and (cols["frame"].min() < 0 or cols["frame"].max() >= n):
+        raise ValueError(f"clip {clip_id}: tracks reference frames {cols['frame'].min()}..{cols['frame'].max()} "
+                         f"outside the clip's {n} sampled frames")
+    order = np.argsort(cols["frame"], kind="stable")
+    frame_sorted = cols["frame"][order]
+    bounds = np.searchsorted(frame_sorted, np.arange(n + 1))
+
+    grid = StuffGrid((w, h))
+    n_stuff = len(STUFF_CLASSES)
+    ego_pos = np.zeros((n, 3), dtype=np.float32)
+    stuff_mask = ctx.out.create_array(U.STUFF_MASK, shape=(n, n_stuff, U.MASK_SIZE, U.MASK_SIZE), dtype="uint8",
+                                      chunks=(max(1, min(n, F.WINDOW_CHUNK)), n_stuff, U.MASK_SIZE, U.MASK_SIZE))
+    stuff_present = np.zeros((n, n_stuff), dtype=np.uint8)
+    stuff_dist = np.full((n, n_stuff), np.inf, dtype=np.float32)
+    m = len(order)
+    out_u, out_v, out_z = np.zeros(m, np.float32), np.zeros(m, np.float32), np.zeros(m, np.float32)
+    out_xyz = np.full((m, 3), np.nan, dtype=np.float32)
+    ego_u, ego_v = ego_pixel((w, h))
+    eu, ev = int(ego_u), int(ego_v)
+    class_names = np.asarray([THING_CLASSES[c] if 0 <= c < len(THING_CLASSES) else "" for c in cols["class_id"]])
+
+    for start in range(0, n, F.WINDOW_CHUNK):
+        stop = min(n, start + F.WINDOW_CHUNK)
+        dblock = np.asarray(depth_arr[start:stop], dtype=np.float32)  # (b, H, W)
+        lblock = np.asarray(label_arr[start:stop])  # (b, Hs, Ws) uint8
+        masks = np.zeros((stop - start, n_stuff, U.MASK_SIZE, U.MASK_SIZE), dtype=np.uint8)
+        for j, f in enumerate(range(start, stop)):
+            dmap = dblock[j]
+            if quantity == D.QUANTITY_INVERSE_DEPTH:
+                dmap = relative_depth(dmap, p.relative_patch)
+            labels = lblock[j]
+            if labels.shape != (h, w):
+                labels = cv2.resize(labels, (w, h), interpolation=cv2.INTER_NEAREST)
+            ego = camera.unproject(ego_u, ego_v, dmap[ev, eu])  # (3,)
+            ego_pos[f] = ego
+            points = pixel_points(camera, dmap)
+            masks[j], stuff_present[f], stuff_dist[f] = grid.stuff(labels, points, ego.astype(np.float64),
+                                                                   p.mask_threshold)
+            rows = order[bounds[f]:bounds[f + 1]]
+            if rows.size:
+                boxes = cols["box"][rows] * np.array([sx, sy, sx, sy])
+                u, v, z = thing_depths(dmap, labels, boxes, class_names[rows], position, p.median_min_pixels)
+                sel = slice(bounds[f], bounds[f + 1])
+                out_u[sel], out_v[sel], out_z[sel] = u / sx, v / sy, z
+                ok = np.isfinite(z) & (z > 0)
+                xyz = camera.unproject(u, v, np.where(ok, z, np.nan))
+                out_xyz[sel] = xyz
+        stuff_mask[start:stop] = masks
+
+    valid = np.isfinite(out_xyz).all(axis=1)
+    table = pa.table(
+        {
+            U.COL_FRAME: pa.array(frame_sorted.astype(np.int32)),
+            U.COL_TRACK_ID: pa.array(cols["track_id"][order]),
+            U.COL_CLASS_ID: pa.array(cols["class_id"][order].astype(np.int8)),
+            U.COL_SCORE: pa.array(cols["score"][order]),
+            U.COL_U: pa.array(out_u),
+            U.COL_V: pa.array(out_v),
+            U.COL_DEPTH: pa.array(out_z.astype(np.float32)),
+            U.COL_X: pa.array(out_xyz[:, 0]),
+            U.COL_Y: pa.array(out_xyz[:, 1]),
+            U.COL_Z: pa.array(out_xyz[:, 2]),
+            U.COL_VALID: pa.array(valid),
+        },
+        schema=U.THINGS_SCHEMA,
+    )
+    ctx.out.write_table(U.THINGS_TABLE, table, schema=U.THINGS_SCHEMA)
+    ctx.out.write_array(U.EGO_POS, ego_pos, chunks=(max(1, min(n, F.WINDOW_CHUNK)), 3))
+    ctx.out.write_array(U.STUFF_PRESENT, stuff_present, chunks=(max(1, min(n, F.WINDOW_CHUNK)), n_stuff))
+    ctx.out.write_array(U.STUFF_DIST, stuff_dist, chunks=(max(1, min(n, F.WINDOW_CHUNK)), n_stuff))
+    unit = ("metres" if kind == D.KIND_METRIC else
+            "relative: inverse depth normalised so the ego patch (middle-bottom) has depth 1")
+    ctx.out.set_attrs(**{
+        U.ATTR_DEPTH_KIND: kind,
+        U.ATTR_POSITION: position,
+        U.ATTR_CAMERA: camera.to_dict(),
+        U.ATTR_MAP_SIZE: [w, h],
+        U.ATTR_PERCEPTION_SIZE: list(perception),
+        U.ATTR_STUFF_CLASSES: list(STUFF_CLASSES),
+        U.ATTR_RELATIVE_UNIT: unit,
+    })
+    return {
+        "frames": n,
+        "things": int(m),
+        "valid_things": int(valid.sum()),
+        "depth_kind": kind,
+        "position": position,
+        "stuff_present_fraction": {c: round(float(stuff_present[:, i].mean()), 4) if n else 0.0
+                                   for i, c in enumerate(STUFF_CLASSES)},
+    }
+
+
+STAGE = Stage(
+    name="unproject",
+    run=run,
+    version="1",
+    inputs=("tracks", "depth", "segmentation"),
+    params=UnprojectParams,
+    schema_version=U.SCHEMA_VERSION,
+    code=("stages.perception.camera",),
+    description="Thing and ego 3D positions, Ego-Stuff 28x28 masks and min distance to ego",
+)
