@@ -26,3 +26,10 @@ ATTR_PERCEPTION_SIZE = "perception_size"  # [W, H]
 ATTR_MODEL_SIZE = "model_size"            # [W, H]
 ATTR_FPS = "fps"                          # sampling rate
 ATTR_LOST_FRAMES = "lost_frames"          # frames that could not be decoded
+
+# added by the frames stage (additive)
+COL_DECODED = "decoded"                   # bool, False where the frame could not be decoded (zeros)
+ATTR_SOURCE_FPS = "source_fps"            # nominal fps of the source video
+ATTR_TRUNCATED_FRAMES = "truncated_frames"  # source frames declared by the container but absent (last clip)
+ATTR_CORRUPT_PACKETS = "corrupt_packets"  # packets the decoder rejected in this clip
+ATTR_VIDEO = "video"                      # source video path

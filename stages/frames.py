@@ -1,0 +1,140 @@
+"""The `frames` stage: decode once, sample by timestamps, resize, write Zarr.
+
+Design note.  The clip's sampled source frames come from its meta (the source
+computed them with the shared rule in stages/sources/video.py, so `labels`
+sees exactly the same frames without decoding).  The video is streamed with
+PyAV from a seek to the clip's first frame; only sampled frames are converted,
+straight to the two output sizes by swscale, into a buffer of one Zarr chunk
+(WINDOW_CHUNK frames) that is flushed as soon as it is full, so memory is
+bounded by two chunk buffers whatever the session length.
+
+Sizes: perception size is a bounding box; the source aspect is kept (fit
+inside, even sizes: 1280x720 -> 640x360, 640x480 -> 480x360) and the real size
+is recorded in ATTR_PERCEPTION_SIZE.  Model size is exact (224x224, squashed,
+as the paper's I3D input).
+
+Damage is isolated to the clip and reported: frames that could not be decoded
+stay zero, are flagged ``decoded = False`` in the index and counted in
+ATTR_LOST_FRAMES, with a warning naming the file; a clip where nothing decodes
+raises.  A clip shorter than one window is written with a warning (it owns no
+window).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pyarrow as pa
+
+from pipeline.stage import SOURCE, Stage, StageContext
+from schemas import frames as FS
+from schemas.labels import WINDOW_LENGTH
+from stages.sources import clips as C
+from stages.sources import video as V
+from stages.sources.errors import VideoError
+
+
+@dataclass(frozen=True)
+class FramesParams:
+    fps: float = 3.0  # sampling rate; must equal the source's sample_fps
+    perception_size: tuple[int, int] = (640, 360)  # (W, H) bounding box, aspect kept
+    model_size: tuple[int, int] = (224, 224)  # (W, H) exact
+
+
+INDEX_SCHEMA = pa.schema([
+    (FS.COL_SAMPLED_IDX, pa.int32()), (FS.COL_SESSION_IDX, pa.int32()),
+    (FS.COL_SOURCE_FRAME, pa.int64()), (FS.COL_TIMESTAMP_MS, pa.int64()), (FS.COL_DECODED, pa.bool_()),
+], metadata={"schema_version": FS.SCHEMA_VERSION})
+
+
+class _ChunkWriter:
+    """Fills a zarr array (F, H, W, 3) one WINDOW_CHUNK-frame chunk at a time."""
+
+    def __init__(self, array, n: int, h: int, w: int):
+        self.array, self.n = array, n
+        self.buf = np.zeros((FS.WINDOW_CHUNK, h, w, 3), np.uint8)  # one chunk
+        self.chunk = 0
+
+    def put(self, k: int, image: np.ndarray) -> None:
+        while k >= (self.chunk + 1) * FS.WINDOW_CHUNK:
+            self.flush()
+        self.buf[k - self.chunk * FS.WINDOW_CHUNK] = image
+
+    def flush(self) -> None:
+        lo = self.chunk * FS.WINDOW_CHUNK
+        hi = min(lo + FS.WINDOW_CHUNK, self.n)
+        if hi > lo:
+            self.array[lo:hi] = self.buf[:hi - lo]
+        self.buf[:] = 0
+        self.chunk += 1
+
+    def close(self) -> None:
+        while self.chunk * FS.WINDOW_CHUNK < self.n:
+            self.flush()
+
+
+def run(ctx: StageContext) -> dict:
+    clip, p = ctx.clip, ctx.params
+    C.check_meta(clip)
+    C.check_sampling(clip, p.fps, stage="frames")
+    meta = clip.meta
+    video = meta["video"]
+    wanted, times = C.sampled_arrays(meta)  # (F,) source frames, (F,) ms
+    n = len(wanted)
+    sw, sh = (int(x) for x in meta["source_size"])
+    pw, ph = V.fit_inside((sw, sh), p.perception_size)
+    mw, mh = (int(x) for x in p.model_size)
+    rgb_p = ctx.out.create_array(FS.RGB_PERCEPTION, (n, ph, pw, 3), "uint8", (FS.WINDOW_CHUNK, ph, pw, 3))
+    rgb_m = ctx.out.create_array(FS.RGB_MODEL, (n, mh, mw, 3), "uint8", (FS.WINDOW_CHUNK, mh, mw, 3))
+    out_p, out_m = _ChunkWriter(rgb_p, n, ph, pw), _ChunkWriter(rgb_m, n, mh, mw)
+    decoded = np.zeros(n, bool)
+    stats = V.DecodeStats()
+    for k, (img_p, img_m) in V.decode_sampled(video, wanted, [(pw, ph), (mw, mh)],
+                                              start_pts=meta.get("start_pts"), pts_step=meta.get("pts_step"),
+                                              stats=stats):
+        out_p.put(k, img_p)  # (ph, pw, 3) uint8
+        out_m.put(k, img_m)  # (mh, mw, 3) uint8
+        decoded[k] = True
+    out_p.close()
+    out_m.close()
+    lost = int(n - decoded.sum())
+    if n and not decoded.any():
+        raise VideoError(f"{video}: clip {clip.clip_id}: none of its {n} sampled frames could be decoded"
+                         + (f" ({stats.error})" if stats.error else ""))
+    truncated = 0
+    if meta.get("last_clip") and meta.get("declared_frames", 0) > meta.get("n_frames", 0):
+        truncated = int(meta["declared_frames"] - meta["n_frames"])
+        ctx.log.warning("%s: truncated file: the container declares %d frames but only %d are present; "
+                        "%d source frames lost at the end", video, meta["declared_frames"], meta["n_frames"],
+                        truncated)
+    if lost:
+        first_bad = int(np.argmin(decoded)) if not decoded.all() else n
+        ctx.log.warning("%s: clip %s: %d of %d sampled frames could not be decoded (first at sampled "
+                        "index %d, source frame %d; %d corrupt packets%s); they are zero and flagged "
+                        "decoded=False", video, clip.clip_id, lost, n, first_bad, int(wanted[first_bad]),
+                        stats.corrupt_packets, f"; {stats.error}" if stats.error else "")
+    if n < WINDOW_LENGTH:
+        ctx.log.warning("%s: clip %s has only %d sampled frames, shorter than one %d-frame window; "
+                        "it has no windows", video, clip.clip_id, n, WINDOW_LENGTH)
+    first = int(meta.get("first_sampled_index", 0))
+    index = pa.table({
+        FS.COL_SAMPLED_IDX: pa.array(np.arange(n, dtype=np.int32)),
+        FS.COL_SESSION_IDX: pa.array(np.arange(first, first + n, dtype=np.int32)),
+        FS.COL_SOURCE_FRAME: pa.array(wanted.astype(np.int64)),
+        FS.COL_TIMESTAMP_MS: pa.array(times.astype(np.int64)),
+        FS.COL_DECODED: pa.array(decoded),
+    }, schema=INDEX_SCHEMA)
+    ctx.out.write_table(FS.INDEX_TABLE, index, schema=INDEX_SCHEMA)
+    ctx.out.set_attrs(**{
+        FS.ATTR_SOURCE_SIZE: [sw, sh], FS.ATTR_PERCEPTION_SIZE: [pw, ph], FS.ATTR_MODEL_SIZE: [mw, mh],
+        FS.ATTR_FPS: float(p.fps), FS.ATTR_LOST_FRAMES: lost, FS.ATTR_SOURCE_FPS: float(meta["source_fps"]),
+        FS.ATTR_TRUNCATED_FRAMES: truncated, FS.ATTR_CORRUPT_PACKETS: int(stats.corrupt_packets),
+        FS.ATTR_VIDEO: video,
+    })
+    return {"frames": n, "lost_frames": lost, "truncated_frames": truncated}
+
+
+STAGE = Stage(name="frames", run=run, version="1", inputs=(SOURCE,), params=FramesParams,
+              schema_version=FS.SCHEMA_VERSION,
+              code=("stages.sources.video", "stages.sources.clips"),
+              description="sampled RGB at perception and model size + frame index")
