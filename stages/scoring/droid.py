@@ -75,7 +75,10 @@ def _tracklet_geometry(window: WindowBatch, track_ids: np.ndarray):
 
 def _finish(window, track_ids, go, p_stop0, intention0, attention0) -> WindowScores:
     boxes, last, count, tid, valid = _tracklet_geometry(window, track_ids)
-    attention = tracklet_attention(attention0, tid, valid, track_ids)
+    # the model's graphs run at the Mixed_3c rate: step i <-> frame (i + 1) * stride - 1
+    stride = tid.shape[0] // attention0.shape[0]
+    steps = np.arange(stride - 1, tid.shape[0], stride)
+    attention = tracklet_attention(attention0, tid[steps], valid[steps], track_ids)
     return WindowScores(
         track_ids=track_ids, go_baseline=float(go[0]), p_stop_baseline=float(p_stop0),
         intention_prob=intention0.astype(np.float32), go_removed=go[1:].astype(np.float32),

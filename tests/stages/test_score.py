@@ -1,0 +1,300 @@
+"""Scoring: batched == sequential, edge windows, baselines, and the score stage on real files."""
+from __future__ import annotations
+
+import os
+
+import duckdb
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+import torch
+
+from pipeline.stage import Clip, StageContext
+from schemas import frames as FR
+from schemas import graphs as GR
+from schemas import labels as LB
+from schemas import scores as SC
+from schemas import train as TR
+from schemas.graphs import EGO_TRACK_ID, EMPTY_TRACK_ID
+from stages import score as S
+from stages.driver_model.batch import WindowBatch
+from stages.driver_model.checkpoint import save_checkpoint
+from stages.driver_model.config import ModelConfig
+from stages.driver_model.model import build_model
+from stages.scoring.baselines import random_scores, ranks, window_seed
+from stages.scoring.droid import score_window_batched, score_window_sequential
+from stages.training.fixtures import DirArtifact
+
+T, SIZE, K = 8, 64, 5          # small windows so that a forward takes ~30 ms on one core
+SOURCE = (640, 360)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(prev)
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    cfg = ModelConfig.tiny(frames=T, input_size=SIZE, top_k=K)
+    return build_model(cfg).eval(), cfg
+
+
+def clip_graphs(n_frames: int, tracks: dict[int, range], seed: int = 0):
+    """Graph arrays of a clip: tracklet id -> frames where it is a node (slots shuffle per frame)."""
+    rng = np.random.default_rng(seed)
+    n = K + 1
+    tid = np.full((n_frames, n), EMPTY_TRACK_ID, np.int64)
+    tid[:, 0] = EGO_TRACK_ID
+    valid = np.zeros((n_frames, n), np.uint8)
+    valid[:, 0] = 1
+    box = np.zeros((n_frames, n, 4), np.float32)
+    box[:, 0] = (0, 0, SIZE, SIZE)
+    cls = np.full((n_frames, n), -1, np.int8)
+    for f in range(n_frames):
+        present = [k for k, frames in tracks.items() if f in frames]
+        slots = 1 + rng.permutation(K)[: len(present)]
+        for k, s in zip(present, slots):
+            x, y = (7 * k + 2 * f) % (SIZE - 20), (3 * k) % (SIZE - 20)
+            box[f, s] = (x + 0.3, y + 0.6, x + 12.5, y + 18.2)
+            tid[f, s], valid[f, s], cls[f, s] = k, 1, k % 2
+    return {
+        GR.NODE_TRACK_ID: tid, GR.NODE_VALID: valid, GR.NODE_BOX: box, GR.NODE_CLASS: cls,
+        GR.THING_ADJ: (rng.random((n_frames, n, n)) < 0.6).astype(np.uint8),
+        GR.STUFF_MASK: (rng.random((n_frames, 8, 28, 28)) < 0.3).astype(np.uint8),
+        GR.STUFF_ADJ: (rng.random((n_frames, 8)) < 0.5).astype(np.uint8),
+    }
+
+
+def window_from(g: dict, end: int, seed: int = 0) -> WindowBatch:
+    sl = slice(end - T + 1, end + 1)
+    rng = np.random.default_rng(seed)
+    return WindowBatch(
+        frames=torch.from_numpy(rng.integers(0, 256, (1, T, SIZE, SIZE, 3), dtype=np.uint8)),
+        mask=torch.ones(1, T, SIZE, SIZE),
+        node_box=torch.from_numpy(g[GR.NODE_BOX][sl])[None],
+        node_valid=torch.from_numpy(g[GR.NODE_VALID][sl] != 0)[None],
+        node_track_id=torch.from_numpy(g[GR.NODE_TRACK_ID][sl])[None],
+        thing_adj=torch.from_numpy(g[GR.THING_ADJ][sl].astype(np.float32))[None],
+        stuff_mask=torch.from_numpy(g[GR.STUFF_MASK][sl].astype(np.float32))[None],
+        stuff_adj=torch.from_numpy(g[GR.STUFF_ADJ][sl].astype(np.float32))[None],
+        intention=torch.tensor([-1]), response=torch.tensor([-1]))
+
+
+def assert_same_scores(a, b):
+    np.testing.assert_array_equal(a.track_ids, b.track_ids)
+    assert a.go_baseline == pytest.approx(b.go_baseline, abs=1e-5)
+    np.testing.assert_allclose(a.go_removed, b.go_removed, atol=1e-5)
+    np.testing.assert_allclose(a.attention, b.attention, atol=1e-5)
+    np.testing.assert_allclose(a.intention_prob, b.intention_prob, atol=1e-5)
+    np.testing.assert_array_equal(a.box_model, b.box_model)
+    np.testing.assert_array_equal(a.last_frame, b.last_frame)
+
+
+@pytest.mark.parametrize("chunk", [1, 3, 64])
+def test_batched_equals_sequential(model, chunk):
+    m, _ = model
+    # 4 tracklets; 12 only in the first frames, 13 only in the last ones
+    g = clip_graphs(T, {11: range(T), 12: range(0, 3), 13: range(5, T), 14: range(2, 6)})
+    w = window_from(g, T - 1)
+    seq = score_window_sequential(m, w)
+    bat = score_window_batched(m, w, chunk_size=chunk)
+    assert list(bat.track_ids) == [11, 12, 13, 14]
+    assert_same_scores(bat, seq)
+    # the interventions change the model's input, so they change its output
+    assert np.ptp(np.r_[bat.go_baseline, bat.go_removed]) > 0
+
+
+def test_batched_with_precomputed_baseline(model):
+    m, _ = model
+    g = clip_graphs(T, {1: range(T), 2: range(3, T)})
+    w = window_from(g, T - 1)
+    from stages.scoring.droid import score_baseline
+    base = score_baseline(m, w)
+    assert_same_scores(score_window_batched(m, w, 2, baseline=base), score_window_sequential(m, w))
+
+
+def test_window_with_zero_and_one_tracklet(model):
+    m, _ = model
+    empty = score_window_batched(m, window_from(clip_graphs(T, {}), T - 1), 4)
+    assert len(empty.track_ids) == 0 and len(empty.go_removed) == 0 and empty.risk_index is None
+    assert 0.0 < empty.go_baseline < 1.0
+    w = window_from(clip_graphs(T, {5: range(T)}), T - 1)
+    one = score_window_batched(m, w, 4)
+    assert list(one.track_ids) == [5] and one.risk_index == 0
+    assert_same_scores(one, score_window_sequential(m, w))
+
+
+def test_tracklet_in_some_frames_box_from_its_last_frame(model):
+    m, _ = model
+    g = clip_graphs(T, {3: range(1, 4), 4: range(T)})
+    w = window_from(g, T - 1)
+    s = score_window_batched(m, w, 8)
+    i = list(s.track_ids).index(3)
+    assert s.last_frame[i] == 3 and s.frames_present[i] == 3
+    slot = int(np.flatnonzero(g[GR.NODE_TRACK_ID][3] == 3)[0])
+    np.testing.assert_array_equal(s.box_model[i], g[GR.NODE_BOX][3, slot])
+    # correlation score = mean ego attention over exactly the frames where it is a node
+    from stages.scoring.droid import score_baseline
+    _, _, att = score_baseline(m, w)
+    rows = [att[t, int(np.flatnonzero(g[GR.NODE_TRACK_ID][t] == 3)[0])] for t in range(1, 4)]
+    assert s.attention[i] == pytest.approx(float(np.mean(rows)), abs=1e-6)
+
+
+def test_random_baseline_is_stable_and_uniform():
+    a = random_scores("clipA", 120, 5)
+    np.testing.assert_array_equal(a, random_scores("clipA", 120, 5))
+    assert not np.array_equal(a, random_scores("clipA", 123, 5))
+    assert window_seed("clipA", 120) == window_seed("clipA", 120)
+    picks = np.bincount([int(np.argmax(random_scores("c", f, 4))) for f in range(4000)], minlength=4)
+    assert picks.min() > 900  # ~1000 each when uniform
+
+
+def test_ranks_descending_with_track_id_tie_break():
+    np.testing.assert_array_equal(ranks(np.array([0.2, 0.9, 0.2, 0.5]), np.array([8, 3, 5, 1])), [4, 1, 3, 2])
+
+
+# ---------------------------------------------------------------- the stage on real files ----
+
+N_FRAMES = 16
+TRACKS = {7: range(N_FRAMES), 8: range(0, 11), 9: range(12, N_FRAMES)}
+
+
+def write_clip(root, model_and_cfg, with_labels=True):
+    m, cfg = model_and_cfg
+    cid = "201706061647_000000"
+    frames = DirArtifact(os.path.join(root, "frames"), "frames", cid)
+    graphs = DirArtifact(os.path.join(root, "graphs"), "graphs", cid)
+    labels = DirArtifact(os.path.join(root, "labels"), "labels", cid)
+    train = DirArtifact(os.path.join(root, "train"), "train", "_all", fingerprint="fp-train-123")
+    rng = np.random.default_rng(1)
+    frames.write_array(FR.RGB_MODEL, rng.integers(0, 256, (N_FRAMES, SIZE, SIZE, 3), dtype=np.uint8))
+    frames.write_array(FR.RGB_PERCEPTION, rng.integers(0, 256, (N_FRAMES, 90, 160, 3), dtype=np.uint8))
+    frames.set_attrs(**{FR.ATTR_SOURCE_SIZE: list(SOURCE), FR.ATTR_MODEL_SIZE: [SIZE, SIZE],
+                        FR.ATTR_PERCEPTION_SIZE: [160, 90]})
+    frames.write_table(FR.INDEX_TABLE, pa.table({
+        FR.COL_SAMPLED_IDX: np.arange(N_FRAMES, dtype=np.int32),
+        FR.COL_SESSION_IDX: np.arange(N_FRAMES, dtype=np.int32),
+        FR.COL_SOURCE_FRAME: 10 * np.arange(N_FRAMES, dtype=np.int64),
+        FR.COL_TIMESTAMP_MS: 333 * np.arange(N_FRAMES, dtype=np.int64)}))
+    g = clip_graphs(N_FRAMES, TRACKS)
+    for name, arr in g.items():
+        graphs.write_array(name, arr)
+    graphs.set_attrs(**{GR.ATTR_MODEL_SIZE: [SIZE, SIZE], GR.ATTR_TOP_K: K})
+    if with_labels:
+        ends = np.arange(T - 1, N_FRAMES)
+        test2 = np.isin(ends, [10, 15])
+        slot15 = int(np.flatnonzero(g[GR.NODE_TRACK_ID][15] == 7)[0])
+        gt15 = g[GR.NODE_BOX][15, slot15] * np.array([10, 5.625, 10, 5.625])
+        risk = np.full((len(ends), 4), np.nan, np.float32)
+        risk[ends == 15] = gt15
+        risk[ends == 10] = (0, 0, 50, 50)
+        labels.write_table(LB.WINDOWS_TABLE, pa.table({
+            LB.COL_SESSION: ["201706061647"] * len(ends), LB.COL_CLIP_ID: [cid] * len(ends),
+            LB.COL_WINDOW_END_IDX: ends.astype(np.int32), LB.COL_WINDOW_END_FRAME: (10 * ends).astype(np.int64),
+            LB.COL_TIMESTAMP_MS: (333 * ends).astype(np.int64), LB.COL_INTENTION: (ends % 12).astype(np.int8),
+            LB.COL_RESPONSE: test2.astype(np.int8), LB.COL_CAUSE: np.where(test2, "congestion", "none"),
+            LB.COL_SPLIT: ["test1"] * len(ends), LB.COL_TEST2: test2,
+            **{c: risk[:, j] for j, c in enumerate(LB.RISK_BOX)},
+            LB.COL_RISK_TRACK_ID: np.full(len(ends), -1, np.int64)}))
+    save_checkpoint(train.local_path(TR.CHECKPOINT_FILE), m, cfg, {"steps": 0})
+    clip = Clip(cid, "201706061647", "fake", "test", "id")
+    inputs = {"train": train, "frames": frames, "graphs": graphs, "labels": labels}
+    return clip, inputs, g
+
+
+def run_stage(tmp_path, model_and_cfg, with_labels=True, **params):
+    clip, inputs, g = write_clip(str(tmp_path / "in"), model_and_cfg, with_labels)
+    out = DirArtifact(str(tmp_path / "out"), "score", clip.clip_id)
+    ctx = StageContext(stage="score", fingerprint="fp-score", params=S.ScoreParams(**params), backend=None,
+                       device="cpu", inputs=inputs, out=out, scratch=str(tmp_path / "scratch"), clip=clip,
+                       show_progress=False)
+    summary = S.run(ctx)
+    return summary, out, inputs, g
+
+
+def test_score_stage_writes_risk_scores(tmp_path, model):
+    summary, out, inputs, g = run_stage(tmp_path, model, chunk_size=3)
+    assert summary["windows"] == N_FRAMES - T + 1 and summary["scored"] == 2
+    risk = out.table(SC.RISK_SCORES_TABLE)
+    assert risk.schema.metadata[SC.META_SCHEMA_VERSION] == SC.SCHEMA_VERSION.encode()
+    assert risk.schema.metadata[SC.META_MODEL_FINGERPRINT] == b"fp-train-123"
+    df = risk.to_pandas()
+    # window 10 (frames 3..10): tracklets 7, 8; window 15 (frames 8..15): 7, 8, 9
+    per_window = df.groupby([SC.COL_WINDOW_END_FRAME, SC.COL_METHOD])[SC.COL_TRACK_ID].apply(sorted)
+    for method in SC.METHODS:
+        assert per_window[(100, method)] == [7, 8] and per_window[(150, method)] == [7, 8, 9]
+    cau = df[df[SC.COL_METHOD] == SC.METHOD_CAUSATION]
+    np.testing.assert_allclose(cau[SC.COL_RISK_SCORE], cau[SC.COL_GO_REMOVED])
+    np.testing.assert_allclose(df[SC.COL_DELTA], df[SC.COL_GO_REMOVED] - df[SC.COL_GO_BASELINE], atol=1e-6)
+    for _, grp in df.groupby([SC.COL_WINDOW_END_FRAME, SC.COL_METHOD]):
+        assert sorted(grp[SC.COL_RANK]) == list(range(1, len(grp) + 1))
+        top = grp.loc[grp[SC.COL_RISK_SCORE].idxmax()]
+        assert top[SC.COL_RANK] == 1
+    # boxes in source px: last frame where the tracklet is a node (8 ends at frame 10)
+    row = cau[(cau[SC.COL_WINDOW_END_FRAME] == 150) & (cau[SC.COL_TRACK_ID] == 8)].iloc[0]
+    assert row[SC.COL_LAST_FRAME_IDX] == 10 and row[SC.COL_FRAMES_PRESENT] == 3
+    slot = int(np.flatnonzero(g[GR.NODE_TRACK_ID][10] == 8)[0])
+    np.testing.assert_allclose(row[list(SC.BOX)].to_numpy(float),
+                               g[GR.NODE_BOX][10, slot] * np.array([10, 5.625, 10, 5.625]), rtol=1e-6)
+    assert row[SC.COL_CLASS] == "car"  # class index 8 % 2 = 0
+    # the GT of window 150 is tracklet 7's box there
+    gt = cau[(cau[SC.COL_WINDOW_END_FRAME] == 150) & (cau[SC.COL_TRACK_ID] == 7)].iloc[0]
+    assert gt[SC.COL_GT_IOU] == pytest.approx(1.0, abs=1e-5)
+    # scores equal the sequential reference on the same window read from the files
+    from stages.driver_model.windows import load_window
+    ref = score_window_sequential(model[0], load_window(inputs["frames"], inputs["graphs"], 15, T))
+    got = cau[cau[SC.COL_WINDOW_END_FRAME] == 150].sort_values(SC.COL_TRACK_ID)
+    np.testing.assert_allclose(got[SC.COL_GO_REMOVED], ref.go_removed, atol=1e-5)
+    preds = out.table(SC.PREDICTIONS_TABLE).to_pandas()
+    assert len(preds) == N_FRAMES - T + 1
+    np.testing.assert_allclose(preds[SC.COL_P_GO] + preds[SC.COL_P_STOP], 1.0, atol=1e-6)
+    assert preds[preds[SC.COL_WINDOW_END_IDX] == 15][SC.COL_P_GO].iloc[0] == pytest.approx(ref.go_baseline, abs=1e-5)
+    assert out.attrs()["variant"] == "droid"
+
+
+def test_risk_scores_read_back_in_duckdb_and_polars(tmp_path, model):
+    _, out, _, _ = run_stage(tmp_path, model, chunk_size=8)
+    path = os.path.join(out.path, f"{SC.RISK_SCORES_TABLE}.parquet")
+    con = duckdb.connect()
+    described = con.execute(f"DESCRIBE SELECT * FROM read_parquet('{path}')").fetchall()
+    assert [r[0] for r in described] == list(SC.RISK_SCORES_COLUMNS)
+    types = {r[0]: r[1] for r in described}
+    assert types[SC.COL_TRACK_ID] == "BIGINT" and types[SC.COL_GO_REMOVED] == "FLOAT"
+    assert types["x1"] == "FLOAT" and types[SC.COL_RANK] == "INTEGER" and types[SC.COL_METHOD] == "VARCHAR"
+    n_top = con.execute(f"SELECT count(*) FROM read_parquet('{path}') WHERE rank = 1 AND method = 'causation'"
+                        ).fetchone()[0]
+    assert n_top == 2
+    import polars as pl
+    assert pl.read_parquet(path).columns == list(SC.RISK_SCORES_COLUMNS)
+    assert pq.read_schema(path).metadata[SC.META_MODEL_FINGERPRINT] == b"fp-train-123"
+
+
+def test_unlabelled_clip_scores_every_window(tmp_path, model):
+    summary, out, _, _ = run_stage(tmp_path, model, with_labels=False, chunk_size=16)
+    assert summary["scored"] == N_FRAMES - T + 1
+    df = out.table(SC.RISK_SCORES_TABLE).to_pandas()
+    assert set(df[SC.COL_WINDOW_END_IDX]) == set(range(T - 1, N_FRAMES))
+    assert set(df[SC.COL_SPLIT]) == {""} and out.attrs()["windows_mode"] == "all"
+
+
+def test_predicted_stop_mode_scores_only_stop_windows(tmp_path, model):
+    summary, out, _, _ = run_stage(tmp_path, model, windows="predicted_stop", chunk_size=8)
+    preds = out.table(SC.PREDICTIONS_TABLE).to_pandas()
+    risk = out.table(SC.RISK_SCORES_TABLE).to_pandas()
+    stop_windows = set(preds[preds[SC.COL_P_GO] < 0.5][SC.COL_WINDOW_END_IDX])
+    assert set(risk[SC.COL_WINDOW_END_IDX]) == stop_windows
+    assert summary["scored"] == len(stop_windows)
+    assert risk[SC.COL_PREDICTED_STOP].all()
+
+
+def test_bad_params_are_rejected():
+    with pytest.raises(ValueError, match="windows must be one of"):
+        S.ScoreParams(windows="everything")
+    with pytest.raises(ValueError, match="chunk_size"):
+        S.ScoreParams(chunk_size=0)
