@@ -37,7 +37,7 @@ from dataclasses import dataclass, fields
 from typing import Any, Mapping
 
 VARIANTS = ("i3d_lstm", "gcn", "gcn_multihead", "gcn_trn", "droid")
-BORDERS = ("ones", "zeros")
+BORDERS = ("ones", "zeros", "replicate")   # see partial_conv.py
 
 
 class ModelConfigError(ValueError):
@@ -55,7 +55,7 @@ class ModelConfig:
     input_size: int = 224              # px; batches hold 224 frames, smaller = resized
     frames: int = 20                   # T sampled frames per window (3 fps, ~6.7 s)
     temporal_stride_before_mixed3c: int = 1   # 1 = graphs per frame (see module note)
-    border: str = "ones"               # partial-conv mask padding; ones keeps I3D numerics
+    border: str = "ones"               # partial-conv mask padding (SPEC 7 default); see partial_conv.py
     # graphs
     top_k: int = 20                    # K Thing nodes; N = K + 1 with the ego in slot 0
     num_stuff: int = 8                 # S Stuff classes (labelspace.STUFF_CLASSES)

@@ -16,6 +16,12 @@ formula and keeps an all-ones mask bit-compatible with `nn.Conv3d` (no `- b + b`
   the layer equals `nn.Conv3d`; pretrained I3D weights keep their numerics.
 * "zeros" — NVIDIA's partial-conv padding: border windows are renormalised (3x3, pad 1:
   ratio 1 inside, 1.5 on edges, 2.25 in corners).
+* "replicate" — (our addition) the mask is edge-replicated: an all-ones mask is still a
+  plain conv, and a hole touching the frame border (or the first/last frame in time)
+  stays a hole.  With "ones" the padding counts as valid, so such holes are eaten from
+  the border inwards layer by layer: for 20 frames, by Mixed_3c the first and last ~6
+  frames have no hole left in the mask (their hole features are still computed from
+  zeroed inputs, but they are no longer excluded).  "ones" stays the default (SPEC 7).
 
 In both modes a window that sees no valid input outputs exactly 0, bias included.  The
 ratio is recomputed on every call (a 1-channel conv, cheap next to the C-channel one), so
@@ -36,6 +42,7 @@ import torch.nn.functional as F
 from torch import nn
 
 _Triple = Union[int, Sequence[int]]
+BORDERS = ("ones", "zeros", "replicate")
 
 
 def _triple(v: _Triple, name: str) -> tuple[int, int, int]:
@@ -66,8 +73,8 @@ class PartialConv3d(nn.Module):
                  stride: _Triple = 1, padding: Union[_Triple, str] = 0, bias: bool = True,
                  border: str = "ones") -> None:
         super().__init__()
-        if border not in ("ones", "zeros"):
-            raise ValueError(f"PartialConv3d border must be 'ones' or 'zeros', got {border!r}")
+        if border not in BORDERS:
+            raise ValueError(f"PartialConv3d border must be one of {BORDERS}, got {border!r}")
         self.in_channels, self.out_channels = in_channels, out_channels
         self.kernel_size = _triple(kernel_size, "kernel_size")
         self.stride = _triple(stride, "stride")
@@ -113,7 +120,10 @@ class PartialConv3d(nn.Module):
         mask = mask.to(x.dtype)
         pads = self._pads(x)
         xm = F.pad(x * mask, pads)                                     # x zero-padded
-        mp = F.pad(mask, pads, value=1.0 if self.border == "ones" else 0.0)
+        if self.border == "replicate":
+            mp = F.pad(mask, pads, mode="replicate") if any(pads) else mask
+        else:
+            mp = F.pad(mask, pads, value=1.0 if self.border == "ones" else 0.0)
         with torch.no_grad():
             raw = F.conv3d(mp, self._ones.to(x.dtype), stride=self.stride)   # (B,1,T',H',W')
             new_mask = raw.clamp(0, 1)
