@@ -1,0 +1,159 @@
+"""The `train` stage: schedule, augmentation choice, a short run on fabricated
+artifacts, resume-after-kill, and (slow) learning on SynthHDD."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from schemas import labels as LS
+from schemas import train as TS
+from stages.driver_model.windows import collate, load_window
+from stages.training.fixtures import fabricate_clip
+from stages.training.loop import choose_interventions, masked_cross_entropy
+from stages.training.schedule import StepBatchSampler
+
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+# A complete train-stage run on fabricated artifacts, as a script so that it
+# can be killed with SIGKILL.  argv: root scratch out [extra params as JSON]
+RUN_SCRIPT = textwrap.dedent("""
+    import json, sys, torch
+    torch.set_num_threads(1)
+    from pipeline.stage import Clip, StageContext
+    from stages.training.fixtures import DirArtifact, fabricate_clip
+    from stages import train as T
+    root, scratch, out = sys.argv[1:4]
+    extra = json.loads(sys.argv[4]) if len(sys.argv) > 4 else {}
+    clips, inputs = [], {"frames": {}, "graphs": {}, "labels": {}}
+    for i, split in enumerate(["train", "train", "test1"]):
+        cid = f"20170606164{i}_000000"
+        f, g, l = fabricate_clip(root, cid, n_frames=28, size=112, top_k=4, split=split, seed=i)
+        clips.append(Clip(cid, cid[:12], "fake", "train" if split == "train" else "test", "id"))
+        inputs["frames"][cid], inputs["graphs"][cid], inputs["labels"][cid] = f, g, l
+    params = dict(model_overrides={"top_k": 4}, stage1_iters=3, stage2_iters=4, batch_size=2,
+                  num_workers=0, checkpoint_every=2, seed=3)
+    params.update(extra)
+    ctx = StageContext(stage="train", fingerprint="fp-test", params=T.TrainParams(**params), backend=None,
+                       device="cpu", inputs=inputs, out=DirArtifact(out), scratch=scratch,
+                       clips=tuple(clips), show_progress=False)
+    print("SUMMARY " + json.dumps(T.run(ctx)), flush=True)
+""")
+
+
+def _run_script(tmp_path, name, scratch, extra=None, wait=True):
+    script = tmp_path / "run_train.py"
+    script.write_text(RUN_SCRIPT)
+    args = [sys.executable, str(script), str(tmp_path / f"art_{name}"), str(scratch), str(tmp_path / f"out_{name}")]
+    if extra:
+        args.append(json.dumps(extra))
+    env = {**os.environ, "PYTHONPATH": REPO, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(args, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    if not wait:
+        return proc
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err[-3000:]
+    line = [x for x in out.splitlines() if x.startswith("SUMMARY ")][-1]
+    return json.loads(line[len("SUMMARY "):]), tmp_path / f"out_{name}"
+
+
+def test_batch_order_is_a_function_of_the_step():
+    full = list(StepBatchSampler(10, 4, seed=1, stage=2, start=0, stop=7))
+    resumed = list(StepBatchSampler(10, 4, seed=1, stage=2, start=3, stop=7))
+    assert full[3:] == resumed
+    flat = [i for b in full for i in b]
+    # epochs are permutations: the first 10 positions hold each window once
+    assert sorted(flat[:10]) == list(range(10)) and sorted(flat[10:20]) == list(range(10))
+    assert full != list(StepBatchSampler(10, 4, seed=2, stage=2, start=0, stop=7))
+
+
+def test_interventions_only_for_go_windows_with_several_tracklets(tmp_path):
+    frames, graphs, _ = fabricate_clip(str(tmp_path), "201706061647_000000", n_frames=25, size=32, top_k=3)
+    go = load_window(frames, graphs, 20, labels=(0, LS.RESPONSE_GO))
+    stop = load_window(frames, graphs, 20, labels=(0, LS.RESPONSE_STOP))
+    lonely = load_window(frames, graphs, 21, labels=(0, LS.RESPONSE_GO))
+    lonely.node_valid[:, :, 2:] = False  # only slot 1 tracks left, one per frame ...
+    lonely.node_track_id[:, :, 1] = 7     # ... and all the same tracklet
+    batch = collate([go, stop, lonely])
+    picks = [choose_interventions(batch, np.random.default_rng(s)) for s in range(20)]
+    present = set(torch.unique(go.node_track_id[go.node_valid & (go.node_track_id >= 0)]).tolist())
+    assert all(int(p[0]) in present for p in picks)
+    assert len({int(p[0]) for p in picks}) > 1  # random, not always the same tracklet
+    assert all(int(p[1]) == -1 and int(p[2]) == -1 for p in picks)
+    none = choose_interventions(batch, np.random.default_rng(0), prob=0.0)
+    assert none.tolist() == [-1, -1, -1]
+
+
+def test_masked_cross_entropy_ignores_unlabelled_rows():
+    logits = torch.randn(4, 3, requires_grad=True)
+    target = torch.tensor([0, -1, 2, -1])
+    ref = torch.nn.functional.cross_entropy(logits[[0, 2]], target[[0, 2]])
+    assert torch.allclose(masked_cross_entropy(logits, target), ref)
+    empty = masked_cross_entropy(logits, torch.full((4,), -1))
+    empty.backward()
+    assert empty.item() == 0.0 and logits.grad is not None
+
+
+@pytest.fixture(scope="module")
+def reference_run(tmp_path_factory):
+    """One uninterrupted run of RUN_SCRIPT: (summary, output dir)."""
+    tmp = tmp_path_factory.mktemp("train_ref")
+    return _run_script(tmp, "ref", tmp / "scratch_ref")
+
+
+@pytest.mark.slow
+def test_train_stage_writes_checkpoint_log_and_validation(reference_run):
+    summary, out = reference_run
+    from stages.driver_model.checkpoint import load_checkpoint
+    model, config, extra = load_checkpoint(str(out / TS.CHECKPOINT_FILE))
+    assert config.top_k == 4 and extra[TS.EXTRA_STEPS] == {"stage1": 3, "stage2": 4}
+    log = pq.read_table(out / f"{TS.TRAIN_LOG_TABLE}.parquet").to_pandas()
+    assert list(log.columns) == list(TS.TRAIN_LOG_COLUMNS)
+    assert log[TS.COL_STAGE].tolist() == [1] * 3 + [2] * 4
+    assert log[TS.COL_GLOBAL_STEP].tolist() == list(range(1, 8))
+    assert np.isfinite(log[TS.COL_LOSS]).all()
+    assert log[TS.COL_RESPONSE_LOSS][:3].isna().all() and log[TS.COL_RESPONSE_LOSS][3:].notna().all()
+    assert (log[TS.COL_AUGMENTED][:3] == 0).all()
+    val = pq.read_table(out / f"{TS.VALIDATION_TABLE}.parquet").to_pandas()
+    assert list(val.columns) == list(TS.VALIDATION_COLUMNS)
+    metrics = dict(zip(val[TS.COL_METRIC], val[TS.COL_VALUE]))
+    # the fabricated test1 clip has windows 19..27; labels alternate, intention = end % 12
+    assert (val[TS.COL_COUNT][val[TS.COL_METRIC] == TS.METRIC_PERPLEXITY] == 9).all()
+    assert 0.0 <= metrics[TS.METRIC_MICRO_ACCURACY] <= 1.0 and metrics[TS.METRIC_PERPLEXITY] > 0
+    absent = [m for m in val[TS.COL_METRIC] if m.startswith(TS.METRIC_INTENTION_AP)
+              and np.isnan(metrics[m])]
+    assert len(absent) == 12 - 9  # 9 windows -> intentions 7..11, 0..3 present; 4, 5, 6 absent
+    assert summary["train_windows"] == 18 and summary["val_windows"] == 9
+
+
+@pytest.mark.slow
+def test_resume_after_kill_equals_uninterrupted_run(tmp_path, reference_run):
+    _, out_ref = reference_run
+    scratch = tmp_path / "scratch_kill"
+    ckpt = scratch / "train_state.pt"
+    proc = _run_script(tmp_path, "kill", scratch, wait=False)
+    deadline = time.time() + 240
+    while not ckpt.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.communicate()
+    assert proc.returncode == -signal.SIGKILL, "training finished before it could be killed"
+    assert ckpt.exists()
+    summary, out_resumed = _run_script(tmp_path, "kill", scratch)
+    assert summary["resumed_from"] is not None
+    ref = load_file(str(out_ref / TS.CHECKPOINT_FILE))
+    resumed = load_file(str(out_resumed / TS.CHECKPOINT_FILE))
+    assert ref.keys() == resumed.keys()
+    for name in ref:
+        assert torch.equal(ref[name], resumed[name]), name
+    log_ref = pq.read_table(out_ref / f"{TS.TRAIN_LOG_TABLE}.parquet").to_pandas()
+    log_res = pq.read_table(out_resumed / f"{TS.TRAIN_LOG_TABLE}.parquet").to_pandas()
+    assert log_ref[TS.COL_LOSS].tolist() == log_res[TS.COL_LOSS].tolist()
