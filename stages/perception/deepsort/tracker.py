@@ -97,7 +97,9 @@ class Tracker:
         """
         boxes = np.asarray(boxes, dtype=float).reshape(-1, 4)
         class_ids = np.asarray(class_ids).reshape(-1)
-        features = np.asarray(features, dtype=float).reshape(len(boxes), -1)
+        features = np.asarray(features, dtype=float)
+        dim = features.shape[-1] if features.ndim == 2 else max(features.size // max(len(boxes), 1), 1)
+        features = features.reshape(len(boxes), dim)  # (N, D); a (0,) array is fine for N = 0
         for t in self.tracks:
             t.mean, t.cov = self.kf.predict(t.mean, t.cov)
             t.age += 1
