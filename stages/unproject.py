@@ -81,13 +81,13 @@ def relative_depth(inv: np.ndarray, patch: float = 0.03) -> np.ndarray:
 
 
 def ego_pixel(size: tuple[int, int]) -> tuple[float, float]:
-    """Middle-bottom pixel centre (u, v) of a (W, H) map."""
+    """Middle-bottom pixel centre (u, v) of a (W, H) map (pixel centres at integers)."""
     w, h = size
-    return (w // 2) + 0.5, h - 0.5
+    return float(w // 2), float(h - 1)
 
 
 def _pix(coord: np.ndarray, limit: int) -> np.ndarray:
-    return np.clip(np.floor(coord).astype(np.int64), 0, limit - 1)
+    return np.clip(np.round(coord).astype(np.int64), 0, limit - 1)
 
 
 def thing_depths(depth: np.ndarray, labels: np.ndarray | None, boxes: np.ndarray, class_names,
@@ -104,7 +104,7 @@ def thing_depths(depth: np.ndarray, labels: np.ndarray | None, boxes: np.ndarray
     if mode == "center":
         z = depth[_pix(v, h), _pix(u, w)].astype(np.float64)
     elif mode == "bottom":
-        vb = np.maximum(boxes[:, 3] - 0.5, boxes[:, 1])  # last pixel row inside the box
+        vb = boxes[:, 3]  # the box's bottom edge: where the object stands
         z = depth[_pix(vb, h), _pix(u, w)].astype(np.float64)
     elif mode == "median":
         z = np.empty(len(boxes))
@@ -169,7 +169,7 @@ class StuffGrid:
 def pixel_points(camera: Camera, depth: np.ndarray) -> np.ndarray:
     """(H, W, 3) 3D points of every pixel centre of a depth-like map."""
     h, w = depth.shape
-    us, vs = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    us, vs = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
     return camera.unproject(us, vs, depth)
 
 

@@ -5,9 +5,10 @@ Conventions (shared by `depth`, `unproject` and `graphs`):
 - Camera coordinates are OpenCV's: x right, y down, z forward (optical axis).
   "Depth" everywhere means the z coordinate (metres for metric depth), which is
   what the paper's unprojection needs: ``[x y z]^T = z * K^-1 [u v 1]^T``.
-- Pixel coordinates are continuous with the centre of pixel (col i, row j) at
-  ``(i + 0.5, j + 0.5)``; a principal point ``(W/2, H/2)`` is then the exact
-  image centre and resizing a map by ``s`` scales ``fx, fy, cx, cy`` by ``s``.
+- Pixel coordinates are OpenCV's (and SynthHDD's): the centre of pixel
+  (col i, row j) is at ``(i, j)``; a coordinate ``u`` falls in pixel
+  ``round(u)``.  Resizing a map by ``s`` scales ``fx, fy, cx, cy`` by ``s``
+  (the half-pixel this ignores is far below depth noise).
 - Pitch is the downward tilt of the optical axis (positive = looking down).
   World "down" expressed in camera coordinates is ``(0, cos p, sin p)``; a ray
   ``z * (a, b, 1)`` hits the ground plane ``h`` metres below the camera at
@@ -113,9 +114,12 @@ class Camera:
         return self.cy - self.fy * math.tan(self.pitch_rad)
 
     def ground_depth_map(self, far_m: float = FAR_DEPTH_M) -> np.ndarray:
-        """(H, W) float32 depth of a flat world: ground below the horizon, ``far_m`` above."""
+        """(H, W) float32 depth of a flat world: ground below the horizon, ``far_m`` above.
+
+        ``far_m`` may be ``inf`` (the fit mask uses that to find ground pixels).
+        """
         w, h = self.size
-        rows = np.arange(h, dtype=np.float64) + 0.5
+        rows = np.arange(h, dtype=np.float64)
         z = np.minimum(self.ground_depth(rows), far_m).astype(np.float32)  # (H,)
         return np.repeat(z[:, None], w, axis=1)
 

@@ -163,6 +163,8 @@ def fit_inverse_depth(pred: np.ndarray, target_depth: np.ndarray, iterations: in
     for _ in range(iterations + 1):
         if ok.sum() < min_pixels:
             return None
+        if np.std(x[ok]) <= 1e-8 * max(1.0, float(np.abs(x[ok]).mean())):
+            return None  # a flat prediction says nothing about scale
         design = np.stack([x[ok], np.ones(int(ok.sum()))], axis=1)
         (a, b), *_ = np.linalg.lstsq(design, y[ok], rcond=None)
         r = y - (a * x + b)
