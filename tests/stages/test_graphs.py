@@ -1,0 +1,184 @@
+"""`graphs` on hand-built upstream artifacts (frames, tracks, unproject) through the real store:
+top-K selection, boxes at model size, spatial indicators against brute-force distances."""
+from __future__ import annotations
+
+import numpy as np
+import pyarrow as pa
+import pytest
+
+from pipeline.stage import Clip, StageContext
+from pipeline.store import Store
+from schemas import depth as D
+from schemas import frames as FR
+from schemas import graphs as G
+from schemas import tracks as T
+from schemas import unproject as U
+from schemas.labelspace import STUFF_CLASSES, THING_CLASSES
+from stages import graphs as graphs_stage
+
+PW, PH = 320, 180
+N_FRAMES = 3
+S = len(STUFF_CLASSES)
+
+
+def commit(store, stage, fill, clip_id="c"):
+    writer = store.writer(stage, clip_id, f"fp-{stage}", "1")
+    fill(writer)
+    files, arrays = writer.describe()
+    writer.commit({"files": files, "arrays": arrays, "attrs": True})
+    return store.reader(stage, clip_id, f"fp-{stage}")
+
+
+def run_graphs(store, inputs, clip_id, **params):
+    writer = store.writer("graphs", clip_id, "fp-graphs", "1")
+    clip = Clip(clip_id=clip_id, session="s", source="test", split="train", identity="x", meta={})
+    ctx = StageContext(stage="graphs", fingerprint="fp", params=graphs_stage.GraphsParams(**params), backend=None,
+                       device="cpu", inputs=inputs, out=writer, scratch="/tmp", clip=clip, show_progress=False)
+    summary = graphs_stage.STAGE.run(ctx)
+    files, arrays = writer.describe()
+    writer.commit({"files": files, "arrays": arrays, "attrs": True})
+    return store.reader("graphs", clip_id, "fp-graphs"), summary
+
+
+def build(tmp_path, kind=D.KIND_METRIC):
+    """25 detections in frame 0 (> K), none in frame 1, two in frame 2 (one without valid depth)."""
+    rng = np.random.default_rng(0)
+    rows = []
+    for i in range(25):
+        score = 0.5 if i in (3, 4) else float(rng.uniform(0.3, 0.99))  # a score tie between tracks 3 and 4
+        rows.append(dict(frame=0, track_id=i, cls=THING_CLASSES[i % 7], score=score,
+                         box=(10.0 * i, 20.0, 10.0 * i + 30.0, 80.0), pos=(2.0 * i - 20.0, 0.5, 8.0 + i), valid=True))
+    rows.append(dict(frame=2, track_id=3, cls="car", score=0.9, box=(0, 100, 64, 180), pos=(1.0, 0.8, 6.0), valid=True))
+    rows.append(dict(frame=2, track_id=30, cls="person", score=0.8, box=(300, 90, 330, 170), pos=(np.nan,) * 3,
+                     valid=False))
+    store = Store(str(tmp_path / "store"))
+    ego = np.array([[0.0, 1.5, 3.2]] * N_FRAMES, np.float32)
+
+    def fill_frames(w):
+        idx = pa.table({FR.COL_SAMPLED_IDX: pa.array(np.arange(N_FRAMES, dtype=np.int32)),
+                        FR.COL_SESSION_IDX: pa.array(np.arange(N_FRAMES, dtype=np.int32)),
+                        FR.COL_SOURCE_FRAME: pa.array(np.arange(N_FRAMES, dtype=np.int64) * 10),
+                        FR.COL_TIMESTAMP_MS: pa.array(np.arange(N_FRAMES, dtype=np.int64) * 333)})
+        w.write_table(FR.INDEX_TABLE, idx)
+        w.write_array(FR.RGB_MODEL, np.zeros((N_FRAMES, 224, 224, 3), np.uint8), chunks=(20, 224, 224, 3))
+        w.set_attrs(**{FR.ATTR_PERCEPTION_SIZE: [PW, PH], FR.ATTR_MODEL_SIZE: [224, 224],
+                       FR.ATTR_SOURCE_SIZE: [640, 360]})
+
+    def fill_tracks(w):
+        tab = {c: [] for c in T.TRACKS_SCHEMA.names}
+        for r in rows:
+            vals = [r["frame"], r["track_id"], r["cls"], THING_CLASSES.index(r["cls"]), r["score"], *r["box"], -1,
+                    True, 0, 0]
+            for c, v in zip(T.TRACKS_SCHEMA.names, vals):
+                tab[c].append(v)
+        w.write_table(T.TRACKS_TABLE, pa.table(tab, schema=T.TRACKS_SCHEMA), schema=T.TRACKS_SCHEMA)
+
+    stuff_present = np.zeros((N_FRAMES, S), np.uint8)
+    stuff_dist = np.full((N_FRAMES, S), np.inf, np.float32)
+    stuff_present[:, 3] = 1
+    stuff_dist[:, 3] = [0.1, 2.5, 1.9]  # road: near, beyond 2 m, just within
+    stuff_present[0, 1] = 1
+    stuff_dist[0, 1] = 0.55
+
+    def fill_unproject(w):
+        tab = pa.table({U.COL_FRAME: pa.array([r["frame"] for r in rows], pa.int32()),
+                        U.COL_TRACK_ID: pa.array([r["track_id"] for r in rows], pa.int64()),
+                        U.COL_CLASS_ID: pa.array([THING_CLASSES.index(r["cls"]) for r in rows], pa.int8()),
+                        U.COL_SCORE: pa.array([r["score"] for r in rows], pa.float32()),
+                        U.COL_U: pa.array([0.0] * len(rows), pa.float32()),
+                        U.COL_V: pa.array([0.0] * len(rows), pa.float32()),
+                        U.COL_DEPTH: pa.array([r["pos"][2] for r in rows], pa.float32()),
+                        U.COL_X: pa.array([r["pos"][0] for r in rows], pa.float32()),
+                        U.COL_Y: pa.array([r["pos"][1] for r in rows], pa.float32()),
+                        U.COL_Z: pa.array([r["pos"][2] for r in rows], pa.float32()),
+                        U.COL_VALID: pa.array([r["valid"] for r in rows])}, schema=U.THINGS_SCHEMA)
+        w.write_table(U.THINGS_TABLE, tab, schema=U.THINGS_SCHEMA)
+        w.write_array(U.EGO_POS, ego)
+        masks = np.zeros((N_FRAMES, S, 28, 28), np.uint8)
+        masks[:, 3, 20:] = 1
+        w.write_array(U.STUFF_MASK, masks)
+        w.write_array(U.STUFF_PRESENT, stuff_present)
+        w.write_array(U.STUFF_DIST, stuff_dist)
+        w.set_attrs(**{U.ATTR_DEPTH_KIND: kind})
+
+    inputs = {"frames": commit(store, "frames", fill_frames), "tracks": commit(store, "tracks", fill_tracks),
+              "unproject": commit(store, "unproject", fill_unproject)}
+    return store, inputs, rows, ego, stuff_present, stuff_dist
+
+
+def test_top_k_nodes_boxes_and_ego(tmp_path):
+    store, inputs, rows, ego, *_ = build(tmp_path)
+    g, summary = run_graphs(store, inputs, "clip_a")
+    tid = np.asarray(g.array(G.NODE_TRACK_ID)[:])
+    valid = np.asarray(g.array(G.NODE_VALID)[:]).astype(bool)
+    box = np.asarray(g.array(G.NODE_BOX)[:])
+    assert tid.shape == (N_FRAMES, 21) and box.shape == (N_FRAMES, 21, 4)
+    # ego in slot 0 of every frame with a full-frame box at model size
+    assert (tid[:, 0] == G.EGO_TRACK_ID).all() and valid[:, 0].all()
+    np.testing.assert_array_equal(box[:, 0], [[0, 0, 224, 224]] * N_FRAMES)
+    np.testing.assert_allclose(np.asarray(g.array(G.NODE_POS)[:, 0]), ego)
+    # frame 0: the 20 best of 25 by score, best first; the 3/4 tie broken by track id
+    f0 = sorted((r for r in rows if r["frame"] == 0), key=lambda r: (-np.float32(r["score"]), r["track_id"]))
+    assert tid[0, 1:].tolist() == [r["track_id"] for r in f0[:20]]
+    first = f0[0]
+    np.testing.assert_allclose(box[0, 1], np.array(first["box"]) * np.array([224 / PW, 224 / PH] * 2), rtol=1e-6)
+    scores = np.asarray(g.array(G.NODE_SCORE)[0, 1:])
+    assert (np.diff(scores) <= 0).all()
+    cls = np.asarray(g.array(G.NODE_CLASS)[:])
+    assert cls[0, 1] == THING_CLASSES.index(first["cls"]) and cls[0, 0] == -1
+    # frame 1: no detections -> only the ego; frame 2: two nodes, then empty slots
+    assert valid[1].sum() == 1 and (tid[1, 1:] == G.EMPTY_TRACK_ID).all()
+    assert tid[2, 1:3].tolist() == [3, 30] and valid[2].sum() == 3 and (cls[2, 3:] == -1).all()
+    assert summary["frames_over_top_k"] == 1 and summary["mean_thing_nodes"] == pytest.approx(22 / 3, abs=1e-3)
+    attrs = g.attrs()
+    assert attrs[G.ATTR_TOP_K] == 20 and attrs[G.ATTR_STUFF_CLASSES] == list(STUFF_CLASSES)
+
+
+def brute_adjacency(pos, valid, mu):
+    n = len(pos)
+    adj = np.zeros((n, n), np.uint8)
+    for i in range(n):
+        for j in range(n):
+            if valid[i] and valid[j]:
+                d = float(np.sqrt(((pos[i].astype(np.float64) - pos[j]) ** 2).sum()))
+                adj[i, j] = 1 if (i == j or d <= mu) else 0
+    return adj
+
+
+@pytest.mark.parametrize("kind,mu_t,mu_s", [(D.KIND_METRIC, 10.0, 2.0), (D.KIND_RELATIVE, 3.0, 0.6)])
+def test_spatial_indicators_match_brute_force_distances(tmp_path, kind, mu_t, mu_s):
+    store, inputs, rows, ego, present, dist = build(tmp_path, kind)
+    g, summary = run_graphs(store, inputs, f"clip_{kind}")
+    assert (g.attrs()[G.ATTR_MU_THING], g.attrs()[G.ATTR_MU_STUFF]) == (mu_t, mu_s)
+    pos = np.asarray(g.array(G.NODE_POS)[:])
+    valid = np.asarray(g.array(G.NODE_VALID)[:]).astype(bool)
+    adj = np.asarray(g.array(G.THING_ADJ)[:])
+    linked = pairs = 0
+    for f in range(N_FRAMES):
+        want = brute_adjacency(pos[f], valid[f], mu_t)
+        np.testing.assert_array_equal(adj[f], want, err_msg=f"frame {f}")
+        iu = np.triu_indices(21, 1)
+        both = valid[f][iu[0]] & valid[f][iu[1]]
+        pairs += both.sum()
+        linked += want[iu][both].sum()
+    # every valid node has its self-loop; the node without valid depth has nothing else
+    assert (np.diagonal(adj, axis1=1, axis2=2) == valid).all()
+    assert adj[2, 2].sum() == 1 and adj[2, :, 2].sum() == 1
+    assert summary["connected_pair_fraction"] == pytest.approx(linked / pairs, abs=1e-4)
+    assert 0 < linked < pairs
+    stuff_adj = np.asarray(g.array(G.STUFF_ADJ)[:])
+    np.testing.assert_array_equal(stuff_adj, (present.astype(bool) & (dist <= mu_s)).astype(np.uint8))
+    np.testing.assert_array_equal(np.asarray(g.array(G.STUFF_MASK)[:, 3, 20:]), 1)
+
+
+def test_explicit_thresholds_and_zero_top_k(tmp_path):
+    store, inputs, *_ = build(tmp_path)
+    g, summary = run_graphs(store, inputs, "clip_mu", mu_thing=0.0, mu_stuff=100.0)
+    adj = np.asarray(g.array(G.THING_ADJ)[:])
+    valid = np.asarray(g.array(G.NODE_VALID)[:]).astype(bool)
+    np.testing.assert_array_equal(adj, np.eye(21, dtype=np.uint8)[None] * valid[:, :, None])  # self-loops only
+    assert summary["connected_pair_fraction"] == 0.0
+    assert np.asarray(g.array(G.STUFF_ADJ)[:]).sum() == 4  # every present stuff class
+    g0, _ = run_graphs(store, inputs, "clip_k0", top_k=0)
+    assert g0.array(G.THING_ADJ).shape == (N_FRAMES, 1, 1)
+    assert (np.asarray(g0.array(G.THING_ADJ)[:]) == 1).all()
