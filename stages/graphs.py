@@ -20,7 +20,8 @@ Thresholds follow the depth artifact's kind:
   about 3.2 m for an HDD-like camera (80 deg HFOV, 1.5 m high, level:
   f h / (H / 2) = 0.596 W * 1.5 / (0.281 W)), so 3.0 and 0.6 relative units are
   9.5 m and 1.9 m; rounded, these are the metric defaults.  On SynthHDD the
-  two settings connect a similar fraction of node pairs (see the tests).
+  two settings connect a similar fraction of node pairs
+  (bench/bench_perception.py prints both summaries).
 
 The summary (stored in the manifest) reports the fraction of connected node
 pairs so a user can see what a threshold does.

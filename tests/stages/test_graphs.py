@@ -2,6 +2,8 @@
 top-K selection, boxes at model size, spatial indicators against brute-force distances."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pyarrow as pa
 import pytest
@@ -182,3 +184,151 @@ def test_explicit_thresholds_and_zero_top_k(tmp_path):
     g0, _ = run_graphs(store, inputs, "clip_k0", top_k=0)
     assert g0.array(G.THING_ADJ).shape == (N_FRAMES, 1, 1)
     assert (np.asarray(g0.array(G.THING_ADJ)[:]) == 1).all()
+
+
+# ---------------------------------------------------------------------------------------
+# End to end on SynthHDD: frames -> tracks -> segmentation, depth -> unproject -> graphs
+# through Project.from_dict(...).run(scheduler="sync"), checked against ground truth.
+# ---------------------------------------------------------------------------------------
+SYNTH = {"kind": "synth", "sessions": 2, "seed": 0, "size": [320, 180], "fps": 10, "duration": 8}
+
+
+def synth_catalog(root, depth=None, unproject=None):
+    return {
+        "store": str(root / "cache"),
+        "workdir": str(root / "work"),
+        "sources": {"demo": dict(SYNTH)},
+        "stages": {
+            "frames": {"params": {"fps": 3, "perception_size": [320, 180]}},
+            "tracks": {"backend": "sim"},
+            "segmentation": {"backend": "sim"},
+            "depth": depth or {"backend": "sim"},
+            "unproject": unproject or {"params": {"position": "center"}},
+            "graphs": {},
+        },
+    }
+
+
+@pytest.fixture(scope="module")
+def synth_run(tmp_path_factory):
+    from pipeline.api import Project
+
+    root = tmp_path_factory.mktemp("synth_e2e")
+    project = Project.from_dict(synth_catalog(root), base_dir=str(root))
+    report = project.run(until="graphs", scheduler="sync")
+    assert report.ok, report.failures
+    return project
+
+
+def _truth(clip):
+    from stages.synth.truth import SessionTruth
+
+    return SessionTruth.load(clip.meta["ground_truth_dir"])
+
+
+def _matched_positions(project, clip):
+    """Rows (frame, track_id, estimated xyz, ground-truth xyz) for true-positive tracks."""
+    import pandas as pd
+
+    truth = _truth(clip)
+    index = project.reader("frames", clip.clip_id).table(FR.INDEX_TABLE).to_pandas()
+    tracks = project.reader("tracks", clip.clip_id).table(T.TRACKS_TABLE).to_pandas()
+    things = project.reader("unproject", clip.clip_id).table(U.THINGS_TABLE).to_pandas()
+    df = things.merge(tracks[[T.COL_FRAME, T.COL_TRACK_ID, T.COL_INSTANCE_ID]],
+                      left_on=[U.COL_FRAME, U.COL_TRACK_ID], right_on=[T.COL_FRAME, T.COL_TRACK_ID])
+    df = df[df[T.COL_INSTANCE_ID] >= 0]
+    rows = []
+    for frame, group in df.groupby(U.COL_FRAME):
+        src = int(index.loc[index[FR.COL_SAMPLED_IDX] == frame, FR.COL_SOURCE_FRAME].iloc[0])
+        gt = truth.boxes(src).set_index("instance_id")
+        for _, r in group.iterrows():
+            if r[T.COL_INSTANCE_ID] in gt.index:
+                g = gt.loc[r[T.COL_INSTANCE_ID]]
+                rows.append((frame, r[U.COL_TRACK_ID], r[U.COL_X], r[U.COL_Y], r[U.COL_Z], g["x"], g["y"], g["z"]))
+    return pd.DataFrame(rows, columns=["frame", "track_id", "x", "y", "z", "gx", "gy", "gz"])
+
+
+@pytest.mark.slow
+def test_synth_pipeline_runs_and_summaries_are_in_the_manifest(synth_run):
+    project = synth_run
+    clips = project.clips()
+    assert len(clips) >= 2
+    for clip in clips:
+        g = project.reader("graphs", clip.clip_id)
+        n = project.reader("frames", clip.clip_id).table(FR.INDEX_TABLE).num_rows
+        assert g.array(G.THING_ADJ).shape == (n, 21, 21)
+        assert g.attrs()[G.ATTR_DEPTH_KIND] == D.KIND_METRIC
+        summary = g.manifest.get("summary") or {}
+        assert 0.0 <= summary.get("connected_pair_fraction", -1) <= 1.0
+
+
+@pytest.mark.slow
+def test_synth_3d_positions_close_to_ground_truth_agents(synth_run):
+    """Box centre + ground-truth depth vs the agents' 3D box centres.
+
+    The unprojected point is on the object's visible surface while the
+    ground truth is its 3D centre, so the error is about half the object's
+    depth extent (a car seen from behind: ~2.2 m at 10-40 m) plus the sim
+    detector's box jitter: median relative error <= 15 %, 90th percentile <= 30 %.
+    """
+    import pandas as pd
+
+    df = pd.concat([_matched_positions(synth_run, c) for c in synth_run.clips()])
+    assert len(df) >= 10
+    err = np.linalg.norm(df[["x", "y", "z"]].to_numpy() - df[["gx", "gy", "gz"]].to_numpy(), axis=1)
+    rel = err / np.linalg.norm(df[["gx", "gy", "gz"]].to_numpy(), axis=1)
+    assert np.median(rel) <= 0.15, np.median(rel)
+    assert np.quantile(rel, 0.9) <= 0.30, np.quantile(rel, 0.9)
+
+
+@pytest.mark.slow
+def test_synth_graph_indicators_agree_with_ground_truth_distances(synth_run):
+    """THING_ADJ between true-positive nodes vs 1[ground-truth distance <= mu_thing]."""
+    agree = total = 0
+    for clip in synth_run.clips():
+        g = synth_run.reader("graphs", clip.clip_id)
+        mu = g.attrs()[G.ATTR_MU_THING]
+        tid = np.asarray(g.array(G.NODE_TRACK_ID)[:])
+        adj = np.asarray(g.array(G.THING_ADJ)[:])
+        df = _matched_positions(synth_run, clip)
+        for frame, group in df.groupby("frame"):
+            slot = {t: s for s, t in enumerate(tid[frame]) if t >= 0}
+            gt = {r.track_id: np.array([r.gx, r.gy, r.gz]) for r in group.itertuples()}
+            ids = [t for t in gt if t in slot]
+            for a in range(len(ids)):
+                for b in range(a + 1, len(ids)):
+                    want = np.linalg.norm(gt[ids[a]] - gt[ids[b]]) <= mu
+                    agree += int(bool(adj[frame, slot[ids[a]], slot[ids[b]]]) == want)
+                    total += 1
+    assert total >= 10
+    assert agree / total >= 0.85, (agree, total)
+
+
+@pytest.mark.slow
+def test_synth_ground_plane_and_relative_depth_variants(synth_run, tmp_path_factory):
+    """Same store, other depth backends: only depth and its downstream stages rerun."""
+    import pandas as pd
+
+    from pipeline.api import Project
+
+    root = Path(synth_run.catalog.base_dir)
+    gp = Project.from_dict(synth_catalog(root, depth={"backend": "ground-plane"}, unproject={}), base_dir=str(root))
+    report = gp.run(until="graphs", scheduler="sync")
+    assert report.ok, report.failures
+    assert {r["stage"] for r in report.executed} == {"depth", "unproject", "graphs"}
+    clip = gp.clips()[0]
+    assert gp.reader("unproject", clip.clip_id).attrs()[U.ATTR_POSITION] == "bottom"
+    # flat-ground depth at the box bottom: the nearest bottom edge of the object, so a bit
+    # nearer than its centre; a pitch/roll vibration of the synthetic camera adds error
+    df = pd.concat([_matched_positions(gp, c) for c in gp.clips()])
+    rel = (np.linalg.norm(df[["x", "y", "z"]].to_numpy() - df[["gx", "gy", "gz"]].to_numpy(), axis=1)
+           / np.linalg.norm(df[["gx", "gy", "gz"]].to_numpy(), axis=1))
+    assert np.median(rel) <= 0.2, np.median(rel)
+
+    rel_project = Project.from_dict(synth_catalog(root, depth={"backend": "sim", "params": {"relative": True}}),
+                                    base_dir=str(root))
+    assert rel_project.run(until="graphs", scheduler="sync").ok
+    g = rel_project.reader("graphs", clip.clip_id)
+    assert g.attrs()[G.ATTR_DEPTH_KIND] == D.KIND_RELATIVE
+    assert (g.attrs()[G.ATTR_MU_THING], g.attrs()[G.ATTR_MU_STUFF]) == (3.0, 0.6)
+    assert rel_project.reader("depth", clip.clip_id).attrs()[D.ATTR_QUANTITY] == D.QUANTITY_INVERSE_DEPTH
