@@ -27,7 +27,12 @@ from pipeline.source import SourceEnv
 from pipeline.stage import ALL_CLIPS, SOURCE, Clip
 from pipeline.store import Reader, Store
 
-PROJECT_MODULE = os.environ.get("PIPELINE_PROJECT", "stages.project")
+DEFAULT_PROJECT = "stages.project"
+
+
+def project_module_name(name: str | None = None) -> str:
+    """The project module: explicit, else $PIPELINE_PROJECT, else the DROID stages."""
+    return name or os.environ.get("PIPELINE_PROJECT") or DEFAULT_PROJECT
 CLIP_ID = re.compile(r"[A-Za-z0-9_.-]+")
 
 
@@ -60,9 +65,9 @@ class RunReport:
 
 
 class Project:
-    def __init__(self, catalog: Catalog, project_module: str = PROJECT_MODULE):
+    def __init__(self, catalog: Catalog, project_module: str | None = None):
         self.catalog = catalog
-        self.project_module = project_module
+        self.project_module = project_module = project_module_name(project_module)
         self._module = importlib.import_module(project_module)
         self.graph = StageGraph(self._module.stages())
         self.store = Store(catalog.store_url, catalog.store_options)
@@ -70,13 +75,15 @@ class Project:
 
     # ---- construction ---------------------------------------------------------------
     @classmethod
-    def load(cls, path: str | os.PathLike = "data_catalog.yaml", project_module: str = PROJECT_MODULE) -> "Project":
+    def load(cls, path: str | os.PathLike = "data_catalog.yaml", project_module: str | None = None) -> "Project":
+        project_module = project_module_name(project_module)
         module = importlib.import_module(project_module)
         return cls(load_catalog(path, module.stages(), module.sources()), project_module)
 
     @classmethod
     def from_dict(cls, raw: Mapping, base_dir: str | os.PathLike | None = None,
-                  project_module: str = PROJECT_MODULE) -> "Project":
+                  project_module: str | None = None) -> "Project":
+        project_module = project_module_name(project_module)
         module = importlib.import_module(project_module)
         catalog = catalog_from_dict(dict(raw), module.stages(), module.sources(),
                                     base_dir=str(base_dir) if base_dir else None)

@@ -11,7 +11,7 @@ import sys
 
 import click
 
-from pipeline.api import PROJECT_MODULE, Project
+from pipeline.api import Project, project_module_name
 from pipeline.errors import PipelineError
 from pipeline.executor import DONE, FAILED, REUSED, SKIPPED
 
@@ -167,7 +167,7 @@ def show(catalog_path, stage, clip) -> None:
 
 
 def _add_project_commands() -> None:
-    module = importlib.import_module(PROJECT_MODULE)
+    module = importlib.import_module(project_module_name())
     for command in module.commands():
         cli.add_command(command)
 

@@ -252,13 +252,22 @@ def _lock_is_stale(holder: Mapping, stale_after_s: float) -> bool:
     if time.time() - float(holder.get("time", 0)) > stale_after_s:
         return True
     if holder.get("host") == socket.gethostname():
-        try:
-            os.kill(int(holder.get("pid", -1)), 0)
-        except ProcessLookupError:
-            return True  # owner died (e.g. a killed worker)
-        except (PermissionError, ValueError):
-            return False
+        return not _process_alive(int(holder.get("pid", -1)))
     return False
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False  # owner died (e.g. a killed worker)
+    except (PermissionError, ValueError, OverflowError):
+        return True
+    try:  # a killed child that nobody reaped yet is a zombie: dead for our purposes
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return True
 
 
 @dataclass

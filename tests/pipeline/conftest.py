@@ -69,3 +69,25 @@ def toy(tmp_path, monkeypatch) -> Toy:
     yield Toy(root=tmp_path, package=package, package_dir=pkg_root / package, data=data)
     for name in [m for m in sys.modules if m.startswith(package)]:
         del sys.modules[name]
+
+
+RUNNER = """
+import json, sys
+from pipeline.api import Project
+catalog, module, kwargs = json.loads(sys.argv[1]), sys.argv[2], json.loads(sys.argv[3])
+report = Project.from_dict(catalog, project_module=module).run(**kwargs)
+print(json.dumps([[r["stage"], r["clip_id"], r["status"]] for r in report.results]))
+sys.exit(0 if report.ok else 2)
+"""
+
+
+@pytest.fixture
+def start_run():
+    """start_run(toy, catalog, **run_kwargs): a `Project.run` in a child process (to kill or race it)."""
+    import json
+    import subprocess
+
+    def start(toy: Toy, catalog: dict, **kwargs):
+        return subprocess.Popen([sys.executable, "-c", RUNNER, json.dumps(catalog), toy.module, json.dumps(kwargs)],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ))
+    return start

@@ -1,0 +1,31 @@
+# The two commands of a fresh machine: `make demo` and `make test`.
+# Each creates .venv and installs the project into it (pip; torch comes from the local wheel cache).
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+CATALOG ?= data_catalog.yaml
+
+.PHONY: demo test bench clean-cache
+
+$(VENV)/.base: pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e .
+	touch $@
+
+$(VENV)/.test: $(VENV)/.base
+	$(PY) -m pip install -q -e '.[test]'
+	touch $@
+
+demo: $(VENV)/.base
+	$(VENV)/bin/pipeline run --catalog $(CATALOG)
+	$(VENV)/bin/pipeline summary --catalog $(CATALOG)
+
+test: $(VENV)/.test
+	$(PY) -m pytest -q
+
+bench: $(VENV)/.test
+	for b in bench/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+
+clean-cache:
+	rm -rf cache

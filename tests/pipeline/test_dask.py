@@ -1,0 +1,81 @@
+"""Real Dask: a `dask scheduler` and two `dask worker` processes on loopback."""
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.plan import FRESH
+
+pytestmark = pytest.mark.slow
+BIN = Path(sys.executable).parent
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def cluster(toy):
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    env = dict(os.environ)
+    procs = [subprocess.Popen([str(BIN / "dask"), "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                               "--no-dashboard"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    time.sleep(1.5)
+    workers = []
+    for i in range(2):
+        workers.append(subprocess.Popen([str(BIN / "dask"), "worker", address, "--nthreads", "1", "--no-nanny",
+                                         "--host", "127.0.0.1", "--no-dashboard", "--name", f"w{i}"],
+                                        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+    from distributed import Client
+    with Client(address, timeout="30s") as client:
+        client.wait_for_workers(2, timeout=60)
+    yield address, workers
+    for p in workers + procs:
+        if p.poll() is None:
+            p.kill()
+        p.wait()
+
+
+def test_pipeline_runs_on_external_scheduler_and_survives_a_killed_worker(toy, cluster):
+    address, workers = cluster
+    for i in range(6):
+        toy.write(f"x{i}.txt", " ".join(str(j) for j in range(i + 1)))
+    catalog = toy.catalog(slowwrite={"params": {"seconds": 2.0}})
+    project = toy.project(catalog)
+    killed = []
+
+    def on_result(result):
+        # once the first slowwrite finishes, kill one worker while others are mid-write
+        if result["stage"] == "slowwrite" and not killed:
+            os.kill(workers[0].pid, signal.SIGKILL)
+            killed.append(True)
+
+    report = project.run(only=["parse", "square", "total", "report", "slowwrite"], scheduler=address,
+                         on_result=on_result, lock_wait_s=60)
+    assert killed
+    assert report.ok, [(f["stage"], f["clip_id"], f["error"]["type"], f["error"]["message"][:300]) for f in report.failures]
+    status = toy.project(catalog).status()
+    for stage in ("parse", "square", "report", "slowwrite"):
+        assert status[stage][FRESH] == 9
+    for clip in ("a", "x5"):
+        np.testing.assert_array_equal(project.reader("slowwrite", clip).array("data")[:, 0], np.arange(10.0))
+    # task keys follow {stage}-{clip}-{fp[:12]}
+    assert all(t.key == f"{t.stage}-{t.clip_id}-{t.fingerprint[:12]}" for t in project.plan().tasks)
+
+
+def test_local_cluster_default(toy):
+    project = toy.project()
+    report = project.run(only=["parse", "square", "total", "report"], scheduler="local", workers=2)
+    assert report.ok and len(report.executed) == 10
+    assert report.dashboard and report.dashboard.startswith("http")

@@ -1,0 +1,74 @@
+"""The store on S3: a moto S3 server on loopback, a real boto/s3fs client, the whole toy pipeline."""
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.errors import ArtifactMissingError
+from pipeline.plan import FRESH
+
+pytestmark = pytest.mark.slow
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def s3(monkeypatch):
+    port = free_port()
+    proc = subprocess.Popen([str(Path(sys.executable).parent / "moto_server"), "-H", "127.0.0.1", "-p", str(port)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    endpoint = f"http://127.0.0.1:{port}"
+    monkeypatch.setenv("AWS_ACCESS_KEY_ID", "testing")
+    monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "testing")
+    monkeypatch.setenv("AWS_DEFAULT_REGION", "us-east-1")
+    import boto3
+    deadline = time.monotonic() + 30
+    while True:
+        try:
+            boto3.client("s3", endpoint_url=endpoint).create_bucket(Bucket="droid")
+            break
+        except Exception:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+    yield endpoint
+    proc.kill()
+    proc.wait()
+
+
+def test_pipeline_on_s3_store(toy, s3):
+    catalog = toy.catalog()
+    catalog["store"] = "s3://droid/cache"
+    catalog["store_options"] = {"endpoint_url": s3}
+    project = toy.project(catalog)
+    report = project.run(only=["parse", "square", "total", "report", "boom"], scheduler="sync")
+    assert report.ok, report.failures
+    status = toy.project(catalog).status()
+    assert status["report"][FRESH] == 3 and status["boom"][FRESH] == 3
+    assert toy.project(catalog).plan(only=["parse", "square", "total", "report"]).tasks == []
+    np.testing.assert_array_equal(project.reader("square", "a").array("squares")[:], [1.0, 4.0, 9.0])
+    assert project.reader("report", "b").table("report").column("clip_id").to_pylist() == ["b"]
+    assert project.reader("square", "a").attrs()["count"] == 3
+    # the objects really are in the bucket, manifest last
+    import boto3
+    keys = [o["Key"] for o in boto3.client("s3", endpoint_url=s3).list_objects_v2(Bucket="droid")["Contents"]]
+    assert any(k.endswith("square/a/" + project.current_node("square", "a").fingerprint + "/_manifest.json") for k in keys)
+    # a change is seen, explained and rebuilt; gc removes the old artifacts
+    changed = toy.catalog(square={"params": {"offset": 1.0}})
+    changed.update(store=catalog["store"], store_options=catalog["store_options"])
+    p2 = toy.project(changed)
+    assert any("offset" in line for line in p2.explain("square", "a"))
+    assert p2.run(only=["parse", "square"], scheduler="sync").ok
+    assert len(p2.gc()) >= 3
+    with pytest.raises(ArtifactMissingError):
+        p2.store.reader("square", "a", project.current_node("square", "a").fingerprint)

@@ -1,0 +1,122 @@
+"""The staleness matrix: what a change makes stale, and what `explain` says about it."""
+from __future__ import annotations
+
+import os
+
+from pipeline.plan import FRESH
+
+
+def planned(project, **kw):
+    return sorted((t.stage, t.clip_id) for t in project.plan(**kw).tasks)
+
+
+CORE = ["parse", "square", "total", "report"]
+
+
+def test_first_run_then_no_change_plans_nothing(toy):
+    project = toy.project()
+    assert len(project.plan(only=CORE).tasks) == 3 + 3 + 1 + 3
+    report = project.run(only=CORE, scheduler="sync")
+    assert report.ok and len(report.executed) == 10
+    assert toy.project().plan(only=CORE).tasks == []
+
+
+def test_param_change_invalidates_stage_and_downstream_only(toy):
+    toy.project().run(only=CORE, scheduler="sync")
+    project = toy.project(square={"params": {"offset": 2.0}})
+    # square for all clips, total (fan-in over train clips), report for all clips; parse untouched
+    assert planned(project, only=CORE) == sorted(
+        [("square", c) for c in ("a", "b", "c_test")] + [("total", "_all")] + [("report", c) for c in ("a", "b", "c_test")])
+    lines = project.explain("square", "a")
+    assert any("param 'offset' changed: 0.0 -> 2.0" in line for line in lines)
+    deep = "\n".join(project.explain("report", "b"))
+    assert "upstream total/_all changed" in deep and "param 'offset' changed" in deep
+
+
+def test_stage_version_bump_invalidates_downstream(toy):
+    toy.project().run(only=CORE, scheduler="sync")
+    toy.edit_stage_source("project", 'Stage("parse", parse, version="1"', 'Stage("parse", parse, version="2"')
+    project = toy.project()
+    assert {s for s, _ in planned(project, only=CORE)} == set(CORE)
+    assert any("stage version changed: '1' -> '2'" in line for line in project.explain("parse", "a"))
+
+
+def test_source_edit_of_one_stage_invalidates_it_and_downstream(toy):
+    toy.project().run(only=CORE + ["boom"], scheduler="sync")
+    toy.edit_stage_source("square", "values ** 2 + ctx.params.offset", "values * values + ctx.params.offset")
+    project = toy.project()
+    stale = planned(project, only=CORE + ["boom"])
+    assert {s for s, _ in stale} == {"square", "total", "report"}
+    assert any("code changed" in line for line in project.explain("square", "a"))
+
+
+def test_docstring_and_comment_edits_do_not_invalidate(toy):
+    toy.project().run(only=CORE, scheduler="sync")
+    toy.edit_stage_source("square", '"""The `square` toy stage', '"""The `square` toy stage (edited docs)')
+    toy.edit_stage_source("square", "def square(ctx):\n", "def square(ctx):\n    # a new comment\n")
+    assert toy.project().plan(only=CORE).tasks == []
+
+
+def test_input_file_change_invalidates_everything_downstream_of_it(toy):
+    toy.project().run(only=CORE, scheduler="sync")
+    path = toy.write("b.txt", "4 5 6")
+    project = toy.project()
+    assert planned(project, only=CORE) == sorted(
+        [("parse", "b"), ("square", "b"), ("total", "_all")] + [("report", c) for c in ("a", "b", "c_test")])
+    assert any("source files of clip b changed" in line for line in project.explain("parse", "b"))
+    # touching a file without changing its content is not a change (content hash cached by identity)
+    os.utime(path, (1e9, 1e9))
+    toy.project().run(only=CORE, scheduler="sync")
+    os.utime(path, None)
+    assert toy.project().plan(only=CORE).tasks == []
+
+
+def test_fan_in_stale_when_one_clip_changes_and_only_train_clips_count(toy):
+    toy.project().run(only=CORE, scheduler="sync")
+    toy.write("c_test.txt", "7")  # a test clip: not an input of `total` (splits=("train",))
+    stale = planned(toy.project(), only=["total"])
+    assert stale == []
+    toy.write("a.txt", "1 2 3 4")
+    project = toy.project()
+    assert ("total", "_all") in planned(project, only=CORE)
+    explanation = "\n".join(project.explain("total"))
+    assert "upstream square/a changed" in explanation and "source files of clip a changed" in explanation
+
+
+def test_fan_in_has_no_cap_on_inputs(toy):
+    for i in range(300):
+        toy.write(f"x{i:03d}.txt", str(i))
+    project = toy.project()
+    node = project.nodes(stages=["total"])[("total", "_all")]
+    assert len([u for u in node.inputs["upstream"] if u[0] == "square"]) == 302
+    report = project.run(only=["parse", "square", "total"], scheduler="sync")
+    assert report.ok
+    assert len(project.reader("total").json("total")["clips"]) == 302
+
+
+def test_new_clip_is_missing_and_explained(toy):
+    toy.project().run(only=CORE, scheduler="sync")
+    toy.write("d.txt", "9")
+    project = toy.project()
+    assert ("parse", "d") in planned(project, only=CORE)
+    assert "output is missing" in project.explain("parse", "d")[0]
+    states = project.status()
+    assert states["parse"][FRESH] == 3 and states["parse"]["missing"] == 1
+
+
+def test_until_runs_exactly_the_needed_stages(toy):
+    project = toy.project()
+    plan = project.plan(until="square")
+    assert plan.stages == ["parse", "square"]
+    report = project.run(until="report", scheduler="sync")
+    assert {r["stage"] for r in report.executed} == set(CORE)
+
+
+def test_from_and_force(toy):
+    project = toy.project()
+    project.run(only=CORE, scheduler="sync")
+    assert project.plan(from_="total").stages == ["total", "report"]
+    forced = project.plan(only=CORE, force=["square"])
+    assert {t.stage for t in forced.tasks} == {"square"}
+    report = project.run(only=["square"], force=["square"], scheduler="sync")
+    assert len(report.executed) == 3
