@@ -135,42 +135,46 @@ class StuffGrid:
         self.cell = (rows[:, None] * cells + cols[None, :]).ravel()  # (H*W,) int64 cell id
         self.n_cells = cells * cells
         self.pixels_per_cell = np.bincount(self.cell, minlength=self.n_cells).astype(np.float64)
-        self.n_labels = len(LABELS)
+        us, vs = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        self.u, self.v = us.ravel(), vs.ravel()  # (H*W,) pixel centres
+        # label index -> stuff slot (0..S-1), -1 for other labels
+        self.slot = np.full(256, len(STUFF_INDEX), dtype=np.int64)
+        self.slot[np.asarray(STUFF_INDEX)] = np.arange(len(STUFF_INDEX))
+        self._centred = None
 
-    def stuff(self, labels: np.ndarray, points: np.ndarray, ego: np.ndarray, threshold: float):
+    def stuff(self, labels: np.ndarray, depth: np.ndarray, camera: Camera, ego: np.ndarray, threshold: float):
         """Masks (S, 28, 28) uint8, present (S,) uint8, min distance to ego (S,) float32.
 
-        ``labels`` (H, W) uint8, ``points`` (H, W, 3) 3D points of every pixel
-        (non-finite where depth is invalid), ``ego`` (3,).
+        ``labels`` (H, W) uint8, ``depth`` (H, W) depth-like map (non-finite =
+        invalid), ``ego`` (3,).  The 3D point of an owned cell is the mean of
+        the unprojected points of the class's pixels in it, computed from
+        per-cell sums of z, z*(u - cx) and z*(v - cy) (unprojection is linear
+        in depth), never materialising a point per pixel.
         """
-        lab = labels.ravel().astype(np.int64)
-        lab = np.where(lab < self.n_labels, lab, 0)
-        key = lab * self.n_cells + self.cell  # (H*W,) joint (label, cell) id
-        n = self.n_labels * self.n_cells
-        pts = points.reshape(-1, 3)
-        finite = np.isfinite(pts).all(axis=1)
-        count = np.bincount(key, minlength=n).reshape(self.n_labels, self.n_cells)
-        fcount = np.bincount(key[finite], minlength=n).reshape(self.n_labels, self.n_cells)
-        sums = np.stack([np.bincount(key[finite], weights=pts[finite, k], minlength=n) for k in range(3)], axis=-1)
-        sums = sums.reshape(self.n_labels, self.n_cells, 3)
-        s_idx = np.asarray(STUFF_INDEX)
-        frac = count[s_idx] / self.pixels_per_cell[None, :]  # (S, cells)
-        mask = frac >= threshold
+        if self._centred is not camera:  # u - cx, v - cy for this camera, cached
+            self.du, self.dv = self.u - camera.cx, self.v - camera.cy
+            self._centred = camera
+        n_s = len(STUFF_INDEX)
+        # every pixel gets a joint (slot, cell) key; non-stuff pixels go to a spare slot n_s
+        # (full-size arrays and weights instead of boolean selection: several times faster)
+        key = self.slot[labels.ravel()] * self.n_cells + self.cell  # (H*W,)
+        n = (n_s + 1) * self.n_cells
+        z = depth.ravel().astype(np.float64)
+        ok = np.isfinite(z) & (z > 0)
+        z = np.where(ok, z, 0.0)
+        count = np.bincount(key, minlength=n)[: n_s * self.n_cells].reshape(n_s, self.n_cells)
+        fcount = np.bincount(key, weights=ok, minlength=n)[: n_s * self.n_cells].reshape(n_s, self.n_cells)
+        sz = np.bincount(key, weights=z, minlength=n)[: n_s * self.n_cells]
+        sx = np.bincount(key, weights=z * self.du, minlength=n)[: n_s * self.n_cells] / camera.fx
+        sy = np.bincount(key, weights=z * self.dv, minlength=n)[: n_s * self.n_cells] / camera.fy
+        sums = np.stack([sx, sy, sz], axis=-1).reshape(n_s, self.n_cells, 3)
+        mask = count / self.pixels_per_cell[None, :] >= threshold  # (S, cells)
         with np.errstate(invalid="ignore", divide="ignore"):
-            mean = sums[s_idx] / fcount[s_idx][..., None]  # (S, cells, 3)
-        dist = np.linalg.norm(mean - ego[None, None, :], axis=-1)
-        dist = np.where(mask & (fcount[s_idx] > 0), dist, np.inf)
-        present = mask.any(axis=1)
-        min_dist = dist.min(axis=1) if dist.size else np.full(len(s_idx), np.inf)
-        masks = mask.reshape(len(s_idx), self.cells, self.cells).astype(np.uint8)
-        return masks, present.astype(np.uint8), min_dist.astype(np.float32)
-
-
-def pixel_points(camera: Camera, depth: np.ndarray) -> np.ndarray:
-    """(H, W, 3) 3D points of every pixel centre of a depth-like map."""
-    h, w = depth.shape
-    us, vs = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    return camera.unproject(us, vs, depth)
+            mean = sums / fcount[..., None]  # (S, cells, 3)
+        dist = np.linalg.norm(mean - np.asarray(ego, dtype=np.float64)[None, None, :], axis=-1)
+        dist = np.where(mask & (fcount > 0), dist, np.inf)
+        masks = mask.reshape(n_s, self.cells, self.cells).astype(np.uint8)
+        return masks, mask.any(axis=1).astype(np.uint8), dist.min(axis=1).astype(np.float32)
 
 
 # -- stage ---------------------------------------------------------------------
@@ -251,9 +255,7 @@ def run(ctx: StageContext) -> dict:
                 labels = cv2.resize(labels, (w, h), interpolation=cv2.INTER_NEAREST)
             ego = camera.unproject(ego_u, ego_v, dmap[ev, eu])  # (3,)
             ego_pos[f] = ego
-            points = pixel_points(camera, dmap)
-            masks[j], stuff_present[f], stuff_dist[f] = grid.stuff(labels, points, ego.astype(np.float64),
-                                                                   p.mask_threshold)
+            masks[j], stuff_present[f], stuff_dist[f] = grid.stuff(labels, dmap, camera, ego, p.mask_threshold)
             rows = order[bounds[f]:bounds[f + 1]]
             if rows.size:
                 boxes = cols["box"][rows] * np.array([sx, sy, sx, sy])
