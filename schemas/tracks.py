@@ -21,6 +21,9 @@ and top-K), one row each:
   frame, det_index, class, class_id, score, x1..y2, instance_id,
   track_id int64 (-1 if not in TRACKS_TABLE)
 
+Zarr array NUM_DETECTIONS (F,) int32: detections per sampled frame (F = the
+frames artifact's frame count, so frames with no detection are explicit).
+
 Group attrs: ATTR_* below.
 """
 from __future__ import annotations
@@ -83,6 +86,8 @@ DETECTIONS_SCHEMA = pa.schema(
         (COL_TRACK_ID, pa.int64()),
     ]
 )
+
+NUM_DETECTIONS = "num_detections"
 
 ATTR_PERCEPTION_SIZE = "perception_size"  # [W, H] of the boxes' pixel frame
 ATTR_SOURCE_SIZE = "source_size"  # [W, H]: scale boxes by source/perception for source px

@@ -206,6 +206,8 @@ def run(ctx: StageContext) -> dict:
     dets, tracks = track_clip(detector, embedder, images, source_frames, p.tracker(), max(1, p.batch_size))
     ctx.out.write_table(ts.DETECTIONS_TABLE, dets, schema=ts.DETECTIONS_SCHEMA)
     ctx.out.write_table(ts.TRACKS_TABLE, tracks, schema=ts.TRACKS_SCHEMA)
+    counts = np.bincount(dets.column(ts.COL_FRAME).to_numpy(), minlength=int(images.shape[0])).astype(np.int32)
+    ctx.out.write_array(ts.NUM_DETECTIONS, counts)  # (F,)
     ctx.out.set_attrs(
         **{
             ts.ATTR_PERCEPTION_SIZE: list(attrs[fs.ATTR_PERCEPTION_SIZE]),
