@@ -21,6 +21,7 @@ window).
 """
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -48,29 +49,50 @@ INDEX_SCHEMA = pa.schema([
 
 
 class _ChunkWriter:
-    """Fills a zarr array (F, H, W, 3) one WINDOW_CHUNK-frame chunk at a time."""
+    """Fills a zarr array (F, H, W, 3) one WINDOW_CHUNK-frame chunk at a time.
 
-    def __init__(self, array, n: int, h: int, w: int):
-        self.array, self.n = array, n
-        self.buf = np.zeros((FS.WINDOW_CHUNK, h, w, 3), np.uint8)  # one chunk
+    Two chunk buffers: while one is compressed and written by the `pool`
+    thread (Blosc releases the GIL), decoding fills the other, so encode and
+    decode overlap on two cores; memory stays at two chunks per array.
+    """
+
+    def __init__(self, array, n: int, h: int, w: int, pool):
+        self.array, self.n, self.pool = array, n, pool
+        self.bufs = [np.zeros((FS.WINDOW_CHUNK, h, w, 3), np.uint8) for _ in range(2)]  # 2 chunks
+        self.pending = [None, None]  # future writing bufs[i]
         self.chunk = 0
+
+    @property
+    def buf(self) -> np.ndarray:
+        return self.bufs[self.chunk % 2]
 
     def put(self, k: int, image: np.ndarray) -> None:
         while k >= (self.chunk + 1) * FS.WINDOW_CHUNK:
             self.flush()
         self.buf[k - self.chunk * FS.WINDOW_CHUNK] = image
 
+    def _write(self, lo: int, hi: int, buf: np.ndarray) -> None:
+        self.array[lo:hi] = buf[:hi - lo]
+        buf[:] = 0  # undecoded frames of the next use stay zero
+
     def flush(self) -> None:
         lo = self.chunk * FS.WINDOW_CHUNK
         hi = min(lo + FS.WINDOW_CHUNK, self.n)
+        i = self.chunk % 2
         if hi > lo:
-            self.array[lo:hi] = self.buf[:hi - lo]
-        self.buf[:] = 0
+            self.pending[i] = self.pool.submit(self._write, lo, hi, self.bufs[i])
         self.chunk += 1
+        nxt = self.pending[self.chunk % 2]
+        if nxt is not None:  # the buffer we are about to fill must be written out first
+            nxt.result()
+            self.pending[self.chunk % 2] = None
 
     def close(self) -> None:
         while self.chunk * FS.WINDOW_CHUNK < self.n:
             self.flush()
+        for f in self.pending:
+            if f is not None:
+                f.result()
 
 
 def run(ctx: StageContext) -> dict:
@@ -86,17 +108,18 @@ def run(ctx: StageContext) -> dict:
     mw, mh = (int(x) for x in p.model_size)
     rgb_p = ctx.out.create_array(FS.RGB_PERCEPTION, (n, ph, pw, 3), "uint8", (FS.WINDOW_CHUNK, ph, pw, 3))
     rgb_m = ctx.out.create_array(FS.RGB_MODEL, (n, mh, mw, 3), "uint8", (FS.WINDOW_CHUNK, mh, mw, 3))
-    out_p, out_m = _ChunkWriter(rgb_p, n, ph, pw), _ChunkWriter(rgb_m, n, mh, mw)
     decoded = np.zeros(n, bool)
     stats = V.DecodeStats()
-    for k, (img_p, img_m) in V.decode_sampled(video, wanted, [(pw, ph), (mw, mh)],
-                                              start_pts=meta.get("start_pts"), pts_step=meta.get("pts_step"),
-                                              stats=stats):
-        out_p.put(k, img_p)  # (ph, pw, 3) uint8
-        out_m.put(k, img_m)  # (mh, mw, 3) uint8
-        decoded[k] = True
-    out_p.close()
-    out_m.close()
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="frames-zarr") as pool:
+        out_p, out_m = _ChunkWriter(rgb_p, n, ph, pw, pool), _ChunkWriter(rgb_m, n, mh, mw, pool)
+        for k, (img_p, img_m) in V.decode_sampled(video, wanted, [(pw, ph), (mw, mh)],
+                                                  start_pts=meta.get("start_pts"),
+                                                  pts_step=meta.get("pts_step"), stats=stats):
+            out_p.put(k, img_p)  # (ph, pw, 3) uint8
+            out_m.put(k, img_m)  # (mh, mw, 3) uint8
+            decoded[k] = True
+        out_p.close()
+        out_m.close()
     lost = int(n - decoded.sum())
     if n and not decoded.any():
         raise VideoError(f"{video}: clip {clip.clip_id}: none of its {n} sampled frames could be decoded"

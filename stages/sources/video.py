@@ -316,7 +316,9 @@ def decode_sampled(path: str, wanted: Sequence[int], sizes: Sequence[tuple[int, 
             if k >= n_wanted:
                 break
             if int(wanted[k]) == index:
-                images = [frame.to_ndarray(width=w, height=h, format="rgb24") for (w, h) in sizes]
+                # AREA: the best swscale filter for downscaling, and the fastest here
+                images = [frame.to_ndarray(width=w, height=h, format="rgb24", interpolation="AREA")
+                          for (w, h) in sizes]
                 while k < n_wanted and int(wanted[k]) == index:
                     yield k, images
                     k += 1

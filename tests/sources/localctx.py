@@ -27,8 +27,10 @@ class LocalWriter:
         pq.write_table(table, os.path.join(self.root, f"{name}.parquet"))
 
     def create_array(self, name, shape, dtype, chunks, fill_value=0, attrs=None):
+        from pipeline.store import zarr_compressor  # same codec as the real store
+
         return self.group.create_array(name=name, shape=tuple(shape), dtype=dtype, chunks=tuple(chunks),
-                                       fill_value=fill_value)
+                                       fill_value=fill_value, compressors=zarr_compressor())
 
     def write_array(self, name, data, chunks=None, attrs=None):
         arr = self.create_array(name, data.shape, data.dtype, chunks or data.shape)

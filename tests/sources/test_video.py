@@ -70,6 +70,20 @@ def test_decode_from_middle_seeks_and_matches(tmp_path):
     assert [got[k] for k in range(len(idx))] == list(idx)
 
 
+@pytest.mark.parametrize("name,codec,preset", [("bframes.mp4", "libx264", "medium"),
+                                                ("matroska.mkv", "libx264", "medium"),
+                                                ("mpeg4.avi", "mpeg4", None), ("quicktime.mov", "libx264", "fast")])
+def test_containers_and_b_frames(tmp_path, name, codec, preset):
+    path = tmp_path / name
+    write_video(path, 200, fps=30, codec=codec, preset=preset or "ultrafast")
+    pr = V.probe(str(path))
+    idx = V.sample_indices(V.timeline_ms(pr), 3.0)
+    assert list(idx) == list(range(0, 200, 10))
+    for start in (0, 7):  # from the start and after a seek
+        got = decode_numbers(str(path), pr, idx[start:])
+        assert [got[k] for k in range(len(idx) - start)] == list(idx[start:])
+
+
 def test_timestamps_csv_wins_and_holes_are_interpolated(tmp_path):
     path = tmp_path / "v.mp4"
     write_video(path, 60, fps=30)

@@ -40,8 +40,12 @@ def read_number(img: np.ndarray, src_width: int = 320, src_height: int = 180) ->
 
 
 def write_video(path, n_frames: int, fps=30, width: int = 320, height: int = 180,
-                pts_ms=None, codec: str = "libx264", faststart: bool = False, gop: int = 30) -> None:
-    """Write n_frames numbered frames. pts_ms (list of ints) makes a VFR file."""
+                pts_ms=None, codec: str = "libx264", faststart: bool = False, gop: int = 30,
+                preset: str = "ultrafast") -> None:
+    """Write n_frames numbered frames. pts_ms (list of ints) makes a VFR file.
+
+    preset "ultrafast" has no B-frames; "medium" reorders frames (B-frames).
+    """
     import av
 
     options = {"movflags": "faststart"} if faststart else {}
@@ -50,7 +54,7 @@ def write_video(path, n_frames: int, fps=30, width: int = 320, height: int = 180
         stream = out.add_stream(codec, rate=rate)
         stream.width, stream.height = width, height
         stream.pix_fmt = "yuv420p"
-        stream.options = {"g": str(gop), "preset": "ultrafast"} if codec == "libx264" else {}
+        stream.options = {"g": str(gop), "preset": preset} if codec == "libx264" else {}
         if pts_ms is not None:
             stream.codec_context.time_base = Fraction(1, 1000)
         for i in range(n_frames):

@@ -1,0 +1,162 @@
+"""Benchmark: `frames` decode + sample + resize vs a bare OpenCV read loop; peak memory.
+
+Usage: .venv/bin/python bench/bench_frames.py [--minutes 10] [--fps 10] [--size 1280x720] [--repeat 3]
+
+Generates a synthetic H.264 video with PyAV/libx264 (cheap moving content;
+10 fps by default to keep generation short: the decode cost per frame is what
+matters, and the ratio is per source frame), then in one run, over the same
+file:
+
+  opencv   cv2.VideoCapture.read() of every frame (decode + BGR conversion)
+  pyav     a bare PyAV decode loop (no conversion), for reference
+  frames   the real stage (stages.frames.run) on one clip spanning the whole
+           video: decode every frame, convert+resize the 3 fps samples to
+           640x360 and 224x224, write Zarr chunks and the index
+
+and prints source frames/s and the frames/opencv ratio (goal >= 0.7).  Peak
+memory: the stage runs again in a fresh subprocess and reports ru_maxrss,
+next to the maxrss of a subprocess that only imports the same modules.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from fractions import Fraction
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def make_video(path: str, seconds: float, fps: int, width: int, height: int) -> None:
+    import av
+
+    n = int(seconds * fps)
+    yy, xx = np.mgrid[0:height, 0:width]
+    base = ((xx + yy) % 256).astype(np.uint8)
+    with av.open(path, "w") as out:
+        s = out.add_stream("libx264", rate=Fraction(fps))
+        s.width, s.height, s.pix_fmt = width, height, "yuv420p"
+        s.options = {"preset": "ultrafast", "g": str(2 * fps)}
+        for i in range(n):
+            img = np.empty((height, width, 3), np.uint8)
+            shifted = np.roll(base, 4 * i, axis=1)
+            img[..., 0], img[..., 1], img[..., 2] = shifted, base, (i % 256)
+            for p in s.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+                out.mux(p)
+        for p in s.encode():
+            out.mux(p)
+
+
+def bare_opencv(path: str) -> tuple[int, float]:
+    import cv2
+
+    cap = cv2.VideoCapture(path)
+    t = time.perf_counter()
+    n = 0
+    while True:
+        ok, _ = cap.read()
+        if not ok:
+            break
+        n += 1
+    cap.release()
+    return n, time.perf_counter() - t
+
+
+def bare_pyav(path: str) -> tuple[int, float]:
+    import av
+
+    t = time.perf_counter()
+    n = 0
+    with av.open(path) as c:
+        s = c.streams.video[0]
+        s.thread_type = "AUTO"
+        for _ in c.decode(s):
+            n += 1
+    return n, time.perf_counter() - t
+
+
+def list_clip(path: str, work: str):
+    from stages.sources.videos import VideosParams, VideosSource
+    from tests.sources.localctx import make_env
+
+    env = make_env(os.path.join(work, "wd"), work)
+    folder = os.path.dirname(path)
+    clips = VideosSource(VideosParams(path=folder, clip_seconds=3600.0), env).clips()
+    assert len(clips) == 1
+    return clips[0]
+
+
+def frames_stage(path: str, work: str) -> tuple[int, float, dict]:
+    import stages.frames as FR
+    from tests.sources.localctx import run_stage
+
+    clip = list_clip(path, work)
+    out = tempfile.mkdtemp(dir=work)
+    t = time.perf_counter()
+    summary, _, warnings = run_stage(FR.STAGE, clip, FR.FramesParams(), out)
+    dt = time.perf_counter() - t
+    assert not warnings, warnings
+    return int(clip.meta["n_frames"]), dt, summary
+
+
+def child(mode: str, path: str, work: str) -> None:
+    import stages.frames  # noqa: F401  same imports in both modes
+    import tests.sources.localctx  # noqa: F401
+    if mode == "run":
+        frames_stage(path, work)
+    print(json.dumps({"maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--minutes", type=float, default=10.0)
+    ap.add_argument("--fps", type=int, default=10)
+    ap.add_argument("--size", default="1280x720")
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--child", nargs=3, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        return child(*args.child)
+    w, h = (int(x) for x in args.size.split("x"))
+    work = tempfile.mkdtemp(prefix="bench_frames_")
+    vdir = os.path.join(work, "videos")
+    os.makedirs(vdir)
+    path = os.path.join(vdir, "drive.mp4")
+    t = time.perf_counter()
+    make_video(path, args.minutes * 60, args.fps, w, h)
+    print(f"video: {args.minutes:g} min, {w}x{h}, {args.fps} fps, H.264 ultrafast, "
+          f"{os.path.getsize(path) / 1e6:.1f} MB (generated in {time.perf_counter() - t:.0f} s)")
+    print(f"cpu cores visible: {os.cpu_count()}")
+    bare_opencv(path)  # warm the page cache
+    best = {}
+    for _ in range(args.repeat):  # interleaved, best of N: the machine may be shared
+        for name, fn in (("opencv", bare_opencv), ("pyav", bare_pyav), ("frames", frames_stage)):
+            res = fn(path, work) if name == "frames" else fn(path)
+            if name not in best or res[1] < best[name][1]:
+                best[name] = res
+    (n_cv, t_cv), (n_av, t_av), (n_fr, t_fr, summary) = best["opencv"], best["pyav"], best["frames"]
+    print(f"best of {args.repeat}; load average {os.getloadavg()[0]:.1f}")
+    print(f"{'loop':<8} {'frames':>7} {'seconds':>8} {'src frames/s':>13}")
+    for name, n, dt in (("opencv", n_cv, t_cv), ("pyav", n_av, t_av), ("frames", n_fr, t_fr)):
+        print(f"{name:<8} {n:>7} {dt:>8.2f} {n / dt:>13.1f}")
+    print(f"frames / bare opencv speed ratio: {(n_fr / t_fr) / (n_cv / t_cv):.2f}x (goal >= 0.7x); "
+          f"sampled frames written: {summary['frames']}")
+    rss = {}
+    for mode in ("imports", "run"):
+        res = subprocess.run([sys.executable, __file__, "--child", mode, path, work], capture_output=True,
+                             text=True, check=True)
+        rss[mode] = json.loads(res.stdout.strip().splitlines()[-1])["maxrss_mb"]
+    held = summary["frames"] * (640 * 360 + 224 * 224) * 3 / 1e6
+    print(f"peak RSS (ru_maxrss): frames stage {rss['run']:.0f} MB; imports alone {rss['imports']:.0f} MB; "
+          f"holding the clip's sampled frames in RAM would need {held:.0f} MB more")
+
+
+if __name__ == "__main__":
+    main()
