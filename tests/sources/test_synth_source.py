@@ -1,0 +1,48 @@
+"""The `synth` source: params mirror the generator's, a complete release is reused, HDD reader path."""
+from __future__ import annotations
+
+import dataclasses
+import os
+import shutil
+
+import pytest
+
+from schemas import synth as SY
+from stages.sources import synth as S
+from stages.sources.errors import SourceError
+from tests.sources.hddfix import SESSION_B
+from tests.sources.localctx import make_env
+
+
+def test_params_have_generator_and_clip_keys():
+    names = {f.name for f in dataclasses.fields(S.Params)}
+    assert {"sessions", "seed", "size", "fps", "duration"} <= names
+    assert {"sample_fps", "window", "clip_seconds"} <= names
+
+
+def test_release_dir_depends_on_generator_params_only():
+    a = S.Params()
+    b = dataclasses.replace(a, seed=a.seed + 1)
+    c = dataclasses.replace(a, clip_seconds=60.0)
+    assert S.release_hash(a) != S.release_hash(b)
+    assert S.release_hash(a) == S.release_hash(c)  # clip cutting does not regenerate the data
+
+
+def test_complete_release_is_listed_through_the_hdd_reader(hdd_release, tmp_path):
+    env = make_env(tmp_path / "wd", tmp_path, name="demo")
+    src = S.SynthSource(S.Params(clip_seconds=10.0), env)
+    shutil.copytree(hdd_release, src.root)  # stands for an already generated release
+    os.makedirs(os.path.join(src.root, "ground_truth", SESSION_B))
+    open(os.path.join(src.root, SY.SUCCESS_MARKER), "w").close()
+    clips = src.clips()
+    assert {c.source for c in clips} == {"demo"} and all(c.meta["kind"] == "synth" for c in clips)
+    gt = {c.session: c.meta["ground_truth_dir"] for c in clips}
+    assert gt[SESSION_B] == os.path.join(src.root, "ground_truth", SESSION_B)
+    assert sum(v is None for v in gt.values()) == 1
+
+
+@pytest.mark.skipif(S.generate is not None, reason="the generator exists: nothing to report")
+def test_missing_generator_is_a_clear_error(tmp_path):
+    env = make_env(tmp_path / "wd", tmp_path, name="demo")
+    with pytest.raises(SourceError, match="stages.synth.generate is not available"):
+        S.SynthSource(S.Params(), env).clips()
