@@ -46,7 +46,7 @@ def normalize(value: Any, where: str = "value") -> Any:
         return str(value)
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         return {f.name: normalize(getattr(value, f.name), f"{where}.{f.name}") for f in dataclasses.fields(value)}
-    if isinstance(value, Mapping):
+    if isinstance(value, dict) or isinstance(value, Mapping):
         out = {}
         for k in value:
             if not isinstance(k, str):
@@ -108,13 +108,14 @@ def _strip_docstrings(source: str) -> str:
 
 
 def fingerprint_inputs(*, stage: str, version: str, code: str, params: Any, backend: str | None,
-                       schema_version: str, upstream: Iterable[tuple[str, str, str]]) -> dict:
-    """The dict that is hashed; it is stored in the manifest so `explain` can diff it."""
+                       schema_version: str, upstream: Iterable[tuple[str, str, str]],
+                       params_normalized: bool = False) -> dict:
+    """The dict that is hashed (plain JSON types); stored in the manifest so `explain` can diff it."""
     return {
         "stage": stage,
         "version": version,
         "code": code,
-        "params": normalize(params, f"{stage}.params"),
+        "params": params if params_normalized else normalize(params, f"{stage}.params"),
         "backend": backend,
         "schema_version": schema_version,
         "upstream": sorted([list(u) for u in upstream]),
@@ -122,7 +123,10 @@ def fingerprint_inputs(*, stage: str, version: str, code: str, params: Any, back
 
 
 def fingerprint_of(inputs: Mapping[str, Any]) -> str:
-    return digest(inputs)
+    """sha256 of `fingerprint_inputs(...)`, which is already plain JSON (no second normalisation:
+    this runs once per (stage, clip), 16,000 times for 2,000 clips)."""
+    return hashlib.sha256(json.dumps(inputs, sort_keys=True, separators=(",", ":"),
+                                     ensure_ascii=True).encode()).hexdigest()
 
 
 class FileIdentity:

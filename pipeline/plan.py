@@ -14,7 +14,7 @@ from typing import Iterable, Mapping, Sequence
 
 from pipeline.catalog import Catalog
 from pipeline.errors import StageGraphError, UnknownStageError
-from pipeline.fingerprint import code_hash, fingerprint_inputs, fingerprint_of
+from pipeline.fingerprint import code_hash, fingerprint_inputs, fingerprint_of, normalize
 from pipeline.stage import ALL_CLIPS, SOURCE, Clip, Stage
 from pipeline.store import Store
 
@@ -127,13 +127,14 @@ def compute_nodes(graph: StageGraph, catalog: Catalog, clips: Sequence[Clip],
         stage = graph[name]
         config = catalog.stages[name]
         code = code_hash([stage.run.__module__, *stage.code])
+        params = normalize(config.params, f"{name}.params")
         selected = [c for c in clips if stage.splits is None or c.split in stage.splits]
 
         def make(clip_id: str, upstream_fps: list[tuple[str, str, str]], upstream: list[tuple[str, str]],
                  clip: Clip | None = None, fan: tuple[Clip, ...] = ()) -> None:
-            inputs = fingerprint_inputs(stage=name, version=stage.version, code=code, params=config.params,
+            inputs = fingerprint_inputs(stage=name, version=stage.version, code=code, params=params,
                                         backend=config.backend, schema_version=stage.schema_version,
-                                        upstream=upstream_fps)
+                                        upstream=upstream_fps, params_normalized=True)
             nodes[(name, clip_id)] = Node(name, clip_id, fingerprint_of(inputs), inputs, tuple(upstream), clip, fan)
 
         if stage.fan_in:
@@ -178,11 +179,13 @@ def node_states(nodes: Mapping[tuple[str, str], Node], store: Store,
                 stages: Iterable[str]) -> dict[tuple[str, str], str]:
     """fresh / stale / missing / failed for each node of `stages`, one listing per stage."""
     states = {}
+    by_stage: dict[str, list[Node]] = {}
+    for node in nodes.values():
+        by_stage.setdefault(node.stage, []).append(node)
     for stage in stages:
         listing = store.scan_stage(stage)
-        for (s, clip_id), node in nodes.items():
-            if s != stage:
-                continue
+        for node in by_stage.get(stage, ()):
+            s, clip_id = node.stage, node.clip_id
             found = listing.get(clip_id, {})
             kinds = found.get(node.fingerprint, set())
             if "manifest" in kinds:

@@ -118,11 +118,15 @@ class Store:
                 for entry in os.scandir(clip.path):
                     if entry.name.endswith(LOCK_SUFFIX):
                         entries.setdefault(entry.name[: -len(LOCK_SUFFIX)], set()).add("lock")
-                    elif entry.is_dir() and not entry.name.startswith("."):
+                    elif not entry.name.startswith("."):
+                        try:
+                            names = os.listdir(entry.path)  # one call answers both questions
+                        except NotADirectoryError:
+                            continue
                         kinds = entries.setdefault(entry.name, set())
-                        if os.path.exists(os.path.join(entry.path, MANIFEST)):
+                        if MANIFEST in names:
                             kinds.add("manifest")
-                        if os.path.exists(os.path.join(entry.path, FAILURE)):
+                        if FAILURE in names:
                             kinds.add("failure")
             return out
         try:
