@@ -185,7 +185,7 @@ class Project:
                 fingerprint=node.fingerprint, inputs=node.inputs, upstream=tuple(upstream), stage_config=config,
                 store=self.store, clip=node.clip, clips=node.clips, scratch_root=scratch_root,
                 force=node.stage in force, lock_wait_s=lock_wait_s, show_progress=progress,
-                code_version=code_version))
+                code_version=code_version, in_process=scheduler == "sync"))
             keys.append(node.key)
             deps[node.key] = [nodes[u].key for u in node.upstream if u in planned]
             if stage.gpu and config.device == "cuda":

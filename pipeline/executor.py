@@ -56,6 +56,7 @@ class TaskSpec:
     lock_wait_s: float = 3600.0
     show_progress: bool = False
     code_version: str = ""
+    in_process: bool = False  # sync scheduler: the task may use every core
 
 
 _stage_cache: dict[tuple[str, str], Stage] = {}
@@ -97,7 +98,9 @@ def execute_task(spec: TaskSpec, *upstream_results: Mapping) -> dict:
                 stage=spec.stage, fingerprint=spec.fingerprint, params=spec.stage_config.params,
                 backend=spec.stage_config.backend, device=spec.stage_config.device,
                 inputs=_inputs(spec, stage), out=writer, scratch=scratch, clip=spec.clip, clips=spec.clips,
-                log=logging.getLogger(f"stages.{spec.stage}"), show_progress=spec.show_progress)
+                log=logging.getLogger(f"stages.{spec.stage}"), show_progress=spec.show_progress,
+                # a Dask worker runs one task per core; a fan-in task usually runs alone, so it gets them all
+                threads=(os.cpu_count() or 1) if (spec.in_process or stage.fan_in) else 1)
             summary = stage.run(ctx) or {}
         except BaseException as exc:  # noqa: BLE001 - recorded, then the run goes on
             if isinstance(exc, (KeyboardInterrupt, SystemExit)):

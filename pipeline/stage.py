@@ -121,3 +121,4 @@ class StageContext:
     clips: tuple[Clip, ...] = ()
     log: logging.Logger = field(default_factory=lambda: logging.getLogger("pipeline.stage"))
     show_progress: bool = True
+    threads: int = 1  # CPU threads this task may use (all cores in-process or for a fan-in task)
