@@ -166,6 +166,16 @@ def show(catalog_path, stage, clip) -> None:
     click.echo(json.dumps({k: v for k, v in manifest.items() if k != "inputs"}, indent=1, sort_keys=True))
 
 
+@cli.command()
+@click.option("--markdown", is_flag=True, help="Print the reference as Markdown (docs/CATALOG.md).")
+def params(markdown) -> None:
+    """Every source kind's and stage's catalog keys with types and defaults."""
+    from pipeline.catalog import catalog_reference
+    module = importlib.import_module(project_module_name())
+    text = catalog_reference(module.stages(), module.sources())
+    click.echo(text if markdown else text.replace("`", ""))
+
+
 def _add_project_commands() -> None:
     module = importlib.import_module(project_module_name())
     for command in module.commands():

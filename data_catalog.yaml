@@ -1,0 +1,26 @@
+# Default catalog: the embedded SynthHDD demo with the `sim` perception backends and the
+# `tiny` model on the CPU (what `make demo` runs). Reference: docs/CATALOG.md.
+store: ./cache                  # fsspec URL; ${ENV_VARS} interpolated
+
+sources:
+  demo:
+    kind: synth                 # keys mirror `pipeline synth` flags
+    sessions: 24
+    seed: 0
+    size: [640, 360]
+    fps: 10
+    duration: 40
+  # mine: {kind: videos, path: ${VIDEOS}, labels: ${VIDEOS}/labels.parquet}
+  # hdd:  {kind: hdd, root: ${HDD_ROOT}}
+
+stages:
+  frames:       {params: {fps: 3, perception_size: [640, 360], model_size: [224, 224]}}
+  labels:       {params: {label_offset: 0}}
+  tracks:       {backend: sim, device: cpu}
+  segmentation: {backend: sim}
+  depth:        {backend: sim, device: cpu}
+  unproject:    {params: {position: auto}}
+  graphs:       {params: {top_k: 20}}
+  train:        {device: cpu, params: {config: tiny}}
+  score:        {device: cpu, params: {windows: test2}}
+  evaluate:     {params: {}}
