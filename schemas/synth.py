@@ -92,7 +92,7 @@ COUNTERFACTUAL_COLUMNS = (
     "ego_stops_without",   # bool
     "causal",              # bool (= not ego_stops_without)
 )
-CF_TOLERANCE_S = 1.0
+CF_TOLERANCE_S = 0.5
 CF_SAMPLE_FPS = 3.0
 
 # dense maps returned by SessionTruth.render

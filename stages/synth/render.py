@@ -1,0 +1,300 @@
+"""Numpy + OpenCV renderer: ground by ray casting into the ground tile, boxes by z-buffer.
+
+Design note
+-----------
+One function renders both the video frame (colour) and the ground truth
+(semantic labels, depth, instance ids), so the two can never disagree about
+geometry.  The ground is the flat plane z = 0: each pixel's ray is intersected
+with it and the top-down tile (world.ground_tile) is sampled by cv2.remap.
+Everything else is an oriented box (a vehicle, a person, a building are a few
+boxes each).  Front-facing faces are clipped against the near plane, filled
+with cv2.fillConvexPoly into their bounding rectangle, and merged through an
+inverse-depth buffer: for a planar face 1/z is affine in (u, v), so a face's
+exact per-pixel depth costs one broadcast add.  Depth is camera z in metres;
+sky is schemas.synth.SKY_DEPTH_M.
+
+Photometric effects (lighting preset, exposure, colour gains, sensor noise)
+apply to the colour frame only.
+"""
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from schemas.labelspace import LABEL_INDEX
+from schemas.synth import SKY_DEPTH_M
+from stages.synth import world as W
+from stages.synth.camera import Pose
+
+NEAR = 0.15  # m: near clipping plane
+
+# unit-cube corners (sx, sy, sz) and faces (convex quads, outward normal)
+_CORNERS = np.array([[-1, -1, -1], [1, -1, -1], [1, 1, -1], [-1, 1, -1],
+                     [-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1]], np.float64)
+_FACES = np.array([[0, 3, 2, 1], [4, 5, 6, 7], [1, 2, 6, 5], [0, 4, 7, 3], [2, 3, 7, 6], [0, 1, 5, 4]])
+_NORMALS = np.array([[0, 0, -1], [0, 0, 1], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]], np.float64)
+
+
+@dataclass(frozen=True)
+class Lighting:
+    name: str
+    sun: tuple[float, float, float]   # unit vector towards the sun (world)
+    ambient: float
+    diffuse: float
+    tint: tuple[float, float, float]  # BGR gains
+    sky_top: tuple[int, int, int]
+    sky_horizon: tuple[int, int, int]
+
+
+LIGHTINGS = {
+    "sunny": Lighting("sunny", (0.45, -0.35, 0.82), 0.55, 0.5, (1.0, 1.0, 1.0), (200, 140, 80), (235, 215, 190)),
+    "overcast": Lighting("overcast", (0.1, 0.1, 0.99), 0.75, 0.2, (1.0, 0.98, 0.96), (185, 180, 175),
+                         (215, 212, 208)),
+    "dusk": Lighting("dusk", (-0.8, 0.3, 0.25), 0.38, 0.45, (0.75, 0.85, 1.05), (120, 80, 90), (110, 150, 230)),
+}
+
+
+@dataclass
+class BoxSet:
+    """Oriented boxes: centre (M, 3) world m, half extents (M, 3) in the box frame
+    (along heading, left, up), yaw (M,) rad, colour (M, 3) uint8 BGR, label (M,) uint8,
+    inst (M,) int32 (0 = stuff), lamp (M,) int32 index into the lamp colours or -1."""
+
+    center: np.ndarray
+    half: np.ndarray
+    yaw: np.ndarray
+    colour: np.ndarray
+    label: np.ndarray
+    inst: np.ndarray
+    lamp: np.ndarray
+
+    @staticmethod
+    def concat(sets: list["BoxSet"]) -> "BoxSet":
+        sets = [s for s in sets if len(s.center)]
+        if not sets:
+            return BoxSet(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3), np.uint8),
+                          np.zeros(0, np.uint8), np.zeros(0, np.int32), np.zeros(0, np.int32))
+        return BoxSet(*[np.concatenate([getattr(s, f) for s in sets]) for f in
+                        ("center", "half", "yaw", "colour", "label", "inst", "lamp")])
+
+    def corners(self) -> np.ndarray:
+        """(M, 8, 3) world corners."""
+        loc = _CORNERS[None] * self.half[:, None, :]
+        c, s = np.cos(self.yaw)[:, None], np.sin(self.yaw)[:, None]
+        x = c * loc[..., 0] - s * loc[..., 1]
+        y = s * loc[..., 0] + c * loc[..., 1]
+        return np.stack([x, y, loc[..., 2]], -1) + self.center[:, None, :]
+
+
+def _clip_near(poly: np.ndarray) -> np.ndarray:
+    """Sutherland-Hodgman clip of a (k, 3) camera-frame polygon against z >= NEAR."""
+    out = []
+    n = len(poly)
+    for i in range(n):
+        a, b = poly[i], poly[(i + 1) % n]
+        ina, inb = a[2] >= NEAR, b[2] >= NEAR
+        if ina:
+            out.append(a)
+        if ina != inb:
+            t = (NEAR - a[2]) / (b[2] - a[2])
+            out.append(a + t * (b - a))
+    return np.array(out) if out else np.zeros((0, 3))
+
+
+def render(K: np.ndarray, size: tuple[int, int], pose: Pose, boxes: BoxSet, lamp_bgr: np.ndarray,
+           seed: int = 0, lighting: Lighting = LIGHTINGS["sunny"], truth: bool = False,
+           colour: bool = True, ground: bool = True) -> dict:
+    """Render one frame.
+
+    Returns a dict with ``image`` (H, W, 3) uint8 BGR before photometric noise (if colour)
+    and, if truth, ``semantic`` (H, W) uint8, ``depth`` (H, W) float32 m, ``instance``
+    (H, W) int32.
+    """
+    width, height = size
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    if not ground:  # objects alone (silhouettes): no ground, no sky
+        invz = np.zeros((height, width), np.float32)
+        img = np.zeros((height, width, 3), np.uint8) if colour else None
+        sem = np.zeros((height, width), np.uint8)
+        inst = np.zeros((height, width), np.int32)
+        return _draw_boxes(K, size, pose, boxes, lamp_bgr, lighting, truth, colour, invz, img, sem, inst)
+    tile_col, tile_lab = W.ground_tile(seed)
+    # Camera-frame ray of pixel (u, v) is ((u-cx)/fx, (v-cy)/fy, 1); its world z component is
+    # affine in (u, v), so the ground's inverse depth -rz/h is exact from two broadcast vectors.
+    Rt = pose.R.astype(np.float64)  # rows: camera axes in world coords; world ray = Rt.T @ ray_c
+    us = (np.arange(width, dtype=np.float64) - cx) / fx
+    vs = (np.arange(height, dtype=np.float64) - cy) / fy
+    h = float(pose.C[2])
+    rz_u = (Rt[0, 2] * us).astype(np.float32)[None, :]
+    rz_v = (Rt[1, 2] * vs + Rt[2, 2]).astype(np.float32)[:, None]
+    invz = np.maximum(-(rz_u + rz_v) / np.float32(h), np.float32(0.0))   # (H, W) 1/m, 0 = sky
+    ground2 = invz > np.float32(1e-6)
+    # tile coordinates are smooth (projective) in (u, v): compute them at half resolution
+    # relative to the tile period the camera is in, and let remap's BORDER_WRAP wrap them
+    hw, hh = (width + 1) // 2, (height + 1) // 2
+    us2 = (np.arange(hw, dtype=np.float64) * 2 + 0.5 - cx) / fx
+    vs2 = (np.arange(hh, dtype=np.float64) * 2 + 0.5 - cy) / fy
+    per = W.TILE_PERIOD
+    ox, oy = np.floor(pose.C[0] / per) * per, np.floor(pose.C[1] / per) * per
+    def comp(i):
+        return ((Rt[0, i] * us2).astype(np.float32)[None, :] + (Rt[1, i] * vs2 + Rt[2, i]).astype(np.float32)[:, None])
+    rx, ry, rz = comp(0), comp(1), comp(2)
+    t = np.float32(h) / np.maximum(-rz, np.float32(h / 300.0))   # m along the ray, clamped at 300 m
+    inv_res = np.float32(1.0 / W.TILE_RES)
+    mapx = ((np.float32(pose.C[0] - ox) + t * rx) * inv_res - np.float32(0.5))
+    mapy = ((np.float32(pose.C[1] - oy) + t * ry) * inv_res - np.float32(0.5))
+    mapx = cv2.resize(mapx, (width, height), interpolation=cv2.INTER_LINEAR)
+    mapy = cv2.resize(mapy, (width, height), interpolation=cv2.INTER_LINEAR)
+    out: dict = {}
+    img = None
+    if colour:
+        img = cv2.remap(tile_col, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+        gain = lighting.ambient + lighting.diffuse * max(0.0, lighting.sun[2])
+        img = cv2.transform(img, np.diag(np.array(lighting.tint) * min(gain, 1.2)))
+        cv2.copyTo(_sky(width, height, lighting), (~ground2).view(np.uint8), img)
+    if truth:
+        sem = cv2.remap(tile_lab, mapx, mapy, cv2.INTER_NEAREST, borderMode=cv2.BORDER_WRAP)
+        sem[~ground2] = LABEL_INDEX["sky"]
+        inst = np.zeros((height, width), np.int32)
+    else:
+        sem = inst = None
+    return _draw_boxes(K, size, pose, boxes, lamp_bgr, lighting, truth, colour, invz, img, sem, inst)
+
+
+def _draw_boxes(K, size, pose, boxes, lamp_bgr, lighting, truth, colour, invz, img, sem, inst) -> dict:
+    """Draw the boxes over the given buffers (see render)."""
+    width, height = size
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    out: dict = {}
+    # ------------------------------------------------------------------ boxes
+    if len(boxes.center):
+        cw = boxes.corners()                     # (M, 8, 3) world
+        cc = pose.to_cam(cw)                     # (M, 8, 3) camera
+        z = cc[..., 2]
+        front = z > NEAR
+        zc = np.maximum(z, NEAR)
+        u = cc[..., 0] / zc * fx + cx
+        v = cc[..., 1] / zc * fy + cy
+        anyfront = front.any(1)
+        allfront = front.all(1)
+        off = (u.max(1) < -1) | (u.min(1) > width) | (v.max(1) < -1) | (v.min(1) > height)
+        keep = np.nonzero(anyfront & ~(allfront & off))[0]
+        if len(keep):
+            kc, ks = np.cos(boxes.yaw[keep]), np.sin(boxes.yaw[keep])
+            # world normals (K, 6, 3)
+            nw = np.stack([kc[:, None] * _NORMALS[None, :, 0] - ks[:, None] * _NORMALS[None, :, 1],
+                           ks[:, None] * _NORMALS[None, :, 0] + kc[:, None] * _NORMALS[None, :, 1],
+                           np.broadcast_to(_NORMALS[None, :, 2], (len(keep), 6))], -1)
+            fc = cw[keep][:, _FACES].mean(2)                              # (K, 6, 3) face centres
+            facing = ((fc - pose.C) * nw).sum(-1) < 0                    # (K, 6)
+            sun = np.array(lighting.sun)
+            shades = lighting.ambient + lighting.diffuse * np.clip(nw @ sun, 0, 1)  # (K, 6)
+            lamp = boxes.lamp[keep]
+            base = boxes.colour[keep].astype(np.float64)
+            if len(lamp_bgr):
+                base[lamp >= 0] = lamp_bgr[lamp[lamp >= 0]]
+            shades[lamp >= 0] = 1.0
+            fcol = np.clip(base[:, None, :] * shades[..., None], 0, 255).astype(np.uint8)  # (K, 6, 3)
+            uv = np.stack([u[keep], v[keep]], -1)                        # (K, 8, 2)
+            if colour:
+                # painter's algorithm, far to near by distance to the box's nearest point
+                rel = pose.C[None, :2] - boxes.center[keep, :2]
+                lx = np.abs(kc * rel[:, 0] + ks * rel[:, 1]) - boxes.half[keep, 0]
+                ly = np.abs(-ks * rel[:, 0] + kc * rel[:, 1]) - boxes.half[keep, 1]
+                dist = np.hypot(np.maximum(lx, 0), np.maximum(ly, 0))
+                order = np.argsort(-dist, kind="stable")
+                fpts = np.ascontiguousarray(np.round(uv * 16).astype(np.int32)[:, _FACES])       # (K, 6, 4, 2)
+                cols = fcol.tolist()
+                ko, fo = np.nonzero(facing[order])
+                for k, f in zip(order[ko].tolist(), fo.tolist()):
+                    m = keep[k]
+                    if allfront[m]:
+                        pts = fpts[k, f]
+                    else:
+                        poly = _clip_near(cc[m][_FACES[f]])
+                        if len(poly) < 3:
+                            continue
+                        pts = np.round(np.stack([poly[:, 0] / poly[:, 2] * fx + cx,
+                                                 poly[:, 1] / poly[:, 2] * fy + cy], -1) * 16).astype(np.int32)
+                    cv2.fillConvexPoly(img, pts, cols[k][f], lineType=cv2.LINE_8, shift=4)
+            if truth:
+                nc = nw @ pose.R.T                                            # (K, 6, 3) camera normals
+                for k, m in enumerate(keep):
+                    for f in np.nonzero(facing[k])[0]:
+                        poly = cc[m][_FACES[f]]
+                        if allfront[m]:
+                            pu, pv = uv[k, _FACES[f], 0], uv[k, _FACES[f], 1]
+                        else:
+                            poly = _clip_near(poly)
+                            if len(poly) < 3:
+                                continue
+                            pu = poly[:, 0] / poly[:, 2] * fx + cx
+                            pv = poly[:, 1] / poly[:, 2] * fy + cy
+                        x0, x1 = max(int(np.floor(pu.min())), 0), min(int(np.ceil(pu.max())) + 1, width)
+                        y0, y1 = max(int(np.floor(pv.min())), 0), min(int(np.ceil(pv.max())) + 1, height)
+                        if x1 <= x0 or y1 <= y0:
+                            continue
+                        mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+                        pts = np.round(np.stack([pu - x0, pv - y0], -1) * 16).astype(np.int32)
+                        cv2.fillConvexPoly(mask, pts, 1, lineType=cv2.LINE_8, shift=4)
+                        # face plane n.X = d (camera coords): 1/z is affine in (u, v)
+                        n_c = nc[k, f]
+                        d = float(n_c @ poly[0])
+                        if abs(d) < 1e-9:
+                            continue
+                        a = n_c[0] / (fx * d)
+                        b = n_c[1] / (fy * d)
+                        c0 = (n_c[2] - n_c[0] * cx / fx - n_c[1] * cy / fy) / d
+                        iz = (np.arange(x0, x1, dtype=np.float32) * np.float32(a))[None, :] + \
+                             (np.arange(y0, y1, dtype=np.float32) * np.float32(b) + np.float32(c0))[:, None]
+                        zb = invz[y0:y1, x0:x1]
+                        hit = (mask != 0) & (iz > zb)
+                        zb[hit] = iz[hit]
+                        sem[y0:y1, x0:x1][hit] = boxes.label[m]
+                        inst[y0:y1, x0:x1][hit] = boxes.inst[m]
+    if colour:
+        out["image"] = img
+    if truth:
+        with np.errstate(divide="ignore"):
+            depth = np.where(invz > 1.0 / SKY_DEPTH_M, 1.0 / np.maximum(invz, 1e-12), SKY_DEPTH_M)
+        out["semantic"] = sem
+        out["depth"] = depth.astype(np.float32)
+        out["instance"] = inst
+    return out
+
+
+@functools.lru_cache(maxsize=16)
+def _sky(width: int, height: int, lighting: Lighting) -> np.ndarray:
+    """(H, W, 3) uint8 vertical sky gradient."""
+    t = np.linspace(0.0, 1.0, height)[:, None]
+    top, hor = np.array(lighting.sky_top, float), np.array(lighting.sky_horizon, float)
+    g = (top * (1 - t) + hor * t).astype(np.uint8)[:, None, :]
+    return np.ascontiguousarray(np.broadcast_to(g, (height, width, 3)))
+
+
+class Photometric:
+    """Exposure drift, colour gains and sensor noise, seeded per session.
+
+    Noise comes from a small bank of precomputed frames (random offsets per
+    frame) because drawing fresh Gaussian noise per pixel costs more than the
+    whole render.
+    """
+
+    def __init__(self, size: tuple[int, int], seed: int, sigma: float = 3.0):
+        w, h = size
+        rng = np.random.default_rng(seed)
+        self.rng = rng
+        bank = rng.normal(0, sigma, (4, h, w, 3))
+        self.pos = np.clip(bank, 0, 255).astype(np.uint8)
+        self.neg = np.clip(-bank, 0, 255).astype(np.uint8)
+        self.gains = 1.0 + rng.uniform(-0.06, 0.06, 3)
+
+    def apply(self, img: np.ndarray, exposure: float) -> np.ndarray:
+        g = self.gains * exposure
+        img = cv2.transform(img, np.diag(g))
+        k = int(self.rng.integers(0, len(self.pos)))
+        img = cv2.add(img, self.pos[k])
+        return cv2.subtract(img, self.neg[(k + 1) % len(self.neg)])
