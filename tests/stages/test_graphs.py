@@ -202,8 +202,8 @@ def synth_catalog(root, depth=None, unproject=None):
             "frames": {"params": {"fps": 3, "perception_size": [320, 180]}},
             "tracks": {"backend": "sim"},
             "segmentation": {"backend": "sim"},
-            "depth": depth or {"backend": "sim"},
-            "unproject": unproject or {"params": {"position": "center"}},
+            "depth": depth if depth is not None else {"backend": "sim"},
+            "unproject": unproject if unproject is not None else {"params": {"position": "center"}},
             "graphs": {},
         },
     }
@@ -283,24 +283,43 @@ def test_synth_3d_positions_close_to_ground_truth_agents(synth_run):
 
 @pytest.mark.slow
 def test_synth_graph_indicators_agree_with_ground_truth_distances(synth_run):
-    """THING_ADJ between true-positive nodes vs 1[ground-truth distance <= mu_thing]."""
-    agree = total = 0
+    """Spatial indicators from the graphs' node positions vs the same indicator on ground truth.
+
+    Nodes: the ego plus every true-positive Thing node.  Ground truth: the agents'
+    3D centres and, for the ego, the exact flat-ground point under the
+    middle-bottom pixel.  Thresholds from 5 to 40 m so that both connected and
+    unconnected pairs occur (the tiny clips hold few objects).
+    """
+    from stages.graphs import adjacency
+    from stages.perception.camera import camera_from_dict
+
+    agree = total = positives = 0
     for clip in synth_run.clips():
         g = synth_run.reader("graphs", clip.clip_id)
-        mu = g.attrs()[G.ATTR_MU_THING]
         tid = np.asarray(g.array(G.NODE_TRACK_ID)[:])
+        pos = np.asarray(g.array(G.NODE_POS)[:])
         adj = np.asarray(g.array(G.THING_ADJ)[:])
+        mu_default = g.attrs()[G.ATTR_MU_THING]
+        cam = camera_from_dict(synth_run.reader("depth", clip.clip_id).attrs()[D.ATTR_CAMERA])
+        w, h = cam.size
+        ego_gt = cam.unproject(np.array(float(w // 2)), np.array(float(h - 1)), cam.ground_depth(np.array(h - 1.0)))
         df = _matched_positions(synth_run, clip)
         for frame, group in df.groupby("frame"):
-            slot = {t: s for s, t in enumerate(tid[frame]) if t >= 0}
-            gt = {r.track_id: np.array([r.gx, r.gy, r.gz]) for r in group.itertuples()}
-            ids = [t for t in gt if t in slot]
-            for a in range(len(ids)):
-                for b in range(a + 1, len(ids)):
-                    want = np.linalg.norm(gt[ids[a]] - gt[ids[b]]) <= mu
-                    agree += int(bool(adj[frame, slot[ids[a]], slot[ids[b]]]) == want)
-                    total += 1
-    assert total >= 10
+            slots = [0] + [int(np.flatnonzero(tid[frame] == t)[0]) for t in group.track_id if (tid[frame] == t).any()]
+            gt = np.vstack([ego_gt] + [np.array([r.gx, r.gy, r.gz]) for r in group.itertuples()
+                                       if (tid[frame] == r.track_id).any()])
+            est = pos[frame, slots]
+            valid = np.ones((1, len(slots)), bool)
+            # the stored indicator is the one the positions give at the default threshold
+            np.testing.assert_array_equal(adj[frame][np.ix_(slots, slots)], adjacency(est[None], valid, mu_default)[0])
+            iu = np.triu_indices(len(slots), 1)
+            for mu in (5.0, 10.0, 20.0, 40.0):
+                a = adjacency(est[None], valid, mu)[0][iu]
+                b = adjacency(gt[None], valid, mu)[0][iu]
+                agree += int((a == b).sum())
+                total += a.size
+                positives += int(b.sum())
+    assert total >= 40 and 0 < positives < total, (total, positives)
     assert agree / total >= 0.85, (agree, total)
 
 
@@ -332,3 +351,22 @@ def test_synth_ground_plane_and_relative_depth_variants(synth_run, tmp_path_fact
     assert g.attrs()[G.ATTR_DEPTH_KIND] == D.KIND_RELATIVE
     assert (g.attrs()[G.ATTR_MU_THING], g.attrs()[G.ATTR_MU_STUFF]) == (3.0, 0.6)
     assert rel_project.reader("depth", clip.clip_id).attrs()[D.ATTR_QUANTITY] == D.QUANTITY_INVERSE_DEPTH
+
+
+@pytest.mark.slow
+def test_synth_sim_segmentation_and_depth_follow_ground_truth(synth_run):
+    """Sim segmentation = ground truth up to its noise model; sim depth = ground truth (float16)."""
+    from schemas import segmentation as SG
+
+    clip = synth_run.clips()[0]
+    truth = _truth(clip)
+    index = synth_run.reader("frames", clip.clip_id).table(FR.INDEX_TABLE).to_pandas()
+    labels = synth_run.reader("segmentation", clip.clip_id).array(SG.LABEL_MAP)
+    depth = synth_run.reader("depth", clip.clip_id).array(D.DEPTH)
+    accuracy = []
+    for f in range(0, len(index), 5):
+        gt = truth.render(int(index[FR.COL_SOURCE_FRAME].iloc[f]), size=(320, 180))
+        accuracy.append(float((np.asarray(labels[f]) == gt["semantic"]).mean()))
+        np.testing.assert_allclose(np.asarray(depth[f], np.float32), np.minimum(gt["depth"], 1000.0), rtol=1e-3)
+    # 1 px boundary wobble and 2 % region flips: most pixels keep their label, but not all
+    assert 0.9 <= np.mean(accuracy) < 1.0, accuracy
