@@ -1,11 +1,13 @@
 """Benchmark: `frames` decode + sample + resize vs a bare OpenCV read loop; peak memory.
 
-Usage: .venv/bin/python bench/bench_frames.py [--minutes 10] [--fps 10] [--size 1280x720] [--repeat 3]
+Usage: .venv/bin/python bench/bench_frames.py [--minutes 10] [--fps 10] [--size 1280x720]
+                                               [--speed-minutes 2] [--speed-fps 30] [--repeat 3]
 
-Generates a synthetic H.264 video with PyAV/libx264 (cheap moving content;
-10 fps by default to keep generation short: the decode cost per frame is what
-matters, and the ratio is per source frame), then in one run, over the same
-file:
+Generates synthetic H.264 videos with PyAV/libx264 (cheap moving content):
+a throughput video at HDD's 30 fps (2 min by default; at 3 fps sampling one
+source frame in ten is converted, as on HDD) and a memory video of 10 min at
+1280x720 (10 fps by default only to keep generation short).  Throughput, in
+one run over the same file:
 
   opencv   cv2.VideoCapture.read() of every frame (decode + BGR conversion)
   pyav     a bare PyAV decode loop (no conversion), for reference
@@ -120,20 +122,29 @@ def main() -> None:
     ap.add_argument("--fps", type=int, default=10)
     ap.add_argument("--size", default="1280x720")
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--speed-minutes", type=float, default=2.0)
+    ap.add_argument("--speed-fps", type=int, default=30)
     ap.add_argument("--child", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         return child(*args.child)
     w, h = (int(x) for x in args.size.split("x"))
     work = tempfile.mkdtemp(prefix="bench_frames_")
-    vdir = os.path.join(work, "videos")
-    os.makedirs(vdir)
-    path = os.path.join(vdir, "drive.mp4")
-    t = time.perf_counter()
-    make_video(path, args.minutes * 60, args.fps, w, h)
-    print(f"video: {args.minutes:g} min, {w}x{h}, {args.fps} fps, H.264 ultrafast, "
-          f"{os.path.getsize(path) / 1e6:.1f} MB (generated in {time.perf_counter() - t:.0f} s)")
+    paths = {}
+    for kind, minutes, fps in (("speed", args.speed_minutes, args.speed_fps), ("memory", args.minutes, args.fps)):
+        vdir = os.path.join(work, kind)
+        os.makedirs(vdir)
+        paths[kind] = path = os.path.join(vdir, "drive.mp4")
+        t = time.perf_counter()
+        make_video(path, minutes * 60, fps, w, h)
+        print(f"{kind} video: {minutes:g} min, {w}x{h}, {fps} fps, H.264 ultrafast, "
+              f"{os.path.getsize(path) / 1e6:.1f} MB (generated in {time.perf_counter() - t:.0f} s)")
     print(f"cpu cores visible: {os.cpu_count()}")
+    path = paths["speed"]
+    warm = os.path.join(work, "warm")
+    os.makedirs(warm)
+    make_video(os.path.join(warm, "w.mp4"), 8, 30, w, h)
+    frames_stage(os.path.join(warm, "w.mp4"), work)  # imports, codec and Zarr setup out of the timings
     bare_opencv(path)  # warm the page cache
     best = {}
     for _ in range(args.repeat):  # interleaved, best of N: the machine may be shared
@@ -150,12 +161,14 @@ def main() -> None:
           f"sampled frames written: {summary['frames']}")
     rss = {}
     for mode in ("imports", "run"):
-        res = subprocess.run([sys.executable, __file__, "--child", mode, path, work], capture_output=True,
-                             text=True, check=True)
+        res = subprocess.run([sys.executable, __file__, "--child", mode, paths["memory"], work],
+                             capture_output=True, text=True, check=True)
         rss[mode] = json.loads(res.stdout.strip().splitlines()[-1])["maxrss_mb"]
-    held = summary["frames"] * (640 * 360 + 224 * 224) * 3 / 1e6
-    print(f"peak RSS (ru_maxrss): frames stage {rss['run']:.0f} MB; imports alone {rss['imports']:.0f} MB; "
-          f"holding the clip's sampled frames in RAM would need {held:.0f} MB more")
+    n_mem = int(args.minutes * 60 * 3)
+    held = n_mem * (640 * 360 + 224 * 224) * 3 / 1e6
+    print(f"peak RSS (ru_maxrss) on the {args.minutes:g}-min video as one clip ({n_mem} sampled frames): "
+          f"frames stage {rss['run']:.0f} MB; imports alone {rss['imports']:.0f} MB; holding the sampled "
+          f"frames in RAM would need {held:.0f} MB more")
 
 
 if __name__ == "__main__":
