@@ -1,0 +1,134 @@
+"""Scoring latency per window vs number of tracklets: batched 1+N vs the one-at-a-time loop.
+
+Prints one row per (config, tracklets, mode): median seconds per window over
+`--reps` repetitions (after one warm-up), speed-up over the loop, and the peak
+resident memory above the pre-call level (sampled every 5 ms from
+/proc/self/statm, so it includes the 1+N input copies and the activations).
+
+Both paths produce the same numbers (tests/stages/test_score.py); this only
+times them.  Windows are T=20 frames at 224x224 with the tracklets present in
+every frame (the worst case for the interventions).
+
+    .venv/bin/python bench/bench_score.py                       # tiny + paper, CPU
+    .venv/bin/python bench/bench_score.py --configs tiny --chunks 1 4 8 21 --threads 2
+    .venv/bin/python bench/bench_score.py --device cuda --configs paper
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import threading
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from schemas.graphs import EGO_TRACK_ID, EMPTY_TRACK_ID  # noqa: E402
+from stages.driver_model.batch import WindowBatch  # noqa: E402
+from stages.driver_model.config import ModelConfig  # noqa: E402
+from stages.driver_model.model import build_model  # noqa: E402
+from stages.scoring.droid import score_window_batched, score_window_sequential  # noqa: E402
+
+PAGE = os.sysconf("SC_PAGE_SIZE")
+
+
+class PeakRSS:
+    """Peak RSS (bytes) above the level at entry, sampled in a thread."""
+
+    def __enter__(self):
+        self.base = self.peak = self._rss()
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+        return self
+
+    @staticmethod
+    def _rss() -> int:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * PAGE
+
+    def _run(self):
+        while not self._stop.wait(0.005):
+            self.peak = max(self.peak, self._rss())
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._t.join()
+        self.peak = max(self.peak, self._rss())
+        self.delta = self.peak - self.base
+
+
+def make_window(cfg: ModelConfig, n_tracks: int, size: int = 224, seed: int = 0) -> WindowBatch:
+    g = torch.Generator().manual_seed(seed)
+    t, n = cfg.frames, cfg.top_k + 1
+    box = torch.zeros(1, t, n, 4)
+    box[:, :, 0] = torch.tensor([0.0, 0.0, size, size])
+    tid = torch.full((1, t, n), EMPTY_TRACK_ID, dtype=torch.int64)
+    tid[:, :, 0] = EGO_TRACK_ID
+    valid = torch.zeros(1, t, n, dtype=torch.bool)
+    valid[:, :, 0] = True
+    for j in range(min(n_tracks, cfg.top_k)):
+        xy = (size - 40) * torch.rand(2, generator=g)
+        box[0, :, 1 + j] = torch.cat([xy, xy + 30])
+        tid[0, :, 1 + j] = 100 + j
+        valid[0, :, 1 + j] = True
+    return WindowBatch(
+        frames=torch.randint(0, 256, (1, t, size, size, 3), generator=g, dtype=torch.uint8),
+        mask=torch.ones(1, t, size, size), node_box=box, node_valid=valid, node_track_id=tid,
+        thing_adj=torch.ones(1, t, n, n), stuff_mask=(torch.rand(1, t, cfg.num_stuff, 28, 28, generator=g) < .3).float(),
+        stuff_adj=torch.ones(1, t, cfg.num_stuff), intention=torch.tensor([-1]), response=torch.tensor([-1]))
+
+
+def timed(fn, reps: int, device: str):
+    fn()  # warm-up (allocator, cudnn autotune)
+    times, peak = [], 0
+    for _ in range(reps):
+        with PeakRSS() as mem:
+            if device == "cuda":
+                torch.cuda.synchronize()
+                torch.cuda.reset_peak_memory_stats()
+            t0 = time.perf_counter()
+            fn()
+            if device == "cuda":
+                torch.cuda.synchronize()
+        times.append(time.perf_counter() - t0)
+        peak = max(peak, torch.cuda.max_memory_allocated() if device == "cuda" else mem.delta)
+    return statistics.median(times), peak
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--configs", nargs="+", default=["tiny", "paper"])
+    ap.add_argument("--tracklets", nargs="+", type=int, default=[1, 5, 10, 20])
+    ap.add_argument("--chunks", nargs="+", type=int, default=[4, 8, 21])
+    ap.add_argument("--reps", type=int, default=3, help="repetitions for tiny")
+    ap.add_argument("--paper-reps", type=int, default=1)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    print(f"device={args.device} threads={torch.get_num_threads()} torch={torch.__version__}")
+    print(f"{'config':6} {'N':>3} {'mode':10} {'s/window':>9} {'s/interv':>9} {'speedup':>8} {'peak MiB':>9}")
+    for name in args.configs:
+        cfg = ModelConfig.named(name)
+        torch.manual_seed(0)
+        model = build_model(cfg).eval().to(args.device)
+        reps = args.reps if name == "tiny" else args.paper_reps
+        for n in args.tracklets:
+            window = make_window(cfg, n)
+            loop_s, loop_mem = timed(lambda: score_window_sequential(model, window, args.device), reps, args.device)
+            rows = [("loop", loop_s, loop_mem)]
+            for chunk in args.chunks:
+                s, mem = timed(lambda: score_window_batched(model, window, chunk, args.device), reps, args.device)
+                rows.append((f"batch{chunk}", s, mem))
+            for mode, s, mem in rows:
+                print(f"{name:6} {n:>3} {mode:10} {s:9.3f} {s / (n + 1):9.3f} {loop_s / s:8.2f} "
+                      f"{mem / 2**20:9.0f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
