@@ -29,6 +29,7 @@ Files (all per session)
   LIGHTS_TABLE one row per (frame, signalized approach in range): intersection
                i, j, approach (N/E/S/W heading of the traffic it controls),
                state (green / yellow / red)
+  ROUTE_TABLE  the ego's planned path (ROUTE_COLUMNS)
   CONSTRAINTS_TABLE one row per frame: what bound the ego's speed (kind:
                none / lead / crossing / light / sign / deviate, agent id or -1)
   COUNTERFACTUAL_TABLE see COUNTERFACTUAL_COLUMNS: for each Stop (or Deviate)
@@ -36,7 +37,8 @@ Files (all per session)
                re-simulation of the ego without that object (other agents keep
                their trajectories: they do not react to the ego).
                ego_stops_without: the ego still stops/deviates within
-               CF_TOLERANCE_S of that frame; causal = not ego_stops_without.
+               CF_TOLERANCE_S of that frame, within CF_SAME_PLACE_M of the factual
+               ego position; causal = not ego_stops_without.
 """
 from __future__ import annotations
 
@@ -49,6 +51,7 @@ APPEARANCE_TABLE = "appearance.parquet"
 LIGHTS_TABLE = "lights.parquet"
 CONSTRAINTS_TABLE = "constraints.parquet"
 COUNTERFACTUAL_TABLE = "counterfactual.parquet"
+ROUTE_TABLE = "route.parquet"    # the ego's planned path: ROUTE_COLUMNS every ~1 m
 SUCCESS_MARKER = "_SUCCESS"      # written last at the release root
 SUMMARY_FILE = "synth_summary.json"  # release root: params + counts
 
@@ -68,9 +71,12 @@ AGENT_COLUMNS = (
     "frame", "instance_id", "class", "x", "y", "z", "yaw", "length", "width", "height",
     "speed_mps",
 )
-APPEARANCE_COLUMNS = ("instance_id", "class", "kind", "parts")
+APPEARANCE_COLUMNS = ("instance_id", "class", "kind", "role", "parts")  # role: "risk" if designed causal
 
 LIGHTS_COLUMNS = ("frame", "i", "j", "approach", "state")
+# s: arc length (m); x, y: lane centre line (world m); offset: the factual leftward shift
+# around parked vehicles (m); the ego centre is at (x, y) + offset * left normal
+ROUTE_COLUMNS = ("s", "x", "y", "offset")
 CONSTRAINT_COLUMNS = ("frame", "kind", "agent_id")
 
 # boxes returned by SessionTruth.boxes
@@ -93,6 +99,7 @@ COUNTERFACTUAL_COLUMNS = (
     "causal",              # bool (= not ego_stops_without)
 )
 CF_TOLERANCE_S = 0.5
+CF_SAME_PLACE_M = 15.0  # a counterfactual stop farther than this from the factual ego is another stop
 CF_SAMPLE_FPS = 3.0
 
 # dense maps returned by SessionTruth.render

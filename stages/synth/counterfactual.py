@@ -9,7 +9,10 @@ the ego, so removing k changes nothing else).  The re-simulation starts
 CF_LEAD_S before the event from the factual ego state (and stop-sign waiting
 state) and runs a little past the event; no rendering is involved.
 ``ego_stops_without`` = the re-simulated ego is in a Stop or Deviate event
-within CF_TOLERANCE_S of the frame; ``causal`` = not that.
+within CF_TOLERANCE_S of the frame AND is still within CF_SAME_PLACE_M of where
+the factual ego was (a stop 50 m further on, at a red light the ego would only
+have reached without the lead car, is a different stop, not this one);
+``causal`` = not that.
 """
 from __future__ import annotations
 
@@ -69,9 +72,19 @@ def resimulate(plan, removed: int, k0: int, k1: int) -> tuple[PL.EgoTrace, np.nd
     return cf, EV.responding_at(evs, len(cf.v))
 
 
+def stops_without(plan, cf: PL.EgoTrace, responding: np.ndarray, k: int) -> bool:
+    """Does the counterfactual ego still stop/deviate here (see module docstring)?"""
+    tol = int(round(S.CF_TOLERANCE_S / DT))
+    n = len(responding)
+    lo, hi = max(k - tol, 0), min(k + tol + 1, n)
+    idx = np.nonzero(responding[lo:hi])[0] + lo
+    if not len(idx):
+        return False
+    return bool((np.abs(cf.s[idx] - plan.trace.s[k]) < S.CF_SAME_PLACE_M).any())
+
+
 def counterfactual_table(plan, stim: list, ego: pd.DataFrame, boxes_at, fps: float) -> pd.DataFrame:
     rows = []
-    tol = int(round(S.CF_TOLERANCE_S / DT))
     n = plan.n_steps
     ms = ego["timestamp_ms"].to_numpy()
     for ei, e in enumerate(stim):
@@ -84,14 +97,13 @@ def counterfactual_table(plan, stim: list, ego: pd.DataFrame, boxes_at, fps: flo
         k1 = min(e.k1 + int(CF_TAIL_S / DT), n)
         cache = {}
         for iid in objects:
-            cache[iid] = resimulate(plan, iid, k0, k1)[1]
+            cache[iid] = resimulate(plan, iid, k0, k1)
         for f in frames:
             k = int(round(ms[f] / 1000.0 / DT))
             q = min(max(k - e.k0, 0), len(e.risk) - 1)
             for r in per_frame[f].itertuples(index=False):
-                resp = cache[int(r.instance_id)]
-                lo, hi = max(k - tol, 0), min(k + tol + 1, n)
-                stops = bool(resp[lo:hi].any())
+                cf, resp = cache[int(r.instance_id)]
+                stops = stops_without(plan, cf, resp, k)
                 rows.append((ei, e.response, int(f), int(ms[f]), int(r.instance_id), r._1, r.x1, r.y1, r.x2, r.y2,
                              r.visible_fraction, int(r.instance_id) == int(e.risk[q]), stops, not stops))
     if not rows:

@@ -82,7 +82,7 @@ def stimulus_events(trace, cls_of: dict) -> list[StimulusEvent]:
             continue
         first, last = a + slow[0], a + slow[-1]
         k0 = first
-        while k0 > a and trace.a[k0 - 1] < -0.3:
+        while k0 > a and trace.a[k0 - 1] < -0.5:
             k0 -= 1
         k1 = last
         while k1 < b and trace.v[k1 + 1] < RESUME_MPS:
@@ -153,9 +153,10 @@ def goal_events(legs, trace) -> list[tuple[str, float, float]]:
     for leg in legs:
         if leg.s_cw is not None and leg.midblock == "crosswalk_ped":
             add("crosswalk passing", leg.s_cw - 30.0, leg.s_cw + 4.0)
-        if leg.lane_change is not None:
-            s0, s1, side = leg.lane_change
-            add(f"{side} lane change", s0 - 3.0, s1 + 2.0)
+        for ch in [leg.lane_change] + list(getattr(leg, "extra_changes", [])):
+            if ch is not None:
+                s0, s1, side = ch
+                add(f"{side} lane change", s0 - 3.0, s1 + 2.0)
         front = EGO_LENGTH / 2
         if leg.maneuver == "L":
             add("left turn", leg.s_line - 18.0 - front, leg.s_exit)
@@ -164,4 +165,11 @@ def goal_events(legs, trace) -> list[tuple[str, float, float]]:
         else:
             add("intersection passing", leg.s_line - 15.0 - front, leg.s_exit + 2.0)
     out.sort(key=lambda e: e[1])
-    return out
+    # one intention at a time: an event ends where the next one starts
+    clipped = []
+    for q, (name, t0, t1) in enumerate(out):
+        if q + 1 < len(out):
+            t1 = min(t1, out[q + 1][1])
+        if t1 - t0 >= 0.5:
+            clipped.append((name, t0, t1))
+    return clipped

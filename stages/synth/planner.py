@@ -264,7 +264,7 @@ def simulate(route: Route, ag: AgentArrays, world, n: int, removed: frozenset = 
                     after = inside[r, tin:]
                     t_out = HORIZON[tin + int(np.argmin(after))] if not after.all() else np.inf
                     slack = 1.2 if is_person[ia[r]] else 0.6
-                    if t_out < t_arrive - slack:
+                    if t_out < t_arrive - slack and aid not in yielding:
                         continue   # it will be gone before the ego gets there
                     if tin > 0 and aid not in yielding:
                         t_clear = (max(gap, 0.0) + 2 * e_along[r, tin] + EGO_LENGTH + 1.0) / max(v, 0.5)

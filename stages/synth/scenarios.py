@@ -32,7 +32,7 @@ from stages.synth.agents import DT, Agent
 from stages.synth.paths import (LEFT_OF, OPPOSITE, RIGHT_OF, Path, fwd_vec, lane_change_points, lane_offset,
                                 lane_point, right_vec, turn_points)
 
-MIDBLOCK_CYCLE = ("congestion", "parked", "congestion", "parked", "none", "congestion", "parked")
+MIDBLOCK_CYCLE = ("congestion", "parked", "parked", "congestion", "parked", "congestion", "none")
 INTERSECTION_CYCLE = ("turn_ped", "cross_vehicle", "red_light", "left_yield", "turn_ped", "stop_sign",
                       "cross_vehicle", "green_pass", "left_yield")
 
@@ -57,6 +57,7 @@ class Leg:
     s_cw: float | None = None          # mid-block crosswalk
     lane_change: tuple | None = None   # (s_from, s_to, 'left'/'right')
     control: str = W.UNCONTROLLED
+    extra_changes: list = field(default_factory=list)  # further lane changes in the block
 
 
 @dataclass
@@ -78,13 +79,14 @@ def _lane_from(h: str, lane: int) -> int:
 def build_route(rng: np.random.Generator, session_index: int, length_needed: float):
     """Ego path and legs.  Scenario choice cycles with the session index."""
     h, i, j, lane = "N", 0, 0, 1
-    start_along = -100.0
+    start_along = -150.0
     pts = [lane_point(i, j, h, lane, start_along)]
     s_acc = 0.0
     legs = []
+    extra_changes = []
     visited = set()
     k = 0
-    mb_off = session_index * 3
+    mb_off = session_index
     el_off = session_index * 2
 
     def add(new_pts):
@@ -96,10 +98,10 @@ def build_route(rng: np.random.Generator, session_index: int, length_needed: flo
 
     while s_acc < length_needed:
         element = INTERSECTION_CYCLE[(el_off + k) % len(INTERSECTION_CYCLE)]
-        midblock = "none" if k == 0 else MIDBLOCK_CYCLE[(mb_off + k) % len(MIDBLOCK_CYCLE)]
+        midblock = MIDBLOCK_CYCLE[(mb_off + k) % len(MIDBLOCK_CYCLE)]
         # mid-block crosswalk on this block?  (only N-S roads, see world.has_midblock_crosswalk)
         jb = j - 1 if h == "N" else j
-        cw = h in ("N", "S") and W.has_midblock_crosswalk(i, jb) and k > 0
+        cw = h in ("N", "S") and W.has_midblock_crosswalk(i, jb)
         if cw and rng.random() < 0.8:
             midblock = "crosswalk_ped"
         # maneuver
@@ -119,10 +121,18 @@ def build_route(rng: np.random.Generator, session_index: int, length_needed: flo
             man = "S" if man != "S" else "R"
         h_out = {"S": h, "L": LEFT_OF[h], "R": RIGHT_OF[h]}[man]
         lane_need = {"L": 0, "R": 1}.get(man, lane if rng.random() < 0.6 else 1 - lane)
-        if midblock == "parked" and lane != 1:
-            midblock = "congestion"
-        s_block = s_acc if k == 0 else s_acc  # pts[-1] is the block start
+        s_block = s_acc  # pts[-1] is the block start
         block_start_along = start_along if k == 0 else W.STOP_LINE
+        early_change = None
+        if midblock == "parked" and lane != 1:
+            # the parked vehicle is at the right curb: move to the right lane first
+            p_lc = lane_point(i, j, h, lane, -W.BLOCK + W.STOP_LINE + 6.0)
+            add([p_lc])
+            s_lc0 = s_acc
+            seg = lane_change_points(p_lc, h, lane_offset(1) - lane_offset(lane), 20.0)[1:]
+            add(seg)
+            early_change = (s_lc0, s_acc, "right")
+            lane = 1
         lane_change = None
         base = np.array([i * W.BLOCK, j * W.BLOCK])
         # straight to the lane-change point (block-local along from intersection (i, j))
@@ -145,6 +155,9 @@ def build_route(rng: np.random.Generator, session_index: int, length_needed: flo
         s_cw = None
         if cw:
             s_cw = s_block + (W.MIDBLOCK_CW - block_start_along) if k > 0 else None
+        if early_change is not None:
+            lane_change = early_change if lane_change is None else lane_change
+            extra_changes.append(early_change)
         control = {"red_light": W.SIGNAL, "green_pass": W.SIGNAL, "left_yield": W.SIGNAL,
                    "turn_ped": W.SIGNAL if rng.random() < 0.6 else W.UNCONTROLLED,
                    "stop_sign": W.STOP, "cross_vehicle": W.UNCONTROLLED}[element]
@@ -158,6 +171,8 @@ def build_route(rng: np.random.Generator, session_index: int, length_needed: flo
         # note: the next block starts at the exit point (along = +STOP_LINE of the previous one)
         del base
     add([lane_point(i, j, h, lane, -W.STOP_LINE)])
+    for leg in legs:
+        leg.extra_changes = [c for c in extra_changes if leg.s_block <= c[0] < leg.s_line and c != leg.lane_change]
     return Path.from_points(np.array(pts)), legs
 
 
@@ -174,11 +189,14 @@ class Builder:
         self.world_seed = seed
 
     # ----------------------------------------------------------------- helpers
-    def add(self, cls: str, kind: str, path: Path, s: np.ndarray, role: str = "") -> Agent:
+    def appearance(self, cls: str) -> dict:
+        look = {"person": AG.make_person, "bicycle": AG.make_cyclist}
+        return look[cls](self.rng) if cls in look else AG.make_vehicle(self.rng, cls)
+
+    def add(self, cls: str, kind: str, path: Path, s: np.ndarray, role: str = "", app: dict | None = None) -> Agent:
         if np.all(np.isnan(s)):
             return None
-        look = {"person": AG.make_person, "bicycle": AG.make_cyclist}
-        app = look[cls](self.rng) if cls in look else AG.make_vehicle(self.rng, cls)
+        app = self.appearance(cls) if app is None else app
         a = Agent(iid=self.next_id, cls=cls, kind=kind, path=path, s=s, role=role, **app)
         self.next_id += 1
         self.agents.append(a)
@@ -236,7 +254,7 @@ def build_session(seed: int, session_index: int, duration: float, world_seed: in
         if s_from is None or old is None:
             tr = PL.simulate(route, ag, spec_now, n, v_init=9.0)
         else:
-            k0 = max(int(t_at(old, s_from) / DT) - 40, 0)
+            k0 = min(max(int(t_at(old, s_from) / DT) - 40, 0), n - 1)
             tr = PL.simulate(route, ag, spec_now, n, k0=k0, s_init=float(old.s[k0]), v_init=float(old.v[k0]),
                              sign_state=PL.sign_state_at(route, old, k0))
             tr = PL.merge(old, tr, k0)
@@ -267,9 +285,9 @@ def build_session(seed: int, session_index: int, duration: float, world_seed: in
             c = spec.cycle_s
             green = c / 2 - 4.0
             if leg.element == "red_light":
-                off = light_offset_for(spec, leg.heading, ta - 3.0, c - 8.5)
+                off = light_offset_for(spec, leg.heading, ta - 3.0, c - 6.5)
             else:
-                off = light_offset_for(spec, leg.heading, ta, 5.0)
+                off = light_offset_for(spec, leg.heading, ta, 8.0)
             offsets.append((leg.i, leg.j, off))
         if leg.control != W.UNCONTROLLED:
             controls.append(PL.Control(leg.s_line, leg.control, leg.i, leg.j, leg.heading))
@@ -303,7 +321,7 @@ def _ego_lane_path(path: Path, s0: float, s1: float, extend: float, heading_end:
 
 def _congestion(b: Builder, path: Path, leg: Leg, trace):
     rng = b.rng
-    s_in = leg.s_block + 3.0
+    s_in = max(leg.s_block + 3.0, 45.0)  # windows need ~7 s of history
     t0 = t_at(trace, s_in)
     k0 = min(int(t0 / DT), b.n - 1)
     v = float(max(trace.v[k0], 6.0))
@@ -312,7 +330,7 @@ def _congestion(b: Builder, path: Path, leg: Leg, trace):
     s0 = (trace.s[k0] - leg.s_block) + gap0 + PL.EGO_LENGTH
     t_brake = t0 + float(rng.uniform(0.8, 2.0))
     decel = float(rng.uniform(2.6, 3.6))
-    hold = float(rng.uniform(2.5, 5.0))
+    hold = float(rng.uniform(1.5, 4.0))
     t_stop = t_brake + v / decel
     plan = [(0.0, v, 1.0), (t_brake, 0.0, decel), (t_stop + hold, 8.0, 1.5), (t_stop + hold + 6, 14.0, 1.0)]
     s = AG.schedule(b.n, t0, s0, v, plan, s_end=lp.length - 1)
@@ -513,11 +531,18 @@ def _cross_vehicle(b: Builder, path: Path, leg: Leg, trace):
     jn = int(np.argmin(np.abs(lat)))
     s_conf = float(ss[jn])
     along_c = float((pp[jn] - cp.pts[0]) @ fwd_vec(hc))
-    t_conf = t_at(trace, s_conf - PL.EGO_LENGTH / 2 - 2.0)
-    cls = "bicycle" if rng.random() < 0.15 else b.vehicle_cls(0.5)
-    v = float(rng.uniform(2.2, 3.2))
-    s = b.timed_on_path(cp, along_c, t_conf + float(rng.uniform(0.0, 1.0)), v)
-    b.add(cls, "cross", cp, s, role="risk")
+    # it waits at its own line (the cross street yields) and pulls out when the ego is
+    # about 10 m short of the conflict, so the ego has to stop and let it pass
+    t_enter = t_at(trace, s_conf - PL.EGO_LENGTH / 2 - 10.0)
+    cls = "bicycle" if rng.random() < 0.15 else b.vehicle_cls(0.4)
+    app = b.appearance(cls)
+    s_wait = 90.0 - W.STOP_LINE - app["length"] / 2 - 0.3
+    d_enter = max(along_c - (PL.EGO_WIDTH / 2 + 0.4) - app["width"] / 2 - (s_wait + app["length"] / 2), 0.5)
+    a_go = float(rng.uniform(1.2, 1.8))
+    t_go = t_enter + float(rng.uniform(-0.4, 0.4)) - np.sqrt(2 * d_enter / a_go)
+    plan = [(0.0, 0.0, 2.0), (t_go, 9.0, a_go)]
+    s = AG.schedule(b.n, max(t_go - 20.0, 0.0), s_wait, 0.0, plan, s_end=cp.length - 1)
+    b.add(cls, "cross", cp, s, role="risk", app=app)
 
 
 def _left_yield(b: Builder, path: Path, leg: Leg, trace):

@@ -120,6 +120,7 @@ def appearance_table(plan: SC.SessionPlan) -> pd.DataFrame:
         "instance_id": np.array([a.iid for a in plan.agents], np.int64),
         "class": [a.cls for a in plan.agents],
         "kind": [a.kind for a in plan.agents],
+        "role": [a.role for a in plan.agents],
         "parts": [json.dumps([[p[0], list(p[1]), *[round(float(x), 4) for x in p[2:]]] for p in a.parts])
                   for a in plan.agents],
     })
@@ -187,6 +188,12 @@ def write_session(root: str, info: SessionInfo, params) -> dict:
     write_parquet(ego[list(S.CAN_COLUMNS)], os.path.join(sdir, HL.CAN_FILE))
     write_parquet(agents, os.path.join(gdir, S.AGENTS_TABLE))
     write_parquet(app[list(S.APPEARANCE_COLUMNS)], os.path.join(gdir, S.APPEARANCE_TABLE))
+    path = plan.route.path
+    sub = np.arange(0, len(path.s), max(int(round(1.0 / (path.s[1] - path.s[0]))), 1))
+    from stages.synth.planner import AgentArrays, deviation_offsets
+    off, _ = deviation_offsets(path, AgentArrays.build(plan.agents, plan.n_steps), set())
+    write_parquet(pd.DataFrame({"s": path.s[sub], "x": path.pts[sub, 0], "y": path.pts[sub, 1], "offset": off[sub]}),
+                  os.path.join(gdir, S.ROUTE_TABLE))
     ego[["frame", "timestamp_ms"]].to_csv(os.path.join(sdir, HL.TIMESTAMPS_FILE), index=False)
     tr = plan.trace
     kf = np.clip(np.round(ego["timestamp_ms"].to_numpy() / 1000.0 / DT).astype(int), 0, len(tr.s) - 1)
