@@ -113,7 +113,7 @@ def main() -> None:
 
     from pipeline.api import Project
 
-    for store in ("store_sync", "store_dask1", "store_dask2"):
+    for store in ("store_sync", "store_dask1", "store_dask2"):  # fresh stores: every stage runs
         shutil.rmtree(root / store, ignore_errors=True)
     t0 = time.time()
     project = Project.from_dict(catalog(root, "store_sync", args), base_dir=str(root))
@@ -145,7 +145,7 @@ def main() -> None:
                                            depth={"backend": "hf", "params": {"model_dir": depth_dir,
                                                                                "calibrate": False}}),
                                    base_dir=str(root))
-            r3 = p3.run(until="depth", scheduler="sync")
+            r3 = p3.run(until="unproject", scheduler="sync")
             assert r3.ok, r3.failures
             show("hf tiny random models (SegFormer / DPT), CPU, 1 thread", stage_rates(p3, r3, ("segmentation", "depth")))
 

@@ -93,8 +93,12 @@ class Camera:
         return np.stack([a, b, np.ones_like(a)], axis=-1)
 
     def unproject(self, u, v, depth) -> np.ndarray:
-        """3D points (..., 3) in camera coords: depth * K^-1 [u v 1] (paper eq.)."""
-        return self.rays(u, v) * np.asarray(depth, dtype=np.float64)[..., None]
+        """3D points (..., 3) in camera coords: depth * K^-1 [u v 1] (paper eq.).
+
+        Non-finite depth gives non-finite points (callers mark them invalid).
+        """
+        with np.errstate(invalid="ignore"):
+            return self.rays(u, v) * np.asarray(depth, dtype=np.float64)[..., None]
 
     # -- flat ground --------------------------------------------------------
     def ground_depth(self, v) -> np.ndarray:
