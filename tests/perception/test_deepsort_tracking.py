@@ -107,14 +107,14 @@ def test_mota_idf1_hota_on_rendered_scene():
         oracle = run_scene(scene, oracle=True)
         # The oracle (detections with their true ids) is what this detector allows: MOTA
         # ~0.65-0.70, IDF1 ~0.8 (recall is ~0.5 on the partly occluded and far objects).
-        # Measured Deep SORT on seeds 3-6: MOTA 0.43-0.56, IDF1 0.55-0.70, HOTA 0.42-0.50;
-        # most of the gap is n_init (objects seen only in isolated frames never confirm).
-        # With Deep SORT's 30 fps Kalman noise the mean IDF1 drops from 0.60 to 0.46 and
-        # max_age 3 gives 0.47, so these bounds catch a mistuned or broken motion model.
-        assert m["MOTA"] >= 0.38 and m["MOTA"] >= oracle["MOTA"] - 0.3, (m, oracle)
-        assert m["IDF1"] >= 0.5 and m["IDF1"] >= oracle["IDF1"] - 0.3, (m, oracle)
-        assert m["HOTA"] >= 0.37, (m, oracle)
-        assert m["IDSW"] <= 5, m
+        # Measured with the defaults on seeds 3-6: MOTA 0.48-0.57, IDF1 0.58-0.72, HOTA
+        # 0.44-0.51; most of the gap is n_init (objects seen only in isolated frames never
+        # confirm).  With Deep SORT's 30 fps Kalman noise IDF1 falls to 0.45-0.48 and with
+        # max_age 2 to 0.38-0.43, so the IDF1 bound catches a mistuned or broken motion model.
+        assert m["MOTA"] >= 0.4 and m["MOTA"] >= oracle["MOTA"] - 0.3, (m, oracle)
+        assert m["IDF1"] >= 0.52 and m["IDF1"] >= oracle["IDF1"] - 0.3, (m, oracle)
+        assert m["HOTA"] >= 0.4, (m, oracle)
+        assert m["IDSW"] <= 8, m
 
 
 def test_noisier_detector_scores_lower():

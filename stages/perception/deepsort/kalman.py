@@ -16,7 +16,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 # 0.95 quantile of the chi-square distribution with N degrees of freedom
 # (Deep SORT's gating thresholds, N = 1..9).
@@ -26,12 +25,14 @@ CHI2INV95 = {1: 3.8415, 2: 5.9915, 3: 7.8147, 4: 9.4877, 5: 11.070, 6: 12.592, 7
 @dataclass(frozen=True)
 class KalmanParams:
     # Process noise per step, relative to box height.  Deep SORT's 30 fps values
-    # are 1/20 and 1/160; for a step of 10 video frames a white-acceleration
-    # model scales both by ~10**1.5, which over-inflates the gate in practice;
-    # 1/10 and 1/16 (x2 and x10) were picked on SynthHDD at 3 fps, where boxes
-    # move up to ~half their height between samples (see tracker.TrackerParams).
-    std_weight_position: float = 1.0 / 10
-    std_weight_velocity: float = 1.0 / 16
+    # are 1/20 and 1/160.  A step here is 10 video frames; a white-acceleration
+    # model would scale both by 10**1.5 ~ 32, which opens the gate to everything.
+    # Picked on SynthHDD at 3 fps (2 sessions, TrackEval; see the report):
+    # 0.2 (4x) and 0.1 (16x) gave IDF1 0.62 / 0.60 against 0.48 / 0.29 with the
+    # 30 fps values; 0.3 / 0.15 and 0.2 / 0.2 were no better.  The velocity
+    # weight grows most because ego-motion changes box velocities a lot in 1/3 s.
+    std_weight_position: float = 0.2
+    std_weight_velocity: float = 0.1
     # Detector box noise relative to height (frame-rate independent: Deep SORT's).
     std_weight_measurement: float = 1.0 / 20
 
@@ -80,9 +81,10 @@ class KalmanFilter:
     def update(self, mean: np.ndarray, cov: np.ndarray, measurement: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Correct with a measurement (x, y, a, h): mean (8,), cov (8, 8)."""
         proj_mean, proj_cov = self.project(mean, cov)
-        chol = scipy.linalg.cho_factor(proj_cov, lower=True, check_finite=False)
-        # K = P H^T S^-1, solved rather than inverted: (8, 4)
-        gain = scipy.linalg.cho_solve(chol, (cov @ self._update.T).T, check_finite=False).T
+        # K = P H^T S^-1, solved rather than inverted: (8, 4).  np.linalg.solve, not
+        # scipy's triangular solvers: those dispatch to threaded BLAS and cost ~20x
+        # more on a 4x4 system under load.
+        gain = np.linalg.solve(proj_cov, (cov @ self._update.T).T).T
         innovation = np.asarray(measurement, dtype=float) - proj_mean
         new_mean = mean + gain @ innovation
         new_cov = cov - gain @ proj_cov @ gain.T
@@ -99,10 +101,8 @@ class KalmanFilter:
         measurements = np.asarray(measurements, dtype=float).reshape(-1, self.ndim)
         if only_position:
             proj_mean, proj_cov, measurements = proj_mean[:2], proj_cov[:2, :2], measurements[:, :2]
-        chol = np.linalg.cholesky(proj_cov)
         d = measurements - proj_mean  # (N, k)
-        z = scipy.linalg.solve_triangular(chol, d.T, lower=True, check_finite=False)  # (k, N)
-        return np.sum(z * z, axis=0)
+        return np.einsum("nk,kn->n", d, np.linalg.solve(proj_cov, d.T))  # d^T S^-1 d per row
 
 
 def xyxy_to_xyah(boxes: np.ndarray) -> np.ndarray:

@@ -25,6 +25,11 @@ lives at that rate and detection at 30 fps would cost 10x.  One step is then
   - n_init 3 steps would hide a new object for 1 s; 2 steps (0.67 s) still
     removes most one-off false positives, and since the output is written
     offline the tentative frames are back-filled once a track is confirmed.
+  - max_iou_distance 0.7 (IoU >= 0.3) would rarely confirm a new track: a
+    tentative track has no velocity yet and at 3 fps a box moves by a large
+    fraction of its size between samples (ego-motion expands near boxes);
+    0.9 (IoU >= 0.1) raised SynthHDD MOTA from 0.28 to 0.43 on the harder
+    session, identity switches unchanged.  Class gating keeps it safe.
   - process noise: see kalman.KalmanParams.
 """
 from __future__ import annotations
@@ -43,7 +48,7 @@ TENTATIVE, CONFIRMED, DELETED = 1, 2, 3
 class TrackerParams:
     max_cosine_distance: float = 0.2  # Deep SORT default
     nn_budget: int = 100  # Deep SORT default: gallery size per track
-    max_iou_distance: float = 0.7  # Deep SORT default
+    max_iou_distance: float = 0.9  # Deep SORT: 0.7 at 30 fps; see module doc
     max_age: int = 6  # steps at the sampled rate (30 at 30 fps in Deep SORT); see module doc
     n_init: int = 2  # steps (3 at 30 fps in Deep SORT); see module doc
     class_aware: bool = True
