@@ -1,7 +1,8 @@
 """Node features and the Ego-Thing / Ego-Stuff graphs (paper §4.2, SPEC 7).
 
 Node features (per graph step t, i.e. per sampled frame at temporal stride 1):
-* Thing nodes and the ego: RoIAlign (torchvision.ops.roi_align, aligned=True) of the
+* Thing nodes and the ego: RoIAlign (torchvision.ops.roi_align, aligned=True, adaptive
+  sampling so a frame-size ego box samples every feature cell) of the
   1x1-projected Mixed_3c map on the node box, then a max pool over the roi grid -> (D,).
   The ego's box is the whole frame (slot 0 of the batch).
 * Stuff nodes: MaskAlign = masked mean of the Stuff-projected map under the class mask
@@ -40,7 +41,7 @@ def roi_max_features(fmap: torch.Tensor, boxes: torch.Tensor, image_size: tuple[
     idx = torch.arange(m, device=boxes.device, dtype=boxes.dtype).repeat_interleave(n)
     rois = torch.cat([idx[:, None], boxes.reshape(-1, 4)], dim=1)          # (M*N, 5)
     pooled = roi_align(fmap, rois, output_size=roi_size, spatial_scale=scale,
-                       sampling_ratio=2, aligned=True)                      # (M*N, D, r, r)
+                       sampling_ratio=-1, aligned=True)                     # (M*N, D, r, r)
     return pooled.amax(dim=(2, 3)).view(m, n, -1)
 
 

@@ -20,7 +20,7 @@ Mixed_3c (B, 480w, 20/s, 28, 28); Mixed_5c (B, 1024w, ceil(20/4s), 7, 7).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Mapping, Sequence, Union
+from typing import Mapping, Optional, Sequence, Union
 
 import torch
 from torch import nn
@@ -58,9 +58,10 @@ class Unit3D(nn.Module):
         self.conv3d = PartialConv3d(cin, cout, kernel, stride, padding="same", bias=False, border=border)
         self.bn = nn.BatchNorm3d(cout, eps=1e-3, momentum=0.01)
 
-    def forward(self, x: torch.Tensor, m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor, m: Optional[torch.Tensor]) -> tuple[torch.Tensor, Optional[torch.Tensor]]:
         x, m = self.conv3d(x, m)
-        return torch.relu(self.bn(x)) * m, m
+        x = torch.relu(self.bn(x))
+        return (x if m is None else x * m), m
 
 
 class InceptionBlock(nn.Module):
@@ -75,11 +76,13 @@ class InceptionBlock(nn.Module):
         self.b3b = Unit3D(cin, w3, (1, 1, 1), border=border)
         self.out_channels = w0 + w1b + w2b + w3
 
-    def forward(self, x: torch.Tensor, m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor, m: Optional[torch.Tensor]) -> tuple[torch.Tensor, Optional[torch.Tensor]]:
         y0, m0 = self.b0(x, m)
         y1, m1 = self.b1b(*self.b1a(x, m))
         y2, m2 = self.b2b(*self.b2a(x, m))
         y3, m3 = self.b3b(*masked_max_pool3d(x, m, (3, 3, 3), (1, 1, 1)))
+        if m is None:                                  # all-ones fast path stays all ones
+            return torch.cat([y0, y1, y2, y3], dim=1), None
         mask = torch.maximum(torch.maximum(m0, m1), torch.maximum(m2, m3))
         return torch.cat([y0, y1, y2, y3], dim=1), mask
 
@@ -91,7 +94,7 @@ class I3DBackbone(nn.Module):
 
     def __init__(self, width: float = 1.0, temporal_stride: int = 2, border: str = "ones") -> None:
         super().__init__()
-        self.width = width
+        self.width, self.border = width, border
         c = lambda n: scaled(n, width)  # noqa: E731
         self.Conv3d_1a_7x7 = Unit3D(3, c(64), (7, 7, 7), (temporal_stride, 2, 2), border)
         self.Conv3d_2b_1x1 = Unit3D(c(64), c(64), (1, 1, 1), border=border)
@@ -104,7 +107,12 @@ class I3DBackbone(nn.Module):
         self.channels_3c = self.Mixed_3c.out_channels
         self.channels_5c = self.Mixed_5c.out_channels
 
-    def forward(self, x: torch.Tensor, m: torch.Tensor) -> dict[str, torch.Tensor]:
+    def forward(self, x: torch.Tensor, mask: torch.Tensor, allow_fast: bool = True) -> dict[str, torch.Tensor]:
+        # Fast path: a batch with no hole runs as a plain I3D (exact for "ones"/"replicate"
+        # borders); masks are then materialised as ones only at the two outputs.
+        # allow_fast=False forces the masked path (its tests compare the two).
+        fast = allow_fast and self.border != "zeros" and bool(mask.min() >= 1)
+        m: Optional[torch.Tensor] = None if fast else mask
         x, m = self.Conv3d_1a_7x7(x, m)
         x, m = masked_max_pool3d(x, m, (1, 3, 3), (1, 2, 2))     # MaxPool3d_2a_3x3
         x, m = self.Conv3d_2b_1x1(x, m)
@@ -118,6 +126,9 @@ class I3DBackbone(nn.Module):
         x, m = masked_max_pool3d(x, m, (2, 2, 2), (2, 2, 2))     # MaxPool3d_5a_2x2
         x, m = self.Mixed_5b(x, m)
         x5, m5 = self.Mixed_5c(x, m)
+        if fast:
+            m3 = x3.new_ones(x3.shape[0], 1, *x3.shape[2:])
+            m5 = x5.new_ones(x5.shape[0], 1, *x5.shape[2:])
         return {"mixed_3c": x3, "mask_3c": m3, "mixed_5c": x5, "mask_5c": m5}
 
 

@@ -121,13 +121,15 @@ class DriverModel(nn.Module):
         check_batch(batch, self.config)
         b, t, h, w, _ = batch.frames.shape
         dtype = self.intention_fc.weight.dtype
-        x = batch.frames.permute(0, 4, 1, 2, 3).to(dtype) / 127.5 - 1.0       # (B,3,T,H,W)
-        m = batch.mask.to(dtype)[:, None]                                     # (B,1,T,H,W)
         s = self.config.input_size
-        if s != h:
-            x = F.interpolate(x.reshape(b, 3 * t, h, w), size=(s, s), mode="area").view(b, 3, t, s, s)
-            m = F.interpolate(m.reshape(b, t, h, w), size=(s, s), mode="area").view(b, 1, t, s, s)
+        x = batch.frames.reshape(b * t, h, w, 3).permute(0, 3, 1, 2).to(dtype)   # (BT,3,H,W) view order
+        m = batch.mask.to(dtype).reshape(b * t, 1, h, w)
+        if s != h:   # resize first: the affine normalisation commutes with area averaging
+            x = F.interpolate(x, size=(s, s), mode="area")
+            m = F.interpolate(m, size=(s, s), mode="area")
             m = (m >= 1.0 - 1e-4).to(dtype)   # any hole pixel under a target pixel makes a hole
+        x = (x / 127.5 - 1.0).reshape(b, t, 3, s, s).permute(0, 2, 1, 3, 4).contiguous()   # (B,3,T,S,S)
+        m = m.reshape(b, 1, t, s, s)              # (BT,1,S,S) and (B,1,T,S,S) share a layout
         return x, m, s / w
 
     def _intention(self, feats: dict[str, torch.Tensor]) -> torch.Tensor:

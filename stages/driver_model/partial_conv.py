@@ -35,7 +35,7 @@ see exactly the padding they were trained with.
 from __future__ import annotations
 
 import math
-from typing import Sequence, Union
+from typing import Optional, Sequence, Union
 
 import torch
 import torch.nn.functional as F
@@ -111,15 +111,35 @@ class PartialConv3d(nn.Module):
         pt, ph, pw = self.padding  # type: ignore[misc]
         return (pw, pw, ph, ph, pt, pt)
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        if x.dim() != 5 or mask.dim() != 5 or mask.shape[1] != 1:
+    def forward(self, x: torch.Tensor, mask: Optional[torch.Tensor]
+                ) -> tuple[torch.Tensor, Optional[torch.Tensor]]:
+        """x (B,C,T,H,W), mask (B,1,T,H,W) -> out (B,O,T',H',W'), new mask (B,1,T',H',W').
+
+        mask=None means "all ones" and is the fast path: with border "ones"/"replicate" the
+        ratio is then exactly 1 (k/(k+1e-8) rounds to 1 in float32), so this is a plain
+        conv and the returned mask is None too.  With border "zeros" an all-ones mask is
+        materialised, because its border ratios are not 1.
+        """
+        if mask is None and self.border == "zeros":
+            mask = x.new_ones(x.shape[0], 1, *x.shape[2:])
+        if mask is not None and (mask.dim() != 5 or mask.shape[1] != 1 or mask.shape[0] != x.shape[0]
+                                 or mask.shape[2:] != x.shape[2:]):
             raise ValueError(f"PartialConv3d expects x (B,C,T,H,W) and mask (B,1,T,H,W), "
                              f"got {tuple(x.shape)} and {tuple(mask.shape)}")
-        if mask.shape[0] != x.shape[0] or mask.shape[2:] != x.shape[2:]:
-            raise ValueError(f"PartialConv3d mask {tuple(mask.shape)} does not match x {tuple(x.shape)}")
-        mask = mask.to(x.dtype)
+        if x.dim() != 5:
+            raise ValueError(f"PartialConv3d expects x (B,C,T,H,W), got {tuple(x.shape)}")
         pads = self._pads(x)
-        xm = F.pad(x * mask, pads)                                     # x zero-padded
+        symmetric = all(pads[i] == pads[i + 1] for i in (0, 2, 4))
+        conv_pad = (pads[4], pads[2], pads[0]) if symmetric else 0
+
+        def conv(inp: torch.Tensor, bias: Optional[torch.Tensor]) -> torch.Tensor:
+            if not symmetric:                                          # TF SAME, odd total pad
+                inp = F.pad(inp, pads)
+            return F.conv3d(inp, self.weight, bias, stride=self.stride, padding=conv_pad)
+
+        if mask is None:
+            return conv(x, self.bias), None
+        mask = mask.to(x.dtype)
         if self.border == "replicate":
             mp = F.pad(mask, pads, mode="replicate") if any(pads) else mask
         else:
@@ -127,23 +147,25 @@ class PartialConv3d(nn.Module):
         with torch.no_grad():
             raw = F.conv3d(mp, self._ones.to(x.dtype), stride=self.stride)   # (B,1,T',H',W')
             new_mask = raw.clamp(0, 1)
-            ratio = self.k_volume / (raw + 1e-8) * new_mask
-        out = F.conv3d(xm, self.weight, None, stride=self.stride)      # (B,O,T',H',W')
-        out = out * ratio
+            ratio = self.k_volume / (raw + 1e-8) * new_mask               # 0 where no valid input
+        out = conv(x * mask, None) * ratio                                # x zero-padded
         if self.bias is not None:
-            out = out + self.bias.view(1, -1, 1, 1, 1)
-        return out * new_mask, new_mask
+            out = (out + self.bias.view(1, -1, 1, 1, 1)) * new_mask
+        return out, new_mask
 
 
-def masked_max_pool3d(x: torch.Tensor, mask: torch.Tensor, kernel_size: _Triple,
-                      stride: _Triple) -> tuple[torch.Tensor, torch.Tensor]:
-    """TF-SAME max pool of features and mask (the mask grows like the valid region).
+def masked_max_pool3d(x: torch.Tensor, mask: Optional[torch.Tensor], kernel_size: _Triple,
+                      stride: _Triple) -> tuple[torch.Tensor, Optional[torch.Tensor]]:
+    """TF-SAME max pool of features and mask (the mask grows like the valid region);
+    mask None (all ones) stays None.
 
     Features are zero-padded like pytorch-i3d's MaxPool3dSamePadding (inputs are
     post-ReLU, >= 0, and holes are exactly 0, so zeros never win over a valid value).
     """
     k, s = _triple(kernel_size, "kernel_size"), _triple(stride, "stride")
     pads = same_pads(x.shape[2:], k, s)
-    out = F.max_pool3d(F.pad(x, pads), k, s)
-    new_mask = F.max_pool3d(F.pad(mask.to(x.dtype), pads), k, s)
+    out = F.max_pool3d(F.pad(x, pads) if any(pads) else x, k, s)
+    if mask is None:
+        return out, None
+    new_mask = F.max_pool3d(F.pad(mask.to(x.dtype), pads) if any(pads) else mask.to(x.dtype), k, s)
     return out, new_mask

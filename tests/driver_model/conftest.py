@@ -9,7 +9,7 @@ from schemas.graphs import EGO_TRACK_ID, EMPTY_TRACK_ID
 from stages.driver_model.batch import WindowBatch
 
 
-def make_batch(b: int = 2, t: int = 20, k: int = 20, s: int = 8, size: int = 224,
+def build_batch(b: int = 2, t: int = 20, k: int = 20, s: int = 8, size: int = 224,
                n_tracks: int = 5, seed: int = 0) -> WindowBatch:
     """B windows; tracklet j (id 10 + j) appears in a random subset of frames at a random
     node slot with a box that drifts; random stuff masks / adjacency."""
@@ -48,6 +48,12 @@ def make_batch(b: int = 2, t: int = 20, k: int = 20, s: int = 8, size: int = 224
                        node_track_id=tid, thing_adj=adj, stuff_mask=stuff_mask,
                        stuff_adj=stuff_adj, intention=torch.randint(0, 12, (b,), generator=g),
                        response=torch.randint(0, 2, (b,), generator=g))
+
+
+@pytest.fixture
+def make_batch():
+    """The `build_batch` factory (importlib import mode: tests cannot import conftest)."""
+    return build_batch
 
 
 @pytest.fixture(autouse=True)

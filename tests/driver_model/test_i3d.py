@@ -102,11 +102,14 @@ def test_all_ones_mask_reproduces_plain_i3d():
             mod.running_mean.uniform_(-0.1, 0.1)
             mod.running_var.uniform_(0.5, 1.5)
     x = torch.rand(1, 3, 8, 64, 64) * 2 - 1
+    ones = torch.ones(1, 1, 8, 64, 64)
     with torch.no_grad():
-        out = net(x, torch.ones(1, 1, 8, 64, 64))
         x3, x5 = plain_i3d(net, x)
-    assert torch.allclose(out["mixed_3c"], x3, atol=1e-5)
-    assert torch.allclose(out["mixed_5c"], x5, atol=1e-5)
+        for fast in (True, False):                   # the fast path and the masked path
+            out = net(x, ones, allow_fast=fast)
+            assert torch.allclose(out["mixed_3c"], x3, atol=1e-5)
+            assert torch.allclose(out["mixed_5c"], x5, atol=1e-5)
+            assert torch.equal(out["mask_3c"], torch.ones_like(out["mask_3c"]))
 
 
 @pytest.mark.parametrize("border", ["ones", "replicate"])

@@ -33,6 +33,8 @@ def test_all_ones_mask_equals_conv3d(k, stride, padding, border):
     assert out.shape == want.shape
     assert torch.allclose(out, want, rtol=0, atol=2e-6), (out - want).abs().max()
     assert torch.equal(new_mask, torch.ones_like(new_mask))
+    fast, none_mask = pc(x, None)                    # mask None = all ones, the fast path
+    assert none_mask is None and torch.allclose(fast, out, rtol=0, atol=2e-6)
 
 
 def test_same_padding_matches_tf_same():
@@ -60,6 +62,8 @@ def test_zeros_border_known_ratios():
     want = torch.stack([edge, inner, inner, inner, edge])
     assert torch.allclose(ratio, want, atol=1e-6)
     assert torch.equal(new_mask, torch.ones_like(new_mask))
+    none_out, _ = pc(x, None)                        # None is materialised for "zeros"
+    assert torch.equal(none_out, out)
     # and with "ones" the same layer is a plain conv: ratio 1 everywhere
     pc.border = "ones"
     out1, _ = pc(x, torch.ones(1, 1, 1, 5, 6))
