@@ -16,7 +16,7 @@ one run over the same file:
            640x360 and 224x224, write Zarr chunks and the index
 
 and prints source frames/s and the frames/opencv ratio (goal >= 0.7).  Peak
-memory: the stage runs again in a fresh subprocess and reports ru_maxrss,
+memory: the stage runs again in a fresh subprocess and reports its peak RSS (VmHWM),
 next to the maxrss of a subprocess that only imports the same modules.
 """
 from __future__ import annotations
@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -113,7 +112,11 @@ def child(mode: str, path: str, work: str) -> None:
     import tests.sources.localctx  # noqa: F401
     if mode == "run":
         frames_stage(path, work)
-    print(json.dumps({"maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+    # VmHWM (peak RSS of this process image); ru_maxrss would include the parent's
+    # high-water mark, which Linux carries across fork + exec
+    with open("/proc/self/status") as fh:
+        hwm = next(int(line.split()[1]) for line in fh if line.startswith("VmHWM:"))
+    print(json.dumps({"maxrss_mb": hwm / 1024}))
 
 
 def main() -> None:
@@ -166,7 +169,7 @@ def main() -> None:
         rss[mode] = json.loads(res.stdout.strip().splitlines()[-1])["maxrss_mb"]
     n_mem = int(args.minutes * 60 * 3)
     held = n_mem * (640 * 360 + 224 * 224) * 3 / 1e6
-    print(f"peak RSS (ru_maxrss) on the {args.minutes:g}-min video as one clip ({n_mem} sampled frames): "
+    print(f"peak RSS (VmHWM) on the {args.minutes:g}-min video as one clip ({n_mem} sampled frames): "
           f"frames stage {rss['run']:.0f} MB; imports alone {rss['imports']:.0f} MB; holding the sampled "
           f"frames in RAM would need {held:.0f} MB more")
 

@@ -48,9 +48,10 @@ class HddParams:
     video_glob: str = L.VIDEO_GLOB
     timestamps_file: str = L.TIMESTAMPS_FILE
     calibration_file: str = L.CALIBRATION_FILE
-    events: str | None = None  # None -> <root>/annotations/events.parquet|.csv if present
-    eaf_dir: str | None = None  # None -> <root>/annotations/eaf if present
-    risk_boxes: str | None = None  # None -> <root>/annotations/risk_boxes.parquet|.csv if present
+    # None -> <root>/annotations/events.parquet|.csv, <root>/annotations/eaf, risk_boxes.parquet|.csv if present
+    events: str | None = field(default=None, metadata={"path": "file"})
+    eaf_dir: str | None = field(default=None, metadata={"path": "dir"})
+    risk_boxes: str | None = field(default=None, metadata={"path": "file"})
     splits: Mapping[str, str] | None = None  # split -> session list file; None -> <root>/splits/*.txt
     train_sessions: tuple[str, ...] | None = None
     test_sessions: tuple[str, ...] | None = None
