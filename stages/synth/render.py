@@ -250,6 +250,10 @@ def _draw_boxes(K, size, pose, boxes, lamp_bgr, lighting, truth, colour, invz, i
                         c0 = (n_c[2] - n_c[0] * cx / fx - n_c[1] * cy / fy) / d
                         iz = (np.arange(x0, x1, dtype=np.float32) * np.float32(a))[None, :] + \
                              (np.arange(y0, y1, dtype=np.float32) * np.float32(b) + np.float32(c0))[:, None]
+                        # boundary pixels of thin or edge-on faces extrapolate the plane: clamp
+                        # to the face's own depth range
+                        izv = 1.0 / poly[:, 2]
+                        np.clip(iz, np.float32(izv.min()), np.float32(izv.max()), out=iz)
                         zb = invz[y0:y1, x0:x1]
                         hit = (mask != 0) & (iz > zb)
                         zb[hit] = iz[hit]
