@@ -14,10 +14,10 @@ time, so Mixed_3c has one step per sampled frame and the Ego-Thing/Ego-Stuff gra
 built per frame exactly as the paper describes (K boxes of *that* frame).  Cost: every
 layer up to Mixed_4a runs on twice as many time steps (the whole backbone does roughly
 1.8x the FLOPs of the stride-2 network; see bench/bench_model.py for the measured time)
-and Mixed_5c has 5 instead of 3 steps.  Stride 2 is supported: graphs are then built at
-the feature rate on the last frame of each pair of frames (frames 1, 3, ..., 19), which
-keeps the model causal within a feature step.  The pretrained weights are the same
-either way (stride is not a weight).
+and Mixed_5c has 5 instead of 3 steps.  Stride 2 is supported and keeps the interface:
+each frame still gets its own graph on its own boxes, read from the Mixed_3c step that
+covers it (t // 2), so two frames share one feature map.  The pretrained weights are
+the same either way (stride is not a weight).
 
 Variants (paper Table 2/3 ablations), `variant`:
 
@@ -133,8 +133,8 @@ class ModelConfig:
         return self.top_k + 1
 
     @property
-    def graph_steps(self) -> int:
-        """Time steps at Mixed_3c = number of per-step graphs."""
+    def feature_steps(self) -> int:
+        """Time steps at Mixed_3c (graphs are still built per frame, see the module note)."""
         return self.frames // self.temporal_stride_before_mixed3c
 
     # -- builders ----------------------------------------------------------------------

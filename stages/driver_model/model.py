@@ -9,15 +9,16 @@ forward(batch: WindowBatch) -> ModelOutput, reading top-down:
 3. Intention representation = masked mean of a 1x1x1 conv on Mixed_5c -> (B, I);
    intention head Linear -> 12 classes.  This is all that stage 1 trains
    (`forward_backbone_intention`, `backbone_parameters`).
-4. Per graph step t (T' = T / temporal stride; one per frame at stride 1): Thing/ego
-   node features by RoIAlign + max pool on the 1x1-projected Mixed_3c (holes are 0 there),
-   Stuff features by MaskAlign; Ego-Thing and Ego-Stuff GCNs; their updated ego features
-   summed -> (B, T', D).  I3D+LSTM uses the ego (whole-frame) feature without graphs.
+4. Per frame t (one graph per sampled frame, on that frame's boxes and masks, read from
+   the Mixed_3c step that covers it: t // temporal stride): Thing/ego node features by
+   RoIAlign + max pool on the 1x1-projected Mixed_3c (holes are 0 there), Stuff features
+   by MaskAlign; Ego-Thing and Ego-Stuff GCNs; their updated ego features summed ->
+   (B, T, D).  I3D+LSTM uses the ego (whole-frame) feature without graphs.
 5. Head by variant: LSTM (i3d_lstm, gcn), LSTM + intention (gcn_multihead), TRN
    (gcn_trn, droid) -> Go/Stop logits.
 
 ego_attention is G(ego, j) of the Ego-Thing graph (one G shared by its layers, see
-graphs.py), (B, T', N): a distribution over the valid nodes of each step (ego included
+graphs.py), (B, T, N): a distribution over the valid nodes of each step (ego included
 through its self-loop), 0 on invalid nodes; all zeros without an Ego-Thing graph.
 """
 from __future__ import annotations
@@ -44,7 +45,7 @@ class BatchShapeError(ValueError):
 class ModelOutput:
     response_logits: torch.Tensor                  # (B, 2) [go, stop]
     intention_logits: torch.Tensor                 # (B, num_intentions)
-    ego_attention: torch.Tensor                    # (B, T', N) G(ego, j), 0 on invalid nodes
+    ego_attention: torch.Tensor                    # (B, T, N) G(ego, j), 0 on invalid nodes
     future_logits: Optional[torch.Tensor] = None   # (B, dec_steps, 2) TRN decoder, else None
 
     @property
@@ -145,53 +146,54 @@ class DriverModel(nn.Module):
 
     def _ego_features(self, batch: WindowBatch, feats: dict[str, torch.Tensor],
                       box_scale: float) -> tuple[torch.Tensor, torch.Tensor]:
-        """-> ego (B, T', D), ego_attention (B, T', N)."""
+        """-> ego (B, T, D), ego_attention (B, T, N): one graph per frame, on its own boxes."""
         cfg = self.config
         x3, m3 = feats["mixed_3c"], feats["mask_3c"]
         b, _, t3, fh, fw = x3.shape
+        t = cfg.frames
         stride = cfg.temporal_stride_before_mixed3c
-        if t3 * stride != cfg.frames:
-            raise BatchShapeError(f"Mixed_3c has {t3} steps for {cfg.frames} frames at temporal "
+        if t3 * stride != t:
+            raise BatchShapeError(f"Mixed_3c has {t3} steps for {t} frames at temporal "
                                   f"stride {stride}; frames must be divisible by the stride")
-        idx = torch.arange(stride - 1, cfg.frames, stride, device=x3.device)  # frame of each step
+        step = torch.arange(t, device=x3.device) // stride            # feature step covering frame t
         size = (cfg.input_size, cfg.input_size)
 
-        def per_step(f: torch.Tensor) -> torch.Tensor:                        # (B,D,T',h,w) -> (BT',D,h,w)
-            return f.permute(0, 2, 1, 3, 4).reshape(b * t3, f.shape[1], fh, fw)
+        def per_frame(f: torch.Tensor) -> torch.Tensor:                # (B,D,T3,h,w) -> (BT,D,h,w)
+            return f[:, :, step].permute(0, 2, 1, 3, 4).reshape(b * t, f.shape[1], fh, fw)
 
-        thing_map = per_step(self.thing_proj(x3) * m3)                        # holes stay 0
-        boxes = batch.node_box[:, idx].to(thing_map.dtype) * box_scale       # (B,T',N,4)
+        thing_map = per_frame(self.thing_proj(x3) * m3)                # holes stay 0
+        boxes = batch.node_box.to(thing_map.dtype) * box_scale        # (B,T,N,4) model px
         n = boxes.shape[2]
-        attention = thing_map.new_zeros(b, t3, n)
-        if not cfg.uses_graphs:                                               # I3D+LSTM
-            ego = roi_max_features(thing_map, boxes[:, :, :1].reshape(b * t3, 1, 4), size, cfg.roi_size)
-            return ego.view(b, t3, -1), attention
-        nodes = roi_max_features(thing_map, boxes.reshape(b * t3, n, 4), size, cfg.roi_size)   # (BT',N,D)
-        valid = batch.node_valid[:, idx].reshape(b * t3, n).clone()
-        valid[:, 0] = True                                                    # slot 0 is the ego
+        attention = thing_map.new_zeros(b, t, n)
+        if not cfg.uses_graphs:                                       # I3D+LSTM
+            ego = roi_max_features(thing_map, boxes[:, :, :1].reshape(b * t, 1, 4), size, cfg.roi_size)
+            return ego.view(b, t, -1), attention
+        nodes = roi_max_features(thing_map, boxes.reshape(b * t, n, 4), size, cfg.roi_size)   # (BT,N,D)
+        valid = batch.node_valid.reshape(b * t, n).clone()
+        valid[:, 0] = True                                            # slot 0 is the ego
         ego = torch.zeros_like(nodes[:, 0])
         if self.thing_graph is not None:
-            adj = batch.thing_adj[:, idx].reshape(b * t3, n, n)
+            adj = batch.thing_adj.reshape(b * t, n, n)
             ego_thing, g = self.thing_graph(nodes, valid, adj)
             ego = ego + ego_thing
-            attention = g[:, 0].view(b, t3, n)
+            attention = g[:, 0].view(b, t, n)
         if self.stuff_graph is not None:
-            stuff_map = per_step(self.stuff_proj(x3) * m3)
-            smask = batch.stuff_mask[:, idx].to(stuff_map.dtype)
-            smask = smask.reshape(b * t3, *smask.shape[2:])                   # (BT',S,28,28)
+            stuff_map = per_frame(self.stuff_proj(x3) * m3)
+            smask = batch.stuff_mask.to(stuff_map.dtype)
+            smask = smask.reshape(b * t, *smask.shape[2:])            # (BT,S,28,28)
             stuff, present = mask_align(stuff_map, smask)
             edge = present
             if cfg.use_spatial:
-                edge = edge & (batch.stuff_adj[:, idx].reshape(b * t3, -1) > 0.5)
+                edge = edge & (batch.stuff_adj.reshape(b * t, -1) > 0.5)
             ego = ego + self.stuff_graph(nodes[:, 0], stuff, edge)
-        return ego.view(b, t3, -1), attention
+        return ego.view(b, t, -1), attention
 
     def forward(self, batch: WindowBatch) -> ModelOutput:
         x, m, box_scale = self._inputs(batch)
         feats = self.backbone(x, m)
         intention = self._intention(feats)                                    # (B, I)
         intention_logits = self.intention_fc(self.drop(intention))
-        ego, attention = self._ego_features(batch, feats, box_scale)         # (B,T',D), (B,T',N)
+        ego, attention = self._ego_features(batch, feats, box_scale)         # (B,T,D), (B,T,N)
         future = None
         if isinstance(self.head, TRNHead):
             response, future = self.head(ego, intention)

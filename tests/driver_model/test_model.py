@@ -116,13 +116,16 @@ def test_resize_keeps_holes_and_scales_boxes(make_batch):
     assert x.min() >= -1 and x.max() <= 1
 
 
-def test_temporal_stride_two_builds_graphs_per_feature_step(make_batch):
+def test_temporal_stride_two_keeps_one_graph_per_frame(make_batch):
     model = build_model(ModelConfig.tiny(temporal_stride_before_mixed3c=2)).eval()
     batch = make_batch(b=1)
     with torch.no_grad():
+        feats = model.backbone(*model._inputs(batch)[:2])
         att = model(batch).ego_attention
-    assert att.shape == (1, 10, 21)
-    assert torch.all(att[~batch.node_valid[:, 1::2]] == 0)            # graphs on frames 1, 3, ..
+    assert feats["mixed_3c"].shape[2] == 10                           # 20 frames -> 10 steps
+    assert att.shape == (1, 20, 21)                                   # still one graph per frame
+    assert torch.all(att[~batch.node_valid] == 0)
+    assert torch.allclose(att.sum(-1), torch.ones(1, 20), atol=1e-5)
 
 
 def test_bad_batch_shapes_are_named(make_batch):
