@@ -85,9 +85,9 @@ def adjacency(pos: np.ndarray, valid: np.ndarray, mu: float) -> np.ndarray:
     Pairs of valid nodes with finite positions within ``mu`` are 1; every valid
     node has its self-loop; invalid nodes have an all-zero row and column.
     """
-    diff = pos[:, :, None, :] - pos[:, None, :, :]
-    dist = np.sqrt((diff.astype(np.float64) ** 2).sum(-1))  # (F, N, N), NaN if a position is unknown
-    with np.errstate(invalid="ignore"):
+    with np.errstate(invalid="ignore"):  # unknown (NaN / inf) positions: never within mu
+        diff = pos[:, :, None, :].astype(np.float64) - pos[:, None, :, :]
+        dist = np.sqrt((diff ** 2).sum(-1))  # (F, N, N)
         adj = (dist <= mu) & valid[:, :, None] & valid[:, None, :]
     n = pos.shape[1]
     eye = np.eye(n, dtype=bool)[None]

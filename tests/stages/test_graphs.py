@@ -370,3 +370,52 @@ def test_synth_sim_segmentation_and_depth_follow_ground_truth(synth_run):
         np.testing.assert_allclose(np.asarray(depth[f], np.float32), np.minimum(gt["depth"], 1000.0), rtol=1e-3)
     # 1 px boundary wobble and 2 % region flips: most pixels keep their label, but not all
     assert 0.9 <= np.mean(accuracy) < 1.0, accuracy
+
+
+@pytest.mark.slow
+def test_synth_hf_backends_with_tiny_models_through_the_stages(synth_run, tmp_path, monkeypatch):
+    """`hf` segmentation and depth from local tiny random models, run as catalog backends."""
+    import torch
+    from transformers import (DPTConfig, DPTForDepthEstimation, DPTImageProcessor, SegformerConfig,
+                              SegformerForSemanticSegmentation, SegformerImageProcessor)
+
+    from pipeline.api import Project
+    from schemas import segmentation as SG
+    from schemas.labelspace import LABEL_INDEX
+
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    torch.manual_seed(0)
+    torch.set_num_threads(1)
+    names = ["road", "sky", "Lane Marking - General", "car", "Flying Saucer"]
+    seg_dir, depth_dir = tmp_path / "seg", tmp_path / "dpt"
+    SegformerForSemanticSegmentation(SegformerConfig(
+        num_encoder_blocks=2, depths=[1, 1], sr_ratios=[2, 1], hidden_sizes=[8, 16], patch_sizes=[7, 3],
+        strides=[4, 2], num_attention_heads=[1, 1], mlp_ratios=[2, 2], decoder_hidden_size=16,
+        num_labels=len(names), id2label=dict(enumerate(names)),
+        label2id={n: i for i, n in enumerate(names)})).save_pretrained(seg_dir)
+    SegformerImageProcessor(size={"height": 64, "width": 64}).save_pretrained(seg_dir)
+    DPTForDepthEstimation(DPTConfig(
+        hidden_size=16, num_hidden_layers=4, num_attention_heads=2, intermediate_size=32, image_size=32,
+        patch_size=8, backbone_out_indices=[0, 1, 2, 3], neck_hidden_sizes=[8, 8, 8, 8], fusion_hidden_size=8,
+        reassemble_factors=[4, 2, 1, 0.5])).save_pretrained(depth_dir)
+    DPTImageProcessor(size={"height": 32, "width": 32}).save_pretrained(depth_dir)
+
+    root = Path(synth_run.catalog.base_dir)
+    raw = synth_catalog(root, depth={"backend": "hf", "params": {"model_dir": str(depth_dir), "calibrate": False,
+                                                                   "output_size": [160, 90]}})
+    raw["stages"]["segmentation"] = {"backend": "hf", "params": {"model_dir": str(seg_dir)}}
+    project = Project.from_dict(raw, base_dir=str(root))
+    report = project.run(until="graphs", scheduler="sync")
+    assert report.ok, report.failures
+    clip = project.clips()[0]
+    n = project.reader("frames", clip.clip_id).table(FR.INDEX_TABLE).num_rows
+    seg = project.reader("segmentation", clip.clip_id)
+    assert seg.array(SG.LABEL_MAP).shape == (n, 180, 320)
+    assert seg.attrs()[SG.ATTR_UNKNOWN_CLASSES] == ["Flying Saucer"]
+    got = set(np.unique(np.asarray(seg.array(SG.LABEL_MAP)[:])).tolist())
+    assert got <= {LABEL_INDEX[x] for x in ("road", "sky", "lane marking", "car", "background")}
+    depth = project.reader("depth", clip.clip_id)
+    assert depth.array(D.DEPTH).shape == (n, 90, 160)
+    assert depth.attrs()[D.ATTR_KIND] == D.KIND_RELATIVE
+    # unproject read the 320x180 labels at the 160x90 depth size
+    assert project.reader("unproject", clip.clip_id).attrs()[U.ATTR_MAP_SIZE] == [160, 90]
