@@ -23,7 +23,7 @@ from schemas import depth as D
 from schemas import frames as F
 from stages.perception import camera as cam
 from stages.perception import depth as dep
-from stages.segmentation import _size, frame_blocks, load_truth
+from stages.segmentation import frame_blocks, load_truth, output_size_for
 
 
 @dataclass(frozen=True)
@@ -81,7 +81,7 @@ def make_backend(ctx: StageContext, camera: cam.Camera):
 
 def run(ctx: StageContext) -> dict:
     p: DepthParams = ctx.params
-    size, perception = _size(ctx, p.output_size)
+    size, perception = output_size_for(ctx, p.output_size)
     camera = clip_camera(ctx, p).scaled(size)
     backend = make_backend(ctx, camera)
     frames = ctx.inputs["frames"]

@@ -5,7 +5,9 @@ Streams the clip's sampled frames through one backend
 writes schemas/segmentation.py's LABEL_MAP with the same chunking, so memory
 stays bounded by one chunk whatever the clip length.  The `sim` backend never
 reads pixels (it re-renders SynthHDD ground truth for the sampled source
-frames); `hf` reads RGB_PERCEPTION.
+frames); `hf` reads RGB_PERCEPTION.  The frame-streaming helpers here
+(:func:`frame_blocks`, :func:`load_truth`, :func:`output_size_for`) are shared
+with the `depth` stage, which lists this module in its fingerprinted code.
 """
 from __future__ import annotations
 
@@ -60,7 +62,7 @@ def frame_blocks(frames_reader, need_rgb: bool):
         yield start, stop, block, source_frames[start:stop], sampled[start:stop]
 
 
-def _size(ctx: StageContext, output_size) -> tuple[tuple[int, int], tuple[int, int]]:
+def output_size_for(ctx: StageContext, output_size) -> tuple[tuple[int, int], tuple[int, int]]:
     attrs = ctx.inputs["frames"].attrs()
     perception = tuple(int(x) for x in attrs[F.ATTR_PERCEPTION_SIZE])
     size = tuple(int(x) for x in output_size) if output_size else perception
@@ -80,7 +82,7 @@ def make_backend(ctx: StageContext, size: tuple[int, int]):
 
 
 def run(ctx: StageContext) -> dict:
-    size, perception = _size(ctx, ctx.params.output_size)
+    size, perception = output_size_for(ctx, ctx.params.output_size)
     backend = make_backend(ctx, size)
     frames = ctx.inputs["frames"]
     n = frames.table(F.INDEX_TABLE).num_rows

@@ -48,7 +48,7 @@ from schemas import frames as F
 from schemas import segmentation as S
 from schemas import tracks as T
 from schemas import unproject as U
-from schemas.labelspace import LABEL_INDEX, LABELS, STUFF_CLASSES, STUFF_INDEX, THING_CLASSES
+from schemas.labelspace import LABEL_INDEX, STUFF_CLASSES, STUFF_INDEX, THING_CLASSES
 from stages.perception.camera import Camera, camera_from_dict
 
 POSITIONS = ("auto", "center", "median", "bottom")

@@ -14,7 +14,6 @@ import pytest
 from pipeline.stage import Clip, StageContext
 from pipeline.store import Store
 from schemas import depth as D
-from schemas import frames as FR
 from schemas import segmentation as S
 from schemas import tracks as T
 from schemas import unproject as U
