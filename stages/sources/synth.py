@@ -35,6 +35,9 @@ try:
 except ImportError:  # generator not merged yet
     SynthParams = generate = None
 
+# generator keys that change how fast a release is built, not what it contains
+_NOT_CONTENT = ("workers",)
+
 _OWN_FIELDS = (
     ("sample_fps", float, C.DEFAULT_SAMPLE_FPS),
     ("window", int, C.DEFAULT_WINDOW),
@@ -76,8 +79,14 @@ def synth_params(params) -> object:
     return base(**{n: getattr(params, n) for n in names})
 
 
-def release_hash(params) -> str:
+def content_params(params) -> dict:
+    """The generator params that determine the release's content (JSON-able)."""
     sp = dataclasses.asdict(synth_params(params))
+    return {k: v for k, v in sp.items() if k not in _NOT_CONTENT}
+
+
+def release_hash(params) -> str:
+    sp = content_params(params)
     blob = json.dumps(sp, sort_keys=True, separators=(",", ":"), default=list)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
@@ -98,7 +107,7 @@ class SynthSource:
         if generate is None:
             raise SourceError(f"source {self.env.name!r}: stages.synth.generate is not available, "
                               f"cannot build SynthHDD into {self.root}")
-        os.makedirs(self.root, exist_ok=True)
+        os.makedirs(os.path.dirname(self.root), exist_ok=True)
         generate(self.root, synth_params(self.params))
         return self.root
 
@@ -106,7 +115,7 @@ class SynthSource:
         root = self.ensure_release()
         p = self.params
         hdd = HddParams(root=root, sample_fps=p.sample_fps, window=p.window, clip_seconds=p.clip_seconds)
-        extra = {"synth": dataclasses.asdict(synth_params(p))}
+        extra = {"synth": content_params(p)}
         return ReleaseReader(hdd, self.env, self.kind, root, extra_identity=extra, ground_truth=True).clips()
 
 

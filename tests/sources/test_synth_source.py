@@ -46,3 +46,25 @@ def test_missing_generator_is_a_clear_error(tmp_path):
     env = make_env(tmp_path / "wd", tmp_path, name="demo")
     with pytest.raises(SourceError, match="stages.synth.generate is not available"):
         S.SynthSource(S.Params(), env).clips()
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(S.generate is None, reason="needs the SynthHDD generator")
+def test_generated_release_end_to_end_labels(tmp_path):
+    import stages.labels as LB
+    from schemas import labels as LS
+    from tests.sources.localctx import run_stage
+
+    env = make_env(tmp_path / "wd", tmp_path, name="demo")
+    params = S.Params(sessions=2, seed=0, size=(160, 96), fps=10.0, duration=12.0, workers=1, clip_seconds=10.0)
+    src = S.SynthSource(params, env)
+    clips = src.clips()
+    assert os.path.isfile(os.path.join(src.root, SY.SUCCESS_MARKER))
+    assert {c.split for c in clips} == {"train", "test"}
+    assert all(c.meta["ground_truth_dir"] and os.path.isdir(c.meta["ground_truth_dir"]) for c in clips)
+    assert [c.identity for c in S.SynthSource(params, env).clips()] == [c.identity for c in clips]  # reused
+    for c in clips:
+        _, reader, _ = run_stage(LB.STAGE, c, LB.LabelsParams(), tmp_path / c.clip_id)
+        frames = reader.table(LS.FRAMES_TABLE).to_pandas()
+        assert len(frames) == c.meta["n_sampled"]
+        assert set(frames[LS.COL_RESPONSE]) <= {0, 1}
