@@ -147,3 +147,107 @@ def test_track_clip_with_no_detections_and_many_detections():
     d = dets.to_pandas()
     assert (d.groupby(TS.COL_FRAME).size() <= 8).all() and len(d) > 0
     assert tracks.num_rows > 0 and tracks.column(TS.COL_TRACK_ID).to_numpy().max() < tracks.num_rows
+
+
+# ------------------------------------------------------------------ SynthHDD ---
+
+
+@pytest.fixture(scope="module")
+def synth_project(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("tracks_synth")
+    raw = {
+        "store": str(tmp / "store"),
+        "sources": {"demo": {"kind": "synth", "sessions": 2, "seed": 0, "size": [480, 270], "fps": 10,
+                             "duration": 16, "workers": 1}},
+        "stages": {
+            "frames": {"params": {"fps": 3, "perception_size": [480, 270]}},
+            "tracks": {"backend": "sim", "params": {}},
+        },
+    }
+    project = Project.from_dict(raw, base_dir=tmp)
+    report = project.run(only=("frames", "tracks"), scheduler="sync")
+    assert report.ok, report.failures
+    return project
+
+
+def _truth_per_frame(project, clip):
+    """Ground-truth boxes (perception px) of every sampled frame, and the sim detector that made them."""
+    from stages.synth.truth import SessionTruth
+
+    truth = SessionTruth.load(clip.meta["ground_truth_dir"])
+    frames = project.reader("frames", clip.clip_id)
+    index = frames.table(FS.INDEX_TABLE).to_pandas()
+    attrs = frames.attrs()
+    src, per = attrs[FS.ATTR_SOURCE_SIZE], attrs[FS.ATTR_PERCEPTION_SIZE]
+    scale = np.array([per[0] / src[0], per[1] / src[1]] * 2)
+    detector = det.SimDetector(truth, clip.clip_id, tuple(src), tuple(per))
+    out = []
+    for f in index[FS.COL_SOURCE_FRAME]:
+        gt = truth.boxes(int(f))
+        boxes = gt[["x1", "y1", "x2", "y2"]].to_numpy(float).reshape(-1, 4) * scale
+        p = detector.detection_probability(gt.visible_fraction.to_numpy(), gt.depth_m.to_numpy(),
+                                           boxes[:, 3] - boxes[:, 1])
+        out.append((gt.instance_id.to_numpy(), boxes, p, gt["class"].to_numpy()))
+    return out
+
+
+@pytest.mark.slow
+def test_sim_detection_precision_recall_on_synthhdd(synth_project):
+    from stages.perception.deepsort.matching import iou_xyxy
+
+    n_true = n_det = n_gt = 0
+    expected_recall = []
+    for clip in synth_project.clips():
+        gts = _truth_per_frame(synth_project, clip)
+        d = synth_project.reader("tracks", clip.clip_id).table(TS.DETECTIONS_TABLE).to_pandas()
+        for f, (ids, boxes, p, cls) in enumerate(gts):
+            rows = d[d[TS.COL_FRAME] == f]
+            for _, r in rows.iterrows():
+                k = np.flatnonzero(ids == r[TS.COL_INSTANCE_ID])
+                box = r[list(TS.BOX_COLUMNS)].to_numpy(float)
+                n_true += bool(len(k)) and iou_xyxy(boxes[k[0]], box[None])[0] >= 0.5 and r[TS.COL_CLASS] == cls[k[0]]
+            n_det += len(rows)
+            n_gt += len(ids)
+            expected_recall.extend(p)
+    recall = (n_true / n_gt) if n_gt else 0.0
+    precision = n_true / max(n_det, 1)
+    print(f"precision {precision:.3f} recall {recall:.3f} expected {np.mean(expected_recall):.3f} ({n_gt} gt, {n_det} det)")
+    assert n_gt > 200 and n_det > 50
+    # Calibrated scores >= 0.5 bound the false share at ~10% (plus true detections whose
+    # jitter pushes IoU under 0.5, rare at <= 0.1 relative noise); recall should be the
+    # model's mean detection probability, less the few true detections scored < 0.5.
+    assert precision >= 0.85, precision
+    assert 0.8 * np.mean(expected_recall) - 0.02 <= recall <= np.mean(expected_recall) + 0.03, (
+        recall, np.mean(expected_recall))
+
+
+@pytest.mark.slow
+def test_sim_tracking_mota_idf1_hota_on_synthhdd(synth_project):
+    from stages.perception.deepsort.metrics import tracking_metrics
+
+    results = []
+    for clip in synth_project.clips():
+        gts = _truth_per_frame(synth_project, clip)
+        reader = synth_project.reader("tracks", clip.clip_id)
+        t = reader.table(TS.TRACKS_TABLE).to_pandas()
+        d = reader.table(TS.DETECTIONS_TABLE).to_pandas()
+        # ground truth = objects the detector model can see at all (p > 0.3: visible, near enough)
+        gt_ids = [ids[p > 0.3] for ids, _, p, _ in gts]
+        gt_boxes = [b[p > 0.3] for _, b, p, _ in gts]
+        frames = range(len(gts))
+        pick = lambda df, col: [df[df[TS.COL_FRAME] == f][col].to_numpy() for f in frames]  # noqa: E731
+        boxes = lambda df: [df[df[TS.COL_FRAME] == f][list(TS.BOX_COLUMNS)].to_numpy(float) for f in frames]  # noqa: E731
+        ours = tracking_metrics(gt_ids, gt_boxes, pick(t, TS.COL_TRACK_ID), boxes(t))
+        true_dets = d[d[TS.COL_INSTANCE_ID] >= 0]
+        oracle = tracking_metrics(gt_ids, gt_boxes, pick(true_dets, TS.COL_INSTANCE_ID), boxes(true_dets))
+        results.append((clip.clip_id, ours, oracle))
+        print(clip.clip_id, "deep sort", ours, "oracle", oracle)
+    for clip_id, ours, oracle in results:
+        # Oracle = the detections labelled with their true ids: the ceiling this detector
+        # allows (MOTA 0.59-0.68, IDF1 0.76-0.82 here).  Deep SORT at 3 fps with the hist
+        # embedder measured MOTA 0.46-0.51, IDF1 0.48-0.58, HOTA 0.35-0.48 on these two
+        # short sessions (7-12 objects each); it loses the first frame of every track
+        # (n_init 2) and some identities after occlusions.  Bounds ~0.1 below.
+        assert ours["MOTA"] >= 0.35 and ours["MOTA"] >= oracle["MOTA"] - 0.3, (clip_id, ours, oracle)
+        assert ours["IDF1"] >= 0.4 and ours["IDF1"] >= oracle["IDF1"] - 0.4, (clip_id, ours, oracle)
+        assert ours["HOTA"] >= 0.28, (clip_id, ours, oracle)
