@@ -40,10 +40,19 @@ def _norm_map(m: Mapping | None, default: Mapping) -> dict[int, str]:
 
 
 def event_maps(goal=None, cause=None, stimulus=None) -> dict[str, dict[int, str]]:
-    """layer -> {event id -> label} with hdd_layout defaults; JSON keys may be strings."""
-    return {L.LAYER_GOAL: _norm_map(goal, L.DEFAULT_GOAL_EVENTS),
+    """layer -> {event id -> label} with hdd_layout defaults; JSON keys may be strings.
+
+    Every label must be a class of its layer (a typo in a catalog map is an
+    error here, not a crash mid-run).
+    """
+    maps = {L.LAYER_GOAL: _norm_map(goal, L.DEFAULT_GOAL_EVENTS),
             L.LAYER_CAUSE: _norm_map(cause, L.DEFAULT_CAUSE_EVENTS),
             L.LAYER_STIMULUS: _norm_map(stimulus, L.DEFAULT_STIMULUS_EVENTS)}
+    for layer, m in maps.items():
+        bad = {k: v for k, v in m.items() if v not in _known_names(layer)}
+        if bad:
+            raise AnnotationError(f"{layer}_events: unknown labels {bad}; expected one of {_known_names(layer)}")
+    return maps
 
 
 def _known_names(layer: str) -> tuple[str, ...]:

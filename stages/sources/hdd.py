@@ -36,7 +36,7 @@ from schemas import hdd_layout as L
 from stages.sources import clips as C
 from stages.sources import video as V
 from stages.sources.annotations import PICKLE_SUFFIXES, event_maps
-from stages.sources.errors import CatalogError, SourceError
+from stages.sources.errors import AnnotationError, CatalogError, SourceError
 
 log = logging.getLogger("stages.sources")
 
@@ -147,7 +147,11 @@ class ReleaseReader:
         events = self._table_path("events", p.events, L.EVENTS_FILE)
         risk = self._table_path("risk_boxes", p.risk_boxes, L.RISK_BOXES_FILE)
         eaf_dir = self._given("eaf_dir", p.eaf_dir) if p.eaf_dir is not None else self._default(L.EAF_DIR)
-        maps = event_maps(p.goal_events, p.cause_events, p.stimulus_events)
+        try:
+            maps = event_maps(p.goal_events, p.cause_events, p.stimulus_events)
+        except AnnotationError as exc:
+            key = str(exc).split(":")[0]
+            raise CatalogError(self.env.name, key, str(exc).split(": ", 1)[1]) from None
         json_maps = {"goal": {str(k): v for k, v in maps["goal"].items()},
                      "cause": {str(k): v for k, v in maps["cause"].items()},
                      "stimulus": {str(k): v for k, v in maps["stimulus"].items()}}

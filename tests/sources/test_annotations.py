@@ -21,6 +21,8 @@ def test_map_event_ids_names_and_unknown():
     assert A.map_event("goal", 999, maps) is None
     custom = A.event_maps(goal={"3": "u-turn"})
     assert A.map_event("goal", 3, custom) == ("goal", "u-turn")
+    with pytest.raises(AnnotationError, match="goal_events: unknown labels"):
+        A.event_maps(goal={3: "uturn"})
 
 
 def test_eaf_parsing(tmp_path):

@@ -64,6 +64,8 @@ def test_catalog_errors_name_the_key(hdd_release, tmp_path):
         listing(hdd_release, tmp_path, events="missing.csv")
     with pytest.raises(CatalogError, match=r"key 'sessions'"):
         listing(hdd_release, tmp_path, sessions=("209901010000",))
+    with pytest.raises(CatalogError, match=r"key 'cause_events'.*unknown labels"):
+        listing(hdd_release, tmp_path, cause_events={16: "traffic jam"})
     bare = tmp_path / "bare"
     shutil.copytree(hdd_release, bare)
     shutil.rmtree(bare / "splits")
