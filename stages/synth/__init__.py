@@ -111,7 +111,7 @@ def generate(out_dir: str, params: SynthParams) -> dict:
         with open(summary_path) as fh:
             summary = json.load(fh)
         if summary.get("params") == _params_json(params):
-            return summary
+            return dict(summary, root=out_dir, reused=True)
     if os.path.exists(out_dir) and os.listdir(out_dir) and not os.path.exists(summary_path):
         raise FileExistsError(f"synth: {out_dir} exists and is not a SynthHDD release; refusing to overwrite it")
     t0 = time.time()

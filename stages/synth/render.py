@@ -106,12 +106,14 @@ def _clip_near(poly: np.ndarray) -> np.ndarray:
 
 def render(K: np.ndarray, size: tuple[int, int], pose: Pose, boxes: BoxSet, lamp_bgr: np.ndarray,
            seed: int = 0, lighting: Lighting = LIGHTINGS["sunny"], truth: bool = False,
-           colour: bool = True, ground: bool = True) -> dict:
+           colour: bool = True, ground: bool = True, roi: np.ndarray | None = None) -> dict:
     """Render one frame.
 
     Returns a dict with ``image`` (H, W, 3) uint8 BGR before photometric noise (if colour)
     and, if truth, ``semantic`` (H, W) uint8, ``depth`` (H, W) float32 m, ``instance``
-    (H, W) int32.
+    (H, W) int32.  ``ground=False`` draws the boxes alone (no ground, no sky: the flat
+    ground never hides an object standing on it).  ``roi`` (R, 4) x0, y0, x1, y1: truth
+    faces outside every rectangle are skipped (only pixels inside the ROIs are valid).
     """
     width, height = size
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
@@ -120,7 +122,7 @@ def render(K: np.ndarray, size: tuple[int, int], pose: Pose, boxes: BoxSet, lamp
         img = np.zeros((height, width, 3), np.uint8) if colour else None
         sem = np.zeros((height, width), np.uint8)
         inst = np.zeros((height, width), np.int32)
-        return _draw_boxes(K, size, pose, boxes, lamp_bgr, lighting, truth, colour, invz, img, sem, inst)
+        return _draw_boxes(K, size, pose, boxes, lamp_bgr, lighting, truth, colour, invz, img, sem, inst, roi)
     tile_col, tile_lab = W.ground_tile(seed)
     # Camera-frame ray of pixel (u, v) is ((u-cx)/fx, (v-cy)/fy, 1); its world z component is
     # affine in (u, v), so the ground's inverse depth -rz/h is exact from two broadcast vectors.
@@ -161,10 +163,10 @@ def render(K: np.ndarray, size: tuple[int, int], pose: Pose, boxes: BoxSet, lamp
         inst = np.zeros((height, width), np.int32)
     else:
         sem = inst = None
-    return _draw_boxes(K, size, pose, boxes, lamp_bgr, lighting, truth, colour, invz, img, sem, inst)
+    return _draw_boxes(K, size, pose, boxes, lamp_bgr, lighting, truth, colour, invz, img, sem, inst, roi)
 
 
-def _draw_boxes(K, size, pose, boxes, lamp_bgr, lighting, truth, colour, invz, img, sem, inst) -> dict:
+def _draw_boxes(K, size, pose, boxes, lamp_bgr, lighting, truth, colour, invz, img, sem, inst, roi=None) -> dict:
     """Draw the boxes over the given buffers (see render)."""
     width, height = size
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
@@ -181,7 +183,10 @@ def _draw_boxes(K, size, pose, boxes, lamp_bgr, lighting, truth, colour, invz, i
         anyfront = front.any(1)
         allfront = front.all(1)
         off = (u.max(1) < -1) | (u.min(1) > width) | (v.max(1) < -1) | (v.min(1) > height)
-        keep = np.nonzero(anyfront & ~(allfront & off))[0]
+        # sub-pixel static boxes (far trees, poles) cost a Python iteration each and change
+        # nothing visible; agents (inst > 0) are always drawn
+        tiny = allfront & ((u.max(1) - u.min(1)) * (v.max(1) - v.min(1)) < 0.5) & (boxes.inst == 0)
+        keep = np.nonzero(anyfront & ~(allfront & off) & ~tiny)[0]
         if len(keep):
             kc, ks = np.cos(boxes.yaw[keep]), np.sin(boxes.yaw[keep])
             # world normals (K, 6, 3)
@@ -236,6 +241,9 @@ def _draw_boxes(K, size, pose, boxes, lamp_bgr, lighting, truth, colour, invz, i
                         x0, x1 = max(int(np.floor(pu.min())), 0), min(int(np.ceil(pu.max())) + 1, width)
                         y0, y1 = max(int(np.floor(pv.min())), 0), min(int(np.ceil(pv.max())) + 1, height)
                         if x1 <= x0 or y1 <= y0:
+                            continue
+                        if roi is not None and not ((roi[:, 0] < x1) & (roi[:, 2] > x0) & (roi[:, 1] < y1) &
+                                                    (roi[:, 3] > y0)).any():
                             continue
                         mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
                         pts = np.round(np.stack([pu - x0, pv - y0], -1) * 16).astype(np.int32)

@@ -72,10 +72,6 @@ class SessionPlan:
     goal_events: list = field(default_factory=list)  # (name, t0, t1)
 
 
-def _lane_from(h: str, lane: int) -> int:
-    return lane
-
-
 def build_route(rng: np.random.Generator, session_index: int, length_needed: float):
     """Ego path and legs.  Scenario choice cycles with the session index."""
     h, i, j, lane = "N", 0, 0, 1
@@ -134,12 +130,11 @@ def build_route(rng: np.random.Generator, session_index: int, length_needed: flo
             early_change = (s_lc0, s_acc, "right")
             lane = 1
         lane_change = None
-        base = np.array([i * W.BLOCK, j * W.BLOCK])
         # straight to the lane-change point (block-local along from intersection (i, j))
         lc_at = -36.0
         lane_start = lane
         if lane_need != lane:
-            p_lc = lane_point(i, j, h, lane, lc_at - W.BLOCK * 0)  # along relative to (i, j)
+            p_lc = lane_point(i, j, h, lane, lc_at)  # along relative to (i, j)
             add([p_lc])
             s_lc0 = s_acc
             dlat = lane_offset(lane_need) - lane_offset(lane)
@@ -167,9 +162,7 @@ def build_route(rng: np.random.Generator, session_index: int, length_needed: flo
         visited.add((i, j))
         h, lane = h_out, lane_out
         i, j = i + int(fwd_vec(h)[0]), j + int(fwd_vec(h)[1])
-        k += 1
-        # note: the next block starts at the exit point (along = +STOP_LINE of the previous one)
-        del base
+        k += 1  # the next block starts at this exit point (along = +STOP_LINE)
     add([lane_point(i, j, h, lane, -W.STOP_LINE)])
     for leg in legs:
         leg.extra_changes = [c for c in extra_changes if leg.s_block <= c[0] < leg.s_line and c != leg.lane_change]
@@ -186,7 +179,6 @@ class Builder:
         self.session_index = session_index
         self.agents: list[Agent] = []
         self.next_id = 1
-        self.world_seed = seed
 
     # ----------------------------------------------------------------- helpers
     def appearance(self, cls: str) -> dict:
@@ -393,9 +385,7 @@ def _crosswalk_ped(b: Builder, path: Path, leg: Leg, trace):
         return
     h = leg.heading
     base = np.array([leg.i * W.BLOCK, leg.j * W.BLOCK])
-    along = -W.BLOCK + W.MIDBLOCK_CW if h == "N" else -(W.BLOCK - W.MIDBLOCK_CW)
-    if h == "S":
-        along = -W.MIDBLOCK_CW
+    along = -(W.BLOCK - W.MIDBLOCK_CW)  # the crosswalk is mid-block: 60 m before (i, j) either way
     cwc = base + fwd_vec(h) * along + fwd_vec(h) * float(rng.uniform(-0.8, 0.8))
     from_right = rng.random() < 0.55
     r = right_vec(h)

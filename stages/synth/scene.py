@@ -18,12 +18,11 @@ import cv2
 import numpy as np
 import pandas as pd
 
-from schemas.labelspace import THING_CLASSES
 from stages.synth import world as W
 from stages.synth.camera import Pose, project, rotation_world_to_cam, scale_intrinsics
 from stages.synth.render import LIGHTINGS, NEAR, BoxSet, render
 
-STATIC_RADIUS = 220.0  # m: static boxes farther than this from the camera are not drawn
+STATIC_RADIUS = 180.0  # m: static boxes farther than this from the camera are not drawn
 
 
 @dataclass
@@ -162,19 +161,34 @@ class Scene:
                 "x", "y", "z")
         if not len(rows):
             return pd.DataFrame({c: [] for c in cols})
-        inst = self.render(frame, vis_size, truth=True, colour=False)["instance"]
-        counts = np.bincount(inst.ravel(), minlength=int(rows["instance_id"].max()) + 1)
         Kv = scale_intrinsics(cam.K, (W_, H_), vis_size)
+        # projected 3D boxes first: they are the regions where instance pixels matter
+        sl = self._rows(frame)
+        proj = {}
+        for q in range(sl.start, sl.stop):
+            a = self._a
+            box3 = BoxSet(np.array([[a["x"][q], a["y"][q], a["z"][q]]]),
+                          np.array([[a["length"][q] / 2, a["width"][q] / 2, a["height"][q] / 2]]), np.array([a["yaw"][q]]),
+                          np.zeros((1, 3), np.uint8), np.zeros(1, np.uint8), np.zeros(1, np.int32),
+                          np.full(1, -1, np.int32))
+            proj[int(a["instance_id"][q])] = projected_box(cam.K, pose, box3.corners()[0])
+        sx, sy = vis_size[0] / W_, vis_size[1] / H_
+        roi = np.array([[b[0] * sx - 1, b[1] * sy - 1, b[2] * sx + 1, b[3] * sy + 1] for b in proj.values()
+                        if b is not None and b[2] >= 0 and b[0] <= W_ and b[3] >= 0 and b[1] <= H_])
+        if not len(roi):
+            return pd.DataFrame({c: [] for c in cols})
+        # instance pass only: no ground (it never hides an object standing on it), only faces
+        # that can touch an agent's box
+        inst = render(Kv, vis_size, pose, self.boxes_for(frame, pose), self.lamp_colours(self.time_s(frame)),
+                      truth=True, colour=False, ground=False, roi=roi)["instance"]
+        counts = np.bincount(inst.ravel(), minlength=int(rows["instance_id"].max()) + 1)
         out = []
         for r in rows.itertuples(index=False):
             iid = int(r.instance_id)
             if iid >= len(counts) or counts[iid] == 0:
                 continue
             centre = np.array([r.x, r.y, r.z])
-            box3 = BoxSet(centre[None], np.array([[r.length / 2, r.width / 2, r.height / 2]]), np.array([r.yaw]),
-                          np.zeros((1, 3), np.uint8), np.zeros(1, np.uint8), np.zeros(1, np.int32),
-                          np.full(1, -1, np.int32))
-            bb = projected_box(cam.K, pose, box3.corners()[0])
+            bb = proj.get(iid)
             if bb is None:
                 continue
             u0, v0, u1, v1 = bb

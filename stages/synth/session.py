@@ -29,6 +29,7 @@ from stages.synth import events as EV
 from stages.synth import scenarios as SC
 from stages.synth.agents import DT
 from stages.synth.camera import intrinsics
+from stages.synth.planner import KIND_CODES, AgentArrays, deviation_offsets
 from stages.synth.render import Photometric
 from stages.synth.scene import Camera, Scene
 
@@ -190,14 +191,12 @@ def write_session(root: str, info: SessionInfo, params) -> dict:
     write_parquet(app[list(S.APPEARANCE_COLUMNS)], os.path.join(gdir, S.APPEARANCE_TABLE))
     path = plan.route.path
     sub = np.arange(0, len(path.s), max(int(round(1.0 / (path.s[1] - path.s[0]))), 1))
-    from stages.synth.planner import AgentArrays, deviation_offsets
     off, _ = deviation_offsets(path, AgentArrays.build(plan.agents, plan.n_steps), set())
     write_parquet(pd.DataFrame({"s": path.s[sub], "x": path.pts[sub, 0], "y": path.pts[sub, 1], "offset": off[sub]}),
                   os.path.join(gdir, S.ROUTE_TABLE))
     ego[["frame", "timestamp_ms"]].to_csv(os.path.join(sdir, HL.TIMESTAMPS_FILE), index=False)
     tr = plan.trace
     kf = np.clip(np.round(ego["timestamp_ms"].to_numpy() / 1000.0 / DT).astype(int), 0, len(tr.s) - 1)
-    from stages.synth.planner import KIND_CODES
     write_parquet(pd.DataFrame({"frame": ego["frame"], "kind": [KIND_CODES[k] for k in tr.kind[kf]],
                                 "agent_id": tr.agent[kf].astype(np.int64)}), os.path.join(gdir, S.CONSTRAINTS_TABLE))
     lights = []

@@ -14,7 +14,6 @@ them in the session (T = 20 at 3 fps, labels of the last frame).
 """
 from __future__ import annotations
 
-import json
 import os
 
 import numpy as np

@@ -10,7 +10,6 @@ import re
 import cv2
 import numpy as np
 import pandas as pd
-import pytest
 
 from schemas import hdd_layout as HL
 from schemas import synth as S

@@ -9,7 +9,6 @@ from stages.synth import SynthParams, session_infos
 from stages.synth import counterfactual as CF
 from stages.synth import events as EV
 from stages.synth import scenarios as SC
-from stages.synth.agents import DT
 
 PARAMS = SynthParams(sessions=24, seed=0, duration=40.0)
 
