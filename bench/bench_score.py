@@ -84,7 +84,6 @@ def make_window(cfg: ModelConfig, n_tracks: int, size: int = 224, seed: int = 0)
 
 
 def timed(fn, reps: int, device: str):
-    fn()  # warm-up (allocator, cudnn autotune)
     times, peak = [], 0
     for _ in range(reps):
         with PeakRSS() as mem:
@@ -118,6 +117,10 @@ def main(argv=None):
         torch.manual_seed(0)
         model = build_model(cfg).eval().to(args.device)
         reps = args.reps if name == "tiny" else args.paper_reps
+        # one warm-up per config and batch shape (allocator, cudnn autotune), not per measurement
+        warm = make_window(cfg, max(args.tracklets))
+        score_window_batched(model, warm, max(args.chunks), args.device)
+        score_window_sequential(model, make_window(cfg, 1), args.device)
         for n in args.tracklets:
             window = make_window(cfg, n)
             loop_s, loop_mem = timed(lambda: score_window_sequential(model, window, args.device), reps, args.device)

@@ -44,6 +44,7 @@ SCHEMA_VERSION = "1"
 
 RISK_SCORES_TABLE = "risk_scores"
 PREDICTIONS_TABLE = "predictions"
+SCORE_INFO = "score_info"  # JSON: model_fingerprint, code_version, windows_mode, labelled, variant, model_config
 
 COL_SESSION = "session"
 COL_CLIP_ID = "clip_id"

@@ -244,7 +244,7 @@ def run(ctx: StageContext) -> dict:
         raise ValueError("evaluate: no score artifact among the test clips (is any clip in the test split?)")
     risk, predictions = load_score_tables(scores)
     windows, counterfactual = load_label_tables(ctx.inputs.get("labels", {}), scores.keys())
-    variants = {scores[c].attrs().get("variant", "droid") for c in scores}
+    variants = {scores[c].json(SC.SCORE_INFO).get("variant", "?") for c in scores}
     variant = "+".join(sorted(variants))
     tables = compute_tables(risk, predictions, windows, counterfactual, variant, params.match_iou)
     for name, df in tables.items():

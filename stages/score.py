@@ -196,8 +196,10 @@ def run(ctx: StageContext) -> dict:
 
     ctx.out.write_table(SC.RISK_SCORES_TABLE, pa.table(risk_rows, schema=SC.risk_scores_schema(fingerprint)))
     ctx.out.write_table(SC.PREDICTIONS_TABLE, pa.table(pred_rows, schema=SC.predictions_schema(fingerprint)))
-    ctx.out.set_attrs(model_fingerprint=fingerprint, code_version=version, windows_mode=mode,
-                      labelled=labelled, variant=config.variant)
+    # a JSON file, not group attrs: this artifact has no arrays (and so no Zarr group)
+    ctx.out.write_json(SC.SCORE_INFO, {"model_fingerprint": fingerprint, "code_version": version,
+                                       "windows_mode": mode, "labelled": labelled, "variant": config.variant,
+                                       "model_config": config.to_dict()})
     return {"windows": int(len(todo)), "scored": n_scored, "risk_rows": len(risk_rows[SC.COL_TRACK_ID])}
 
 

@@ -113,3 +113,105 @@ def test_response_and_confusion_tables():
     resp = c[c[EV.COL_TASK] == EV.TASK_RESPONSE].set_index([EV.COL_TRUE, EV.COL_PRED])[EV.COL_COUNT]
     assert resp.loc[(0, 0)] == 1 and resp.loc[(0, 1)] == 1 and resp.loc[(1, 0)] == 1 and resp.loc[(1, 1)] == 1
     assert c[c[EV.COL_TASK] == EV.TASK_INTENTION][EV.COL_COUNT].sum() == 3
+
+
+# ---------------------------------------------------------------- end to end on SynthHDD ----
+# synth -> perception (sim backends) -> graphs -> train (tiny) -> score -> evaluate, through
+# Project.from_dict(...).run(scheduler="sync"); then `pipeline report` on the same store.
+
+E2E_SYNTH = {"kind": "synth", "sessions": 8, "seed": 0, "size": [320, 180], "fps": 10, "duration": 30}
+E2E_TRAIN = {"config": "tiny", "stage1_iters": 40, "stage2_iters": 120, "batch_size": 8, "num_workers": 0}
+
+
+def e2e_catalog(root) -> dict:
+    return {
+        "store": str(root / "cache"), "workdir": str(root / "work"),
+        "sources": {"demo": dict(E2E_SYNTH)},
+        "stages": {
+            "frames": {"params": {"fps": 3, "perception_size": [320, 180]}},
+            "tracks": {"backend": "sim"}, "segmentation": {"backend": "sim"}, "depth": {"backend": "sim"},
+            "unproject": {"params": {"position": "center"}}, "graphs": {},
+            "train": {"device": "cpu", "params": dict(E2E_TRAIN)},
+            "score": {"params": {"chunk_size": 8}},
+            "evaluate": {"params": {"samples": 3}},
+        },
+    }
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    import torch
+    import yaml
+
+    from pipeline.api import Project
+
+    torch.set_num_threads(2)
+    root = tmp_path_factory.mktemp("droid_e2e")
+    raw = e2e_catalog(root)
+    (root / "catalog.yaml").write_text(yaml.safe_dump(raw))
+    project = Project.from_dict(raw, base_dir=str(root))
+    report = project.run(until="evaluate", scheduler="sync")
+    assert report.ok, report.failures
+    return project, root
+
+
+@pytest.mark.slow
+def test_e2e_causation_beats_random_on_test2(demo):
+    project, _ = demo
+    droid = project.reader("evaluate").table(EV.DROID_TABLE).to_pandas()
+    overall = droid[droid[EV.COL_SCENARIO] == EV.SCENARIO_ALL].set_index(EV.COL_METHOD)
+    assert overall.loc[SC.METHOD_CAUSATION, EV.COL_WINDOWS] > 0
+    assert overall.loc[SC.METHOD_CAUSATION, EV.COL_MACC] > overall.loc[SC.METHOD_RANDOM, EV.COL_MACC], overall
+    response = project.reader("evaluate").table(EV.RESPONSE_TABLE).to_pandas().iloc[0]
+    assert response[EV.COL_WINDOWS] > 0 and np.isfinite(response[EV.COL_PERPLEXITY])
+    agreement = project.reader("evaluate").table(EV.AGREEMENT_TABLE).to_pandas()
+    assert len(agreement) == len(SC.METHODS) + 1 and (agreement[EV.COL_WINDOWS] > 0).all()
+
+
+@pytest.mark.slow
+def test_e2e_report_has_every_table_and_figure(demo):
+    from stages.report import html as H
+
+    project, _ = demo
+    evaluation = project.reader("evaluate")
+    doc = evaluation.open(EV.REPORT_FILE).read().decode()
+    for name in H.REPORT_TABLES:
+        assert f'id="table-{name}"' in doc
+    for name in (H.FIG_ACCURACY_CURVES, H.FIG_RESPONSE_PR, H.FIG_CONFUSION_RESPONSE, H.FIG_CONFUSION_INTENTION,
+                 f"{H.FIG_RISK_PREFIX}0", f"{H.FIG_PICKS_PREFIX}0"):
+        assert f'id="fig-{name}"' in doc
+        assert evaluation.exists(f"{EV.FIGURE_PREFIX}{name}.png")
+
+
+@pytest.mark.slow
+def test_e2e_risk_scores_read_back_in_duckdb(demo):
+    import duckdb
+
+    project, _ = demo
+    con = duckdb.connect()
+    for clip_id, reader in project.readers("score").items():
+        path = reader.local_path(f"{SC.RISK_SCORES_TABLE}.parquet")
+        cols = [r[0] for r in con.execute(f"DESCRIBE SELECT * FROM read_parquet('{path}')").fetchall()]
+        assert cols[: len(SC.RISK_SCORES_COLUMNS)] == list(SC.RISK_SCORES_COLUMNS)
+        bad = con.execute(f"SELECT count(*) FROM read_parquet('{path}') WHERE "
+                          "x2 < x1 OR y2 < y1 OR x1 < -1 OR x2 > 321 * 4 OR rank < 1").fetchone()[0]
+        assert bad == 0
+    everything = project.reader("evaluate").local_path(f"{EV.RISK_SCORES_ALL_TABLE}.parquet")
+    n = con.execute(f"SELECT count(DISTINCT clip_id) FROM read_parquet('{everything}')").fetchone()[0]
+    assert n == len(project.readers("score"))
+
+
+@pytest.mark.slow
+def test_e2e_report_command_regenerates_and_rerun_does_nothing(demo, tmp_path):
+    from click.testing import CliRunner
+
+    from stages.report.cli import report_command
+
+    project, root = demo
+    out = tmp_path / "report"
+    result = CliRunner().invoke(report_command, ["--catalog", str(root / "catalog.yaml"), "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    doc = (out / EV.REPORT_FILE).read_text()
+    assert 'id="table-droid_metrics"' in doc and (out / "fig_accuracy_vs_iou.png").exists()
+    again = project.run(until="evaluate", scheduler="sync")
+    assert again.ok and not again.executed

@@ -255,7 +255,7 @@ def test_score_stage_writes_risk_scores(tmp_path, model):
     assert len(preds) == N_FRAMES - T + 1
     np.testing.assert_allclose(preds[SC.COL_P_GO] + preds[SC.COL_P_STOP], 1.0, atol=1e-6)
     assert preds[preds[SC.COL_WINDOW_END_IDX] == 15][SC.COL_P_GO].iloc[0] == pytest.approx(ref.go_baseline, abs=1e-5)
-    assert out.attrs()["variant"] == "droid"
+    assert out.json(SC.SCORE_INFO)["variant"] == "droid"
 
 
 def test_risk_scores_read_back_in_duckdb_and_polars(tmp_path, model):
@@ -280,7 +280,7 @@ def test_unlabelled_clip_scores_every_window(tmp_path, model):
     assert summary["scored"] == N_FRAMES - T + 1
     df = out.table(SC.RISK_SCORES_TABLE).to_pandas()
     assert set(df[SC.COL_WINDOW_END_IDX]) == set(range(T - 1, N_FRAMES))
-    assert set(df[SC.COL_SPLIT]) == {""} and out.attrs()["windows_mode"] == "all"
+    assert set(df[SC.COL_SPLIT]) == {""} and out.json(SC.SCORE_INFO)["windows_mode"] == "all"
 
 
 def test_predicted_stop_mode_scores_only_stop_windows(tmp_path, model):
