@@ -181,12 +181,16 @@ def run(ctx: StageContext) -> dict:
     dataset = WindowDataset(train_clips, train_refs, T=config.frames)
 
     from tqdm.auto import tqdm
-    with tqdm(total=s1 + s2, desc="train", unit="step", disable=not ctx.show_progress) as bar:
-        result = run_training(model, config, dataset, settings, device=ctx.device, scratch=ctx.scratch,
-                              progress=bar.update)
-
-    pred = predict(model, WindowDataset(val_clips, val_refs, T=config.frames), device=ctx.device,
-                   batch_size=p.val_batch_size, num_workers=p.num_workers, amp=p.amp)
+    threads_before = torch.get_num_threads()
+    torch.set_num_threads(max(1, int(getattr(ctx, "threads", threads_before) or threads_before)))
+    try:
+        with tqdm(total=s1 + s2, desc="train", unit="step", disable=not ctx.show_progress) as bar:
+            result = run_training(model, config, dataset, settings, device=ctx.device, scratch=ctx.scratch,
+                                  progress=bar.update)
+        pred = predict(model, WindowDataset(val_clips, val_refs, T=config.frames), device=ctx.device,
+                       batch_size=p.val_batch_size, num_workers=p.num_workers, amp=p.amp)
+    finally:
+        torch.set_num_threads(threads_before)
     val = validation_rows(pred, p.val_split, config.variant, majority)
 
     ckpt = os.path.join(ctx.scratch, TS.CHECKPOINT_FILE)
