@@ -51,13 +51,13 @@ class MovingTruth:
 
 
 def synth_truth(tmp):
-    """(truth, source_size, images) from a generated SynthHDD session, or None if unavailable."""
+    """SessionTruth of a generated 100 s SynthHDD session (30 fps, 640x360), or None if unavailable."""
     try:
         from stages.synth import SynthParams, generate  # type: ignore
         from stages.synth.truth import SessionTruth
 
-        root = generate(tmp, SynthParams(sessions=1, size=(W, H), fps=10, duration=40))
-        gt_dirs = [os.path.join(dp) for dp, dn, fn in os.walk(str(root)) if "camera.json" in fn]
+        generate(tmp, SynthParams(sessions=1, size=(W, H), fps=30, duration=100, workers=1))
+        gt_dirs = sorted(dp for dp, _, files in os.walk(tmp) if "camera.json" in files)
         return SessionTruth.load(gt_dirs[0])
     except Exception as exc:  # noqa: BLE001 - the bench falls back and says so
         print(f"  (SynthHDD unavailable: {type(exc).__name__}: {str(exc)[:80]}; using procedural truth)")
@@ -69,6 +69,9 @@ def render(truth, frames, rng):
     colours = rng.integers(0, 256, (10_000, 3))
     images = rng.integers(60, 120, (len(frames), H, W, 3), dtype=np.uint8)
     for img, f in zip(images, frames):
+        if hasattr(truth, "image"):  # SynthHDD renders its own frames
+            img[:] = truth.image(int(f), (W, H))
+            continue
         gt = truth.boxes(int(f))
         sx, sy = W / truth_size(truth)[0], H / truth_size(truth)[1]
         for iid, x1, y1, x2, y2 in gt[["instance_id", "x1", "y1", "x2", "y2"]].itertuples(index=False):
