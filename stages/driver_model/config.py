@@ -5,8 +5,8 @@ Two named configs run the same code:
 * `paper` — every number of paper §4, §6.1: 20 frames of 224x224, I3D at full width,
   D = 512, K = 20 Thing nodes + ego, 8 Stuff classes, a 2-layer Ego-Thing GCN and a
   1-layer Ego-Stuff GCN, TRN decoder length 3 with 1024 hidden cells.
-* `tiny` — the same graph at width 0.25, 112 px input and small hidden sizes, so it trains
-  on the SynthHDD demo data on 2 CPU cores in minutes.
+* `tiny` — the same graph at width 0.25, 96 px input, temporal stride 2 before Mixed_3c
+  and small hidden sizes, so it trains on the SynthHDD demo data on 2 CPU cores.
 
 Mixed_3c temporal stride (SPEC 7).  Standard I3D halves time in Conv3d_1a (20 frames ->
 10 steps at Mixed_3c).  We default to `temporal_stride_before_mixed3c = 1`: Conv3d_1a keeps
@@ -144,8 +144,11 @@ class ModelConfig:
 
     @classmethod
     def tiny(cls, **overrides: Any) -> "ModelConfig":
-        base = dict(width=0.25, input_size=112, d_model=64, intention_dim=64,
-                    lstm_hidden=64, trn_hidden=128, dropout=0.1, roi_size=4)
+        # CPU cost is dominated by the early 3D convs at full time resolution, so tiny
+        # uses standard I3D's temporal stride 2 (graphs stay per frame, see module note)
+        # and 96 px (Mixed_3c 12x12) on top of a quarter of the channels.
+        base = dict(width=0.25, input_size=96, temporal_stride_before_mixed3c=2, d_model=64,
+                    intention_dim=64, lstm_hidden=64, trn_hidden=128, dropout=0.1, roi_size=4)
         base.update(overrides)
         return cls(**base)
 

@@ -107,17 +107,21 @@ def test_all_parameters_train(make_batch):
 
 
 def test_resize_keeps_holes_and_scales_boxes(make_batch):
-    model = build_model(ModelConfig.tiny())
+    model = build_model(ModelConfig.tiny(input_size=112))
     batch = make_batch(b=1, t=20)
     batch.mask[0, 3, 100, 101] = 0                                    # a one-pixel hole at 224
     x, m, scale = model._inputs(batch)
     assert x.shape == (1, 3, 20, 112, 112) and scale == 0.5
     assert m[0, 0, 3, 50, 50] == 0 and m.sum() == 20 * 112 * 112 - 1
+    ref = batch.frames[0, 5, :2, :2].double().mean(dim=(0, 1)) / 127.5 - 1   # area average
+    assert torch.allclose(x[0, :, 5, 0, 0].double(), ref, atol=1e-5)
     assert x.min() >= -1 and x.max() <= 1
 
 
 def test_temporal_stride_two_keeps_one_graph_per_frame(make_batch):
     model = build_model(ModelConfig.tiny(temporal_stride_before_mixed3c=2)).eval()
+    assert ModelConfig.tiny().temporal_stride_before_mixed3c == 2
+    assert ModelConfig.paper().temporal_stride_before_mixed3c == 1
     batch = make_batch(b=1)
     with torch.no_grad():
         feats = model.backbone(*model._inputs(batch)[:2])
