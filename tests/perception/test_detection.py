@@ -162,6 +162,7 @@ def tiny_detector_weights(tmp_path):
     return params, str(path)
 
 
+@pytest.mark.slow
 def test_torchvision_loads_local_weights_and_maps_classes(tiny_detector_weights, no_network):
     torch.set_num_threads(1)
     params, path = tiny_detector_weights
