@@ -139,18 +139,22 @@ class PartialConv3d(nn.Module):
 
         if mask is None:
             return conv(x, self.bias), None
-        mask = mask.to(x.dtype)
-        if self.border == "replicate":
-            mp = F.pad(mask, pads, mode="replicate") if any(pads) else mask
-        else:
-            mp = F.pad(mask, pads, value=1.0 if self.border == "ones" else 0.0)
-        with torch.no_grad():
-            raw = F.conv3d(mp, self._ones.to(x.dtype), stride=self.stride)   # (B,1,T',H',W')
+        # The mask arithmetic runs in float32 outside autocast: in float16 the 1e-8 of the
+        # ratio underflows to 0 and an empty window would give inf * 0 = NaN.
+        with torch.no_grad(), torch.autocast(x.device.type, enabled=False):
+            m32 = mask.float()
+            if self.border == "replicate":
+                mp = F.pad(m32, pads, mode="replicate") if any(pads) else m32
+            else:
+                mp = F.pad(m32, pads, value=1.0 if self.border == "ones" else 0.0)
+            raw = F.conv3d(mp, self._ones.float(), stride=self.stride)    # (B,1,T',H',W')
             new_mask = raw.clamp(0, 1)
             ratio = self.k_volume / (raw + 1e-8) * new_mask               # 0 where no valid input
-        out = conv(x * mask, None) * ratio                                # x zero-padded
+        out = conv(x * mask.to(x.dtype), None)                            # x zero-padded
+        out = out * ratio.to(out.dtype)
+        new_mask = new_mask.to(out.dtype)
         if self.bias is not None:
-            out = (out + self.bias.view(1, -1, 1, 1, 1)) * new_mask
+            out = (out + self.bias.view(1, -1, 1, 1, 1).to(out.dtype)) * new_mask
         return out, new_mask
 
 

@@ -191,3 +191,18 @@ def test_bad_arguments_are_clear():
     pc = PartialConv3d(1, 1, 3)
     with pytest.raises(ValueError, match="mask"):
         pc(torch.randn(1, 1, 4, 4, 4), torch.ones(1, 2, 4, 4, 4))
+
+
+def test_half_precision_hole_is_zero_not_nan():
+    """float16 (as under CUDA autocast): an empty window must give 0, not inf * 0."""
+    pc, _ = paired(2, 3, (3, 3, 3), 1, 1, bias=True, border="zeros")
+    x = torch.randn(1, 2, 5, 8, 8)
+    mask = torch.ones(1, 1, 5, 8, 8)
+    mask[..., 1:4, 2:7, 2:7] = 0
+    want, want_mask = pc(x, mask)
+    half = pc.to(torch.float16)
+    out, new = half(x.half(), mask.half())
+    assert out.dtype == torch.float16 and torch.isfinite(out).all()
+    assert torch.equal(out[..., 2, 3:6, 3:6].float(), torch.zeros(1, 3, 3, 3))
+    assert torch.equal(new.float(), want_mask)
+    assert torch.allclose(out.float(), want, atol=0.02, rtol=0.01)
