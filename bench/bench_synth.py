@@ -45,10 +45,11 @@ def bench_render(n: int = 200) -> dict:
     photo = Photometric((640, 360), 0)
     frames = np.linspace(0, 399, n).astype(int)
     scene.render(0)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for f in frames:
         photo.apply(scene.render(int(f))["image"], 1.0)
     colour = n / (time.perf_counter() - t0)
+    colour_cpu = n / (time.process_time() - c0)  # CPU time: what one free core would take
     t0 = time.perf_counter()
     for f in frames[::4]:
         scene.render(int(f), truth=True, colour=False)
@@ -57,7 +58,8 @@ def bench_render(n: int = 200) -> dict:
     for f in frames[::4]:
         scene.boxes(int(f))
     boxes = len(frames[::4]) / (time.perf_counter() - t0)
-    return {"render_colour_fps": round(colour, 1), "render_truth_fps": round(truth, 1),
+    return {"render_colour_fps": round(colour, 1), "render_colour_fps_cpu_time": round(colour_cpu, 1),
+            "render_truth_fps": round(truth, 1),
             "boxes_per_s": round(boxes, 1)}
 
 
@@ -67,7 +69,7 @@ def bench_demo() -> dict:
 
     tmp = tempfile.mkdtemp(prefix="synth_demo_")
     try:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         s = generate(os.path.join(tmp, "demo"), SynthParams(sessions=24, seed=0, size=(640, 360), fps=10.0,
                                                             duration=40.0))
         secs = time.perf_counter() - t0

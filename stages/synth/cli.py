@@ -21,16 +21,17 @@ def _size(value: str) -> tuple[int, int]:
 @click.option("--size", default="1280x720", show_default=True, help="WxH source pixels")
 @click.option("--fps", default=30.0, show_default=True, type=float)
 @click.option("--duration", default=60.0, show_default=True, type=float, help="seconds per session")
+@click.option("--test-fraction", default=0.3, show_default=True, type=float, help="share of test sessions")
 @click.option("--workers", default=0, show_default=True, type=int, help="processes (0 = auto)")
 @click.option("--stats", is_flag=True, help="print the Table-1 style statistics")
-def synth_command(out, sessions, seed, size, fps, duration, workers, stats):
+def synth_command(out, sessions, seed, size, fps, duration, test_fraction, workers, stats):
     """Generate a SynthHDD release in the HDD layout."""
     from stages.synth import SynthParams, generate
     from stages.synth.stats import format_table, table1
 
     try:
         params = SynthParams(sessions=sessions, seed=seed, size=_size(size), fps=fps, duration=duration,
-                             workers=workers)
+                             test_fraction=test_fraction, workers=workers)
     except ValueError as exc:
         raise click.UsageError(str(exc)) from exc
     summary = generate(out, params)
