@@ -127,6 +127,8 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--speed-minutes", type=float, default=2.0)
     ap.add_argument("--speed-fps", type=int, default=30)
+    ap.add_argument("--alt-codec", action="store_true",
+                    help="also time the stage with a uint8-friendly Zarr codec (what-if for the store)")
     ap.add_argument("--child", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -149,19 +151,41 @@ def main() -> None:
     make_video(os.path.join(warm, "w.mp4"), 8, 30, w, h)
     frames_stage(os.path.join(warm, "w.mp4"), work)  # imports, codec and Zarr setup out of the timings
     bare_opencv(path)  # warm the page cache
+    import pipeline.store as store
+
+    store_codec = store.zarr_compressor
+
+    def frames_alt_codec(p, wk):
+        """The same stage with a uint8-friendly codec (zstd level 1, no bit shuffle)."""
+        from zarr.codecs import BloscCodec
+
+        store.zarr_compressor = lambda: BloscCodec(cname="zstd", clevel=1, shuffle="noshuffle")
+        try:
+            return frames_stage(p, wk)
+        finally:
+            store.zarr_compressor = store_codec
+
+    loops = [("opencv", bare_opencv), ("pyav", bare_pyav), ("frames", frames_stage)]
+    if args.alt_codec:
+        loops.append(("frames*", frames_alt_codec))
     best = {}
     for _ in range(args.repeat):  # interleaved, best of N: the machine may be shared
-        for name, fn in (("opencv", bare_opencv), ("pyav", bare_pyav), ("frames", frames_stage)):
-            res = fn(path, work) if name == "frames" else fn(path)
+        for name, fn in loops:
+            res = fn(path, work) if name.startswith("frames") else fn(path)
             if name not in best or res[1] < best[name][1]:
                 best[name] = res
-    (n_cv, t_cv), (n_av, t_av), (n_fr, t_fr, summary) = best["opencv"], best["pyav"], best["frames"]
     print(f"best of {args.repeat}; load average {os.getloadavg()[0]:.1f}")
     print(f"{'loop':<8} {'frames':>7} {'seconds':>8} {'src frames/s':>13}")
-    for name, n, dt in (("opencv", n_cv, t_cv), ("pyav", n_av, t_av), ("frames", n_fr, t_fr)):
+    for name, _ in loops:
+        n, dt = best[name][0], best[name][1]
         print(f"{name:<8} {n:>7} {dt:>8.2f} {n / dt:>13.1f}")
-    print(f"frames / bare opencv speed ratio: {(n_fr / t_fr) / (n_cv / t_cv):.2f}x (goal >= 0.7x); "
-          f"sampled frames written: {summary['frames']}")
+    cv_speed = best["opencv"][0] / best["opencv"][1]
+    summary = best["frames"][2]
+    print(f"frames / bare opencv speed ratio: {best['frames'][0] / best['frames'][1] / cv_speed:.2f}x "
+          f"(goal >= 0.7x); sampled frames written: {summary['frames']}")
+    if args.alt_codec:
+        print(f"frames* (Zarr Blosc zstd clevel 1 noshuffle instead of the store's zstd 3 bitshuffle): "
+              f"{best['frames*'][0] / best['frames*'][1] / cv_speed:.2f}x")
     rss = {}
     for mode in ("imports", "run"):
         res = subprocess.run([sys.executable, __file__, "--child", mode, paths["memory"], work],
