@@ -116,7 +116,7 @@ def execute_task(spec: TaskSpec, *upstream_results: Mapping) -> dict:
             "inputs": dict(spec.inputs), "stage_version": stage.version, "params": spec.inputs.get("params"),
             "backend": spec.stage_config.backend, "device": spec.stage_config.device,
             "upstream": [list(u[:3]) for u in spec.upstream],
-            "files": files, "arrays": arrays, "summary": _jsonable(summary),
+            "files": files, "arrays": arrays, "zarr_group": writer.has_zarr_group, "summary": _jsonable(summary),
             "timings": {"started": started, "seconds": round(time.time() - started, 3)},
             "created": time.time(), "libraries": _library_versions(), "host": socket.gethostname(),
             "python": platform.python_version(), "code_version": spec.code_version,

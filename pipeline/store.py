@@ -331,7 +331,7 @@ class Reader:
             raise PipelineError(f"{self!r}: no array {name!r}; arrays: {sorted(self.manifest.get('arrays', {}))}") from None
 
     def attrs(self) -> dict:
-        if not self.manifest.get("arrays") and not self.manifest.get("attrs"):
+        if not self.manifest.get("zarr_group"):
             return {}
         return dict(self._zarr().attrs)
 
@@ -433,6 +433,10 @@ class Writer:
     def write_file(self, name: str, local_path: str) -> None:
         self.store.fs.put_file(local_path, f"{self.dir}/{name}")
         self.files[name] = {}
+
+    @property
+    def has_zarr_group(self) -> bool:
+        return self._group is not None
 
     def describe(self) -> tuple[dict, dict]:
         """(files, arrays) for the manifest, with sizes."""

@@ -120,3 +120,10 @@ def test_from_and_force(toy):
     assert {t.stage for t in forced.tasks} == {"square"}
     report = project.run(only=["square"], force=["square"], scheduler="sync")
     assert len(report.executed) == 3
+
+
+def test_attrs_without_arrays_are_readable(toy):
+    project = toy.project()
+    project.run(only=["parse", "square"], scheduler="sync")
+    assert project.reader("square", "a").attrs()["count"] == 3
+    assert project.reader("parse", "a").attrs() == {}  # no zarr group at all
