@@ -9,7 +9,6 @@ import pytest
 
 from schemas import synth as SY
 from stages.sources import synth as S
-from stages.sources.errors import SourceError
 from tests.sources.hddfix import SESSION_B
 from tests.sources.localctx import make_env
 
@@ -39,13 +38,6 @@ def test_complete_release_is_listed_through_the_hdd_reader(hdd_release, tmp_path
     gt = {c.session: c.meta["ground_truth_dir"] for c in clips}
     assert gt[SESSION_B] == os.path.join(src.root, "ground_truth", SESSION_B)
     assert sum(v is None for v in gt.values()) == 1
-
-
-@pytest.mark.skipif(S.generate is not None, reason="the generator exists: nothing to report")
-def test_missing_generator_is_a_clear_error(tmp_path):
-    env = make_env(tmp_path / "wd", tmp_path, name="demo")
-    with pytest.raises(SourceError, match="stages.synth.generate is not available"):
-        S.SynthSource(S.Params(), env).clips()
 
 
 @pytest.mark.slow
