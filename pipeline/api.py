@@ -176,7 +176,7 @@ class Project:
         for node in plan.tasks:
             stage = self.graph[node.stage]
             config = self.catalog.stages[node.stage]
-            upstream = [(SOURCE, node.clip_id, node.clip.identity, False)] if (node.clip and SOURCE in stage.inputs) else []
+            upstream = []  # stage artifacts only; source identities are in node.inputs
             for (up_stage, up_clip) in node.upstream:
                 up = nodes[(up_stage, up_clip)]
                 upstream.append((up_stage, up_clip, up.fingerprint, self.graph[up_stage].fan_in))

@@ -132,8 +132,6 @@ def _inputs(spec: TaskSpec, stage: Stage) -> dict[str, Any]:
     store = spec.store
     out: dict[str, Any] = {}
     for name, clip_id, fp, fan_in in spec.upstream:
-        if name == SOURCE:
-            continue
         reader = store.reader(name, clip_id, fp)
         if stage.fan_in and not fan_in:
             out.setdefault(name, {})[clip_id] = reader

@@ -55,6 +55,9 @@ def explain(project: "Project", stage: str, clip_id: str | None, depth: int = 0)
         if up_stage == SOURCE:
             lines.append(f"{pad2}the source files of clip {up_clip} changed")
             continue
+        if up_stage.startswith(SOURCE + ":"):
+            lines.append(f"{pad2}the {up_stage.split(':', 1)[1]} of clip {up_clip} changed (source files)")
+            continue
         lines.append(f"{pad2}upstream {up_stage}/{up_clip} changed:")
         if depth < 12:
             lines.extend(explain(project, up_stage, None if up_clip == ALL_CLIPS else up_clip, depth + 2))

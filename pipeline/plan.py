@@ -15,7 +15,8 @@ from typing import Iterable, Mapping, Sequence
 from pipeline.catalog import Catalog
 from pipeline.errors import StageGraphError, UnknownStageError
 from pipeline.fingerprint import code_hash, fingerprint_inputs, fingerprint_of, normalize
-from pipeline.stage import ALL_CLIPS, SOURCE, Clip, Stage
+from pipeline.errors import PipelineError
+from pipeline.stage import ALL_CLIPS, SOURCE, Clip, Stage, is_source_input
 from pipeline.store import Store
 
 FRESH, STALE, MISSING, FAILED = "fresh", "stale", "missing", "failed"
@@ -29,12 +30,12 @@ class StageGraph:
         for s in stages:
             if s.name in self.stages:
                 raise StageGraphError(f"two stages are named {s.name!r}")
-            if s.name == SOURCE:
+            if is_source_input(s.name):
                 raise StageGraphError(f"{SOURCE!r} is reserved for the clip's source files")
             self.stages[s.name] = s
         for s in stages:
             for inp in s.inputs:
-                if inp != SOURCE and inp not in self.stages:
+                if not is_source_input(inp) and inp not in self.stages:
                     raise StageGraphError(f"stage {s.name!r} needs unknown stage {inp!r}")
         self.order = self._topological()
 
@@ -48,7 +49,7 @@ class StageGraph:
                 raise StageGraphError("stage graph has a cycle: " + " -> ".join(path + [name]))
             state[name] = "visiting"
             for inp in self.stages[name].inputs:
-                if inp != SOURCE:
+                if not is_source_input(inp):
                     visit(inp, path + [name])
             state[name] = "done"
             order.append(name)
@@ -70,7 +71,7 @@ class StageGraph:
         out, todo = set(), [name]
         while todo:
             for inp in self[todo.pop()].inputs:
-                if inp != SOURCE and inp not in out:
+                if not is_source_input(inp) and inp not in out:
                     out.add(inp)
                     todo.append(inp)
         return out
@@ -143,8 +144,8 @@ def compute_nodes(graph: StageGraph, catalog: Catalog, clips: Sequence[Clip],
             fps, ups = [], []
             for inp in stage.inputs:
                 for c in selected:
-                    if inp == SOURCE:
-                        fps.append((SOURCE, c.clip_id, c.identity))
+                    if is_source_input(inp):
+                        fps.append((inp, c.clip_id, source_identity(c, inp, name)))
                         continue
                     up = nodes.get((inp, ALL_CLIPS)) or nodes.get((inp, c.clip_id))
                     if up is not None:
@@ -155,8 +156,8 @@ def compute_nodes(graph: StageGraph, catalog: Catalog, clips: Sequence[Clip],
         for c in selected:
             fps, ups, complete = [], [], True
             for inp in stage.inputs:
-                if inp == SOURCE:
-                    fps.append((SOURCE, c.clip_id, c.identity))
+                if is_source_input(inp):
+                    fps.append((inp, c.clip_id, source_identity(c, inp, name)))
                     continue
                 up = nodes.get((inp, ALL_CLIPS)) if graph[inp].fan_in else nodes.get((inp, c.clip_id))
                 if up is None:
@@ -167,6 +168,16 @@ def compute_nodes(graph: StageGraph, catalog: Catalog, clips: Sequence[Clip],
             if complete:
                 make(c.clip_id, fps, ups, clip=c)
     return nodes
+
+
+def source_identity(clip: Clip, inp: str, stage: str) -> str:
+    if inp == SOURCE:
+        return clip.identity
+    facet = inp.split(":", 1)[1]
+    if facet not in clip.facets:
+        raise PipelineError(f"stage {stage!r} needs the {facet!r} part of clip {clip.clip_id}, but source "
+                            f"{clip.source!r} gives only {sorted(clip.facets) or 'its media'}")
+    return clip.facets[facet]
 
 
 def filter_clips(clips: Sequence[Clip], pattern: str | None) -> list[Clip]:

@@ -17,7 +17,17 @@ import logging
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Protocol, Sequence
 
-SOURCE = "source"  # pseudo-upstream: the clip's source files (root of every DAG)
+SOURCE = "source"  # pseudo-upstream: the clip's source media (root of every DAG)
+
+
+def source_facet(name: str) -> str:
+    """Pseudo-upstream for one named part of the clip's source, e.g. ``source_facet("labels")``:
+    a stage that reads only annotations depends on them, not on the video."""
+    return f"{SOURCE}:{name}"
+
+
+def is_source_input(name: str) -> bool:
+    return name == SOURCE or name.startswith(SOURCE + ":")
 ALL_CLIPS = "_all"  # clip id under which a fan-in stage stores its one artifact
 
 
@@ -30,8 +40,11 @@ class NoParams:
 class Clip:
     """One caching unit: a contiguous piece of a session.
 
-    ``identity`` is the root fingerprint of everything computed from this clip
-    (source files' content hashes, clip bounds, source params).  ``meta`` is
+    ``identity`` is the root fingerprint of everything computed from the clip's
+    media (content hashes of the video and its timing, clip bounds, source
+    params).  ``facets`` holds identities of other parts of the source that
+    only some stages read (``"labels"``: annotation files, splits), so that a
+    label edit never invalidates perception caches.  ``meta`` is
     JSON-serialisable and holds whatever the source's stages need (paths,
     first/last source frame, fps ...).
     """
@@ -42,6 +55,7 @@ class Clip:
     split: str
     identity: str
     meta: Mapping[str, Any] = field(default_factory=dict)
+    facets: Mapping[str, str] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)

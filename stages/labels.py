@@ -24,7 +24,7 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 
-from pipeline.stage import SOURCE, Stage, StageContext
+from pipeline.stage import Stage, StageContext, source_facet
 from schemas import hdd_layout as L
 from schemas import labels as LS
 from stages.sources import annotations as A
@@ -174,7 +174,7 @@ def run(ctx: StageContext) -> dict:
             int(np.sum(response[lab] == LS.RESPONSE_STOP)), "counterfactual_rows": n_cf}
 
 
-STAGE = Stage(name="labels", run=run, version="1", inputs=(SOURCE,), params=LabelsParams,
+STAGE = Stage(name="labels", run=run, version="1", inputs=(source_facet(C.LABELS_FACET),), params=LabelsParams,
               schema_version=LS.SCHEMA_VERSION,
               code=("stages.sources.annotations", "stages.sources.labels_table", "stages.sources.clips"),
               description="HDDS per-frame labels and windows (train/test1/test2)")

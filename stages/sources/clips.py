@@ -72,6 +72,9 @@ def cut(n_sampled: int, clip_len: int, window: int = DEFAULT_WINDOW) -> list[Cli
     return spans
 
 
+LABELS_FACET = "labels"  # stages read it as pipeline.stage.source_facet(LABELS_FACET)
+
+
 def clip_length(clip_seconds: float, sample_fps: float) -> int:
     return int(round(clip_seconds * sample_fps))
 
@@ -85,12 +88,15 @@ def identity(parts: Mapping[str, Any]) -> str:
 def session_clips(*, source: str, session: str, split: str, sampled: np.ndarray, sampled_ms: np.ndarray,
                   clip_seconds: float, sample_fps: float, window: int,
                   base_meta: Mapping[str, Any], identity_parts: Mapping[str, Any],
-                  frame_pts=None) -> list[Clip]:
+                  label_parts: Mapping[str, Any] | None = None, frame_pts=None) -> list[Clip]:
     """Clips of one session.
 
     sampled: (S,) int64 source frames chosen by video.sample_indices;
     sampled_ms: (S,) float64 their timestamps (ms from the first frame).
     frame_pts(index) -> PTS of a source frame (for seeking) or None.
+    identity_parts: what the media depends on (video, timing, sampling); label_parts: what
+    only the labels depend on (annotation files, event maps).  They give the clip's media
+    identity and its "labels" facet, so a label edit never re-keys the perception caches.
     """
     validate_id(session, "session id")
     spans = cut(len(sampled), clip_length(clip_seconds, sample_fps), window)
@@ -124,15 +130,21 @@ def session_clips(*, source: str, session: str, split: str, sampled: np.ndarray,
             last_clip=(i == len(spans) - 1),
             start_pts=frame_pts(start_frame) if (frame_pts and frames) else None,
         )
-        ident = identity({**identity_parts, "split": split, "span": [span.start, span.end],
+        ident = identity({**identity_parts, "span": [span.start, span.end],
                           "frames": [start_frame, meta["end_frame"]]})
         clips.append(Clip(clip_id=clip_id, session=session, source=source, split=split,
-                          identity=ident, meta=meta))
+                          identity=ident, meta=meta, facets=label_facets(ident, split, label_parts)))
     return clips
 
 
+def label_facets(media_identity: str, split: str, label_parts: Mapping[str, Any] | None) -> dict[str, str]:
+    """The "labels" facet: the media (timing) plus the annotations and the split."""
+    return {LABELS_FACET: identity({"media": media_identity, "split": split, **(label_parts or {})})}
+
+
 def error_clip(*, source: str, session: str, split: str, message: str,
-               base_meta: Mapping[str, Any], identity_parts: Mapping[str, Any]) -> Clip:
+               base_meta: Mapping[str, Any], identity_parts: Mapping[str, Any],
+               label_parts: Mapping[str, Any] | None = None) -> Clip:
     """A clip standing for a session whose video could not be listed.
 
     Listing must not fail for one bad file (other clips go on), so the error is
@@ -144,8 +156,9 @@ def error_clip(*, source: str, session: str, split: str, message: str,
     meta.update(session=session, error=message, start_frame=0, end_frame=0, first_sampled_index=0,
                 n_sampled=0, sampled_source_frames=[], sampled_timestamps_ms=[],
                 lookahead_source_frames=[], lookahead_timestamps_ms=[], last_clip=True, start_pts=None)
+    ident = identity({**identity_parts, "error": message})
     return Clip(clip_id=clip_id, session=session, source=source, split=split,
-                identity=identity({**identity_parts, "error": message}), meta=meta)
+                identity=ident, meta=meta, facets=label_facets(ident, split, label_parts))
 
 
 def check_meta(clip: Clip) -> None:

@@ -15,11 +15,11 @@ catalog key with a default from schemas/hdd_layout.py.  Listing a release:
 A session whose video is missing or unreadable still yields one clip whose
 meta carries the error, so that one bad file fails one clip, not the listing.
 Relative paths given in the catalog resolve against the catalog's folder;
-defaults resolve against ``root``.  The identity of a clip hashes the source
-kind, the sampling/label params, the video's and timestamps' identities, the
-annotation files' identities and the clip bounds; note this means editing the
-annotations also re-keys the `frames` artifacts (one identity per clip is the
-contract).
+defaults resolve against ``root``.  A clip's media identity hashes the source
+kind, the sampling params, the video's and timestamps' identities and the clip
+bounds; its "labels" facet adds the annotation files, event maps and split, so
+editing the annotations re-runs `labels` (and what reads it) but never the
+perception caches.
 """
 from __future__ import annotations
 
@@ -199,19 +199,19 @@ class ReleaseReader:
             "event_maps": json_maps, "event_fps": float(p.event_fps), "label_kind": "events",
         }
         ident = {"kind": self.kind, **self.extra_identity, "session": sid,
-                 "params": {"sample_fps": p.sample_fps, "window": p.window, "clip_seconds": p.clip_seconds,
-                            "event_fps": p.event_fps, "maps": json_maps},
-                 **shared_ids, "eaf": env.file_identity(eaf) if eaf else None,
+                 "params": {"sample_fps": p.sample_fps, "window": p.window, "clip_seconds": p.clip_seconds},
                  "timestamps": env.file_identity(ts_file) if ts_file else None}
+        labels = {**shared_ids, "eaf": env.file_identity(eaf) if eaf else None,
+                  "event_fps": p.event_fps, "maps": json_maps}
         videos = sorted(glob.glob(os.path.join(folder, p.video_glob)))
         if not videos:
             msg = f"no video matching {p.video_glob!r} in {folder}"
             log.warning("source %s: %s", env.name, msg)
             return [C.error_clip(source=env.name, session=sid, split=split, message=msg,
-                                 base_meta={**base, "video": None}, identity_parts=ident)]
+                                 base_meta={**base, "video": None}, identity_parts=ident, label_parts=labels)]
         if len(videos) > 1:
             log.warning("source %s: session %s has %d videos; using %s", env.name, sid, len(videos), videos[0])
-        return list_video(env, sid, split, videos[0], ts_file, base, ident,
+        return list_video(env, sid, split, videos[0], ts_file, base, ident, labels,
                           clip_seconds=p.clip_seconds, sample_fps=p.sample_fps, window=p.window)
 
 
@@ -230,7 +230,7 @@ def cached_probe(env: SourceEnv, path: str) -> tuple[V.Probe, str]:
 
 
 def list_video(env: SourceEnv, sid: str, split: str, path: str, ts_file: str | None,
-               base: Mapping[str, Any], ident: Mapping[str, Any], *,
+               base: Mapping[str, Any], ident: Mapping[str, Any], labels: Mapping[str, Any] | None, *,
                clip_seconds: float, sample_fps: float, window: int) -> list[Clip]:
     """Probe, sample and cut one video into clips (errors -> one error clip)."""
     try:
@@ -240,13 +240,14 @@ def list_video(env: SourceEnv, sid: str, split: str, path: str, ts_file: str | N
     except SourceError as exc:
         log.warning("source %s: %s", env.name, exc)
         return [C.error_clip(source=env.name, session=sid, split=split, message=str(exc),
-                             base_meta={**base, "video": path}, identity_parts={**ident, "video": path})]
+                             base_meta={**base, "video": path}, identity_parts={**ident, "video": path},
+                             label_parts=labels)]
     sampled = V.sample_indices(ts, sample_fps)
     meta = {**base, "video": path, "source_fps": pr.fps, "source_size": [pr.width, pr.height],
             "n_frames": pr.n_frames, "declared_frames": pr.declared_frames, "pts_step": pr.pts_step}
     return C.session_clips(source=env.name, session=sid, split=split, sampled=sampled,
                            sampled_ms=ts[sampled], clip_seconds=clip_seconds, sample_fps=sample_fps,
-                           window=window, base_meta=meta, identity_parts={**ident, "video": vid},
+                           window=window, base_meta=meta, identity_parts={**ident, "video": vid}, label_parts=labels,
                            frame_pts=pr.frame_pts)
 
 

@@ -109,9 +109,10 @@ class VideosSource:
                     "annotations": {"labels": self.labels if has else None,
                                     "label_keys": [sid, name, stem]},
                     "event_fps": None}
-            ident = {"kind": self.kind, "session": sid, "labels": labels_id if has else None,
+            ident = {"kind": self.kind, "session": sid,
                      "params": {"sample_fps": p.sample_fps, "window": p.window, "clip_seconds": p.clip_seconds}}
-            out.extend(list_video(env, sid, split, path, None, base, ident, clip_seconds=p.clip_seconds,
+            labels = {"labels": labels_id if has else None}
+            out.extend(list_video(env, sid, split, path, None, base, ident, labels, clip_seconds=p.clip_seconds,
                                   sample_fps=p.sample_fps, window=p.window))
         return out
 

@@ -127,3 +127,15 @@ def test_attrs_without_arrays_are_readable(toy):
     project.run(only=["parse", "square"], scheduler="sync")
     assert project.reader("square", "a").attrs()["count"] == 3
     assert project.reader("parse", "a").attrs() == {}  # no zarr group at all
+
+
+def test_a_source_facet_change_invalidates_only_the_stages_reading_it(toy):
+    toy.write("a.tags", "stop")
+    toy.project().run(only=CORE + ["tags"], scheduler="sync")
+    toy.write("a.tags", "go")
+    project = toy.project()
+    assert planned(project, only=CORE + ["tags"]) == [("tags", "a")]
+    assert any("the tags of clip a changed" in line for line in project.explain("tags", "a"))
+    # a media change reaches the facet too (its identity includes the media's)
+    toy.write("b.txt", "1")
+    assert ("tags", "b") in planned(toy.project(), only=["tags"])

@@ -63,3 +63,17 @@ def test_session_clips_ids_bounds_and_identity():
     assert [c.identity for c in again] == [c.identity for c in clips]
     changed = C.session_clips(**{**kw, "identity_parts": {"v": "y"}})
     assert changed[0].identity != clips[0].identity
+
+
+def test_label_parts_change_only_the_labels_facet():
+    import numpy as np
+    from stages.sources import clips as C
+    kw = dict(source="s", session="201706061647", split="train", sampled=np.arange(0, 600, 10),
+              sampled_ms=np.arange(0, 600, 10) * 100 / 3, clip_seconds=10, sample_fps=3.0, window=20,
+              base_meta={}, identity_parts={"v": "x"}, label_parts={"events": "e1"})
+    a = C.session_clips(**kw)
+    b = C.session_clips(**{**kw, "label_parts": {"events": "e2"}})
+    c = C.session_clips(**{**kw, "split": "test"})
+    assert [x.identity for x in a] == [x.identity for x in b] == [x.identity for x in c]
+    assert all(x.facets["labels"] != y.facets["labels"] for x, y in zip(a, b))
+    assert all(x.facets["labels"] != y.facets["labels"] for x, y in zip(a, c))

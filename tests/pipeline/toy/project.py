@@ -15,7 +15,7 @@ import pyarrow as pa
 
 from pipeline.errors import StageInputError
 from pipeline.fingerprint import digest
-from pipeline.stage import SOURCE, Clip, Stage
+from pipeline.stage import SOURCE, Clip, Stage, source_facet
 
 from .square import SquareParams, square
 
@@ -44,9 +44,11 @@ class FilesSource:
             path = os.path.join(root, name)
             stem = name[: -len(self.params.pattern)]
             identity = digest({"file": self.env.file_identity(path)})
+            tags = os.path.join(root, stem + ".tags")  # optional side file: the clip's "labels"
+            tag_id = self.env.file_identity(tags) if os.path.exists(tags) else None
             out.append(Clip(clip_id=stem, session=stem.split("_")[0], source=self.env.name,
                             split="test" if stem.endswith("_test") else "train", identity=identity,
-                            meta={"path": path}))
+                            meta={"path": path, "tags": tags}, facets={"tags": digest([identity, tag_id])}))
         return out
 
 
@@ -75,6 +77,12 @@ def report(ctx):
     t = ctx.inputs["total"].json("total")["total"]
     n = ctx.inputs["parse"].table("values").num_rows
     ctx.out.write_table("report", pa.table({"clip_id": [ctx.clip.clip_id], "share": [n / max(t, 1e-9)]}))
+
+
+def tags(ctx):
+    path = ctx.clip.meta["tags"]
+    text = open(path).read() if os.path.exists(path) else ""
+    ctx.out.write_json("tags", {"tags": text.split()})
 
 
 def boom(ctx):
@@ -107,6 +115,7 @@ STAGES = [
     Stage("total", total, version="1", inputs=("square",), fan_in=True, splits=("train",)),
     Stage("report", report, version="1", inputs=("total", "parse")),
     Stage("boom", boom, inputs=(SOURCE,)),
+    Stage("tags", tags, inputs=(source_facet("tags"),)),
     Stage("slowwrite", slowwrite, inputs=("parse",), params=SlowParams),
 ]
 
