@@ -11,10 +11,11 @@ Two named configs run the same code:
 Mixed_3c temporal stride (SPEC 7).  Standard I3D halves time in Conv3d_1a (20 frames ->
 10 steps at Mixed_3c).  We default to `temporal_stride_before_mixed3c = 1`: Conv3d_1a keeps
 time, so Mixed_3c has one step per sampled frame and the Ego-Thing/Ego-Stuff graphs are
-built per frame exactly as the paper describes (K boxes of *that* frame).  Cost: every
-layer up to Mixed_4a runs on twice as many time steps (the whole backbone does roughly
-1.8x the FLOPs of the stride-2 network; see bench/bench_model.py for the measured time)
-and Mixed_5c has 5 instead of 3 steps.  Stride 2 is supported and keeps the interface:
+built per frame exactly as the paper describes (K boxes of *that* frame, features of
+*that* frame).  Cost: every layer runs on twice as many time steps (Mixed_5c has 5
+instead of 3); measured by bench/bench_model.py on the shared 2-core CPU box, paper
+forward at B=1: 6.9 s CPU (stride 1) vs 4.7 s (stride 2) for a clean window, 9.3 s vs
+4.3 s with holes, i.e. about 1.5-2x.  Stride 2 is supported and keeps the interface:
 each frame still gets its own graph on its own boxes, read from the Mixed_3c step that
 covers it (t // 2), so two frames share one feature map.  The pretrained weights are
 the same either way (stride is not a weight).
