@@ -227,7 +227,16 @@ def _draw_boxes(K, size, pose, boxes, lamp_bgr, lighting, truth, colour, invz, i
                     cv2.fillConvexPoly(img, pts, cols[k][f], lineType=cv2.LINE_8, shift=4)
             if truth:
                 nc = nw @ pose.R.T                                            # (K, 6, 3) camera normals
-                for k, m in enumerate(keep):
+                tk = np.arange(len(keep))
+                if roi is not None:
+                    # whole boxes outside every ROI are skipped before the per-face loop
+                    bu0, bu1 = u[keep].min(1), u[keep].max(1)
+                    bv0, bv1 = v[keep].min(1), v[keep].max(1)
+                    hit_roi = ((roi[None, :, 0] < bu1[:, None]) & (roi[None, :, 2] > bu0[:, None]) &
+                               (roi[None, :, 1] < bv1[:, None]) & (roi[None, :, 3] > bv0[:, None])).any(1)
+                    tk = tk[hit_roi | ~allfront[keep]]
+                for k in tk.tolist():
+                    m = keep[k]
                     for f in np.nonzero(facing[k])[0]:
                         poly = cc[m][_FACES[f]]
                         if allfront[m]:
