@@ -154,6 +154,12 @@ def generate(out_dir: str, params: SynthParams) -> dict:
         json.dump(summary, fh, indent=1, sort_keys=True)
     with open(os.path.join(tmp, S.SUCCESS_MARKER), "w") as fh:
         fh.write("ok\n")
+    if os.path.exists(marker) and os.path.exists(summary_path):
+        with open(summary_path) as fh:
+            if json.load(fh).get("params") == _params_json(params):
+                # another process finished the same release meanwhile: keep theirs
+                shutil.rmtree(tmp, ignore_errors=True)
+                return dict(summary, root=out_dir, reused=True)
     if os.path.exists(out_dir):
         shutil.rmtree(out_dir)
     os.rename(tmp, out_dir)
