@@ -250,8 +250,9 @@ def run(ctx: StageContext) -> dict:
     for name, df in tables.items():
         ctx.out.write_table(name, pa.Table.from_pandas(df, preserve_index=False))
     fingerprint = str(risk[SC.COL_MODEL_FINGERPRINT].iloc[0]) if len(risk) else ""
-    ctx.out.write_table(EV.RISK_SCORES_ALL_TABLE,
-                        pa.Table.from_pandas(risk, schema=SC.risk_scores_schema(fingerprint), preserve_index=False))
+    schema = SC.risk_scores_schema(fingerprint)
+    ctx.out.write_table(EV.RISK_SCORES_ALL_TABLE, pa.Table.from_pandas(risk, schema=schema, preserve_index=False)
+                        if len(risk) else schema.empty_table())
     report = build_report(tables, risk, predictions, windows, frame_getter(ctx.inputs.get("frames")),
                           params.samples, title=f"DROID report — {variant}")
     ctx.out.write_bytes(EV.REPORT_FILE, report.html.encode())

@@ -120,7 +120,8 @@ def test_response_and_confusion_tables():
 # Project.from_dict(...).run(scheduler="sync"); then `pipeline report` on the same store.
 
 E2E_SYNTH = {"kind": "synth", "sessions": 8, "seed": 0, "size": [320, 180], "fps": 10, "duration": 30}
-E2E_TRAIN = {"config": "tiny", "stage1_iters": 40, "stage2_iters": 120, "batch_size": 8, "num_workers": 0}
+E2E_TRAIN = {"config": "tiny", "stage1_iters": 10, "stage2_iters": 50, "batch_size": 8, "num_workers": 0,
+             "max_val_windows": 32}
 
 
 def e2e_catalog(root) -> dict:
