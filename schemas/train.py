@@ -48,6 +48,9 @@ METRIC_INTENTION_MAP = "intention_map"              # 12 classes, background inc
 METRIC_INTENTION_MAP_NO_BG = "intention_map_no_bg"  # 11 goal classes
 METRIC_INTENTION_AP = "intention_ap"                # prefix of the per-class rows
 METRIC_MAJORITY_ACCURACY = "majority_micro_accuracy"  # baseline: always the train majority response
+# chance level of an uninformed (constant-score) predictor: AP of a class = its prevalence
+METRIC_RESPONSE_MAP_CHANCE = "response_map_chance"
+METRIC_INTENTION_MAP_CHANCE = "intention_map_chance"  # over the same classes as intention_map
 
 # keys of the checkpoint's `extra`
 EXTRA_PARAMS = "train_params"     # the TrainParams as a dict

@@ -118,6 +118,13 @@ def _check_graphs(clips: Mapping, config) -> None:
                              f"top_k={config.top_k}; set train.params.model_overrides.top_k")
 
 
+def _chance_map(labels: np.ndarray, classes) -> float:
+    """mAP of a constant-score predictor: mean prevalence of the present classes."""
+    labels = labels[labels >= 0]
+    prevalence = [np.mean(labels == c) for c in classes if np.any(labels == c)]
+    return float(np.mean(prevalence)) if prevalence else float("nan")
+
+
 def validation_rows(pred: Mapping[str, np.ndarray], split: str, variant: str, majority: int) -> dict[str, list]:
     """Long-format VALIDATION rows from `loop.predict` output."""
     rows = {c: [] for c in TS.VALIDATION_COLUMNS}
@@ -134,8 +141,10 @@ def validation_rows(pred: Mapping[str, np.ndarray], split: str, variant: str, ma
     for metric, value in RM.response_metrics(pred["response"], y_r).items():
         add(metric, value, n_r)
     add(TS.METRIC_MAJORITY_ACCURACY, np.mean(y_r[y_r >= 0] == majority) if n_r else np.nan, n_r)
+    add(TS.METRIC_RESPONSE_MAP_CHANCE, _chance_map(y_r, (0, 1)), n_r)
     full = RM.intention_map(pred["intention"], y_i, include_background=True)
     add(TS.METRIC_INTENTION_MAP, full.value, n_i)
+    add(TS.METRIC_INTENTION_MAP_CHANCE, _chance_map(y_i, full.per_class), n_i)
     add(TS.METRIC_INTENTION_MAP_NO_BG, RM.intention_map(pred["intention"], y_i, include_background=False).value, n_i)
     for c, name in enumerate(HL.INTENTION_CLASSES[:pred["intention"].shape[1]]):
         # absent classes get a NaN row so the table says which were skipped
@@ -212,7 +221,8 @@ def run(ctx: StageContext) -> dict:
         "steps": result.steps, "resumed_from": list(result.resumed_from) if result.resumed_from else None,
         **{k: metrics[k] for k in (TS.METRIC_PERPLEXITY, TS.METRIC_MICRO_ACCURACY, TS.METRIC_MACRO_ACCURACY,
                                    TS.METRIC_RESPONSE_MAP, TS.METRIC_INTENTION_MAP,
-                                   TS.METRIC_MAJORITY_ACCURACY)},
+                                   TS.METRIC_MAJORITY_ACCURACY, TS.METRIC_RESPONSE_MAP_CHANCE,
+                                   TS.METRIC_INTENTION_MAP_CHANCE)},
     }
 
 
