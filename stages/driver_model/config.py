@@ -57,6 +57,7 @@ class ModelConfig:
     frames: int = 20                   # T sampled frames per window (3 fps, ~6.7 s)
     temporal_stride_before_mixed3c: int = 1   # 1 = graphs per frame (see module note)
     border: str = "ones"               # partial-conv mask padding (SPEC 7 default); see partial_conv.py
+    bn_momentum: float = 0.01          # pytorch-i3d's; tiny (from scratch, few steps) uses 0.1
     # graphs
     top_k: int = 20                    # K Thing nodes; N = K + 1 with the ego in slot 0
     num_stuff: int = 8                 # S Stuff classes (labelspace.STUFF_CLASSES)
@@ -104,6 +105,8 @@ class ModelConfig:
             bad("gcn_thing_layers", "each graph needs >= 1 GCN layer")
         if not 0.0 <= self.dropout < 1.0:
             bad("dropout", "must be in [0, 1)")
+        if not 0.0 < self.bn_momentum <= 1.0:
+            bad("bn_momentum", "must be in (0, 1]")
 
     # -- derived -----------------------------------------------------------------------
     @property
@@ -148,8 +151,11 @@ class ModelConfig:
         # CPU cost is dominated by the early 3D convs at full time resolution, so tiny
         # uses standard I3D's temporal stride 2 (graphs stay per frame, see module note)
         # and 96 px (Mixed_3c 12x12) on top of a quarter of the channels.
+        # bn_momentum 0.1: trained from scratch for a few hundred steps, BatchNorm's running
+        # stats must catch up, or eval mode sees init stats and predicts one class.
         base = dict(width=0.25, input_size=96, temporal_stride_before_mixed3c=2, d_model=64,
-                    intention_dim=64, lstm_hidden=64, trn_hidden=128, dropout=0.1, roi_size=4)
+                    intention_dim=64, lstm_hidden=64, trn_hidden=128, dropout=0.1, roi_size=4,
+                    bn_momentum=0.1)
         base.update(overrides)
         return cls(**base)
 

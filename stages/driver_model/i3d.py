@@ -4,7 +4,8 @@ Layout and module names follow the public pytorch-i3d `InceptionI3d` state dict
 (`rgb_imagenet.pt`): units `Conv3d_1a_7x7`, `Conv3d_2b_1x1`, `Conv3d_2c_3x3`, inception
 blocks `Mixed_3b` ... `Mixed_5c` with branches `b0, b1a, b1b, b2a, b2b, b3b`; each unit
 holds `conv3d.weight` (no bias) and `bn.{weight,bias,running_mean,running_var}`
-(BatchNorm eps 1e-3, momentum 0.01).  At width 1.0 our backbone's state dict has exactly
+(BatchNorm eps 1e-3, momentum 0.01 — `bn_momentum`; a model trained from scratch for a
+few hundred steps needs a faster one, or its eval-mode running stats stay near init).  At width 1.0 our backbone's state dict has exactly
 these keys, so `load_pytorch_i3d` is a checked copy; the Kinetics `logits.*` keys are
 ignored (the model has its own heads).
 
@@ -53,10 +54,10 @@ class Unit3D(nn.Module):
     """Partial conv (no bias) -> BatchNorm3d -> ReLU, masked."""
 
     def __init__(self, cin: int, cout: int, kernel: Sequence[int], stride: Sequence[int] = (1, 1, 1),
-                 border: str = "ones") -> None:
+                 border: str = "ones", bn_momentum: float = 0.01) -> None:
         super().__init__()
         self.conv3d = PartialConv3d(cin, cout, kernel, stride, padding="same", bias=False, border=border)
-        self.bn = nn.BatchNorm3d(cout, eps=1e-3, momentum=0.01)
+        self.bn = nn.BatchNorm3d(cout, eps=1e-3, momentum=bn_momentum)
 
     def forward(self, x: torch.Tensor, m: Optional[torch.Tensor]) -> tuple[torch.Tensor, Optional[torch.Tensor]]:
         x, m = self.conv3d(x, m)
@@ -65,15 +66,16 @@ class Unit3D(nn.Module):
 
 
 class InceptionBlock(nn.Module):
-    def __init__(self, cin: int, widths: Sequence[int], border: str) -> None:
+    def __init__(self, cin: int, widths: Sequence[int], border: str, bn_momentum: float = 0.01) -> None:
         super().__init__()
         w0, w1a, w1b, w2a, w2b, w3 = widths
-        self.b0 = Unit3D(cin, w0, (1, 1, 1), border=border)
-        self.b1a = Unit3D(cin, w1a, (1, 1, 1), border=border)
-        self.b1b = Unit3D(w1a, w1b, (3, 3, 3), border=border)
-        self.b2a = Unit3D(cin, w2a, (1, 1, 1), border=border)
-        self.b2b = Unit3D(w2a, w2b, (3, 3, 3), border=border)
-        self.b3b = Unit3D(cin, w3, (1, 1, 1), border=border)
+        kw = dict(border=border, bn_momentum=bn_momentum)
+        self.b0 = Unit3D(cin, w0, (1, 1, 1), **kw)
+        self.b1a = Unit3D(cin, w1a, (1, 1, 1), **kw)
+        self.b1b = Unit3D(w1a, w1b, (3, 3, 3), **kw)
+        self.b2a = Unit3D(cin, w2a, (1, 1, 1), **kw)
+        self.b2b = Unit3D(w2a, w2b, (3, 3, 3), **kw)
+        self.b3b = Unit3D(cin, w3, (1, 1, 1), **kw)
         self.out_channels = w0 + w1b + w2b + w3
 
     def forward(self, x: torch.Tensor, m: Optional[torch.Tensor]) -> tuple[torch.Tensor, Optional[torch.Tensor]]:
@@ -92,16 +94,18 @@ class I3DBackbone(nn.Module):
     mixed_3c (B,C3,T3,H/8,W/8), mask_3c (B,1,T3,H/8,W/8), mixed_5c (B,C5,T5,H/32,W/32), mask_5c.
     """
 
-    def __init__(self, width: float = 1.0, temporal_stride: int = 2, border: str = "ones") -> None:
+    def __init__(self, width: float = 1.0, temporal_stride: int = 2, border: str = "ones",
+                 bn_momentum: float = 0.01) -> None:
         super().__init__()
         self.width, self.border = width, border
         c = lambda n: scaled(n, width)  # noqa: E731
-        self.Conv3d_1a_7x7 = Unit3D(3, c(64), (7, 7, 7), (temporal_stride, 2, 2), border)
-        self.Conv3d_2b_1x1 = Unit3D(c(64), c(64), (1, 1, 1), border=border)
-        self.Conv3d_2c_3x3 = Unit3D(c(64), c(192), (3, 3, 3), border=border)
+        kw = dict(border=border, bn_momentum=bn_momentum)
+        self.Conv3d_1a_7x7 = Unit3D(3, c(64), (7, 7, 7), (temporal_stride, 2, 2), **kw)
+        self.Conv3d_2b_1x1 = Unit3D(c(64), c(64), (1, 1, 1), **kw)
+        self.Conv3d_2c_3x3 = Unit3D(c(64), c(192), (3, 3, 3), **kw)
         cin = c(192)
         for name, widths in MIXED_WIDTHS.items():
-            block = InceptionBlock(cin, [c(w) for w in widths], border)
+            block = InceptionBlock(cin, [c(w) for w in widths], border, bn_momentum)
             self.add_module(name, block)
             cin = block.out_channels
         self.channels_3c = self.Mixed_3c.out_channels

@@ -85,7 +85,7 @@ class DriverModel(nn.Module):
         super().__init__()
         self.config = config
         cfg = config
-        self.backbone = I3DBackbone(cfg.width, cfg.temporal_stride_before_mixed3c, cfg.border)
+        self.backbone = I3DBackbone(cfg.width, cfg.temporal_stride_before_mixed3c, cfg.border, cfg.bn_momentum)
         c3, c5, d = self.backbone.channels_3c, self.backbone.channels_5c, cfg.d_model
         self.intention_conv = nn.Conv3d(c5, cfg.intention_dim, kernel_size=1)
         self.intention_fc = nn.Linear(cfg.intention_dim, cfg.num_intentions)

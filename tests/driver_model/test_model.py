@@ -158,3 +158,11 @@ def test_paper_config_forward_on_cpu(make_batch):
     assert out.ego_attention.shape == (1, 20, 21) and out.future_logits.shape == (1, 3, 2)
     assert torch.allclose(out.ego_attention.sum(-1), torch.ones(1, 20), atol=1e-5)
     print(f"paper forward B=1: {elapsed:.2f} s")
+
+
+def test_batchnorm_momentum_follows_config():
+    """pytorch-i3d's 0.01 for the paper (pretrained stats); tiny trains from scratch for a
+    few hundred steps and needs 0.1, or eval mode sees near-init running stats."""
+    for cfg, want in ((ModelConfig.paper(), 0.01), (ModelConfig.tiny(), 0.1)):
+        bns = [m for m in build_model(cfg).backbone.modules() if isinstance(m, torch.nn.BatchNorm3d)]
+        assert len(bns) == 57 and all(m.momentum == want for m in bns)
