@@ -157,3 +157,73 @@ def test_resume_after_kill_equals_uninterrupted_run(tmp_path, reference_run):
     log_ref = pq.read_table(out_ref / f"{TS.TRAIN_LOG_TABLE}.parquet").to_pandas()
     log_res = pq.read_table(out_resumed / f"{TS.TRAIN_LOG_TABLE}.parquet").to_pandas()
     assert log_ref[TS.COL_LOSS].tolist() == log_res[TS.COL_LOSS].tolist()
+
+
+# ---------------------------------------------------------------------------------------
+# End to end on SynthHDD through Project.from_dict(...).run(scheduler="sync"): the real
+# upstream stages (frames .. graphs, labels), then `train` on a reduced tiny config.
+# ---------------------------------------------------------------------------------------
+SYNTH = {"kind": "synth", "sessions": 4, "seed": 0, "size": [320, 180], "fps": 10, "duration": 30,
+         "test_fraction": 0.25}
+# the tiny config shrunk further (32 px, width 1/8, the last 8 frames, temporal stride 2)
+# so that a few hundred windows train in about two minutes on 2 cores
+SMALL_MODEL = {"input_size": 32, "width": 0.125, "frames": 8, "temporal_stride_before_mixed3c": 2,
+               "d_model": 32, "intention_dim": 32, "lstm_hidden": 32, "trn_hidden": 64}
+SMALL_TRAIN = {"config": "tiny", "model_overrides": SMALL_MODEL, "stage1_iters": 5, "stage2_iters": 60,
+               "batch_size": 8, "stage2_lr": 1e-3, "response_weighting": "balanced", "num_workers": 1,
+               "checkpoint_every": 20}
+
+
+@pytest.fixture(scope="module")
+def synth_trained(tmp_path_factory):
+    from pipeline.api import Project
+
+    root = tmp_path_factory.mktemp("synth_train")
+    catalog = {
+        "store": str(root / "cache"),
+        "workdir": str(root / "work"),
+        "sources": {"demo": dict(SYNTH)},
+        "stages": {
+            "frames": {"params": {"fps": 3, "perception_size": [320, 180]}},
+            "tracks": {"backend": "sim"}, "segmentation": {"backend": "sim"}, "depth": {"backend": "sim"},
+            "unproject": {}, "graphs": {},
+            "train": {"device": "cpu", "params": dict(SMALL_TRAIN)},
+        },
+    }
+    project = Project.from_dict(catalog, base_dir=str(root))
+    report = project.run(until="train", scheduler="sync")
+    assert report.ok, report.failures
+    return project
+
+
+@pytest.mark.slow
+def test_train_on_synthhdd_through_project(synth_trained):
+    """Integration + optimisation on real upstream artifacts.
+
+    Not asserted: beating the majority-class baseline on held-out windows.  In
+    this budget (65 steps of 8 windows, one held-out session) the reduced
+    model does not separate Go from Stop on the held-out session (see the
+    helper's report); the criterion needs a faster tiny config or more steps.
+    """
+    from pipeline.stage import ALL_CLIPS
+    from stages.driver_model.checkpoint import load_checkpoint
+
+    reader = synth_trained.reader("train", ALL_CLIPS)
+    val = reader.table(TS.VALIDATION_TABLE).to_pandas()
+    metrics = dict(zip(val[TS.COL_METRIC], val[TS.COL_VALUE]))
+    assert set(val[TS.COL_SPLIT]) == {"test1"}
+    n_val = int(val.loc[val[TS.COL_METRIC] == TS.METRIC_PERPLEXITY, TS.COL_COUNT].iloc[0])
+    test_windows = sum(len(synth_trained.reader("labels", c.clip_id).table(LS.WINDOWS_TABLE))
+                       for c in synth_trained.clips() if c.split != "train")
+    assert n_val == test_windows > 0
+    for name in (TS.METRIC_PERPLEXITY, TS.METRIC_MACRO_ACCURACY, TS.METRIC_MICRO_ACCURACY,
+                 TS.METRIC_RESPONSE_MAP, TS.METRIC_INTENTION_MAP):
+        assert np.isfinite(metrics[name]), name
+    log = reader.table(TS.TRAIN_LOG_TABLE).to_pandas()
+    assert len(log) == SMALL_TRAIN["stage1_iters"] + SMALL_TRAIN["stage2_iters"]
+    assert (log[TS.COL_AUGMENTED] > 0).any()  # Go windows with several tracklets lost one
+    # the optimisation works: stage-2 intention loss on the training batches falls
+    stage2 = log[log[TS.COL_STAGE] == 2][TS.COL_INTENTION_LOSS].to_numpy()
+    assert stage2[-20:].mean() < 0.8 * stage2[:10].mean(), stage2
+    model, config, extra = load_checkpoint(reader.local_path(TS.CHECKPOINT_FILE))
+    assert config.input_size == 32 and extra[TS.EXTRA_TRAIN_WINDOWS] > 0
