@@ -29,6 +29,7 @@ COMMAND_MODULES = (
     "stages.synth.cli",
     "stages.sources.cli",
     "stages.report.cli",
+    "stages.results",
 )
 
 
