@@ -34,18 +34,7 @@ COMMAND_MODULES = (
 
 
 def _import_all(names, attr):
-    found = []
-    for name in names:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            # TEMPORARY while stages land in parallel: a module that does not
-            # exist yet is skipped; any other import error propagates.
-            if exc.name == name:
-                continue
-            raise
-        found.append(getattr(module, attr))
-    return found
+    return [getattr(importlib.import_module(name), attr) for name in names]
 
 
 def stages():

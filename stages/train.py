@@ -68,6 +68,7 @@ class TrainParams:
     val_split: str = "test1"                   # window split validated
     val_batch_size: int = 16
     max_val_windows: int | None = None         # evenly spaced subset for a quick validation
+    i3d_weights: str | None = None             # local pytorch-i3d rgb_imagenet.pt (paper: ImageNet-inflated I3D)
 
     def resolved(self) -> tuple[int, int, int]:
         preset = PRESETS.get(self.config, PRESETS["paper"])
@@ -181,6 +182,9 @@ def run(ctx: StageContext) -> dict:
 
     torch.manual_seed(p.seed)  # model init
     model = build_model(config)
+    if p.i3d_weights:
+        from stages.driver_model.i3d import load_pytorch_i3d
+        load_pytorch_i3d(model.backbone, p.i3d_weights)  # clear I3DWeightsError on a mismatched file
     settings = LoopSettings(
         stage1_iters=s1, stage1_lr=p.stage1_lr, stage2_iters=s2, stage2_lr=p.stage2_lr, batch_size=bs,
         seed=p.seed, augment=p.augment, augment_prob=p.augment_prob,

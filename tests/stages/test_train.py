@@ -227,3 +227,12 @@ def test_train_on_synthhdd_through_project(synth_trained):
     assert stage2[-20:].mean() < 0.8 * stage2[:10].mean(), stage2
     model, config, extra = load_checkpoint(reader.local_path(TS.CHECKPOINT_FILE))
     assert config.input_size == 32 and extra[TS.EXTRA_TRAIN_WINDOWS] > 0
+
+
+def test_i3d_weights_param_is_loaded_and_a_mismatched_file_is_a_clear_error(tmp_path):
+    bad = tmp_path / "rgb_imagenet.pt"
+    torch.save({"not_an_i3d_key": torch.zeros(3)}, bad)
+    proc = _run_script(tmp_path, "weights", tmp_path / "scratch", extra={"i3d_weights": str(bad)}, wait=False)
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode != 0
+    assert "I3DWeightsError" in err and str(bad) in err
