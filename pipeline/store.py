@@ -40,7 +40,7 @@ ZARR_GROUP = "data.zarr"
 LOCK_SUFFIX = ".lock"
 
 
-def zarr_compressor(dtype) -> "object":
+def zarr_compressor(dtype="uint8") -> "object":
     """zstd via Blosc.  Single-byte data (images, label maps, masks) gains nothing from
     shuffling and zstd level 1 is ~2x faster there than level 3 with bit-shuffle while
     compressing as well (measured on 640x360 frames); wider types get byte shuffle."""
@@ -337,8 +337,9 @@ class Reader:
             raise PipelineError(f"{self!r}: no array {name!r}; arrays: {sorted(self.manifest.get('arrays', {}))}") from None
 
     def attrs(self) -> dict:
-        if not self.manifest.get("zarr_group"):
-            return {}
+        m = self.manifest
+        if not (m.get("zarr_group") or m.get("arrays") or m.get("attrs")):
+            return {}  # the manifest says there is no Zarr group: no need to ask the store
         return dict(self._zarr().attrs)
 
     def json(self, name: str) -> Any:

@@ -42,7 +42,7 @@ from stages.metrics import response as RM
 from stages.training.loop import LoopSettings, predict, response_counts, run_training
 
 # (stage1_iters, stage2_iters, batch_size) per named model config
-PRESETS = {"paper": (50_000, 20_000, 32), "tiny": (150, 300, 8)}
+PRESETS = {"paper": (50_000, 20_000, 32), "tiny": (60, 150, 8)}  # tiny: fits `make demo` (~15 min) on 2 cores
 WEIGHTINGS = ("none", "balanced")
 
 
