@@ -216,3 +216,24 @@ def test_e2e_report_command_regenerates_and_rerun_does_nothing(demo, tmp_path):
     assert 'id="table-droid_metrics"' in doc and (out / "fig_accuracy_vs_iou.png").exists()
     again = project.run(until="evaluate", scheduler="sync")
     assert again.ok and not again.executed
+
+
+@pytest.mark.slow
+def test_e2e_ablate_trains_and_evaluates_variants_into_one_table(demo, tmp_path):
+    """Two ablation variants on the e2e store: perception caches are reused, only train,
+    score and evaluate run per variant, and one table comes out."""
+    import pyarrow.parquet as pq
+
+    from stages.report.cli import run_ablations
+
+    project, root = demo
+    graphs_before = {c: r.fingerprint for c, r in project.readers("graphs").items()}
+    table = run_ablations(e2e_catalog(root), str(root), ["i3d_lstm", "no_augmentation"], str(tmp_path),
+                          echo=lambda *_: None)
+    assert list(table[EV.COL_ABLATION]) == ["i3d_lstm", "no_augmentation"]
+    assert list(table[EV.COL_VARIANT]) == ["i3d_lstm", "droid"]
+    assert (table[EV.COL_WINDOWS] > 0).all()
+    assert table[f"{SC.METHOD_CAUSATION}/{EV.SCENARIO_ALL}/{EV.COL_MACC}"].notna().all()
+    written = pq.read_table(tmp_path / f"{EV.ABLATION_TABLE}.parquet").to_pandas()
+    assert len(written) == 2
+    assert {c: r.fingerprint for c, r in project.readers("graphs").items()} == graphs_before
