@@ -6,7 +6,6 @@
 """
 from __future__ import annotations
 
-import dataclasses
 import importlib
 import json
 import os
@@ -14,17 +13,16 @@ import re
 import subprocess
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Callable, Iterable, Mapping, Sequence
 
 from pipeline.catalog import Catalog, catalog_from_dict, load_catalog
-from pipeline.errors import ArtifactMissingError, ClipIdError, PipelineError
-from pipeline.executor import (DONE, FAILED, REUSED, SKIPPED, TaskSpec, default_scratch_root, execute_task,
-                               run_dask, run_sync)
+from pipeline.errors import ClipIdError, PipelineError
+from pipeline.executor import DONE, FAILED, SKIPPED, TaskSpec, default_scratch_root, run_dask, run_sync
 from pipeline.fingerprint import FileIdentity
 from pipeline.plan import FAILED as STATE_FAILED
 from pipeline.plan import FRESH, MISSING, STALE, Node, Plan, StageGraph, compute_nodes, filter_clips, node_states
 from pipeline.source import SourceEnv
-from pipeline.stage import ALL_CLIPS, SOURCE, Clip
+from pipeline.stage import ALL_CLIPS, Clip
 from pipeline.store import Reader, Store
 
 DEFAULT_PROJECT = "stages.project"

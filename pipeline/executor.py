@@ -25,12 +25,11 @@ import socket
 import tempfile
 import time
 import traceback
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable, Mapping, Sequence
 
 from pipeline.catalog import StageConfig
-from pipeline.plan import Node
-from pipeline.stage import ALL_CLIPS, SOURCE, Clip, Stage, StageContext
+from pipeline.stage import Clip, Stage, StageContext
 from pipeline.store import Store
 
 log = logging.getLogger("pipeline.executor")
