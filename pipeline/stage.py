@@ -136,3 +136,4 @@ class StageContext:
     log: logging.Logger = field(default_factory=lambda: logging.getLogger("pipeline.stage"))
     show_progress: bool = True
     threads: int = 1  # CPU threads this task may use (all cores in-process or for a fan-in task)
+    code_version: str = ""  # package version + git describe, computed once per run (for provenance columns)

@@ -26,10 +26,7 @@ time; the baseline predictions of all windows go `chunk_size` windows at a time.
 """
 from __future__ import annotations
 
-import functools
-import importlib.metadata
 import os
-import subprocess
 from dataclasses import dataclass
 
 import numpy as np
@@ -64,24 +61,6 @@ class ScoreParams:
             raise ValueError(f"score: windows must be one of {WINDOW_MODES}, got {self.windows!r}")
         if self.chunk_size < 1:
             raise ValueError(f"score: chunk_size must be >= 1, got {self.chunk_size}")
-
-
-@functools.lru_cache(maxsize=1)
-def code_version() -> str:
-    """Package version, plus ``git describe`` of the checkout when there is one."""
-    try:
-        version = importlib.metadata.version("droid-pipeline")
-    except importlib.metadata.PackageNotFoundError:
-        version = "unknown"
-    try:
-        here = os.path.dirname(os.path.abspath(__file__))
-        described = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=here, capture_output=True,
-                                   text=True, timeout=5)
-        if described.returncode == 0 and described.stdout.strip():
-            version += "+" + described.stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        pass
-    return version
 
 
 def _windows_rows(ctx: StageContext, T: int) -> tuple[dict[str, np.ndarray], bool]:
@@ -155,7 +134,7 @@ def run(ctx: StageContext) -> dict:
     model, config, _extra = load_checkpoint(train.local_path(TR.CHECKPOINT_FILE), device=ctx.device)
     model.eval()
     fingerprint = train.fingerprint
-    version = code_version()
+    version = ctx.code_version or "unknown"  # computed once per run by the orchestration
     T = config.frames
 
     cols, labelled = _windows_rows(ctx, T)
