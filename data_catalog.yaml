@@ -9,7 +9,7 @@ sources:
     seed: 0
     size: [640, 360]
     fps: 10
-    duration: 40
+    duration: 20                # many short sessions: scene variety is what the tiny model generalises from
   # mine: {kind: videos, path: ${VIDEOS}, labels: ${VIDEOS}/labels.parquet}
   # hdd:  {kind: hdd, root: ${HDD_ROOT}}
 

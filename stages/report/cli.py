@@ -71,7 +71,8 @@ def regenerate_report(project, out_dir: str, samples: int = 6) -> str:
     return path
 
 
-def _merge_train_params(raw: Mapping, overrides: Mapping[str, Any]) -> dict:
+def merge_train_params(raw: Mapping, overrides: Mapping[str, Any]) -> dict:
+    """A deep copy of catalog `raw` with `overrides` merged into train.params (model_overrides merged key by key)."""
     raw = copy.deepcopy(dict(raw))
     stages = raw.setdefault("stages", {}) or {}
     raw["stages"] = stages
@@ -118,7 +119,7 @@ def run_ablations(raw: Mapping, base_dir: str, names: Sequence[str], out_dir: st
     rows = []
     for name in names:
         overrides = ABLATIONS[name]
-        project = Project.from_dict(_merge_train_params(raw, overrides), base_dir=base_dir)
+        project = Project.from_dict(merge_train_params(raw, overrides), base_dir=base_dir)
         echo(f"[ablate] {name}: train params {json.dumps(overrides, sort_keys=True)}")
         report = project.run(until="evaluate", scheduler=scheduler)
         if not report.ok:

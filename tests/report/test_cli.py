@@ -3,7 +3,7 @@ import click
 import pytest
 
 from stages.driver_model.config import ModelConfig
-from stages.report.cli import ABLATIONS, COMMANDS, _merge_train_params, run_ablations
+from stages.report.cli import ABLATIONS, COMMANDS, merge_train_params, run_ablations
 from stages.train import TrainParams, model_config
 
 
@@ -14,18 +14,18 @@ def test_commands_are_report_and_ablate():
 def test_merge_keeps_catalog_params_and_deep_merges_model_overrides():
     raw = {"store": "./cache", "stages": {"train": {"device": "cpu", "params": {
         "config": "tiny", "stage1_iters": 5, "model_overrides": {"top_k": 4}}}}}
-    merged = _merge_train_params(raw, ABLATIONS["ego_thing_only"])
+    merged = merge_train_params(raw, ABLATIONS["ego_thing_only"])
     params = merged["stages"]["train"]["params"]
     assert params["stage1_iters"] == 5 and params["variant"] == "gcn_trn"
     assert params["model_overrides"] == {"top_k": 4, "use_stuff": False}
     assert merged["stages"]["train"]["device"] == "cpu"
     assert raw["stages"]["train"]["params"]["model_overrides"] == {"top_k": 4}  # input untouched
-    assert _merge_train_params({}, {"augment": False})["stages"]["train"]["params"] == {"augment": False}
+    assert merge_train_params({}, {"augment": False})["stages"]["train"]["params"] == {"augment": False}
 
 
 @pytest.mark.parametrize("name", sorted(ABLATIONS))
 def test_every_ablation_builds_a_valid_model_config(name):
-    params = _merge_train_params({}, ABLATIONS[name])["stages"]["train"]["params"]
+    params = merge_train_params({}, ABLATIONS[name])["stages"]["train"]["params"]
     cfg = model_config(TrainParams(**params))
     assert isinstance(cfg, ModelConfig)
     if name == "ego_stuff_only":

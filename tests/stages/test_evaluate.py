@@ -116,49 +116,13 @@ def test_response_and_confusion_tables():
 
 
 # ---------------------------------------------------------------- end to end on SynthHDD ----
-# synth -> perception (sim backends) -> graphs -> train (tiny) -> score -> evaluate, through
-# Project.from_dict(...).run(scheduler="sync"); then `pipeline report` on the same store.
-
-E2E_SYNTH = {"kind": "synth", "sessions": 8, "seed": 0, "size": [320, 180], "fps": 10, "duration": 30}
-E2E_TRAIN = {"config": "tiny", "stage1_iters": 10, "stage2_iters": 50, "batch_size": 8, "num_workers": 0,
-             "max_val_windows": 32}
-
-
-def e2e_catalog(root) -> dict:
-    return {
-        "store": str(root / "cache"), "workdir": str(root / "work"),
-        "sources": {"demo": dict(E2E_SYNTH)},
-        "stages": {
-            "frames": {"params": {"fps": 3, "perception_size": [320, 180]}},
-            "tracks": {"backend": "sim"}, "segmentation": {"backend": "sim"}, "depth": {"backend": "sim"},
-            "unproject": {"params": {"position": "center"}}, "graphs": {},
-            "train": {"device": "cpu", "params": dict(E2E_TRAIN)},
-            "score": {"params": {"chunk_size": 8}},
-            "evaluate": {"params": {"samples": 3}},
-        },
-    }
-
-
-@pytest.fixture(scope="module")
-def demo(tmp_path_factory):
-    import torch
-    import yaml
-
-    from pipeline.api import Project
-
-    torch.set_num_threads(2)
-    root = tmp_path_factory.mktemp("droid_e2e")
-    raw = e2e_catalog(root)
-    (root / "catalog.yaml").write_text(yaml.safe_dump(raw))
-    project = Project.from_dict(raw, base_dir=str(root))
-    report = project.run(until="evaluate", scheduler="sync")
-    assert report.ok, report.failures
-    return project, root
+# The shared `synth_e2e` run (tests/stages/conftest.py): synth -> perception (sim backends)
+# -> graphs -> train (tiny) -> score -> evaluate; then `pipeline report` on the same store.
 
 
 @pytest.mark.slow
-def test_e2e_causation_beats_random_on_test2(demo):
-    project, _ = demo
+def test_e2e_causation_beats_random_on_test2(synth_e2e):
+    project = synth_e2e.project
     droid = project.reader("evaluate").table(EV.DROID_TABLE).to_pandas()
     overall = droid[droid[EV.COL_SCENARIO] == EV.SCENARIO_ALL].set_index(EV.COL_METHOD)
     assert overall.loc[SC.METHOD_CAUSATION, EV.COL_WINDOWS] > 0
@@ -170,10 +134,10 @@ def test_e2e_causation_beats_random_on_test2(demo):
 
 
 @pytest.mark.slow
-def test_e2e_report_has_every_table_and_figure(demo):
+def test_e2e_report_has_every_table_and_figure(synth_e2e):
     from stages.report import html as H
 
-    project, _ = demo
+    project = synth_e2e.project
     evaluation = project.reader("evaluate")
     doc = evaluation.open(EV.REPORT_FILE).read().decode()
     for name in H.REPORT_TABLES:
@@ -185,10 +149,10 @@ def test_e2e_report_has_every_table_and_figure(demo):
 
 
 @pytest.mark.slow
-def test_e2e_risk_scores_read_back_in_duckdb(demo):
+def test_e2e_risk_scores_read_back_in_duckdb(synth_e2e):
     import duckdb
 
-    project, _ = demo
+    project = synth_e2e.project
     con = duckdb.connect()
     for clip_id, reader in project.readers("score").items():
         path = reader.local_path(f"{SC.RISK_SCORES_TABLE}.parquet")
@@ -203,12 +167,12 @@ def test_e2e_risk_scores_read_back_in_duckdb(demo):
 
 
 @pytest.mark.slow
-def test_e2e_report_command_regenerates_and_rerun_does_nothing(demo, tmp_path):
+def test_e2e_report_command_regenerates_and_rerun_does_nothing(synth_e2e, tmp_path):
     from click.testing import CliRunner
 
     from stages.report.cli import report_command
 
-    project, root = demo
+    project, root = synth_e2e.project, synth_e2e.root
     out = tmp_path / "report"
     result = CliRunner().invoke(report_command, ["--catalog", str(root / "catalog.yaml"), "--out", str(out)])
     assert result.exit_code == 0, result.output
@@ -219,16 +183,19 @@ def test_e2e_report_command_regenerates_and_rerun_does_nothing(demo, tmp_path):
 
 
 @pytest.mark.slow
-def test_e2e_ablate_trains_and_evaluates_variants_into_one_table(demo, tmp_path):
+def test_e2e_ablate_trains_and_evaluates_variants_into_one_table(synth_e2e, tmp_path):
     """Two ablation variants on the e2e store: perception caches are reused, only train,
     score and evaluate run per variant, and one table comes out."""
     import pyarrow.parquet as pq
 
     from stages.report.cli import run_ablations
 
-    project, root = demo
+    project, root = synth_e2e.project, synth_e2e.root
     graphs_before = {c: r.fingerprint for c, r in project.readers("graphs").items()}
-    table = run_ablations(e2e_catalog(root), str(root), ["i3d_lstm", "no_augmentation"], str(tmp_path),
+    catalog = synth_e2e.catalog_copy()
+    # a short schedule: this checks the plumbing, not what the variants learn
+    catalog["stages"]["train"]["params"].update(stage1_iters=5, stage2_iters=15, max_val_windows=32)
+    table = run_ablations(catalog, str(root), ["i3d_lstm", "no_augmentation"], str(tmp_path),
                           echo=lambda *_: None)
     assert list(table[EV.COL_ABLATION]) == ["i3d_lstm", "no_augmentation"]
     assert list(table[EV.COL_VARIANT]) == ["i3d_lstm", "droid"]
