@@ -228,7 +228,8 @@ def test_tiny_beats_the_majority_class_baseline_on_held_out_sessions(synth_e2e):
     constant predictor's), and response mAP above the constant predictor's, each by MARGIN."""
     _, metrics, _ = _validation(synth_e2e)
     held_out, _ = _held_out_windows(synth_e2e)
-    stop_share = float((held_out[LS.COL_RESPONSE] == LS.RESPONSE_STOP).mean())
+    responses = held_out[LS.COL_RESPONSE][held_out[LS.COL_RESPONSE] >= 0]
+    stop_share = float((responses == LS.RESPONSE_STOP).mean())
     best_constant = max(stop_share, 1.0 - stop_share)
     summary = {k: round(metrics[k], 3) for k in (TS.METRIC_MICRO_ACCURACY, TS.METRIC_MACRO_ACCURACY,
                                                  TS.METRIC_RESPONSE_MAP, TS.METRIC_MAJORITY_ACCURACY)}
