@@ -31,13 +31,13 @@ from schemas import evaluation as EV  # noqa: E402
 from schemas import labels as LS  # noqa: E402
 from schemas import scores as SC  # noqa: E402
 from schemas import train as TS  # noqa: E402
+from stages.evaluate import load_label_tables  # noqa: E402
 from stages.report.cli import merge_train_params  # noqa: E402
 
 
 def held_out_stop_share(project: Project, split: str) -> float:
-    tables = [project.reader("labels", c.clip_id).table(LS.WINDOWS_TABLE, columns=[LS.COL_SPLIT, LS.COL_RESPONSE])
-              .to_pandas() for c in project.clips()]
-    windows = pd.concat(tables, ignore_index=True)
+    labels = project.readers("labels")
+    windows, _ = load_label_tables(labels, labels.keys())
     responses = windows.loc[(windows[LS.COL_SPLIT] == split) & (windows[LS.COL_RESPONSE] >= 0), LS.COL_RESPONSE]
     return float(np.mean(responses == LS.RESPONSE_STOP)) if len(responses) else float("nan")
 

@@ -183,11 +183,10 @@ def _validation(run):
 
 
 def _held_out_windows(run):
-    import pandas as pd
+    from stages.evaluate import load_label_tables
 
-    tables = [run.project.reader("labels", c.clip_id).table(LS.WINDOWS_TABLE).to_pandas()
-              for c in run.project.clips()]
-    windows = pd.concat(tables, ignore_index=True)
+    labels = run.project.readers("labels")
+    windows, _ = load_label_tables(labels, labels.keys())
     return windows[windows[LS.COL_SPLIT] == "test1"], windows[windows[LS.COL_SPLIT] == "train"]
 
 
