@@ -26,8 +26,8 @@ def summary_text(project: Project) -> str:
         out += ["Response / intention on Test1 (paper Table 2 columns):", response.to_string(index=False), ""]
         droid = evaluation.table(EV.DROID_TABLE).to_pandas()
         if len(droid):
-            wide = droid.pivot_table(index=["variant", "method"], columns="scenario",
-                                     values=["acc_50", "acc_75", "macc"], aggfunc="first")
+            wide = droid.pivot_table(index=[EV.COL_VARIANT, EV.COL_METHOD], columns=EV.COL_SCENARIO,
+                                     values=[EV.COL_ACC_50, EV.COL_ACC_75, EV.COL_MACC], aggfunc="first")
             out += ["Risk object identification on Test2 (paper Tables 4/5 layout):", wide.to_string(), ""]
         agreement = evaluation.table(EV.AGREEMENT_TABLE).to_pandas()
         if len(agreement):

@@ -11,7 +11,7 @@ clips the validation reads.
 Params (every training number of paper section 6.1 is a default, iteration
 counts and batch size come from the named config when left None):
   paper: stage1 50 000 iters @ 1e-3, stage2 20 000 iters @ 2e-4, batch 32.
-  tiny:  stage1 150, stage2 300, batch 8 (trains on SynthHDD on 2 CPU cores).
+  tiny:  stage1 60, stage2 150, batch 8 (trains on SynthHDD on 2 CPU cores in ~4 min).
 
 Stop imbalance: the paper is silent (Go:Stop ~ 4:1 on HDDS) and reports
 perplexity and micro accuracy, which reward calibrated probabilities, so the
@@ -42,7 +42,7 @@ from stages.metrics import response as RM
 from stages.training.loop import LoopSettings, predict, response_counts, run_training
 
 # (stage1_iters, stage2_iters, batch_size) per named model config
-PRESETS = {"paper": (50_000, 20_000, 32), "tiny": (60, 150, 8)}  # tiny: fits `make demo` (~15 min) on 2 cores
+PRESETS = {"paper": (50_000, 20_000, 32), "tiny": (60, 150, 8)}  # tiny: `make demo` in ~10 min on 2 cores
 WEIGHTINGS = ("none", "balanced")
 
 
