@@ -5,11 +5,13 @@ store: ./cache                  # fsspec URL; ${ENV_VARS} interpolated
 sources:
   demo:
     kind: synth                 # keys mirror `pipeline synth` flags
-    sessions: 24
+    sessions: 28                # 18 train, 3 val (what training validates on), 7 test (what the tables report)
     seed: 0
     size: [640, 360]
     fps: 10
     duration: 20                # many short sessions: scene variety is what the tiny model generalises from
+    test_fraction: 0.25
+    val_fraction: 0.1
   # mine: {kind: videos, path: ${VIDEOS}, labels: ${VIDEOS}/labels.parquet}
   # hdd:  {kind: hdd, root: ${HDD_ROOT}}
 
@@ -22,5 +24,5 @@ stages:
   unproject:    {params: {position: auto}}
   graphs:       {params: {top_k: 20}}
   train:        {device: cpu, params: {config: tiny}}
-  score:        {device: cpu, params: {windows: test2}}
+  score:        {device: cpu, params: {windows: test2_dense, frame_stride: 9}}   # all three Test2 sets + every 9th window (3 s) for the frame-level metrics
   evaluate:     {params: {}}

@@ -2,12 +2,15 @@
 
 Runs the catalog's pipeline up to `evaluate` once per training seed (the
 perception caches are shared, only train/score/evaluate run per seed) and
-prints, per seed, the Test1 response metrics on the held-out sessions next to
-the constant-predictor baselines, and the Test2 mAcc of Causation, Correlation
-and Random; then mean and standard deviation over seeds.
+prints, per seed, on the test sessions: Test1 response metrics of the model
+next to the best constant predictor and the ego-kinematics baseline (fitted on
+val), and for the test2 set the mAcc of every method with its 95 % event
+bootstrap interval, the paired difference Causation − {Correlation, nearest,
+largest_box} with its interval, and the mean placebo Δ P(go); then mean,
+standard deviation and minimum over seeds.
 
     .venv/bin/python bench/bench_seeds.py                          # the demo catalog, seeds 0 1 2
-    .venv/bin/python bench/bench_seeds.py --catalog my.yaml --seeds 0 1 2 3 4 --scheduler local
+    .venv/bin/python bench/bench_seeds.py --catalog bench_catalog.yaml --seeds 0 1 --scheduler local
 
 On the tiny config the spread is large (see README "Demo results"): quote
 held-out numbers with their seed spread, not one run.
@@ -26,13 +29,11 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from pipeline.api import Project  # noqa: E402
-from pipeline.stage import ALL_CLIPS  # noqa: E402
 from schemas import evaluation as EV  # noqa: E402
 from schemas import labels as LS  # noqa: E402
 from schemas import scores as SC  # noqa: E402
-from schemas import train as TS  # noqa: E402
 from stages.evaluate import load_label_tables  # noqa: E402
-from stages.report.cli import merge_train_params  # noqa: E402
+from stages.report.cli import main_rows, merge_train_params  # noqa: E402
 
 
 def held_out_stop_share(project: Project, split: str) -> float:
@@ -43,18 +44,37 @@ def held_out_stop_share(project: Project, split: str) -> float:
 
 
 def seed_row(project: Project, seed: int, wall_s: float) -> dict:
-    val = project.reader("train", ALL_CLIPS).table(TS.VALIDATION_TABLE).to_pandas()
-    m = dict(zip(val[TS.COL_METRIC], val[TS.COL_VALUE]))
-    stop = held_out_stop_share(project, str(val[TS.COL_SPLIT].iloc[0]))
-    droid = project.reader("evaluate").table(EV.DROID_TABLE).to_pandas()
-    overall = droid[droid[EV.COL_SCENARIO] == EV.SCENARIO_ALL].set_index(EV.COL_METHOD)[EV.COL_MACC]
-    return {
+    evaluation = project.reader("evaluate")
+    response = evaluation.table(EV.RESPONSE_TABLE).to_pandas()
+    response = response[(response[EV.COL_SPLIT] == EV.SPLIT_TEST) & (response[EV.COL_LABEL_OFFSET] == 0)]
+    by_method = response.set_index(EV.COL_METHOD)
+    _, droid = main_rows(evaluation)
+    overall = droid[droid[EV.COL_SCENARIO] == EV.SCENARIO_ALL].set_index(EV.COL_METHOD)
+    paired = evaluation.table(EV.PAIRED_TABLE).to_pandas()
+    paired = paired[(paired[EV.COL_SPLIT] == EV.SPLIT_TEST) & (paired[EV.COL_SET] == EV.SET_DEFAULT)
+                    & (paired[EV.COL_SUBSET] == EV.SUBSET_ALL) & (paired[EV.COL_SCENARIO] == EV.SCENARIO_ALL)
+                    & (paired[EV.COL_METHOD] == SC.METHOD_CAUSATION)].set_index(EV.COL_BASELINE)
+    placebo = evaluation.table(EV.PLACEBO_TABLE).to_pandas()
+    placebo = placebo[(placebo[EV.COL_SPLIT] == EV.SPLIT_TEST) & (placebo[EV.COL_SET] == EV.SET_DEFAULT)]
+    stop = held_out_stop_share(project, LS.SPLIT_TEST1)
+    model = by_method.loc[EV.RESPONSE_METHOD_MODEL]
+    row = {
         "seed": seed, "wall_s": round(wall_s, 1),
-        "micro_acc": m[TS.METRIC_MICRO_ACCURACY], "macro_acc": m[TS.METRIC_MACRO_ACCURACY],
-        "response_map": m[TS.METRIC_RESPONSE_MAP], "perplexity": m[TS.METRIC_PERPLEXITY],
-        "train_majority_acc": m[TS.METRIC_MAJORITY_ACCURACY], "best_constant_acc": max(stop, 1 - stop),
-        **{f"test2_macc_{method}": float(overall.get(method, np.nan)) for method in SC.METHODS},
+        "micro_acc": model[EV.COL_MICRO_ACCURACY], "macro_acc": model[EV.COL_MACRO_ACCURACY],
+        "response_map": model[EV.COL_RESPONSE_MAP], "stop_auc": model[EV.COL_STOP_AUC],
+        "best_constant_acc": max(stop, 1 - stop),
+        "kinematics_stop_auc": by_method.loc[EV.RESPONSE_METHOD_KINEMATICS, EV.COL_STOP_AUC],
+        "kinematics_macro_acc": by_method.loc[EV.RESPONSE_METHOD_KINEMATICS, EV.COL_MACRO_ACCURACY],
+        "test2_frames": int(overall[EV.COL_WINDOWS].max()) if len(overall) else 0,
+        "placebo_mean_delta": float(placebo[EV.COL_MEAN_PLACEBO_DELTA].iloc[0]) if len(placebo) else np.nan,
     }
+    for method in SC.METHODS:
+        for suffix in ("", EV.LO, EV.HI):
+            row[f"macc_{method}{suffix}"] = float(overall[EV.COL_MACC + suffix].get(method, np.nan))
+    for other in (SC.METHOD_CORRELATION, SC.METHOD_NEAREST, SC.METHOD_LARGEST_BOX):
+        for suffix in ("", EV.LO, EV.HI):
+            row[f"causation_minus_{other}{suffix}"] = float(paired["diff_macc" + suffix].get(other, np.nan))
+    return row
 
 
 def main() -> None:
@@ -62,6 +82,7 @@ def main() -> None:
     ap.add_argument("--catalog", default="data_catalog.yaml")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--scheduler", default="sync", help="sync | local | tcp://host:port")
+    ap.add_argument("--tables", action="store_true", help="also print the paper's tables of every seed")
     args = ap.parse_args()
     base = Project.load(args.catalog)
     rows = []
@@ -74,6 +95,10 @@ def main() -> None:
             raise SystemExit(f"seed {seed}: pipeline failed: {report.failures[:3]}")
         rows.append(seed_row(project, seed, time.perf_counter() - t0))
         print(json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in rows[-1].items()}), flush=True)
+        if args.tables:
+            from stages.results import summary_text
+
+            print(f"===== training seed {seed}: test sessions =====\n{summary_text(project)}", flush=True)
     table = pd.DataFrame(rows).set_index("seed")
     with pd.option_context("display.width", 200, "display.precision", 3, "display.max_columns", None):
         print(table.drop(columns=["wall_s"]).agg(["mean", "std", "min"]).T)

@@ -37,10 +37,10 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     root = tempfile.mkdtemp(prefix="bench_train_")
     clips, inputs = [], {"frames": {}, "graphs": {}, "labels": {}}
-    for i, split in enumerate(["train"] * 3 + ["test1"]):
+    for i, split in enumerate(["train"] * 3 + ["val"]):
         cid = f"20170606164{i}_000000"
         f, g, l = fabricate_clip(root, cid, n_frames=60, size=224, top_k=20, split=split, seed=i)
-        clips.append(Clip(cid, cid[:12], "bench", "train" if split == "train" else "test", "id"))
+        clips.append(Clip(cid, cid[:12], "bench", split, "id"))
         inputs["frames"][cid], inputs["graphs"][cid], inputs["labels"][cid] = f, g, l
     params = T.TrainParams(config=args.config, stage1_iters=args.steps, stage2_iters=args.steps,
                            batch_size=args.batch, num_workers=args.workers, checkpoint_every=10 ** 9,

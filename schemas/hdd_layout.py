@@ -15,6 +15,7 @@ goes through the same reader as the real data.
       annotations/eaf/<session_id>.eaf        optional ELAN files (alternative to the events table)
       annotations/risk_boxes.parquet          columns RISK_BOX_COLUMNS (Test2 boxes)
       splits/train.txt, splits/test.txt       one session id per line
+      splits/val.txt                          optional validation sessions (SynthHDD always writes it)
       ground_truth/<session_id>/...           SynthHDD only (see schemas/synth.py)
 
 A session id is ``YYYYMMDDhhmm`` (12 digits) taken from the session folder name.
@@ -30,7 +31,9 @@ CALIBRATION_FILE = "calibration.json"
 EVENTS_FILE = "annotations/events.parquet"
 EAF_DIR = "annotations/eaf"
 RISK_BOXES_FILE = "annotations/risk_boxes.parquet"
-SPLIT_FILES = {"train": "splits/train.txt", "test": "splits/test.txt"}
+# clip split -> session list; "val" is optional on real HDD (no file = no validation split)
+SPLIT_FILES = {"train": "splits/train.txt", "val": "splits/val.txt", "test": "splits/test.txt"}
+OPTIONAL_SPLITS = ("val",)
 GROUND_TRUTH_DIR = "ground_truth"
 
 SOURCE_FPS = 30.0  # HDD: 30 fps video, labels at 3 fps

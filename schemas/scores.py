@@ -1,6 +1,8 @@
 """`score` artifact: the analysts' `risk_scores` table and the per-window predictions.
 
 RISK_SCORES_TABLE — one row per (window, tracklet present in the window, method).
+Candidates (``candidate``) are the tracklets matched to a detection at the window's
+last (label) frame; only they can be a method's pick (rank 1).
 SPEC 4 columns first, then documented extras:
 
   session string, clip_id string, window_end_frame int64 (source frame),
@@ -12,12 +14,22 @@ SPEC 4 columns first, then documented extras:
       for every method),
   risk_score float32 — the method's score, higher = more risky:
       causation: = go_removed (paper §6.4);
-      correlation: the Ego-Thing attention the object sends to ego, mean over
-          the frames of the window where it is a valid node;
-      random: a uniform draw in [0, 1) seeded by sha256(clip_id, window_end_frame),
+      causation_placebo: delta − (go_placebo − go_baseline) = go_removed − go_placebo,
+          the effect of removing the object beyond removing a same-size hole where
+          there is no object (stages/scoring/placebo.py); delta where no placebo
+          could be placed;
+      correlation: the Ego-Thing attention the object sends to ego at the last
+          graph step (paper §6.4, "at the last frame");
+      correlation_mean: the same attention, mean over the frames of the window
+          where it is a valid node;
+      random: a uniform draw in [0, 1) seeded by sha256(clip_id, window_end_frame);
+      nearest: minus the 3D distance to ego at the box's frame (inf -> lowest);
+      largest_box: the box's area (source px^2);
+      hole_volume: box area (model px^2) summed over the frames it is removed in,
   delta float32 — go_removed − go_baseline,
-  rank int32 — 1 = most risky within (window, method); ties broken by track id,
-  method string — causation / correlation / random,
+  rank int32 — 1 = most risky within (window, method): candidates first by
+      descending score, then the other tracklets; ties broken by track id,
+  method string — one of METHODS,
   model_fingerprint string — the `train` artifact's fingerprint,
   code_version string — package version (+ git describe when available).
 Extras:
@@ -26,7 +38,11 @@ Extras:
   attention float32 (the correlation score, on every row), frames_present int16
   (frames of the window in which the tracklet is a node), last_frame_idx int32
   (sampled idx of the frame the box comes from), gt_iou float32 (IoU of the box
-  with the window's ground-truth risk box; NaN when there is none).
+  with the window's ground-truth risk box; NaN when there is none),
+  candidate bool, go_placebo float32 (P(go) with the placebo removed; NaN for
+  non-candidates and where none could be placed), placebo_clear bool (the
+  placebo overlapped no detected object), attention_last float32, distance
+  float32 (m if depth is metric; NaN if unknown), hole_area float32.
 
 Schema metadata: SCHEMA_VERSION and the model fingerprint.
 
@@ -40,7 +56,7 @@ from __future__ import annotations
 
 import pyarrow as pa
 
-SCHEMA_VERSION = "1"
+SCHEMA_VERSION = "2"
 
 RISK_SCORES_TABLE = "risk_scores"
 PREDICTIONS_TABLE = "predictions"
@@ -70,11 +86,25 @@ COL_ATTENTION = "attention"
 COL_FRAMES_PRESENT = "frames_present"
 COL_LAST_FRAME_IDX = "last_frame_idx"
 COL_GT_IOU = "gt_iou"
+COL_CANDIDATE = "candidate"
+COL_GO_PLACEBO = "go_placebo"
+COL_PLACEBO_CLEAR = "placebo_clear"
+COL_ATTENTION_LAST = "attention_last"
+COL_DISTANCE = "distance"
+COL_HOLE_AREA = "hole_area"
 
 METHOD_CAUSATION = "causation"
+METHOD_CAUSATION_PLACEBO = "causation_placebo"
 METHOD_CORRELATION = "correlation"
+METHOD_CORRELATION_MEAN = "correlation_mean"
 METHOD_RANDOM = "random"
-METHODS = (METHOD_CAUSATION, METHOD_CORRELATION, METHOD_RANDOM)
+METHOD_NEAREST = "nearest"
+METHOD_LARGEST_BOX = "largest_box"
+METHOD_HOLE_VOLUME = "hole_volume"
+METHODS = (METHOD_CAUSATION, METHOD_CAUSATION_PLACEBO, METHOD_CORRELATION, METHOD_CORRELATION_MEAN,
+           METHOD_RANDOM, METHOD_NEAREST, METHOD_LARGEST_BOX, METHOD_HOLE_VOLUME)
+# methods that read the driver model's outputs (the rest need only perception)
+MODEL_METHODS = (METHOD_CAUSATION, METHOD_CAUSATION_PLACEBO, METHOD_CORRELATION, METHOD_CORRELATION_MEAN)
 
 META_SCHEMA_VERSION = b"schema_version"
 META_MODEL_FINGERPRINT = b"model_fingerprint"
@@ -103,6 +133,12 @@ RISK_SCORES_FIELDS = (
     pa.field(COL_FRAMES_PRESENT, pa.int16()),
     pa.field(COL_LAST_FRAME_IDX, pa.int32()),
     pa.field(COL_GT_IOU, pa.float32()),
+    pa.field(COL_CANDIDATE, pa.bool_()),
+    pa.field(COL_GO_PLACEBO, pa.float32()),
+    pa.field(COL_PLACEBO_CLEAR, pa.bool_()),
+    pa.field(COL_ATTENTION_LAST, pa.float32()),
+    pa.field(COL_DISTANCE, pa.float32()),
+    pa.field(COL_HOLE_AREA, pa.float32()),
 )
 RISK_SCORES_COLUMNS = tuple(f.name for f in RISK_SCORES_FIELDS)
 

@@ -6,7 +6,7 @@ Files:
                     EXTRA_* keys below are what the train stage puts in `extra`.
   TRAIN_LOG_TABLE   Parquet, one row per optimisation step (TRAIN_LOG_COLUMNS).
   VALIDATION_TABLE  Parquet, long format, one row per metric (VALIDATION_COLUMNS),
-                    computed on the test1 windows after training.
+                    computed on the val windows (TrainParams.val_split) after training.
 Group attrs: ATTR_* below.
 """
 from __future__ import annotations
@@ -34,7 +34,7 @@ TRAIN_LOG_COLUMNS = (COL_STEP, COL_GLOBAL_STEP, COL_STAGE, COL_LOSS, COL_RESPONS
 # VALIDATION_TABLE columns
 COL_METRIC = "metric"      # string, see METRIC_* (per-class APs: f"{METRIC_INTENTION_AP}/{class name}")
 COL_VALUE = "value"        # float64 (fractions, perplexity in nats); NaN = undefined (class absent)
-COL_SPLIT = "split"        # string, window split evaluated (test1)
+COL_SPLIT = "split"        # string, window split evaluated (val)
 COL_VARIANT = "variant"    # string, model variant (ModelConfig.variant)
 COL_COUNT = "count"        # int64, windows that entered the metric
 VALIDATION_COLUMNS = (COL_METRIC, COL_VALUE, COL_SPLIT, COL_VARIANT, COL_COUNT)

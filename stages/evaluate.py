@@ -1,24 +1,34 @@
-"""`evaluate` stage (fan-in over the test clips): metric tables, figures and the HTML report.
+"""`evaluate` stage (fan-in over the val and test clips): the paper's tables, with intervals and controls.
 
-Reads every test clip's `score` artifact (risk_scores + predictions), its
-`labels` (windows, counterfactual ground truth) and its `frames` (only the few
-frames shown in the report).  Writes the tables of schemas/evaluation.py, the
-figures and the report.
+Reads every val/test clip's `score` artifact (risk_scores + predictions +
+score_info), its `labels` (windows, counterfactual ground truth) and its
+`frames` (only the few frames shown in the report).  Writes the tables of
+schemas/evaluation.py, the figures and the report.  Every table is computed
+for the val sessions (tuning) and the test sessions (reporting) separately.
 
-Choices where the paper is silent:
-- Test1 = the windows whose split is ``test1`` and whose response is labelled
-  (on SynthHDD/HDD the test clips' windows).  Intention mAP is reported both
-  with and without the background class.
-- Test2 = the windows flagged ``test2`` whose cause is one of the four
-  scenarios and whose ground-truth risk box is finite.  A window the score
-  stage did not intervene on (no tracklet, or not predicted Stop in the
-  ``predicted_stop`` mode) counts as a miss (IoU 0) for every method: the
-  denominator is always every Test2 window.
-- The pick of a method is its rank-1 tracklet; IoU against the window's risk
-  box, both in source px.
-- Counterfactual agreement: see stages/metrics/droid.py; the predicted causal
-  set is the top-k (k = number of causal objects) for every method, and also
-  the "go_flip" set for Causation.
+The protocol, where the paper leaves room:
+- Test1 = the labelled windows of the test sessions.  Besides the model, two
+  rows need no pixels: logistic regressions of Stop on the ego's speed and
+  acceleration (and on speed alone) at the label frame, fitted on the val
+  windows -- a model that cannot beat its own speedometer has learnt little.
+  Rows for the window's label frame and for the next sampled frame (§7.1).
+- Test2 sets: schemas/labels.py (test2 = one frame per (Stop event, risk
+  object); test2_mid; test2_dense), each reported and named in every table.
+- A method's pick is its rank-1 row; it counts only if it is a candidate
+  (a tracklet matched to a detection at the label frame); a frame with no
+  candidate, or one the score stage did not reach, is a miss for every method
+  (IoU 0): the denominator is always every frame of the set.
+- Correct = IoU(pick, ground-truth box) strictly greater than the threshold.
+- Beside each accuracy: the perception ceiling and the chance level of the
+  same candidates, and (acc − chance) / (ceiling − chance); with 1.5–2
+  candidates per frame chance alone scores high.
+- Intervals resample events (stages/metrics/bootstrap.py); method differences
+  use the same draws for both methods (paired).
+- `predicted_stop` subset: frames where the model's own P(go) < 0.5 --
+  attributing a cause when the model already says Go means nothing.
+- Frame-level metrics (stages/metrics/frame_level.py) use only the scored
+  windows that sample the split evenly: every window in `windows: all`, the
+  every-k-th windows of `frame_stride` k; none otherwise (the table is empty).
 """
 from __future__ import annotations
 
@@ -34,47 +44,121 @@ from schemas import frames as FR
 from schemas import labels as LB
 from schemas import scores as SC
 from schemas.hdd_layout import TEST2_CAUSES
+from stages.metrics import bootstrap as BS
+from stages.metrics import frame_level as FL
 from stages.metrics import response as RM
 from stages.metrics.droid import (
     IOU_THRESHOLDS,
     box_iou,
-    droid_accuracy,
+    candidate_ceiling,
+    correct_at_thresholds,
+    go_flip,
     summarize_agreement,
     window_agreement,
 )
 from stages.report.html import build_report
 
+SPLIT_WINDOWS = {EV.SPLIT_VAL: LB.SPLIT_VAL, EV.SPLIT_TEST: LB.SPLIT_TEST1}  # table split -> window split
+PAIRED_METHODS = (SC.METHOD_CAUSATION, SC.METHOD_CAUSATION_PLACEBO)
+I50, I75 = IOU_THRESHOLDS.index(0.5), IOU_THRESHOLDS.index(0.75)
+
 
 @dataclass(frozen=True)
 class EvaluateParams:
-    samples: int = 6           # sample windows shown in the report (Fig. 7 / Fig. 8)
-    match_iou: float = 0.5     # tracklet <-> ground-truth instance match threshold (counterfactual)
+    samples: int = 6                # sample windows shown in the report (Fig. 7 / Fig. 8)
+    match_iou: float = 0.5          # tracklet <-> ground-truth instance match threshold (counterfactual)
+    bootstrap: int = BS.DEFAULT_REPLICATES  # replicates per interval
+    bootstrap_seed: int = 0
+    level: float = BS.DEFAULT_LEVEL
+    bcp_go_threshold: float = 0.5   # frame-level BCP rule: P(go) below this ...
+    bcp_delta: float = 0.2          # ... and removal raises P(go) by more than this
+    range_m: float = 10.0           # frame-level nearest_range rule (RiskBench)
+
+    def __post_init__(self):
+        if self.bootstrap < 0 or not 0.0 < self.level < 1.0:
+            raise ValueError(f"evaluate: bootstrap must be >= 0 and level in (0, 1); got {self.bootstrap}, "
+                             f"{self.level}")
 
 
 # ---------------------------------------------------------------- Test1 ----
 
-def response_table(predictions: pd.DataFrame, variant: str) -> pd.DataFrame:
-    """Paper Table 2 columns from the baseline predictions of the Test1 windows."""
-    test1 = predictions[(predictions[SC.COL_SPLIT] == "test1") & (predictions[SC.COL_RESPONSE] >= 0)]
-    probs = test1[[SC.COL_P_GO, SC.COL_P_STOP]].to_numpy(np.float64).reshape(-1, 2)
-    labels = test1[SC.COL_RESPONSE].to_numpy(np.int64)
-    row = {EV.COL_VARIANT: variant, EV.COL_SPLIT: "test1", EV.COL_WINDOWS: int(len(test1))}
-    if len(test1):
-        m = RM.response_metrics(probs, labels)
-        intention_probs = np.stack(test1[SC.COL_INTENTION_PROB].to_numpy()).astype(np.float64)
-        intention = test1[SC.COL_INTENTION].to_numpy(np.int64)
-        row.update({
-            EV.COL_PERPLEXITY: m["perplexity"], EV.COL_MACRO_ACCURACY: m["macro_accuracy"],
-            EV.COL_MICRO_ACCURACY: m["micro_accuracy"], EV.COL_RESPONSE_MAP: m["response_map"],
-            EV.COL_INTENTION_MAP: RM.intention_map(intention_probs, intention).value,
-            EV.COL_INTENTION_MAP_NO_BG: RM.intention_map(intention_probs, intention, include_background=False).value,
-        })
-    return pd.DataFrame([row], columns=list(EV.RESPONSE_COLUMNS))
+def _logistic_fit(features: np.ndarray, labels: np.ndarray):
+    """A fitted sklearn LogisticRegression, or None when the data cannot fit one."""
+    from sklearn.linear_model import LogisticRegression
+
+    ok = np.all(np.isfinite(features), axis=1) & (labels >= 0)
+    if ok.sum() < 2 or len(np.unique(labels[ok])) < 2:
+        return None
+    return LogisticRegression().fit(features[ok], labels[ok])
+
+
+def _response_row(probs: np.ndarray, labels: np.ndarray, intention=None) -> dict:
+    from sklearn.metrics import roc_auc_score
+
+    keep = (labels >= 0) & np.all(np.isfinite(probs), axis=1)
+    probs, labels = probs[keep], labels[keep]
+    row = {EV.COL_WINDOWS: int(len(labels))}
+    if not len(labels):
+        return row
+    m = RM.response_metrics(probs, labels)
+    row.update({EV.COL_PERPLEXITY: m["perplexity"], EV.COL_MACRO_ACCURACY: m["macro_accuracy"],
+                EV.COL_MICRO_ACCURACY: m["micro_accuracy"], EV.COL_RESPONSE_MAP: m["response_map"],
+                EV.COL_STOP_AUC: (float(roc_auc_score(labels, probs[:, 1])) if len(np.unique(labels)) == 2
+                                  else float("nan"))})
+    if intention is not None:
+        probs_i, labels_i = intention[0][keep], intention[1][keep]
+        row[EV.COL_INTENTION_MAP] = RM.intention_map(probs_i, labels_i).value
+        row[EV.COL_INTENTION_MAP_NO_BG] = RM.intention_map(probs_i, labels_i, include_background=False).value
+    return row
+
+
+def response_table(predictions: pd.DataFrame, windows: pd.DataFrame, variant: str) -> pd.DataFrame:
+    """Paper Table 2 rows: the model and the ego-kinematics baselines, per split and label offset."""
+    keys = [LB.COL_CLIP_ID, LB.COL_WINDOW_END_FRAME]
+    extra = [c for c in (LB.COL_RESPONSE_NEXT, LB.COL_EGO_SPEED, LB.COL_EGO_ACCEL) if c in windows.columns]
+    merged = predictions.merge(windows[keys + extra], on=keys, how="left") if len(predictions) else predictions
+    for c in (LB.COL_RESPONSE_NEXT, LB.COL_EGO_SPEED, LB.COL_EGO_ACCEL):
+        if c not in merged.columns:
+            merged[c] = -1 if c == LB.COL_RESPONSE_NEXT else np.nan
+    label_cols = {0: SC.COL_RESPONSE, 1: LB.COL_RESPONSE_NEXT}
+    kin = {EV.RESPONSE_METHOD_KINEMATICS: [LB.COL_EGO_SPEED, LB.COL_EGO_ACCEL],
+           EV.RESPONSE_METHOD_SPEED: [LB.COL_EGO_SPEED]}
+    # the kinematics rows need no model: fitted on every labelled val window, scored on the split's windows
+    for c in (LB.COL_RESPONSE_NEXT, LB.COL_EGO_SPEED, LB.COL_EGO_ACCEL):
+        if c not in windows.columns:
+            windows = windows.assign(**{c: -1 if c == LB.COL_RESPONSE_NEXT else np.nan})
+    val = windows[windows[LB.COL_SPLIT] == LB.SPLIT_VAL] if len(windows) else windows
+    rows = []
+    for split, window_split in SPLIT_WINDOWS.items():
+        part = merged[merged[SC.COL_SPLIT] == window_split] if len(merged) else merged
+        part_w = windows[windows[LB.COL_SPLIT] == window_split] if len(windows) else windows
+        for offset, label_col in label_cols.items():
+            labels = part[label_col].fillna(-1).to_numpy(np.int64) if len(part) else np.zeros(0, np.int64)
+            base = {EV.COL_VARIANT: variant, EV.COL_SPLIT: split, EV.COL_LABEL_OFFSET: offset}
+            probs = part[[SC.COL_P_GO, SC.COL_P_STOP]].to_numpy(np.float64).reshape(-1, 2)
+            intention = ((np.stack(part[SC.COL_INTENTION_PROB].to_numpy()).astype(np.float64),
+                          part[SC.COL_INTENTION].to_numpy(np.int64)) if len(part) else None)
+            rows.append({**base, EV.COL_METHOD: EV.RESPONSE_METHOD_MODEL,
+                         **_response_row(probs, labels, intention if offset == 0 else None)})
+            for method, cols in kin.items():
+                fit_labels = val[label_col].fillna(-1).to_numpy(np.int64) if len(val) else np.zeros(0, np.int64)
+                model = _logistic_fit(val[cols].to_numpy(np.float64), fit_labels) if len(val) else None
+                row = {**base, EV.COL_METHOD: method, EV.COL_WINDOWS: 0}
+                if model is not None and len(part_w):
+                    x = part_w[cols].to_numpy(np.float64)
+                    p = np.full((len(part_w), 2), np.nan)
+                    ok = np.all(np.isfinite(x), axis=1)
+                    if ok.any():
+                        stop = model.predict_proba(x[ok])[:, list(model.classes_).index(LB.RESPONSE_STOP)]
+                        p[ok] = np.stack([1.0 - stop, stop], axis=1)
+                    row.update(_response_row(p, part_w[label_col].fillna(-1).to_numpy(np.int64)))
+                rows.append(row)
+    return pd.DataFrame(rows, columns=list(EV.RESPONSE_COLUMNS))
 
 
 def confusion_table(predictions: pd.DataFrame) -> pd.DataFrame:
     """Response and intention confusion counts over the Test1 windows (long format)."""
-    test1 = predictions[(predictions[SC.COL_SPLIT] == "test1") & (predictions[SC.COL_RESPONSE] >= 0)]
+    test1 = predictions[(predictions[SC.COL_SPLIT] == LB.SPLIT_TEST1) & (predictions[SC.COL_RESPONSE] >= 0)]
     frames = []
     if len(test1):
         pred_resp = np.where(test1[SC.COL_P_GO].to_numpy() >= test1[SC.COL_P_STOP].to_numpy(), 0, 1)
@@ -94,88 +178,248 @@ def confusion_table(predictions: pd.DataFrame) -> pd.DataFrame:
 
 # ---------------------------------------------------------------- Test2 ----
 
-def test2_windows(windows: pd.DataFrame) -> pd.DataFrame:
-    """The evaluable Test2 windows: flagged, one of the four scenarios, finite GT box."""
-    if windows.empty:
-        return windows
-    ok = windows[LB.COL_TEST2].astype(bool) & windows[LB.COL_CAUSE].isin(TEST2_CAUSES)
-    ok &= np.isfinite(windows[list(LB.RISK_BOX)].to_numpy(np.float64)).all(axis=1)
-    return windows[ok]
+def set_frames(windows: pd.DataFrame, split: str, set_name: str) -> pd.DataFrame:
+    """The frames of one Test2 set on one split's sessions, with their event key."""
+    flag = LB.TEST2_SETS[set_name]
+    if windows.empty or flag not in windows.columns:
+        return windows.iloc[0:0].assign(event_key=pd.Series(dtype=str))
+    sel = windows[(windows[LB.COL_SPLIT] == SPLIT_WINDOWS[split]) & windows[flag].astype(bool)
+                  & windows[LB.COL_CAUSE].isin(TEST2_CAUSES)]
+    sel = sel[np.isfinite(sel[list(LB.RISK_BOX)].to_numpy(np.float64)).all(axis=1)]
+    event = sel[LB.COL_EVENT_ID].to_numpy(np.int64) if LB.COL_EVENT_ID in sel else np.full(len(sel), -1)
+    # a frame outside any event (possible in test2_dense) is its own unit
+    key = [f"{s}/e{e}" if e != LB.NO_EVENT else f"{c}/f{f}" for s, e, c, f in
+           zip(sel[LB.COL_SESSION], event, sel[LB.COL_CLIP_ID], sel[LB.COL_WINDOW_END_FRAME])]
+    return sel.assign(event_key=key).reset_index(drop=True)
 
 
-def droid_picks(risk: pd.DataFrame, windows: pd.DataFrame) -> pd.DataFrame:
-    """One row per (Test2 window, method): scenario and IoU of the rank-1 pick (0 if none)."""
-    test2 = test2_windows(windows)
-    top = risk[risk[SC.COL_RANK] == 1] if len(risk) else risk
-    by_key = {(c, int(f), m): row for c, f, m, row in
-              zip(top[SC.COL_CLIP_ID], top[SC.COL_WINDOW_END_FRAME], top[SC.COL_METHOD],
-                  top[list(SC.BOX)].to_numpy(np.float64))} if len(top) else {}
-    rows = []
-    for clip_id, end_frame, cause, gt in zip(test2[LB.COL_CLIP_ID], test2[LB.COL_WINDOW_END_FRAME],
-                                              test2[LB.COL_CAUSE], test2[list(LB.RISK_BOX)].to_numpy(np.float64)):
-        for method in SC.METHODS:
-            box = by_key.get((clip_id, int(end_frame), method))
-            iou = float(box_iou(box[None], gt[None])[0, 0]) if box is not None else 0.0
-            rows.append({LB.COL_CLIP_ID: clip_id, LB.COL_WINDOW_END_FRAME: int(end_frame), EV.COL_METHOD: method,
-                         EV.COL_SCENARIO: cause, "iou": iou, "picked": box is not None})
-    return pd.DataFrame(rows, columns=[LB.COL_CLIP_ID, LB.COL_WINDOW_END_FRAME, EV.COL_METHOD, EV.COL_SCENARIO,
-                                       "iou", "picked"])
+@dataclass(frozen=True)
+class FrameResults:
+    """Per frame of a set: what every method got, and what its candidates allow."""
+
+    frames: pd.DataFrame            # the set's frames (set_frames), row order of everything below
+    correct: dict[str, np.ndarray]  # method -> (F, K) bool correct at IOU_THRESHOLDS
+    ceiling: np.ndarray             # (F, K) bool
+    chance: np.ndarray              # (F, K) float
+    candidates: np.ndarray          # (F,) int
+    predicted_stop: np.ndarray      # (F,) bool, the model's P(go) < 0.5
 
 
-def droid_tables(picks: pd.DataFrame, variant: str) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """(DROID_TABLE, DROID_CURVE_TABLE): per method x scenario (+ "all")."""
-    rows, curves = [], []
+def frame_results(risk: pd.DataFrame, predictions: pd.DataFrame, frames: pd.DataFrame) -> FrameResults:
+    keys = list(zip(frames[LB.COL_CLIP_ID], frames[LB.COL_WINDOW_END_FRAME].astype(int)))
+    gt = frames[list(LB.RISK_BOX)].to_numpy(np.float64)
+    cand_rows = risk[(risk[SC.COL_METHOD] == SC.METHOD_CAUSATION) & risk[SC.COL_CANDIDATE].astype(bool)] \
+        if len(risk) else risk
+    cand_boxes = {k: g[list(SC.BOX)].to_numpy(np.float64)
+                  for k, g in cand_rows.groupby([SC.COL_CLIP_ID, SC.COL_WINDOW_END_FRAME])} if len(cand_rows) else {}
+    cand_ious = [box_iou(cand_boxes[k], g[None])[:, 0] if k in cand_boxes else np.zeros(0)
+                 for k, g in zip(keys, gt)]
+    ceiling, chance = candidate_ceiling(cand_ious)
+    top = risk[(risk[SC.COL_RANK] == 1) & risk[SC.COL_CANDIDATE].astype(bool)] if len(risk) else risk
+    picks = {(c, int(f), m): b for c, f, m, b in zip(top[SC.COL_CLIP_ID], top[SC.COL_WINDOW_END_FRAME],
+                                                     top[SC.COL_METHOD], top[list(SC.BOX)].to_numpy(np.float64))}
+    correct = {}
     for method in SC.METHODS:
-        mine = picks[picks[EV.COL_METHOD] == method]
-        for scenario in (*TEST2_CAUSES, EV.SCENARIO_ALL):
-            sub = mine if scenario == EV.SCENARIO_ALL else mine[mine[EV.COL_SCENARIO] == scenario]
-            acc = droid_accuracy(sub["iou"].to_numpy())
-            rows.append({EV.COL_VARIANT: variant, EV.COL_METHOD: method, EV.COL_SCENARIO: scenario,
-                         EV.COL_WINDOWS: acc.n, EV.COL_ACC_50: acc.acc_50, EV.COL_ACC_75: acc.acc_75,
-                         EV.COL_MACC: acc.macc})
-            for t, a in zip(IOU_THRESHOLDS, acc.curve):
-                curves.append({EV.COL_VARIANT: variant, EV.COL_METHOD: method, EV.COL_SCENARIO: scenario,
-                               EV.COL_THRESHOLD: t, EV.COL_ACCURACY: a})
+        ious = np.array([float(box_iou(picks[(c, f, method)][None], g[None])[0, 0]) if (c, f, method) in picks
+                         else 0.0 for (c, f), g in zip(keys, gt)])
+        correct[method] = correct_at_thresholds(ious)
+    p_go = {(c, int(f)): p for c, f, p in zip(predictions[SC.COL_CLIP_ID], predictions[SC.COL_WINDOW_END_FRAME],
+                                               predictions[SC.COL_P_GO])} if len(predictions) else {}
+    base = {(c, int(f)): p for c, f, p in zip(risk[SC.COL_CLIP_ID], risk[SC.COL_WINDOW_END_FRAME],
+                                              risk[SC.COL_GO_BASELINE])} if len(risk) else {}
+    predicted_stop = np.array([float(p_go.get(k, base.get(k, np.nan))) < 0.5 for k in keys], bool)
+    return FrameResults(frames, correct, ceiling, chance, np.array([len(i) for i in cand_ious], np.int64),
+                        predicted_stop)
+
+
+def _summary3(matrix: np.ndarray) -> np.ndarray:
+    """(F, K) per-threshold values -> (F, 3): at 0.5, at 0.75, mean over thresholds."""
+    m = np.asarray(matrix, dtype=np.float64)
+    return np.stack([m[:, I50], m[:, I75], m.mean(axis=1)], axis=1) if len(m) else np.zeros((0, 3))
+
+
+def _nan3() -> np.ndarray:
+    return np.full(3, np.nan)
+
+
+def droid_tables(results: dict[tuple[str, str], FrameResults], variant: str, params: EvaluateParams):
+    """(DROID_TABLE, DROID_CURVE_TABLE, PAIRED_TABLE) over every (split, set) of ``results``."""
+    rows, curves, paired = [], [], []
+    for (split, set_name), res in results.items():
+        scen = res.frames[LB.COL_CAUSE].astype(str).to_numpy()
+        for subset in EV.SUBSETS:
+            in_subset = np.ones(len(scen), bool) if subset == EV.SUBSET_ALL else res.predicted_stop
+            for scenario in (*TEST2_CAUSES, EV.SCENARIO_ALL):
+                sel = in_subset & ((scen == scenario) if scenario != EV.SCENARIO_ALL else True)
+                events = res.frames["event_key"].to_numpy()[sel]
+                rs = BS.resampling(events, params.bootstrap, params.bootstrap_seed)
+                n = int(sel.sum())
+                ceiling = _summary3(res.ceiling[sel]).mean(axis=0) if n else _nan3()
+                chance = _summary3(res.chance[sel]).mean(axis=0) if n else _nan3()
+                key = {EV.COL_VARIANT: variant, EV.COL_SPLIT: split, EV.COL_SET: set_name, EV.COL_SUBSET: subset,
+                       EV.COL_SCENARIO: scenario}
+                summaries = {m: _summary3(res.correct[m][sel]) for m in SC.METHODS}
+                for method in SC.METHODS:
+                    vals = summaries[method]
+                    acc = vals.mean(axis=0) if n else _nan3()
+                    lo, hi = BS.mean_interval(vals, rs, params.level) if n else (_nan3(), _nan3())
+                    with np.errstate(invalid="ignore", divide="ignore"):
+                        norm = np.where(ceiling - chance > 0, (acc - chance) / (ceiling - chance), np.nan)
+                    row = {**key, EV.COL_METHOD: method, EV.COL_WINDOWS: n, EV.COL_EVENTS: rs.n_groups,
+                           EV.COL_CANDIDATES: float(res.candidates[sel].mean()) if n else float("nan")}
+                    for j, col in enumerate(EV.ACCURACY_COLUMNS):
+                        row[col], row[col + EV.LO], row[col + EV.HI] = float(acc[j]), float(lo[j]), float(hi[j])
+                    for cols, values in ((EV.CEILING_COLUMNS, ceiling), (EV.CHANCE_COLUMNS, chance),
+                                         (EV.NORM_COLUMNS, norm)):
+                        row.update({c: float(v) for c, v in zip(cols, values)})
+                    rows.append(row)
+                    if subset == EV.SUBSET_ALL:
+                        acc_t = res.correct[method][sel].mean(axis=0) if n else np.full(len(IOU_THRESHOLDS), np.nan)
+                        ceil_t = res.ceiling[sel].mean(axis=0) if n else acc_t
+                        chance_t = res.chance[sel].mean(axis=0) if n else acc_t
+                        for t, a, c, r in zip(IOU_THRESHOLDS, acc_t, ceil_t, chance_t):
+                            curves.append({EV.COL_VARIANT: variant, EV.COL_SPLIT: split, EV.COL_SET: set_name,
+                                           EV.COL_METHOD: method, EV.COL_SCENARIO: scenario, EV.COL_THRESHOLD: t,
+                                           EV.COL_ACCURACY: float(a), EV.COL_CEILING: float(c),
+                                           EV.COL_CHANCE: float(r)})
+                for method in PAIRED_METHODS:
+                    for other in SC.METHODS:
+                        if other == method:
+                            continue
+                        if n:
+                            d, lo, hi = BS.paired_difference_interval(summaries[method], summaries[other], rs,
+                                                                      params.level)
+                        else:
+                            d, lo, hi = _nan3(), _nan3(), _nan3()
+                        row = {**{k: v for k, v in key.items()}, EV.COL_METHOD: method, EV.COL_BASELINE: other,
+                               EV.COL_WINDOWS: n, EV.COL_EVENTS: rs.n_groups}
+                        for j, col in enumerate(EV.DIFF_COLUMNS):
+                            row[col], row[col + EV.LO], row[col + EV.HI] = float(d[j]), float(lo[j]), float(hi[j])
+                        paired.append(row)
     return (pd.DataFrame(rows, columns=list(EV.DROID_COLUMNS)),
-            pd.DataFrame(curves, columns=list(EV.DROID_CURVE_COLUMNS)))
+            pd.DataFrame(curves, columns=list(EV.DROID_CURVE_COLUMNS)),
+            pd.DataFrame(paired, columns=list(EV.PAIRED_COLUMNS)))
 
 
-def agreement_table(risk: pd.DataFrame, windows: pd.DataFrame, counterfactual: pd.DataFrame, variant: str,
-                    match_iou: float = 0.5) -> pd.DataFrame:
-    """Counterfactual agreement per method (SynthHDD); empty without a counterfactual table."""
+def placebo_table(risk: pd.DataFrame, results: dict[tuple[str, str], FrameResults], variant: str,
+                  params: EvaluateParams) -> pd.DataFrame:
+    """The placebo control per (split, set): mean Δ of removing the object vs a same-size hole."""
+    rows = []
+    cand = risk[(risk[SC.COL_METHOD] == SC.METHOD_CAUSATION) & risk[SC.COL_CANDIDATE].astype(bool)] \
+        if len(risk) else risk
+    for (split, set_name), res in results.items():
+        keys = res.frames[[LB.COL_CLIP_ID, LB.COL_WINDOW_END_FRAME, "event_key"]]
+        sub = cand.merge(keys, left_on=[SC.COL_CLIP_ID, SC.COL_WINDOW_END_FRAME],
+                         right_on=[LB.COL_CLIP_ID, LB.COL_WINDOW_END_FRAME], how="inner") if len(cand) else cand
+        delta = (sub[SC.COL_GO_REMOVED] - sub[SC.COL_GO_BASELINE]).to_numpy(np.float64) if len(sub) else np.zeros(0)
+        placebo = (sub[SC.COL_GO_PLACEBO] - sub[SC.COL_GO_BASELINE]).to_numpy(np.float64) if len(sub) else delta
+        built = np.isfinite(placebo)
+        rs = BS.resampling(sub["event_key"].to_numpy()[built] if len(sub) else np.zeros(0, str),
+                           params.bootstrap, params.bootstrap_seed)
+        lo, hi = BS.mean_interval(placebo[built], rs, params.level) if built.any() else (_nan3(), _nan3())
+        mean = lambda v: float(np.mean(v)) if len(v) else float("nan")  # noqa: E731
+        rows.append({EV.COL_VARIANT: variant, EV.COL_SPLIT: split, EV.COL_SET: set_name,
+                     EV.COL_CANDIDATES: int(len(sub)), EV.COL_PLACEBOS: int(built.sum()),
+                     EV.COL_PLACEBO_CLEAR: mean(sub[SC.COL_PLACEBO_CLEAR].to_numpy(bool)[built]) if len(sub) else
+                     float("nan"),
+                     EV.COL_MEAN_DELTA: mean(delta), EV.COL_MEAN_ABS_DELTA: mean(np.abs(delta)),
+                     EV.COL_MEAN_PLACEBO_DELTA: mean(placebo[built]),
+                     EV.COL_MEAN_PLACEBO_DELTA + EV.LO: float(lo[0]), EV.COL_MEAN_PLACEBO_DELTA + EV.HI: float(hi[0]),
+                     EV.COL_MEAN_ABS_PLACEBO_DELTA: mean(np.abs(placebo[built]))})
+    return pd.DataFrame(rows, columns=list(EV.PLACEBO_COLUMNS))
+
+
+def agreement_table(risk: pd.DataFrame, results: dict[tuple[str, str], FrameResults], counterfactual,
+                    variant: str, match_iou: float = 0.5) -> pd.DataFrame:
+    """Counterfactual agreement per (split, set, method) (SynthHDD); empty without a counterfactual table."""
     if counterfactual is None or counterfactual.empty or risk.empty:
         return pd.DataFrame(columns=list(EV.AGREEMENT_COLUMNS))
-    test2 = test2_windows(windows)
-    keys = set(zip(test2[LB.COL_CLIP_ID], test2[LB.COL_WINDOW_END_FRAME].astype(int)))
     gt_groups = {k: g for k, g in counterfactual.groupby([LB.COL_CLIP_ID, LB.COL_WINDOW_END_FRAME])}
-    risk_groups = {k: g for k, g in risk.groupby([SC.COL_CLIP_ID, SC.COL_WINDOW_END_FRAME, SC.COL_METHOD])}
-    results = {(m, s): [] for m in SC.METHODS for s in (EV.PREDICTED_SET_TOP_K,)}
-    results[(SC.METHOD_CAUSATION, EV.PREDICTED_SET_GO_FLIP)] = []
-    for clip_id, end_frame in sorted(keys):
-        gt = gt_groups.get((clip_id, end_frame))
-        if gt is None:
-            continue
-        gt_boxes = gt[list(LB.BOX)].to_numpy(np.float64)
-        gt_causal = gt[LB.COL_CAUSAL].to_numpy(bool)
-        k = int(gt_causal.sum())
-        for (method, pset), acc in results.items():
-            g = risk_groups.get((clip_id, end_frame, method))
-            if g is None:  # not intervened on: nothing ranked, nothing predicted
-                g = risk.iloc[0:0]
-            boxes = g[list(SC.BOX)].to_numpy(np.float64)
-            scores = g[SC.COL_RISK_SCORE].to_numpy(np.float64)
-            if pset == EV.PREDICTED_SET_GO_FLIP:
-                predicted = g[SC.COL_GO_REMOVED].to_numpy(np.float64) > 0.5
-            else:
-                predicted = g[SC.COL_RANK].to_numpy() <= k
-            acc.append(window_agreement(boxes, scores, predicted, gt_boxes, gt_causal, match_iou))
+    cand = risk[risk[SC.COL_CANDIDATE].astype(bool)]
+    risk_groups = {k: g for k, g in cand.groupby([SC.COL_CLIP_ID, SC.COL_WINDOW_END_FRAME, SC.COL_METHOD])}
+    empty = cand.iloc[0:0]
     rows = []
-    for (method, pset), acc in results.items():
-        s = summarize_agreement(acc)
-        rows.append({EV.COL_VARIANT: variant, EV.COL_METHOD: method, EV.COL_WINDOWS: s.n, EV.COL_TOP1: s.top1,
-                     EV.COL_PRECISION: s.precision, EV.COL_RECALL: s.recall, EV.COL_MULTI_CAUSAL: s.multi_causal,
-                     EV.COL_PREDICTED_SET: pset})
+    for (split, set_name), res in results.items():
+        keys = list(zip(res.frames[LB.COL_CLIP_ID], res.frames[LB.COL_WINDOW_END_FRAME].astype(int)))
+        sets = [(m, EV.PREDICTED_SET_TOP_K) for m in SC.METHODS] + [(SC.METHOD_CAUSATION, EV.PREDICTED_SET_GO_FLIP)]
+        for method, pset in sets:
+            acc = []
+            for key in keys:
+                gt = gt_groups.get(key)
+                if gt is None:
+                    continue
+                gt_causal = gt[LB.COL_CAUSAL].to_numpy(bool)
+                g = risk_groups.get((*key, method), empty)  # not reached by the score stage: nothing ranked
+                if pset == EV.PREDICTED_SET_GO_FLIP:
+                    predicted = go_flip(g[SC.COL_GO_BASELINE].to_numpy(), g[SC.COL_GO_REMOVED].to_numpy())
+                else:
+                    predicted = g[SC.COL_RANK].to_numpy() <= int(gt_causal.sum())
+                acc.append(window_agreement(g[list(SC.BOX)].to_numpy(np.float64),
+                                            -g[SC.COL_RANK].to_numpy(np.float64), predicted,
+                                            gt[list(LB.BOX)].to_numpy(np.float64), gt_causal, match_iou))
+            s = summarize_agreement(acc)
+            rows.append({EV.COL_VARIANT: variant, EV.COL_SPLIT: split, EV.COL_SET: set_name, EV.COL_METHOD: method,
+                         EV.COL_PREDICTED_SET: pset, EV.COL_WINDOWS: s.n, EV.COL_NO_CAUSAL: s.no_causal,
+                         EV.COL_TOP1: s.top1, EV.COL_PRECISION: s.precision, EV.COL_RECALL: s.recall,
+                         EV.COL_MULTI_CAUSAL: s.multi_causal})
     return pd.DataFrame(rows, columns=list(EV.AGREEMENT_COLUMNS))
+
+
+def frame_level_windows(risk: pd.DataFrame, sampling: dict[str, tuple[str, int]]) -> pd.DataFrame:
+    """The risk rows of the windows that sample their clip evenly (see module note).
+
+    sampling: clip_id -> (score windows mode, frame_stride)."""
+    if risk.empty:
+        return risk
+    ok = np.zeros(len(risk), bool)
+    for clip_id, (mode, stride) in sampling.items():
+        mine = (risk[SC.COL_CLIP_ID] == clip_id).to_numpy()
+        if mode == "all":
+            ok |= mine
+        elif stride and stride > 0:
+            ok |= mine & (risk[SC.COL_WINDOW_END_IDX].to_numpy() % stride == 0)
+    return risk[ok]
+
+
+def frame_level_table(risk: pd.DataFrame, windows: pd.DataFrame, sampling, variant: str,
+                      params: EvaluateParams) -> pd.DataFrame:
+    """RiskBench-style per-frame metrics of the BCP and range rules (stages/metrics/frame_level.py)."""
+    rows = []
+    scored = frame_level_windows(risk, sampling)
+    cand = scored[(scored[SC.COL_METHOD] == SC.METHOD_CAUSATION) & scored[SC.COL_CANDIDATE].astype(bool)] \
+        if len(scored) else scored
+    groups = {k: g for k, g in cand.groupby([SC.COL_CLIP_ID, SC.COL_WINDOW_END_FRAME])} if len(cand) else {}
+    scored_keys = set(zip(scored[SC.COL_CLIP_ID], scored[SC.COL_WINDOW_END_FRAME].astype(int))) if len(scored) else set()
+    for split, window_split in SPLIT_WINDOWS.items():
+        w = windows[(windows[LB.COL_SPLIT] == window_split) & (windows[LB.COL_RESPONSE] >= 0)] if len(windows) \
+            else windows
+        keys = [k for k in zip(w[LB.COL_CLIP_ID], w[LB.COL_WINDOW_END_FRAME].astype(int)) if k in scored_keys] \
+            if len(w) else []
+        if len(w):
+            w = w.set_index([LB.COL_CLIP_ID, LB.COL_WINDOW_END_FRAME])
+        stop = np.array([w.loc[k, LB.COL_RESPONSE] == LB.RESPONSE_STOP for k in keys], bool)
+        gt = (np.stack([w.loc[k, list(LB.RISK_BOX)].to_numpy(np.float64) for k in keys]) if keys
+              else np.zeros((0, 4)))
+        for rule in (EV.RULE_BCP, EV.RULE_NEAREST_RANGE):
+            flagged = []
+            for k in keys:
+                g = groups.get(k)
+                if g is None:
+                    flagged.append(np.zeros((0, 4)))
+                    continue
+                if rule == EV.RULE_BCP:
+                    hit = FL.bcp_flags(g[SC.COL_GO_BASELINE].to_numpy(), g[SC.COL_GO_REMOVED].to_numpy(),
+                                       params.bcp_go_threshold, params.bcp_delta)
+                else:
+                    hit = FL.range_flags(g[SC.COL_DISTANCE].to_numpy(), params.range_m)
+                flagged.append(g[list(SC.BOX)].to_numpy(np.float64)[hit])
+            c = FL.frame_counts(stop, gt, flagged, params.match_iou)
+            rows.append({EV.COL_VARIANT: variant, EV.COL_SPLIT: split, EV.COL_RULE: rule, EV.COL_WINDOWS: len(keys),
+                         EV.COL_STOP_FRAMES: c.stop_frames, EV.COL_GO_FRAMES: c.go_frames,
+                         EV.COL_TRUE_POSITIVE: c.true_positive, EV.COL_FALSE_POSITIVE: c.false_positive,
+                         EV.COL_FALSE_NEGATIVE: c.false_negative, EV.COL_PRECISION: c.precision,
+                         EV.COL_RECALL: c.recall, EV.COL_F1: c.f1, EV.COL_FALSE_ALARM_RATE: c.false_alarm_rate})
+    return pd.DataFrame(rows, columns=list(EV.FRAME_LEVEL_COLUMNS))
 
 
 # ---------------------------------------------------------------- loading ----
@@ -225,15 +469,22 @@ def frame_getter(frames_readers):
     return get
 
 
-def compute_tables(risk, predictions, windows, counterfactual, variant, match_iou=0.5) -> dict[str, pd.DataFrame]:
-    picks = droid_picks(risk, windows)
-    droid, curves = droid_tables(picks, variant)
+def compute_tables(risk, predictions, windows, counterfactual, variant, params: EvaluateParams | None = None,
+                   sampling: dict | None = None) -> dict[str, pd.DataFrame]:
+    """Every table of schemas/evaluation.py from the concatenated score and label tables."""
+    params = params or EvaluateParams()
+    results = {(split, set_name): frame_results(risk, predictions, set_frames(windows, split, set_name))
+               for split in EV.SPLITS for set_name in LB.TEST2_SETS}
+    droid, curves, paired = droid_tables(results, variant, params)
     return {
-        EV.RESPONSE_TABLE: response_table(predictions, variant),
+        EV.RESPONSE_TABLE: response_table(predictions, windows, variant),
         EV.CONFUSION_TABLE: confusion_table(predictions),
         EV.DROID_TABLE: droid,
         EV.DROID_CURVE_TABLE: curves,
-        EV.AGREEMENT_TABLE: agreement_table(risk, windows, counterfactual, variant, match_iou),
+        EV.PAIRED_TABLE: paired,
+        EV.PLACEBO_TABLE: placebo_table(risk, results, variant, params),
+        EV.AGREEMENT_TABLE: agreement_table(risk, results, counterfactual, variant, params.match_iou),
+        EV.FRAME_LEVEL_TABLE: frame_level_table(risk, windows, sampling or {}, variant, params),
     }
 
 
@@ -241,12 +492,13 @@ def run(ctx: StageContext) -> dict:
     params: EvaluateParams = ctx.params
     scores = ctx.inputs["score"]
     if not scores:
-        raise ValueError("evaluate: no score artifact among the test clips (is any clip in the test split?)")
+        raise ValueError("evaluate: no score artifact among the val/test clips (is any clip in those splits?)")
     risk, predictions = load_score_tables(scores)
     windows, counterfactual = load_label_tables(ctx.inputs.get("labels", {}), scores.keys())
-    variants = {scores[c].json(SC.SCORE_INFO).get("variant", "?") for c in scores}
-    variant = "+".join(sorted(variants))
-    tables = compute_tables(risk, predictions, windows, counterfactual, variant, params.match_iou)
+    infos = {c: scores[c].json(SC.SCORE_INFO) for c in scores}
+    variant = "+".join(sorted({info.get("variant", "?") for info in infos.values()}))
+    sampling = {c: (info.get("windows_mode", ""), int(info.get("frame_stride", 0) or 0)) for c, info in infos.items()}
+    tables = compute_tables(risk, predictions, windows, counterfactual, variant, params, sampling)
     for name, df in tables.items():
         ctx.out.write_table(name, pa.Table.from_pandas(df, preserve_index=False))
     fingerprint = str(risk[SC.COL_MODEL_FINGERPRINT].iloc[0]) if len(risk) else ""
@@ -259,23 +511,25 @@ def run(ctx: StageContext) -> dict:
     for name, png in report.figures.items():
         ctx.out.write_bytes(f"{EV.FIGURE_PREFIX}{name}.png", png)
     droid = tables[EV.DROID_TABLE]
-    summary = {"clips": len(scores), "test2_windows": int(droid[EV.COL_WINDOWS].max()) if len(droid) else 0}
-    for method in SC.METHODS:
-        row = droid[(droid[EV.COL_METHOD] == method) & (droid[EV.COL_SCENARIO] == EV.SCENARIO_ALL)]
-        if len(row):
-            summary[f"macc_{method}"] = float(row[EV.COL_MACC].iloc[0])
+    main = droid[(droid[EV.COL_SPLIT] == EV.SPLIT_TEST) & (droid[EV.COL_SET] == EV.SET_DEFAULT)
+                 & (droid[EV.COL_SUBSET] == EV.SUBSET_ALL) & (droid[EV.COL_SCENARIO] == EV.SCENARIO_ALL)]
+    summary = {"clips": len(scores), "test2_frames": int(main[EV.COL_WINDOWS].max()) if len(main) else 0}
+    for method, macc in zip(main[EV.COL_METHOD], main[EV.COL_MACC]):
+        summary[f"macc_{method}"] = float(macc)
     return summary
 
 
 STAGE = Stage(
     name="evaluate",
     run=run,
-    version="1",
+    version="2",
     inputs=("score", "labels", "frames"),
     params=EvaluateParams,
     fan_in=True,
-    splits=("test",),
+    splits=("val", "test"),
     schema_version=EV.SCHEMA_VERSION,
-    code=("stages.metrics.droid", "stages.metrics.response", "stages.report.html", "stages.report.figures"),
-    description="Test1 response metrics, Test2 DROID accuracy, counterfactual agreement, HTML report",
+    code=("stages.metrics.droid", "stages.metrics.response", "stages.metrics.bootstrap",
+          "stages.metrics.frame_level", "stages.report.html", "stages.report.figures"),
+    description="Test1 response + ego-kinematics rows, Test2 sets with intervals, ceilings, placebo, "
+                "counterfactual agreement, frame-level metrics, HTML report",
 )

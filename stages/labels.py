@@ -11,13 +11,26 @@ in response_raw), cause = cause layer, risk box = the risk-box table's box at
 the nearest labelled source frame within half a sample period.  Windows are
 the T-frame windows lying in the clip (the source cut clips so that each
 window lies in exactly one clip); a window's labels are those of its last
-frame + label_offset.  Split: train / test1 by the session list; test2 = a
-test-session window whose label frame has a Test2 cause and a risk box.
-SynthHDD clips also get the counterfactual table of their test2 windows.
-Unlabelled `videos` sessions get intention = response = -1 on every window.
+frame + label_offset.  Split: train / val / test1 by the session list (clip
+split train / val / test).  The Test2 sets (test2, test2_mid, test2_dense;
+stages/metrics/test2_sets.py) are flagged on val and test windows only.
+
+Test2 needs a whole session: "the first frame of the event at which the risk
+object carries the box" may lie in an earlier clip.  So the labels are
+computed over the session's whole sampled timeline -- the clip itself when it
+is the session's only clip, otherwise rebuilt from the session's
+timestamps.csv with the project's sampling rule and checked against the
+clip's own frames -- and the flags of the clip's own windows are read off it.
+Without a timestamps file a multi-clip session falls back to the clip's own
+frames (logged): an event that began in an earlier clip can then be counted
+again here.  Per frame also: the Stop event id, and the ego's speed and
+acceleration from the session's CAN table (the ego-kinematics baseline).
+SynthHDD clips also get the counterfactual table of every window in a Test2
+set.  Unlabelled `videos` sessions get intention = response = -1 on every window.
 """
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,10 +40,15 @@ import pyarrow as pa
 from pipeline.stage import Stage, StageContext, source_facet
 from schemas import hdd_layout as L
 from schemas import labels as LS
+from stages.metrics.test2_sets import MODES as TEST2_MODES
+from stages.metrics.test2_sets import select_test2
 from stages.sources import annotations as A
 from stages.sources import clips as C
+from stages.sources import video as V
 from stages.sources.errors import AnnotationError, ClipError
 from stages.sources.labels_table import table_frame_labels
+
+log = logging.getLogger("stages.labels")
 
 
 @dataclass(frozen=True)
@@ -38,12 +56,20 @@ class LabelsParams:
     label_offset: int = 0  # window label = frame (end + offset); 1 = next-frame variant
     window: int = LS.WINDOW_LENGTH  # T
     fps: float = 3.0  # must equal the frames stage's and the source's sampling rate
+    # how `test2` picks its frames (stages/metrics/test2_sets.py): onset | annotated |
+    # auto = onset where the source has dense risk boxes (SynthHDD ground truth), else annotated
+    test2_frame: str = "auto"
+
+    def __post_init__(self):
+        if self.test2_frame not in ("auto", *TEST2_MODES):
+            raise ValueError(f"labels: test2_frame must be auto or one of {TEST2_MODES}, got {self.test2_frame!r}")
 
 
 FRAMES_SCHEMA = pa.schema([
     (LS.COL_SAMPLED_IDX, pa.int32()), (LS.COL_SOURCE_FRAME, pa.int64()), (LS.COL_TIMESTAMP_MS, pa.int64()),
     (LS.COL_INTENTION, pa.int8()), (LS.COL_RESPONSE, pa.int8()), (LS.COL_RESPONSE_RAW, pa.string()),
     (LS.COL_CAUSE, pa.string()), *[(c, pa.float32()) for c in LS.RISK_BOX], (LS.COL_RISK_TRACK_ID, pa.int64()),
+    (LS.COL_EVENT_ID, pa.int64()), (LS.COL_EGO_SPEED, pa.float32()), (LS.COL_EGO_ACCEL, pa.float32()),
 ], metadata={"schema_version": LS.SCHEMA_VERSION})
 
 WINDOWS_SCHEMA = pa.schema([
@@ -51,6 +77,8 @@ WINDOWS_SCHEMA = pa.schema([
     (LS.COL_WINDOW_END_FRAME, pa.int64()), (LS.COL_TIMESTAMP_MS, pa.int64()), (LS.COL_INTENTION, pa.int8()),
     (LS.COL_RESPONSE, pa.int8()), (LS.COL_CAUSE, pa.string()), (LS.COL_SPLIT, pa.string()),
     (LS.COL_TEST2, pa.bool_()), *[(c, pa.float32()) for c in LS.RISK_BOX], (LS.COL_RISK_TRACK_ID, pa.int64()),
+    (LS.COL_EVENT_ID, pa.int64()), (LS.COL_TEST2_MID, pa.bool_()), (LS.COL_TEST2_DENSE, pa.bool_()),
+    (LS.COL_RESPONSE_NEXT, pa.int8()), (LS.COL_EGO_SPEED, pa.float32()), (LS.COL_EGO_ACCEL, pa.float32()),
 ], metadata={"schema_version": LS.SCHEMA_VERSION})
 
 COUNTERFACTUAL_SCHEMA = pa.schema([
@@ -67,15 +95,18 @@ def box_tolerance(meta) -> int:
 
 def session_frame_labels(meta, frames: np.ndarray, ts: np.ndarray):
     """Per sampled frame: intention (F,) int8, response_raw (F,) object, cause (F,) object,
-    risk box (F, 4) float32 (NaN = none), risk track id (F,) int64."""
+    risk box (F, 4) float32 (NaN = none), risk track id (F,) int64, event id (F,) int64."""
     kind = meta.get("label_kind", "none")
     n = len(frames)
     box = np.full((n, 4), np.nan, np.float32)
     tid = np.full(n, -1, np.int64)
+    event = np.full(n, LS.NO_EVENT, np.int64)
     ann = meta.get("annotations") or {}
     if kind == "events":
         events = A.session_events(meta)
-        intention, raw, cause = A.frame_labels(events, ts, float(meta.get("event_fps") or L.SOURCE_FPS))
+        event_fps = float(meta.get("event_fps") or L.SOURCE_FPS)
+        intention, raw, cause = A.frame_labels(events, ts, event_fps)
+        event = A.stimulus_event_ids(events, ts, event_fps)
         boxes = A.risk_boxes_for(ann.get("risk_boxes"), meta["session"], bool(ann.get("trust_pickle")))
         box, tid = A.nearest_boxes(boxes, frames, box_tolerance(meta))
     elif kind == "table":
@@ -85,7 +116,64 @@ def session_frame_labels(meta, frames: np.ndarray, ts: np.ndarray):
         intention = np.full(n, -1, np.int8)
         raw = np.array([""] * n, object)
         cause = np.array(["none"] * n, object)
-    return intention, raw, cause, box, tid
+    return intention, raw, cause, box, tid, event
+
+
+def session_timeline(meta) -> tuple[np.ndarray, np.ndarray, int]:
+    """(source frames, ms) of the sampled frames to label and the clip's first frame in them.
+
+    The whole session when it can be known (see module note), else the clip's own
+    frames plus its lookahead.
+    """
+    frames, ts = C.sampled_arrays(meta)
+    clip_view = (np.concatenate([frames, np.asarray(meta.get("lookahead_source_frames", []), np.int64)]),
+                 np.concatenate([ts, np.asarray(meta.get("lookahead_timestamps_ms", []), np.int64)]), 0)
+    first = int(meta.get("first_sampled_index", 0))
+    if first == 0 and meta.get("last_clip", True):
+        return clip_view  # the clip is the session
+    ts_file, n, fps = meta.get("timestamps"), meta.get("n_frames"), meta.get("source_fps")
+    if ts_file and n and fps:
+        timeline = V.timeline_from_csv(ts_file, int(n), float(fps))
+        if timeline is not None:
+            sampled = V.sample_indices(timeline, float(meta.get("sample_fps", C.DEFAULT_SAMPLE_FPS)))
+            if np.array_equal(sampled[first:first + len(frames)], frames):
+                return sampled, np.round(timeline[sampled]).astype(np.int64), first
+            log.warning("labels: session %s: sampling %s does not reproduce the clip's frames; "
+                        "Test2 onsets are found within the clip only", meta.get("session"), ts_file)
+            return clip_view
+    log.warning("labels: session %s has several clips and no timestamps file; Test2 onsets are found "
+                "within each clip only", meta.get("session"))
+    return clip_view
+
+
+def ego_kinematics(meta, source_frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(F,) float32 ego speed (m/s) and acceleration (m/s^2) at each source frame from the
+    session's CAN table (nearest row by frame); NaN without a CAN table."""
+    n = len(source_frames)
+    speed, accel = np.full(n, np.nan, np.float32), np.full(n, np.nan, np.float32)
+    path = meta.get("can")
+    if not path or n == 0:
+        return speed, accel
+    try:
+        can = pd.read_parquet(path, columns=["frame", "speed_mps", "accel_mps2"])
+    except Exception as exc:  # pyarrow raises several types for a bad file
+        raise AnnotationError(f"{path}: cannot read the CAN table (frame, speed_mps, accel_mps2): {exc}") from exc
+    if len(can) == 0:
+        return speed, accel
+    can = can.sort_values("frame", kind="stable")
+    cf = can["frame"].to_numpy(np.int64)
+    f = np.asarray(source_frames, np.int64)
+    right = np.clip(np.searchsorted(cf, f), 0, len(cf) - 1)
+    left = np.clip(right - 1, 0, len(cf) - 1)
+    pick = np.where(np.abs(cf[right] - f) < np.abs(cf[left] - f), right, left)
+    return can["speed_mps"].to_numpy(np.float32)[pick], can["accel_mps2"].to_numpy(np.float32)[pick]
+
+
+def test2_mode(params, meta) -> str:
+    """onset / annotated for this clip (see LabelsParams.test2_frame)."""
+    if params.test2_frame != "auto":
+        return params.test2_frame
+    return "onset" if meta.get("ground_truth_dir") else "annotated"
 
 
 def response_code(raw: np.ndarray) -> np.ndarray:
@@ -130,26 +218,33 @@ def run(ctx: StageContext) -> dict:
     meta = clip.meta
     frames, ts = C.sampled_arrays(meta)  # (F,), (F,)
     n = len(frames)
-    all_frames = np.concatenate([frames, np.asarray(meta.get("lookahead_source_frames", []), np.int64)])
-    all_ts = np.concatenate([ts, np.asarray(meta.get("lookahead_timestamps_ms", []), np.int64)])
-    intention, raw, cause, box, tid = session_frame_labels(meta, all_frames, all_ts)
+    # session-level arrays (see module note); the clip's frame i is session frame first + i
+    all_frames, all_ts, first = session_timeline(meta)
+    intention, raw, cause, box, tid, event = session_frame_labels(meta, all_frames, all_ts)
     response = response_code(raw)
+    speed, accel = ego_kinematics(meta, all_frames)
+    own = slice(first, first + n)
 
     ctx.out.write_table(LS.FRAMES_TABLE, pa.table({
         LS.COL_SAMPLED_IDX: np.arange(n, dtype=np.int32), LS.COL_SOURCE_FRAME: frames,
-        LS.COL_TIMESTAMP_MS: ts, LS.COL_INTENTION: intention[:n], LS.COL_RESPONSE: response[:n],
-        LS.COL_RESPONSE_RAW: pa.array([str(x) for x in raw[:n]], pa.string()),
-        LS.COL_CAUSE: pa.array([str(x) for x in cause[:n]], pa.string()),
-        **{c: box[:n, i] for i, c in enumerate(LS.RISK_BOX)}, LS.COL_RISK_TRACK_ID: tid[:n],
+        LS.COL_TIMESTAMP_MS: ts, LS.COL_INTENTION: intention[own], LS.COL_RESPONSE: response[own],
+        LS.COL_RESPONSE_RAW: pa.array([str(x) for x in raw[own]], pa.string()),
+        LS.COL_CAUSE: pa.array([str(x) for x in cause[own]], pa.string()),
+        **{c: box[own, i] for i, c in enumerate(LS.RISK_BOX)}, LS.COL_RISK_TRACK_ID: tid[own],
+        LS.COL_EVENT_ID: event[own], LS.COL_EGO_SPEED: speed[own], LS.COL_EGO_ACCEL: accel[own],
     }, schema=FRAMES_SCHEMA), schema=FRAMES_SCHEMA)
 
     ends = np.arange(p.window - 1, n, dtype=np.int64)  # local end idx of every window in the clip
-    lab = ends + p.label_offset
-    keep = lab < len(all_frames)  # label frame past the session's end: no label, no window
+    lab = first + ends + p.label_offset  # session idx of each window's label frame
+    keep = (lab >= 0) & (lab < len(all_frames))  # label frame past the session's end: no label, no window
     ends, lab = ends[keep], lab[keep]
-    is_test = clip.split != "train"
-    test2 = (is_test & np.isin(cause[lab].astype(str), L.TEST2_CAUSES) & np.all(np.isfinite(box[lab]), axis=1)
-             if len(lab) else np.zeros(0, bool))
+    is_test = clip.split != LS.SPLIT_TRAIN
+    sets = select_test2(response, cause, box, tid, event, test2_mode(p, meta),
+                        first_window_idx=p.window - 1 + p.label_offset)
+    flags = {name: (sets[name][lab] & is_test) if len(lab) else np.zeros(0, bool) for name in LS.TEST2_SETS}
+    nxt = lab + 1
+    response_next = np.where(nxt < len(all_frames), response[np.minimum(nxt, len(all_frames) - 1)], -1)
+    split = {LS.SPLIT_TRAIN: LS.SPLIT_TRAIN, LS.SPLIT_VAL: LS.SPLIT_VAL}.get(clip.split, LS.SPLIT_TEST1)
     m = len(ends)
     windows = pa.table({
         LS.COL_SESSION: pa.array([clip.session] * m, pa.string()),
@@ -157,24 +252,30 @@ def run(ctx: StageContext) -> dict:
         LS.COL_WINDOW_END_IDX: ends.astype(np.int32), LS.COL_WINDOW_END_FRAME: frames[ends],
         LS.COL_TIMESTAMP_MS: ts[ends], LS.COL_INTENTION: intention[lab], LS.COL_RESPONSE: response[lab],
         LS.COL_CAUSE: pa.array([str(x) for x in cause[lab]], pa.string()),
-        LS.COL_SPLIT: pa.array([("test1" if is_test else "train")] * m, pa.string()),
-        LS.COL_TEST2: pa.array(test2, pa.bool_()),
+        LS.COL_SPLIT: pa.array([split] * m, pa.string()),
+        LS.COL_TEST2: pa.array(flags["test2"], pa.bool_()),
         **{c: box[lab, i] for i, c in enumerate(LS.RISK_BOX)}, LS.COL_RISK_TRACK_ID: tid[lab],
+        LS.COL_EVENT_ID: event[lab],
+        LS.COL_TEST2_MID: pa.array(flags["test2_mid"], pa.bool_()),
+        LS.COL_TEST2_DENSE: pa.array(flags["test2_dense"], pa.bool_()),
+        LS.COL_RESPONSE_NEXT: response_next.astype(np.int8),
+        LS.COL_EGO_SPEED: speed[lab], LS.COL_EGO_ACCEL: accel[lab],
     }, schema=WINDOWS_SCHEMA)
     ctx.out.write_table(LS.WINDOWS_TABLE, windows, schema=WINDOWS_SCHEMA)
 
     cf_path = (meta.get("annotations") or {}).get("counterfactual")
     n_cf = 0
     if cf_path:
-        sel = np.asarray(test2, bool)
+        sel = flags["test2"] | flags["test2_mid"] | flags["test2_dense"]
         cf = counterfactual_rows(cf_path, all_frames[lab[sel]], frames[ends[sel]], box_tolerance(meta))
         ctx.out.write_table(LS.COUNTERFACTUAL_TABLE, cf, schema=COUNTERFACTUAL_SCHEMA)
         n_cf = cf.num_rows
-    return {"frames": n, "windows": m, "test2": int(np.sum(test2)), "stop_windows":
-            int(np.sum(response[lab] == LS.RESPONSE_STOP)), "counterfactual_rows": n_cf}
+    return {"frames": n, "windows": m, **{name: int(np.sum(f)) for name, f in flags.items()},
+            "stop_windows": int(np.sum(response[lab] == LS.RESPONSE_STOP)), "counterfactual_rows": n_cf}
 
 
-STAGE = Stage(name="labels", run=run, version="1", inputs=(source_facet(C.LABELS_FACET),), params=LabelsParams,
+STAGE = Stage(name="labels", run=run, version="2", inputs=(source_facet(C.LABELS_FACET),), params=LabelsParams,
               schema_version=LS.SCHEMA_VERSION,
-              code=("stages.sources.annotations", "stages.sources.labels_table", "stages.sources.clips"),
-              description="HDDS per-frame labels and windows (train/test1/test2)")
+              code=("stages.sources.annotations", "stages.sources.labels_table", "stages.sources.clips",
+                    "stages.sources.video", "stages.metrics.test2_sets"),
+              description="HDDS per-frame labels and windows (train/val/test1, the Test2 sets, ego kinematics)")

@@ -9,12 +9,22 @@ Inputs: the trained model (`train`, fan-in), the clip's `graphs`, `frames` and
   of every window of the clip (what `evaluate` needs for the Test1 metrics and
   the response PR curves; one forward per window, cheap next to 1 + N).
 
-Which windows get the 1 + N interventions (param `windows`):
-``test2`` (default) the Test2 windows; ``predicted_stop`` the windows the model
-predicts Stop (P(go) < 0.5, Algorithm 2 runs "given a Stop scenario");
-``all`` every window.  A clip without labels (windows table absent or empty,
-or no window with a response label) is scored on every window whatever the
-param says: there is no Test2 flag to select by.
+Which windows get the interventions (param `windows`): ``test2`` (default)
+the windows of the one-frame-per-event sets (test2, test2_mid; schemas/labels.py);
+``test2_dense`` those and every dense Test2 window (about ten times as many);
+``predicted_stop`` the windows the model predicts Stop (P(go) < 0.5, Algorithm
+2 runs "given a Stop scenario"); ``all`` every window.  ``frame_stride`` k > 0
+adds every k-th window of the clip (by window end) to ``test2`` / ``predicted_stop``:
+the frame-level metrics of the evaluation (stages/metrics/frame_level.py) need
+scored Go and Stop frames, and every window costs 1 + N + C forwards, so a
+stride keeps them affordable.  A clip without labels (windows table absent or
+empty, or no window with a response label) is scored on every window whatever
+the param says: there is no Test2 flag to select by.
+
+Per window, every tracklet present is removed; the candidates (valid node at
+the label frame) also get a placebo removal (stages/scoring/placebo.py) and
+are ranked first by every method (stages/scoring/baselines.py); the proximity
+baselines read the 3D positions of the `graphs` artifact at the box's frame.
 
 Boxes: the graphs hold node boxes at model size; frames attrs give the source
 size, so a box is scaled by source/model per axis (the model frame is the whole
@@ -44,10 +54,10 @@ from stages.driver_model.batch import WindowBatch
 from stages.driver_model.checkpoint import load_checkpoint
 from stages.driver_model.windows import load_window
 from stages.metrics.droid import box_iou
-from stages.scoring.baselines import random_scores, ranks
+from stages.scoring.baselines import box_area, random_scores, ranks, window_seed
 from stages.scoring.droid import DEFAULT_CHUNK_SIZE, WindowScores, score_window_batched
 
-WINDOW_MODES = ("test2", "predicted_stop", "all")
+WINDOW_MODES = ("test2", "test2_dense", "predicted_stop", "all")
 
 
 @dataclass(frozen=True)
@@ -55,12 +65,16 @@ class ScoreParams:
     windows: str = "test2"              # see module docstring
     chunk_size: int = DEFAULT_CHUNK_SIZE  # rows per forward (interventions and baseline predictions)
     predict_all: bool = True           # baseline prediction for every window (Test1 metrics)
+    frame_stride: int = 0               # > 0: also every k-th window (frame-level metrics); see module doc
+    placebo: bool = True                # placebo removal per candidate (causation_placebo)
 
     def __post_init__(self):
         if self.windows not in WINDOW_MODES:
             raise ValueError(f"score: windows must be one of {WINDOW_MODES}, got {self.windows!r}")
         if self.chunk_size < 1:
             raise ValueError(f"score: chunk_size must be >= 1, got {self.chunk_size}")
+        if self.frame_stride < 0:
+            raise ValueError(f"score: frame_stride must be >= 0, got {self.frame_stride}")
 
 
 def _windows_rows(ctx: StageContext, T: int) -> tuple[dict[str, np.ndarray], bool]:
@@ -87,10 +101,21 @@ def _windows_rows(ctx: StageContext, T: int) -> tuple[dict[str, np.ndarray], boo
         LB.COL_INTENTION: np.full(len(ends), -1, np.int8),
         LB.COL_RESPONSE: np.full(len(ends), -1, np.int8),
         LB.COL_SPLIT: np.full(len(ends), "", object),
-        LB.COL_TEST2: np.zeros(len(ends), bool),
+        **{flag: np.zeros(len(ends), bool) for flag in LB.TEST2_SETS.values()},
         **{c: nan for c in LB.RISK_BOX},
     }
     return cols, False
+
+
+def _test2_any(cols, dense: bool) -> np.ndarray:
+    """(W,) bool: the window is in test2 / test2_mid (and test2_dense when ``dense``)."""
+    n = len(cols[LB.COL_WINDOW_END_IDX])
+    out = np.zeros(n, bool)
+    flags = [LB.COL_TEST2, LB.COL_TEST2_MID] + ([LB.COL_TEST2_DENSE] if dense else [])
+    for flag in flags:
+        if flag in cols:  # older windows tables have `test2` only
+            out |= np.asarray(cols[flag], bool)
+    return out
 
 
 def _box_scale(ctx: StageContext) -> np.ndarray:
@@ -106,15 +131,19 @@ def _box_scale(ctx: StageContext) -> np.ndarray:
     return np.array([sw / mw, sh / mh, sw / mw, sh / mh], np.float32)
 
 
-def _node_classes(graphs, end_idx: int, T: int, scores: WindowScores,
-                  node_tid: np.ndarray, node_class: np.ndarray) -> list[str]:
-    out = []
-    for tid, t in zip(scores.track_ids, scores.last_frame):
+def _node_facts(end_idx: int, T: int, scores: WindowScores, node_tid: np.ndarray, node_class: np.ndarray,
+                node_pos: np.ndarray) -> tuple[list[str], np.ndarray]:
+    """Class name and 3D distance to ego (NaN if unknown) of each tracklet at its box's frame."""
+    classes, dist = [], np.full(len(scores.track_ids), np.nan, np.float32)
+    for i, (tid, t) in enumerate(zip(scores.track_ids, scores.last_frame)):
         f = end_idx - T + 1 + int(t)
         slot = np.flatnonzero(node_tid[f] == tid)
         c = int(node_class[f, slot[0]]) if len(slot) else -1
-        out.append(THING_CLASSES[c] if 0 <= c < len(THING_CLASSES) else "unknown")
-    return out
+        classes.append(THING_CLASSES[c] if 0 <= c < len(THING_CLASSES) else "unknown")
+        if len(slot):
+            d = float(np.linalg.norm(node_pos[f, slot[0]].astype(np.float64) - node_pos[f, 0].astype(np.float64)))
+            dist[i] = d if np.isfinite(d) else np.nan
+    return classes, dist
 
 
 def _predict(model, windows: list[WindowBatch], device) -> list[tuple]:
@@ -140,8 +169,11 @@ def run(ctx: StageContext) -> dict:
     cols, labelled = _windows_rows(ctx, T)
     n_windows = len(cols[LB.COL_WINDOW_END_IDX])
     mode = params.windows if labelled else "all"
-    if mode == "test2":
-        selected = np.asarray(cols[LB.COL_TEST2], bool)
+    strided = np.zeros(n_windows, bool)
+    if params.frame_stride and mode != "all":
+        strided = np.asarray(cols[LB.COL_WINDOW_END_IDX]) % params.frame_stride == 0
+    if mode in ("test2", "test2_dense"):
+        selected = _test2_any(cols, dense=mode == "test2_dense") | strided
     else:
         selected = np.ones(n_windows, bool)  # predicted_stop narrows after the baseline pass
     predict = np.ones(n_windows, bool) if params.predict_all else selected
@@ -149,6 +181,7 @@ def run(ctx: StageContext) -> dict:
     scale = _box_scale(ctx)
     node_tid = np.asarray(graphs.array(GR.NODE_TRACK_ID)[:])    # (F, K+1)
     node_class = np.asarray(graphs.array(GR.NODE_CLASS)[:])     # (F, K+1)
+    node_pos = np.asarray(graphs.array(GR.NODE_POS)[:])         # (F, K+1, 3)
     if node_tid.shape[0] < int(np.max(cols[LB.COL_WINDOW_END_IDX], initial=-1)) + 1:
         raise ValueError(f"score: clip {clip.clip_id}: graphs has {node_tid.shape[0]} frames but a window "
                          f"ends at sampled idx {int(np.max(cols[LB.COL_WINDOW_END_IDX]))}")
@@ -165,19 +198,23 @@ def run(ctx: StageContext) -> dict:
             p, intention, _ = base
             _append_prediction(pred_rows, cols, i, p, intention, fingerprint)
             go_baseline = float(p[0])
-            if not selected[i] or (mode == "predicted_stop" and go_baseline >= 0.5):
+            if not selected[i] or (mode == "predicted_stop" and go_baseline >= 0.5 and not strided[i]):
                 continue
-            scores = score_window_batched(model, window, params.chunk_size, ctx.device, baseline=base)
+            end_frame = int(cols[LB.COL_WINDOW_END_FRAME][i])
+            scores = score_window_batched(model, window, params.chunk_size, ctx.device, baseline=base,
+                                          placebo=params.placebo, seed=window_seed(clip.clip_id, end_frame))
             end_idx = int(cols[LB.COL_WINDOW_END_IDX][i])
-            classes = _node_classes(graphs, end_idx, T, scores, node_tid, node_class)
-            _append_risk(risk_rows, cols, i, scores, classes, scale, end_idx, T, fingerprint, version, clip.clip_id)
+            classes, distance = _node_facts(end_idx, T, scores, node_tid, node_class, node_pos)
+            _append_risk(risk_rows, cols, i, scores, classes, distance, scale, end_idx, T, fingerprint, version,
+                         clip.clip_id)
             n_scored += 1
 
     ctx.out.write_table(SC.RISK_SCORES_TABLE, pa.table(risk_rows, schema=SC.risk_scores_schema(fingerprint)))
     ctx.out.write_table(SC.PREDICTIONS_TABLE, pa.table(pred_rows, schema=SC.predictions_schema(fingerprint)))
     # a JSON file, not group attrs: this artifact has no arrays (and so no Zarr group)
     ctx.out.write_json(SC.SCORE_INFO, {"model_fingerprint": fingerprint, "code_version": version,
-                                       "windows_mode": mode, "labelled": labelled, "variant": config.variant,
+                                       "windows_mode": mode, "frame_stride": params.frame_stride,
+                                       "labelled": labelled, "variant": config.variant,
                                        "model_config": config.to_dict()})
     return {"windows": int(len(todo)), "scored": n_scored, "risk_rows": len(risk_rows[SC.COL_TRACK_ID])}
 
@@ -198,8 +235,26 @@ def _append_prediction(rows, cols, i, p, intention, fingerprint) -> None:
     rows[SC.COL_MODEL_FINGERPRINT].append(fingerprint)
 
 
-def _append_risk(rows, cols, i, scores: WindowScores, classes, scale, end_idx, T, fingerprint, version,
-                 clip_id) -> None:
+def method_scores(clip_id: str, end_frame: int, scores: WindowScores, boxes_source: np.ndarray,
+                  distance: np.ndarray) -> dict[str, np.ndarray]:
+    """method -> (n,) score, higher = more risky (schemas/scores.py says what each is)."""
+    n = len(scores.track_ids)
+    delta = scores.go_removed - scores.go_baseline
+    placebo_delta = np.nan_to_num(scores.go_placebo - scores.go_baseline, nan=0.0)
+    return {
+        SC.METHOD_CAUSATION: scores.go_removed,
+        SC.METHOD_CAUSATION_PLACEBO: (delta - placebo_delta).astype(np.float32),
+        SC.METHOD_CORRELATION: scores.attention_last,
+        SC.METHOD_CORRELATION_MEAN: scores.attention,
+        SC.METHOD_RANDOM: random_scores(clip_id, end_frame, n),
+        SC.METHOD_NEAREST: (-np.nan_to_num(distance.astype(np.float64), nan=np.inf)).astype(np.float32),
+        SC.METHOD_LARGEST_BOX: box_area(boxes_source),
+        SC.METHOD_HOLE_VOLUME: scores.hole_area,
+    }
+
+
+def _append_risk(rows, cols, i, scores: WindowScores, classes, distance, scale, end_idx, T, fingerprint,
+                 version, clip_id) -> None:
     n = len(scores.track_ids)
     if n == 0:
         return
@@ -207,52 +262,48 @@ def _append_risk(rows, cols, i, scores: WindowScores, classes, scale, end_idx, T
     gt = np.array([cols[c][i] for c in LB.RISK_BOX], np.float64)          # (4,) source px, NaN if none
     gt_iou = box_iou(boxes, gt[None])[:, 0] if np.all(np.isfinite(gt)) else np.full(n, np.nan)
     end_frame = int(cols[LB.COL_WINDOW_END_FRAME][i])
-    method_scores = {
-        SC.METHOD_CAUSATION: scores.go_removed,
-        SC.METHOD_CORRELATION: scores.attention,
-        SC.METHOD_RANDOM: random_scores(clip_id, end_frame, n),
-    }
     delta = scores.go_removed - scores.go_baseline
-    for method, value in method_scores.items():
-        rank = ranks(value, scores.track_ids)
+    per_window = {
+        SC.COL_SESSION: str(cols[LB.COL_SESSION][i]), SC.COL_CLIP_ID: str(cols[LB.COL_CLIP_ID][i]),
+        SC.COL_WINDOW_END_FRAME: end_frame, SC.COL_TIMESTAMP_MS: int(cols[LB.COL_TIMESTAMP_MS][i]),
+        SC.COL_GO_BASELINE: scores.go_baseline, SC.COL_MODEL_FINGERPRINT: fingerprint,
+        SC.COL_CODE_VERSION: version, SC.COL_WINDOW_END_IDX: end_idx,
+        SC.COL_SPLIT: str(cols[LB.COL_SPLIT][i] or ""), SC.COL_TEST2: bool(cols[LB.COL_TEST2][i]),
+        SC.COL_PREDICTED_STOP: scores.go_baseline < 0.5,
+    }
+    per_track = {
+        SC.COL_TRACK_ID: scores.track_ids.astype(np.int64), SC.COL_CLASS: classes,
+        **{c: boxes[:, j].astype(np.float64) for j, c in enumerate(SC.BOX)},
+        SC.COL_GO_REMOVED: scores.go_removed, SC.COL_DELTA: delta, SC.COL_ATTENTION: scores.attention,
+        SC.COL_FRAMES_PRESENT: scores.frames_present,
+        SC.COL_LAST_FRAME_IDX: end_idx - T + 1 + scores.last_frame.astype(np.int64),
+        SC.COL_GT_IOU: gt_iou, SC.COL_CANDIDATE: scores.candidate, SC.COL_GO_PLACEBO: scores.go_placebo,
+        SC.COL_PLACEBO_CLEAR: scores.placebo_clear, SC.COL_ATTENTION_LAST: scores.attention_last,
+        SC.COL_DISTANCE: distance, SC.COL_HOLE_AREA: scores.hole_area,
+    }
+    for method, value in method_scores(clip_id, end_frame, scores, boxes, distance).items():
+        rank = ranks(value, scores.track_ids, scores.candidate)
         for k in range(n):
-            rows[SC.COL_SESSION].append(str(cols[LB.COL_SESSION][i]))
-            rows[SC.COL_CLIP_ID].append(str(cols[LB.COL_CLIP_ID][i]))
-            rows[SC.COL_WINDOW_END_FRAME].append(end_frame)
-            rows[SC.COL_TIMESTAMP_MS].append(int(cols[LB.COL_TIMESTAMP_MS][i]))
-            rows[SC.COL_TRACK_ID].append(int(scores.track_ids[k]))
-            rows[SC.COL_CLASS].append(classes[k])
-            for c, v in zip(SC.BOX, boxes[k]):
-                rows[c].append(float(v))
-            rows[SC.COL_GO_BASELINE].append(scores.go_baseline)
-            rows[SC.COL_GO_REMOVED].append(float(scores.go_removed[k]))
+            for c, v in per_window.items():
+                rows[c].append(v)
+            for c, v in per_track.items():
+                rows[c].append(v[k].item() if hasattr(v[k], "item") else v[k])
             rows[SC.COL_RISK_SCORE].append(float(value[k]))
-            rows[SC.COL_DELTA].append(float(delta[k]))
             rows[SC.COL_RANK].append(int(rank[k]))
             rows[SC.COL_METHOD].append(method)
-            rows[SC.COL_MODEL_FINGERPRINT].append(fingerprint)
-            rows[SC.COL_CODE_VERSION].append(version)
-            rows[SC.COL_WINDOW_END_IDX].append(end_idx)
-            rows[SC.COL_SPLIT].append(str(cols[LB.COL_SPLIT][i] or ""))
-            rows[SC.COL_TEST2].append(bool(cols[LB.COL_TEST2][i]))
-            rows[SC.COL_PREDICTED_STOP].append(scores.go_baseline < 0.5)
-            rows[SC.COL_ATTENTION].append(float(scores.attention[k]))
-            rows[SC.COL_FRAMES_PRESENT].append(int(scores.frames_present[k]))
-            rows[SC.COL_LAST_FRAME_IDX].append(end_idx - T + 1 + int(scores.last_frame[k]))
-            rows[SC.COL_GT_IOU].append(float(gt_iou[k]))
 
 
 STAGE = Stage(
     name="score",
     run=run,
-    version="1",
+    version="2",
     inputs=("train", "graphs", "frames", "labels"),
     params=ScoreParams,
-    splits=("test",),
+    splits=("val", "test"),
     schema_version=SC.SCHEMA_VERSION,
     code=("stages.scoring.droid", "stages.scoring.baselines", "stages.driver_model.intervention",
           "stages.driver_model.model", "stages.driver_model.windows", "stages.driver_model.checkpoint",
-          "stages.metrics.droid"),
+          "stages.metrics.droid", "stages.scoring.placebo"),
     gpu=True,
-    description="DROID risk scores (1+N interventions per window), correlation and random baselines",
+    description="DROID risk scores (1+N interventions + placebos per window) and the baselines",
 )

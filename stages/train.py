@@ -1,12 +1,14 @@
 """`train` stage (fan-in): the two-stage fit of the driver behavior model.
 
-Inputs: `graphs`, `frames` and `labels` of every clip.  The stage declares
-`splits=None` (all clips) and selects windows by the *window* split column of
-the labels windows table: `train` windows are fitted, `test1` windows are the
-validation set whose metrics (paper Table 1) go into the VALIDATION table.
-Selecting by window split rather than by clip split keeps the stage correct
-for sources whose clips mix splits, and makes the fingerprint cover the test
-clips the validation reads.
+Inputs: `graphs`, `frames` and `labels` of the train and val clips.  The
+stage declares `splits=("train", "val")`, so it never reads a test clip and
+its fingerprint does not depend on them: test sessions are touched only by
+`score`/`evaluate` for the reported tables, and anything tuned is tuned on
+val (SPEC 8).  Within those clips it selects windows by the *window* split
+column of the labels windows table: `train` windows are fitted, `val` windows
+are the validation set whose metrics go into the VALIDATION table.  A source
+without validation sessions (an HDD release with no splits/val.txt) still
+trains; its VALIDATION table is then empty (typed, no rows).
 
 Params (every training number of paper section 6.1 is a default, iteration
 counts and batch size come from the named config when left None):
@@ -64,8 +66,8 @@ class TrainParams:
     num_workers: int = 2                       # DataLoader worker processes (0 = in-process)
     checkpoint_every: int = 50                 # steps between resumable checkpoints
     amp: bool = True                           # mixed precision, cuda only
-    train_split: str = "train"                 # window split fitted
-    val_split: str = "test1"                   # window split validated
+    train_split: str = LS.SPLIT_TRAIN          # window split fitted
+    val_split: str = LS.SPLIT_VAL              # window split validated (never a test split: SPEC 8)
     val_batch_size: int = 16
     max_val_windows: int | None = None         # evenly spaced subset for a quick validation
     i3d_weights: str | None = None             # local pytorch-i3d rgb_imagenet.pt (paper: ImageNet-inflated I3D)
@@ -124,6 +126,11 @@ def _chance_map(labels: np.ndarray, classes) -> float:
     labels = labels[labels >= 0]
     prevalence = [np.mean(labels == c) for c in classes if np.any(labels == c)]
     return float(np.mean(prevalence)) if prevalence else float("nan")
+
+
+VALIDATION_SCHEMA = pa.schema([(TS.COL_METRIC, pa.string()), (TS.COL_VALUE, pa.float64()),
+                               (TS.COL_SPLIT, pa.string()), (TS.COL_VARIANT, pa.string()),
+                               (TS.COL_COUNT, pa.int64())])
 
 
 def validation_rows(pred: Mapping[str, np.ndarray], split: str, variant: str, majority: int) -> dict[str, list]:
@@ -200,11 +207,18 @@ def run(ctx: StageContext) -> dict:
         with tqdm(total=s1 + s2, desc="train", unit="step", disable=not ctx.show_progress) as bar:
             result = run_training(model, config, dataset, settings, device=ctx.device, scratch=ctx.scratch,
                                   progress=bar.update)
-        pred = predict(model, WindowDataset(val_clips, val_refs, T=config.frames), device=ctx.device,
-                       batch_size=p.val_batch_size, num_workers=p.num_workers, amp=p.amp)
+        pred = None
+        if val_refs:
+            pred = predict(model, WindowDataset(val_clips, val_refs, T=config.frames), device=ctx.device,
+                           batch_size=p.val_batch_size, num_workers=p.num_workers, amp=p.amp)
     finally:
         torch.set_num_threads(threads_before)
-    val = validation_rows(pred, p.val_split, config.variant, majority)
+    if pred is None:  # no validation sessions: nothing to measure, and no made-up NaN metrics
+        ctx.log.warning("train: no windows with split %r in the labels of %d clips; the validation table "
+                        "is empty", p.val_split, len(ctx.clips))
+        val = {c: [] for c in TS.VALIDATION_COLUMNS}
+    else:
+        val = validation_rows(pred, p.val_split, config.variant, majority)
 
     ckpt = os.path.join(ctx.scratch, TS.CHECKPOINT_FILE)
     extra = {
@@ -216,17 +230,17 @@ def run(ctx: StageContext) -> dict:
     save_checkpoint(ckpt, model.cpu(), config, extra)
     ctx.out.write_file(TS.CHECKPOINT_FILE, ckpt)
     ctx.out.write_table(TS.TRAIN_LOG_TABLE, pa.table(result.log_rows))
-    ctx.out.write_table(TS.VALIDATION_TABLE, pa.table(val))
+    ctx.out.write_table(TS.VALIDATION_TABLE, pa.table(val, schema=VALIDATION_SCHEMA))
     ctx.out.set_attrs(**{TS.ATTR_VARIANT: config.variant, TS.ATTR_CONFIG: config.to_dict(),
                          TS.ATTR_DEVICE: ctx.device})
     metrics = dict(zip(val[TS.COL_METRIC], val[TS.COL_VALUE]))
     return {
         "train_windows": len(train_refs), "val_windows": len(val_refs), "go": go, "stop": stop,
         "steps": result.steps, "resumed_from": list(result.resumed_from) if result.resumed_from else None,
-        **{k: metrics[k] for k in (TS.METRIC_PERPLEXITY, TS.METRIC_MICRO_ACCURACY, TS.METRIC_MACRO_ACCURACY,
-                                   TS.METRIC_RESPONSE_MAP, TS.METRIC_INTENTION_MAP,
-                                   TS.METRIC_MAJORITY_ACCURACY, TS.METRIC_RESPONSE_MAP_CHANCE,
-                                   TS.METRIC_INTENTION_MAP_CHANCE)},
+        **{k: metrics.get(k, float("nan"))  # NaN: no validation windows
+           for k in (TS.METRIC_PERPLEXITY, TS.METRIC_MICRO_ACCURACY, TS.METRIC_MACRO_ACCURACY,
+                     TS.METRIC_RESPONSE_MAP, TS.METRIC_INTENTION_MAP, TS.METRIC_MAJORITY_ACCURACY,
+                     TS.METRIC_RESPONSE_MAP_CHANCE, TS.METRIC_INTENTION_MAP_CHANCE)},
     }
 
 
@@ -245,7 +259,7 @@ STAGE = Stage(
     inputs=("graphs", "frames", "labels"),
     params=TrainParams,
     fan_in=True,
-    splits=None,  # all clips: train windows are fitted, test1 windows validated (see module doc)
+    splits=(LS.SPLIT_TRAIN, LS.SPLIT_VAL),  # clip splits: train windows fitted, val windows validated
     schema_version=TS.SCHEMA_VERSION,
     code=(
         "stages.driver_model.batch",
@@ -263,5 +277,5 @@ STAGE = Stage(
         "stages.metrics.response",
     ),
     gpu=True,
-    description="two-stage fit of the driver behavior model + validation metrics on test1",
+    description="two-stage fit of the driver behavior model on train clips + validation metrics on val clips",
 )

@@ -57,6 +57,23 @@ def remove_tracklet(batch: WindowBatch, track_ids: torch.Tensor) -> WindowBatch:
     return replace(batch, frames=frames, mask=mask, node_valid=valid, node_track_id=tid)
 
 
+def remove_boxes(batch: WindowBatch, boxes: torch.Tensor) -> WindowBatch:
+    """Zero the mask and pixels inside ``boxes`` (B, T, 4) xyxy model px (NaN = nothing in that
+    frame), rasterised like a tracklet's box; nodes are left alone.  The placebo control of
+    DROID scoring: a hole of an object's size where there is no object."""
+    boxes = torch.as_tensor(boxes, dtype=torch.float32).detach().cpu()
+    if boxes.shape[:2] != batch.mask.shape[:2] or boxes.shape[-1] != 4:
+        raise ValueError(f"remove_boxes: boxes {tuple(boxes.shape)} for a batch of masks {tuple(batch.mask.shape)}")
+    frames, mask = batch.frames.clone(), batch.mask.clone()
+    h, w = frames.shape[2:4]
+    present = torch.isfinite(boxes).all(dim=-1)
+    for b, t in present.nonzero().tolist():
+        x1, y1, x2, y2 = box_pixels(boxes[b, t], h, w)
+        mask[b, t, y1:y2, x1:x2] = 0
+        frames[b, t, y1:y2, x1:x2] = 0
+    return replace(batch, frames=frames, mask=mask)
+
+
 def window_track_ids(window: WindowBatch) -> torch.Tensor:
     """Distinct tracklet ids (>= 0) among the valid nodes of a one-window batch, sorted."""
     ids = window.node_track_id[0][window.node_valid[0]]

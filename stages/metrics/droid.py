@@ -10,14 +10,19 @@ IoU is 0.
 Counterfactual agreement (SynthHDD only): the ground truth says, for every
 object visible at the window's last frame, whether removing it from the
 simulation makes the ego not stop (``causal``).  Tracklets are matched one to
-one to ground-truth instances by IoU (Hungarian on 1 − IoU, pairs with
-IoU < ``min_iou`` left unmatched).  Then per window:
+one to ground-truth instances by IoU (Hungarian on 1 − IoU, pairs with IoU not
+strictly greater than ``min_iou`` left unmatched: the same convention as the
+accuracy).  Then per window:
 
 - top-1: the highest-ranked tracklet is matched to a causal instance;
-- precision / recall of the *predicted causal set* — the tracklets whose
-  removal flips the model to Go (``go_removed > 0.5``), the model-side mirror
-  of the ground-truth definition; summed over windows (micro), so windows with
-  several causal objects weigh by their objects.
+- precision / recall of the *predicted causal set*, summed over windows
+  (micro), so windows with several causal objects weigh by their objects.
+  The caller chooses the set: the top-k ranked, or the "go flip" set
+  (`go_flip`: removal turns the model's Stop into Go).
+
+Frame-level helpers for Table 4: `correct_at_thresholds`, and
+`candidate_ceiling` (the perception ceiling -- is some candidate good enough
+-- and the chance level of a uniform pick among the candidates).
 
 All functions are numpy-only and take boxes as ``(N, 4)`` xyxy in one pixel
 frame (source px in the pipeline).
@@ -112,9 +117,37 @@ def match_instances(pred_boxes: np.ndarray, gt_boxes: np.ndarray, min_iou: float
         return match
     iou = box_iou(pred_boxes, gt_boxes)
     rows, cols = linear_sum_assignment(1.0 - iou)
-    keep = iou[rows, cols] >= min_iou
+    keep = iou[rows, cols] > min_iou
     match[rows[keep]] = cols[keep]
     return match
+
+
+def correct_at_thresholds(ious: Sequence[float], thresholds: Sequence[float] = IOU_THRESHOLDS) -> np.ndarray:
+    """(F, len(thresholds)) bool: IoU strictly greater than each threshold."""
+    return np.asarray(ious, dtype=np.float64).reshape(-1, 1) > np.asarray(thresholds, dtype=np.float64)[None]
+
+
+def candidate_ceiling(candidate_ious: Sequence[np.ndarray],
+                      thresholds: Sequence[float] = IOU_THRESHOLDS) -> tuple[np.ndarray, np.ndarray]:
+    """Per frame, from the IoUs of its candidates with the ground truth:
+    (ceiling (F, K) bool: some candidate is correct at the threshold,
+     chance (F, K) float: the share of candidates that are -- the expected accuracy of a
+     uniform pick; 0 for a frame without candidates)."""
+    t = np.asarray(thresholds, dtype=np.float64)
+    ceiling = np.zeros((len(candidate_ious), len(t)), bool)
+    chance = np.zeros((len(candidate_ious), len(t)))
+    for i, ious in enumerate(candidate_ious):
+        ious = np.asarray(ious, dtype=np.float64).reshape(-1)
+        if ious.size:
+            hit = ious[:, None] > t[None]
+            ceiling[i] = hit.any(axis=0)
+            chance[i] = hit.mean(axis=0)
+    return ceiling, chance
+
+
+def go_flip(go_baseline: np.ndarray, go_removed: np.ndarray) -> np.ndarray:
+    """(N,) bool: the removal turns the model's Stop (P(go) < 0.5) into Go (P(go) >= 0.5)."""
+    return (np.asarray(go_baseline, dtype=np.float64) < 0.5) & (np.asarray(go_removed, dtype=np.float64) >= 0.5)
 
 
 @dataclass(frozen=True)
@@ -159,10 +192,12 @@ class Agreement:
     precision: float    # micro over windows; NaN if nothing predicted
     recall: float       # micro over windows; NaN if nothing causal
     multi_causal: int   # windows with more than one causal instance
+    no_causal: int      # windows whose counterfactual has no causal object (skipped)
 
 
 def summarize_agreement(windows: Sequence[WindowAgreement]) -> Agreement:
-    """Pool per-window agreement; windows with no causal instance are skipped (nothing to find)."""
+    """Pool per-window agreement; windows with no causal instance are skipped (nothing to
+    find) and counted in ``no_causal``."""
     used = [w for w in windows if w.causal > 0]
     tp = sum(w.true_positive for w in used)
     pred = sum(w.predicted for w in used)
@@ -173,4 +208,5 @@ def summarize_agreement(windows: Sequence[WindowAgreement]) -> Agreement:
         precision=tp / pred if pred else float("nan"),
         recall=tp / causal if causal else float("nan"),
         multi_causal=sum(1 for w in used if w.causal > 1),
+        no_causal=len(windows) - len(used),
     )

@@ -54,7 +54,8 @@ def regenerate_report(project, out_dir: str, samples: int = 6) -> str:
 
     evaluation = project.reader("evaluate")
     tables = {name: evaluation.table(name).to_pandas() for name in
-              (EV.RESPONSE_TABLE, EV.CONFUSION_TABLE, EV.DROID_TABLE, EV.DROID_CURVE_TABLE, EV.AGREEMENT_TABLE)}
+              (EV.RESPONSE_TABLE, EV.CONFUSION_TABLE, EV.DROID_TABLE, EV.DROID_CURVE_TABLE, EV.PAIRED_TABLE,
+               EV.PLACEBO_TABLE, EV.AGREEMENT_TABLE, EV.FRAME_LEVEL_TABLE) if evaluation.exists(name)}
     scores = project.readers("score")
     risk, predictions = load_score_tables(scores)
     windows, _ = load_label_tables(project.readers("labels"), scores.keys())
@@ -88,10 +89,20 @@ def merge_train_params(raw: Mapping, overrides: Mapping[str, Any]) -> dict:
     return raw
 
 
-def ablation_row(name: str, overrides: Mapping, evaluation) -> dict:
-    """One table row from a variant's evaluate artifact."""
+def main_rows(evaluation) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """(Test1 rows of the model at the label frame, Table 4 rows of test2 on all frames), test split."""
     response = evaluation.table(EV.RESPONSE_TABLE).to_pandas()
     droid = evaluation.table(EV.DROID_TABLE).to_pandas()
+    response = response[(response[EV.COL_SPLIT] == EV.SPLIT_TEST) & (response[EV.COL_METHOD] == EV.RESPONSE_METHOD_MODEL)
+                        & (response[EV.COL_LABEL_OFFSET] == 0)]
+    droid = droid[(droid[EV.COL_SPLIT] == EV.SPLIT_TEST) & (droid[EV.COL_SET] == EV.SET_DEFAULT)
+                  & (droid[EV.COL_SUBSET] == EV.SUBSET_ALL)]
+    return response, droid
+
+
+def ablation_row(name: str, overrides: Mapping, evaluation) -> dict:
+    """One table row from a variant's evaluate artifact (test split, test2 set, all frames)."""
+    response, droid = main_rows(evaluation)
     row: dict[str, Any] = {EV.COL_ABLATION: name, "train_overrides": json.dumps(dict(overrides), sort_keys=True)}
     if len(response):
         r = response.iloc[0]

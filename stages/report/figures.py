@@ -96,6 +96,9 @@ def accuracy_curves_figure(curves, thresholds_col="threshold", accuracy_col="acc
             g = g.sort_values(thresholds_col)
             ax.plot(g[thresholds_col], g[accuracy_col], marker="o", markersize=3,
                     color=METHOD_COLORS.get(method), label=method)
+        if "ceiling" in sub.columns and len(sub):
+            g = sub.drop_duplicates(thresholds_col).sort_values(thresholds_col)
+            ax.plot(g[thresholds_col], g["ceiling"], color="black", ls="--", lw=1, label="perception ceiling")
         ax.set_title(scenario, fontsize=9)
         ax.set_xlabel("IoU threshold", fontsize=8)
         ax.set_ylim(0, 1)

@@ -6,11 +6,14 @@ Every table and figure has a stable ``id`` (``table-<name>``, ``fig-<name>``)
 listed in REPORT_TABLES / the returned figure names, which is what the tests
 check and what a reader can link to.
 
-Layout:
-1. Driver response (Test1) — paper Table 2 columns; PR curves; confusion matrices.
-2. Risk object identification (Test2) — paper Tables 4/5 layout (rows = method,
-   column groups = scenario x {Acc@0.5, Acc@0.75, mAcc}); accuracy vs IoU.
-3. Counterfactual agreement (SynthHDD only).
+Layout (test sessions; the val sessions' numbers are in the Parquet tables):
+1. Driver response (Test1) — paper Table 2 with the ego-kinematics rows; PR
+   curves; confusion matrices.
+2. Risk object identification (Test2) — paper Table 4, one block per scenario
+   (stages/report/paper_tables.py), for the test2 set, its predicted-Stop
+   subset, test2_mid and test2_dense; paired differences; the placebo control;
+   accuracy vs IoU.
+3. Counterfactual agreement (SynthHDD only) and frame-level metrics.
 4. Sample windows — Fig. 8 (risk-score bars, no-intervention Go line) and
    Fig. 7 (Causation vs Correlation picks vs ground truth).
 
@@ -33,8 +36,10 @@ from schemas import labels as LB
 from schemas import scores as SC
 from schemas.hdd_layout import INTENTION_CLASSES, RESPONSE_CLASSES
 from stages.report import figures
+from stages.report import paper_tables as PT
 
-REPORT_TABLES = (EV.RESPONSE_TABLE, EV.DROID_TABLE, EV.AGREEMENT_TABLE)
+REPORT_TABLES = (EV.RESPONSE_TABLE, EV.DROID_TABLE, EV.PAIRED_TABLE, EV.PLACEBO_TABLE, EV.AGREEMENT_TABLE,
+                 EV.FRAME_LEVEL_TABLE)
 FIG_ACCURACY_CURVES = "accuracy_vs_iou"
 FIG_RESPONSE_PR = "response_pr"
 FIG_CONFUSION_RESPONSE = "confusion_response"
@@ -75,12 +80,25 @@ def _figure_html(name: str, png: bytes, caption: str) -> str:
             f"<figcaption>{html.escape(caption)}</figcaption></figure>")
 
 
+def _only(df: pd.DataFrame | None, **eq) -> pd.DataFrame | None:
+    """Rows of ``df`` whose columns equal the given values (columns it lacks are ignored)."""
+    if df is None or df.empty:
+        return df
+    keep = np.ones(len(df), bool)
+    for col, value in eq.items():
+        if col in df.columns:
+            keep &= (df[col] == value).to_numpy()
+    return df[keep]
+
+
 def droid_paper_layout(droid: pd.DataFrame) -> pd.DataFrame:
-    """DROID_TABLE pivoted as the paper's Tables 4/5: one row per (variant, method)."""
+    """DROID_TABLE (one split, set and subset) pivoted as the paper's Table 4: one row per
+    (variant, method), columns scenario x {n, Acc@0.5, Acc@0.75, mAcc}."""
     if droid is None or droid.empty:
         return pd.DataFrame()
     wide = droid.pivot_table(index=[EV.COL_VARIANT, EV.COL_METHOD], columns=EV.COL_SCENARIO,
-                             values=[EV.COL_ACC_50, EV.COL_ACC_75, EV.COL_MACC, EV.COL_WINDOWS], sort=False)
+                             values=[EV.COL_ACC_50, EV.COL_ACC_75, EV.COL_MACC, EV.COL_WINDOWS], sort=False,
+                             dropna=False)
     scenarios = list(dict.fromkeys(droid[EV.COL_SCENARIO]))
     out = pd.DataFrame(index=wide.index)
     for s in scenarios:
@@ -89,6 +107,17 @@ def droid_paper_layout(droid: pd.DataFrame) -> pd.DataFrame:
             if (metric, s) in wide.columns:
                 out[f"{s} {label}"] = wide[(metric, s)].to_numpy()
     return out.reset_index()
+
+
+def _table4_html(droid: pd.DataFrame, set_name: str, subset: str, table_id: str, title: str) -> str:
+    blocks = PT.table4_blocks(droid, EV.SPLIT_TEST, set_name, subset)
+    parts = [f'<section id="table-{table_id}"><h3>{html.escape(title)}</h3>']
+    if not blocks:
+        parts.append("<p><em>no rows</em></p>")
+    for caption, block in blocks:
+        parts.append(_table_html(block, f"{table_id}-{caption.split(':')[0].replace(' ', '_')}", caption))
+    parts.append("</section>")
+    return "".join(parts)
 
 
 def _confusion_matrix(confusion: pd.DataFrame, task: str, n: int) -> np.ndarray:
@@ -166,11 +195,13 @@ def build_report(tables: dict[str, pd.DataFrame], risk: pd.DataFrame, prediction
     parts = [f"<h1>{html.escape(title)}</h1>"]
 
     parts.append("<h2>Driver response prediction (Test1)</h2>")
-    parts.append(_table_html(tables.get(EV.RESPONSE_TABLE), EV.RESPONSE_TABLE,
-                             "Response and intention metrics (paper Table 2 columns; perplexity = mean NLL, nats)"))
+    parts.append(_table_html(PT.table2(tables.get(EV.RESPONSE_TABLE)), EV.RESPONSE_TABLE,
+                             "Paper Table 2 on the test sessions: the model and the ego-kinematics baselines "
+                             "(fitted on val; no pixels), label at the window's last frame (t) and the next "
+                             "(t+1); perplexity = mean NLL, nats"))
     test1 = predictions
     if predictions is not None and not predictions.empty:
-        test1 = predictions[(predictions[SC.COL_SPLIT] == "test1") & (predictions[SC.COL_RESPONSE] >= 0)]
+        test1 = predictions[(predictions[SC.COL_SPLIT] == LB.SPLIT_TEST1) & (predictions[SC.COL_RESPONSE] >= 0)]
     if test1 is not None and not test1.empty:
         figs[FIG_RESPONSE_PR] = figures.pr_curves_figure(test1[SC.COL_P_GO], test1[SC.COL_P_STOP],
                                                          test1[SC.COL_RESPONSE])
@@ -184,17 +215,33 @@ def build_report(tables: dict[str, pd.DataFrame], risk: pd.DataFrame, prediction
             parts.append(_figure_html(name, figs[name], f"{task} confusion matrix, rows = truth (Test1)"))
 
     parts.append("<h2>Risk object identification (Test2)</h2>")
-    parts.append(_table_html(droid_paper_layout(tables.get(EV.DROID_TABLE)), EV.DROID_TABLE,
-                             "Accuracy per scenario (paper Tables 4/5 layout); correct = IoU > threshold"))
-    curves = tables.get(EV.DROID_CURVE_TABLE)
+    droid = tables.get(EV.DROID_TABLE)
+    parts.append(_table4_html(droid, EV.SET_DEFAULT, EV.SUBSET_ALL, EV.DROID_TABLE,
+                              "Paper Table 4 on test2 (one frame per Stop event and risk object); correct = "
+                              "IoU > threshold; 95% intervals resampled by event"))
+    parts.append(_table4_html(droid, EV.SET_DEFAULT, EV.SUBSET_PREDICTED_STOP, f"{EV.DROID_TABLE}-predicted_stop",
+                              "test2, only the frames the model itself predicts Stop on"))
+    for set_name in ("test2_mid", "test2_dense"):
+        parts.append(_table_html(droid_paper_layout(_only(droid, split=EV.SPLIT_TEST, set=set_name,
+                                                          subset=EV.SUBSET_ALL)),
+                                 f"{EV.DROID_TABLE}-{set_name}", f"Table 4 layout on {set_name}"))
+    parts.append(_table_html(PT.paired_block(tables.get(EV.PAIRED_TABLE)), EV.PAIRED_TABLE,
+                             "Paired differences on test2 (same frames, same bootstrap draws), all scenarios"))
+    parts.append(_table_html(_only(tables.get(EV.PLACEBO_TABLE), split=EV.SPLIT_TEST), EV.PLACEBO_TABLE,
+                             "Placebo control: P(go) change from removing each candidate vs a same-size hole "
+                             "where there is no object"))
+    curves = _only(tables.get(EV.DROID_CURVE_TABLE), split=EV.SPLIT_TEST, set=EV.SET_DEFAULT)
     if curves is not None and not curves.empty:
         figs[FIG_ACCURACY_CURVES] = figures.accuracy_curves_figure(curves)
         parts.append(_figure_html(FIG_ACCURACY_CURVES, figs[FIG_ACCURACY_CURVES],
-                                  "Accuracy vs IoU threshold per scenario"))
+                                  "Accuracy vs IoU threshold per scenario (test2)"))
 
     parts.append("<h2>Counterfactual agreement (SynthHDD)</h2>")
-    parts.append(_table_html(tables.get(EV.AGREEMENT_TABLE), EV.AGREEMENT_TABLE,
+    parts.append(_table_html(_only(tables.get(EV.AGREEMENT_TABLE), split=EV.SPLIT_TEST), EV.AGREEMENT_TABLE,
                              "Ranking vs counterfactual ground truth (top-1, precision/recall of the causal set)"))
+    parts.append(_table_html(_only(tables.get(EV.FRAME_LEVEL_TABLE), split=EV.SPLIT_TEST), EV.FRAME_LEVEL_TABLE,
+                             "Frame-level (RiskBench style): per-object precision/recall/F1 inside Stop frames, "
+                             "false-alarm rate on Go frames"))
 
     parts.append("<h2>Sample windows</h2>")
     samples_html = _sample_sections(risk, windows, frame_getter, samples, figs)

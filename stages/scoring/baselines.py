@@ -2,12 +2,16 @@
 
 - Correlation (paper §6.4 "Correlation vs. Causation"): the object sending the
   highest attention weight to ego in the Ego-Thing graph.  The model exposes
-  ``ego_attention (T, N)`` = G(ego, j) of the last Ego-Thing GCN layer for the
-  un-intervened window; a tracklet's score is the *mean over the frames of the
-  window where it is a valid node*.  Chosen over "last frame only" because a
-  risk object often leaves the top-K or is occluded at the labelled frame, and
-  over "sum" because that would favour long tracklets rather than attended ones.
-- Random (paper §6.3): uniform over the window's detections.  The draw is
+  ``ego_attention (T', N)`` = G(ego, j) of the last Ego-Thing GCN layer for the
+  un-intervened window, at the graphs' rate; `tracklet_attention` averages it
+  over the steps where a tracklet is a valid node.
+- Correlation at the last frame (the paper's definition) and ``correlation_mean``
+  (the window mean described above, kept as its own method).
+- Proximity rules that need no model: ``nearest`` (smallest 3D distance to ego;
+  on RiskBench a 10 m range rule beats BCP), ``largest_box`` (box area) and
+  ``hole_volume`` (area x frames removed: what a "bigger hole means Go" model
+  would rank by).
+- Random (paper §6.3): uniform over the window's candidates.  The draw is
   seeded by sha256 of (clip id, window end frame) — never Python's ``hash()``,
   which is salted per process — so re-scoring a clip reproduces it.
 """
@@ -40,13 +44,26 @@ def window_seed(clip_id: str, window_end_frame: int) -> int:
 
 
 def random_scores(clip_id: str, window_end_frame: int, n: int) -> np.ndarray:
-    """``(n,)`` uniform [0, 1) scores; the argmax is a uniform pick over the n detections."""
+    """``(n,)`` uniform [0, 1) scores; the argmax over any subset (the candidates) is a
+    uniform pick from it."""
     return np.random.default_rng(window_seed(clip_id, window_end_frame)).random(n).astype(np.float32)
 
 
-def ranks(scores: np.ndarray, track_ids: np.ndarray) -> np.ndarray:
-    """1-based rank by descending score, ties broken by ascending track id -> ``(n,)`` int32."""
-    order = np.lexsort((np.asarray(track_ids), -np.asarray(scores, dtype=np.float64)))
+def box_area(boxes: np.ndarray) -> np.ndarray:
+    """(n, 4) xyxy -> (n,) float32 area (0 for degenerate boxes)."""
+    b = np.asarray(boxes, np.float64).reshape(-1, 4)
+    return (np.clip(b[:, 2] - b[:, 0], 0, None) * np.clip(b[:, 3] - b[:, 1], 0, None)).astype(np.float32)
+
+
+def ranks(scores: np.ndarray, track_ids: np.ndarray, candidate: np.ndarray | None = None) -> np.ndarray:
+    """1-based rank by descending score, ties broken by ascending track id -> ``(n,)`` int32.
+
+    With ``candidate`` (n,) bool, every candidate ranks before every other tracklet, so
+    rank 1 is a candidate whenever the window has one.  NaN scores rank last.
+    """
+    s = np.nan_to_num(np.asarray(scores, dtype=np.float64), nan=-np.inf)
+    cand = np.ones(len(s), bool) if candidate is None else np.asarray(candidate, bool)
+    order = np.lexsort((np.asarray(track_ids), -s, ~cand))
     rank = np.empty(len(order), dtype=np.int32)
     rank[order] = np.arange(1, len(order) + 1, dtype=np.int32)
     return rank

@@ -13,10 +13,15 @@ floating-point tolerance (tests/stages/test_score.py).  Chunk size on CPU: see
 bench/bench_score.py; the default is the one for which the batched path was
 never slower than the loop there.
 
-The risk object is argmax_k go_removed[k]; the correlation baseline uses the
-row-0 ego attention (stages/scoring/baselines.py).  Boxes are reported at the
-last frame of the window in which the tracklet is a valid node, at model size;
-the score stage scales them to source pixels.
+Candidates (SPEC 7) are the tracklets that are a valid node -- matched to a
+detection -- at the window's last (label) frame; only they can be the pick.
+Every present tracklet is still removed (its Δ is reported), but the placebo
+rows (stages/scoring/placebo.py) are built for candidates only, so a window
+costs 1 + N + C rows.  The risk object is argmax over candidates of
+go_removed; the correlation baselines use the row-0 ego attention
+(stages/scoring/baselines.py).  Boxes are reported at the last frame of the
+window in which the tracklet is a valid node (for a candidate: the label
+frame's detection), at model size; the score stage scales them to source px.
 """
 from __future__ import annotations
 
@@ -26,8 +31,9 @@ import numpy as np
 import torch
 
 from stages.driver_model.batch import WindowBatch
-from stages.driver_model.intervention import intervention_batch, remove_tracklet
+from stages.driver_model.intervention import intervention_batch, remove_boxes, remove_tracklet
 from stages.scoring.baselines import tracklet_attention
+from stages.scoring.placebo import placebo_boxes
 
 DEFAULT_CHUNK_SIZE = 8  # rows per forward; see bench/bench_score.py
 
@@ -45,11 +51,18 @@ class WindowScores:
     box_model: np.ndarray        # (N, 4) float32 xyxy model px, last frame where present
     last_frame: np.ndarray       # (N,) int32, window frame (0..T-1) the box comes from
     frames_present: np.ndarray   # (N,) int16
+    candidate: np.ndarray        # (N,) bool, a valid node at the last frame
+    attention_last: np.ndarray   # (N,) float32, ego attention at the last graph step (0 if absent)
+    hole_area: np.ndarray        # (N,) float32, sum over frames of its box area (model px^2)
+    go_placebo: np.ndarray       # (N,) float32, P(go) with its placebo removed (NaN: none built)
+    placebo_clear: np.ndarray    # (N,) bool, the placebo touched no object
 
     @property
     def risk_index(self) -> int | None:
-        """Index of the DROID risk object (argmax of go_removed), None if no tracklet."""
-        return int(np.argmax(self.go_removed)) if len(self.go_removed) else None
+        """Index of the DROID risk object (argmax of go_removed over candidates), None if none."""
+        if not self.candidate.any():
+            return None
+        return int(np.argmax(np.where(self.candidate, self.go_removed, -np.inf)))
 
 
 def present_tracklets(window: WindowBatch) -> np.ndarray:
@@ -66,24 +79,65 @@ def _tracklet_geometry(window: WindowBatch, track_ids: np.ndarray):
     boxes = np.zeros((len(track_ids), 4), np.float32)
     last = np.zeros(len(track_ids), np.int32)
     count = np.zeros(len(track_ids), np.int16)
+    area = np.zeros(len(track_ids), np.float32)
     for i, k in enumerate(track_ids):
         t_idx, n_idx = np.nonzero((tid == k) & valid)
         j = int(np.argmax(t_idx))  # latest frame; a tracklet occupies one slot per frame
         boxes[i], last[i], count[i] = box[t_idx[j], n_idx[j]], t_idx[j], len(t_idx)
-    return boxes, last, count, tid, valid
+        b = box[t_idx, n_idx]
+        area[i] = float(np.sum(np.clip(b[:, 2] - b[:, 0], 0, None) * np.clip(b[:, 3] - b[:, 1], 0, None)))
+    return boxes, last, count, area, tid, valid
 
 
-def _finish(window, track_ids, go, p_stop0, intention0, attention0) -> WindowScores:
-    boxes, last, count, tid, valid = _tracklet_geometry(window, track_ids)
+def tracklet_boxes(window: WindowBatch, track_id: int) -> np.ndarray:
+    """(T, 4) float32 boxes of one tracklet in a B=1 window, NaN where it is not a valid node."""
+    tid = window.node_track_id[0].cpu().numpy()
+    valid = window.node_valid[0].cpu().numpy()
+    box = window.node_box[0].cpu().numpy()
+    out = np.full((tid.shape[0], 4), np.nan, np.float32)
+    t_idx, n_idx = np.nonzero((tid == track_id) & valid)
+    out[t_idx] = box[t_idx, n_idx]
+    return out
+
+
+def candidate_placebos(window: WindowBatch, track_ids: np.ndarray, candidate: np.ndarray, seed: int):
+    """Placebo (T, 4) boxes for each candidate (None where none can be placed); see placebo.py."""
+    tid = window.node_track_id[0].cpu().numpy()
+    valid = window.node_valid[0].cpu().numpy() & (tid >= 0)  # Thing nodes, not the ego
+    box = window.node_box[0].cpu().numpy()
+    h, w = window.frames.shape[2:4]
+    out = []
+    for k, is_cand in zip(track_ids, candidate):
+        if not is_cand:
+            out.append(None)
+            continue
+        rng = np.random.default_rng([seed & 0xFFFFFFFF, int(k) & 0xFFFFFFFF])
+        out.append(placebo_boxes(tracklet_boxes(window, int(k)), box, valid, w, h, rng))
+    return out
+
+
+def _finish(window, track_ids, go, p_stop0, intention0, attention0, go_placebo, placebo_clear) -> WindowScores:
+    boxes, last, count, area, tid, valid = _tracklet_geometry(window, track_ids)
     # the model's graphs run at the Mixed_3c rate: step i <-> frame (i + 1) * stride - 1
     stride = tid.shape[0] // attention0.shape[0]
     steps = np.arange(stride - 1, tid.shape[0], stride)
     attention = tracklet_attention(attention0, tid[steps], valid[steps], track_ids)
+    attention_last = tracklet_attention(attention0[-1:], tid[steps[-1:]], valid[steps[-1:]], track_ids)
+    candidate = last == tid.shape[0] - 1
     return WindowScores(
         track_ids=track_ids, go_baseline=float(go[0]), p_stop_baseline=float(p_stop0),
         intention_prob=intention0.astype(np.float32), go_removed=go[1:].astype(np.float32),
         attention=attention, box_model=boxes, last_frame=last, frames_present=count,
+        candidate=candidate, attention_last=attention_last, hole_area=area,
+        go_placebo=np.asarray(go_placebo, np.float32), placebo_clear=np.asarray(placebo_clear, bool),
     )
+
+
+def window_candidates(window: WindowBatch, track_ids: np.ndarray) -> np.ndarray:
+    """(N,) bool: the tracklet is a valid node at the window's last frame."""
+    tid = window.node_track_id[0, -1].cpu().numpy()
+    valid = window.node_valid[0, -1].cpu().numpy()
+    return np.isin(track_ids, tid[valid])
 
 
 def _forward(model, batch: WindowBatch, device):
@@ -102,16 +156,23 @@ def score_baseline(model, window: WindowBatch, device="cpu"):
 
 @torch.inference_mode()
 def score_window_batched(model, window: WindowBatch, chunk_size: int = DEFAULT_CHUNK_SIZE,
-                         device="cpu", baseline=None) -> WindowScores:
-    """All 1 + N rows in chunks of ``chunk_size``.
+                         device="cpu", baseline=None, placebo: bool = True, seed: int = 0) -> WindowScores:
+    """All 1 + N (+ C placebo) rows in chunks of ``chunk_size``.
 
     ``baseline`` = a previous ``score_baseline`` result: row 0 is then not
     recomputed (the predicted-Stop mode computes it first to decide).
+    ``seed`` places the placebos (the score stage derives it from the window).
     """
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
     batch, track_ids = intervention_batch(window)
     track_ids_np = track_ids[1:].cpu().numpy().astype(np.int64)
+    candidate = window_candidates(window, track_ids_np)
+    placebos = candidate_placebos(window, track_ids_np, candidate, seed) if placebo else [None] * len(track_ids_np)
+    with_placebo = [i for i, pl in enumerate(placebos) if pl is not None]
+    if with_placebo:
+        boxes = torch.from_numpy(np.stack([placebos[i].boxes for i in with_placebo]))
+        batch = WindowBatch.cat([batch, remove_boxes(window.repeat(len(with_placebo)), boxes)])
     first = 1 if baseline is not None else 0
     go_parts, row0 = [], baseline
     for start in range(first, batch.batch_size, chunk_size):
@@ -120,17 +181,31 @@ def score_window_batched(model, window: WindowBatch, chunk_size: int = DEFAULT_C
             row0 = (probs[0], intention[0], attention[0])
         go_parts.append(probs[:, 0])
     go_rows = np.concatenate(go_parts) if go_parts else np.zeros(0, np.float32)
-    go = np.concatenate([[row0[0][0]], go_rows]) if first else go_rows  # (1 + N,)
-    return _finish(window, track_ids_np, go, row0[0][1], row0[1], row0[2])
+    go_all = np.concatenate([[row0[0][0]], go_rows]) if first else go_rows  # (1 + N + P,)
+    n = len(track_ids_np)
+    go_placebo = np.full(n, np.nan, np.float32)
+    go_placebo[with_placebo] = go_all[1 + n:]
+    clear = np.array([pl is not None and pl.clear for pl in placebos], bool)
+    return _finish(window, track_ids_np, go_all[:1 + n], row0[0][1], row0[1], row0[2], go_placebo, clear)
 
 
 @torch.inference_mode()
-def score_window_sequential(model, window: WindowBatch, device="cpu") -> WindowScores:
-    """Reference: one forward for the window, then one per removed tracklet."""
+def score_window_sequential(model, window: WindowBatch, device="cpu", placebo: bool = True,
+                            seed: int = 0) -> WindowScores:
+    """Reference: one forward for the window, then one per removal and one per placebo."""
     probs0, intention0, attention0 = _forward(model, window, device)
     track_ids = present_tracklets(window)
     go = [probs0[0, 0]]
     for k in track_ids:
         removed = remove_tracklet(window, torch.tensor([k], dtype=torch.int64))
         go.append(_forward(model, removed, device)[0][0, 0])
-    return _finish(window, track_ids, np.asarray(go), probs0[0, 1], intention0[0], attention0[0])
+    candidate = window_candidates(window, track_ids)
+    placebos = candidate_placebos(window, track_ids, candidate, seed) if placebo else [None] * len(track_ids)
+    go_placebo = np.full(len(track_ids), np.nan, np.float32)
+    for i, pl in enumerate(placebos):
+        if pl is not None:
+            moved = remove_boxes(window, torch.from_numpy(pl.boxes)[None])
+            go_placebo[i] = _forward(model, moved, device)[0][0, 0]
+    clear = np.array([pl is not None and pl.clear for pl in placebos], bool)
+    return _finish(window, track_ids, np.asarray(go), probs0[0, 1], intention0[0], attention0[0],
+                   go_placebo, clear)

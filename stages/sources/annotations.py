@@ -223,6 +223,24 @@ def frame_labels(events: pd.DataFrame, timestamps_ms: np.ndarray, event_fps: flo
     return intention, response, cause
 
 
+def stimulus_event_ids(events: pd.DataFrame, timestamps_ms: np.ndarray, event_fps: float) -> np.ndarray:
+    """(F,) int64 per sampled frame: the Stop/Deviate event covering it, named by its start
+    (ms, rounded) -- unique within a session and the same in every clip; -1 outside events.
+
+    Coverage and overlap follow `frame_labels` exactly (the later-starting event wins), so a
+    frame has an event id exactly when its response is Stop.
+    """
+    ts = np.asarray(timestamps_ms, dtype=np.float64)
+    ann_frame = np.round(ts * event_fps / 1000.0).astype(np.int64)
+    out = np.full(len(ts), -1, dtype=np.int64)
+    ev = events[events["layer"] == L.LAYER_STIMULUS].sort_values("start_ms", kind="stable")
+    for s, e in zip(ev["start_ms"], ev["end_ms"]):
+        f0 = int(float(s) * event_fps / 1000.0 + 1e-6)
+        f1 = int(float(e) * event_fps / 1000.0 + 1e-6)
+        out[(ann_frame >= f0) & (ann_frame <= f1)] = int(round(float(s)))
+    return out
+
+
 def risk_boxes_for(path: str | None, session: str, trust_pickle: bool = False) -> pd.DataFrame:
     """Risk-object boxes of one session: frame, x1, y1, x2, y2, cause, track_id."""
     cols = ["frame", "x1", "y1", "x2", "y2", "cause", "track_id"]

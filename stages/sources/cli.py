@@ -3,9 +3,13 @@
 Design note.  Counts come from the current `labels` artifacts (read through
 pipeline.api.Project, never from the store's paths): one count per window,
 i.e. per labelled last frame, which is how the paper counts "annotated
-frames".  Rows Train and Test1 give intention x class counts plus Stop / Go;
-Test2 rows are split by cause, plus All.  Windows without labels (a `videos`
-source without a labels table) are counted on a separate line.
+frames".  Rows Train, Val and Test1 (window split train / val / test1) give
+intention x class counts plus Stop / Go; Test2 rows are the `test2` windows
+of the test sessions, split by cause, plus All.  A line under the table gives
+the totals of the three Test2 sets (schemas.labels.TEST2_SETS); a windows
+table written before a set's column existed counts as holding none of it.
+Windows without labels (a `videos` source without a labels table) are
+counted on a separate line.
 """
 from __future__ import annotations
 
@@ -25,14 +29,24 @@ def _counts(w: pd.DataFrame) -> list[int]:
                      int((w[LS.COL_RESPONSE] == LS.RESPONSE_GO).sum())]
 
 
+def _flag(w: pd.DataFrame, col: str) -> pd.Series:
+    """A bool column of the windows table; absent (an older labels artifact) = all False."""
+    return w[col].fillna(False).astype(bool) if col in w else pd.Series(False, index=w.index)
+
+
+def _test2_windows(labelled: pd.DataFrame, col: str = LS.COL_TEST2) -> pd.DataFrame:
+    """Windows of the test sessions in one Test2 set (val windows carry the flags too)."""
+    return labelled[(labelled[LS.COL_SPLIT] == LS.SPLIT_TEST1) & _flag(labelled, col)]
+
+
 def stats_frame(windows: pd.DataFrame) -> pd.DataFrame:
     """Table 1 as a DataFrame indexed by (set, cause) with COLUMNS."""
     labelled = windows[windows[LS.COL_RESPONSE] >= 0]
     rows, index = [], []
-    for split, name in (("train", "Train"), ("test1", "Test1")):
+    for split, name in ((LS.SPLIT_TRAIN, "Train"), (LS.SPLIT_VAL, "Val"), (LS.SPLIT_TEST1, "Test1")):
         rows.append(_counts(labelled[labelled[LS.COL_SPLIT] == split]))
         index.append((name, ""))
-    t2 = labelled[labelled[LS.COL_TEST2].astype(bool)]
+    t2 = _test2_windows(labelled)
     for cause in L.TEST2_CAUSES:
         rows.append(_counts(t2[t2[LS.COL_CAUSE] == cause]))
         index.append(("Test2", cause.title()))
@@ -41,7 +55,14 @@ def stats_frame(windows: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=list(COLUMNS), index=pd.MultiIndex.from_tuples(index, names=["set", "cause"]))
 
 
-def format_stats(frame: pd.DataFrame, title: str, unlabelled: int = 0) -> str:
+def totals_of_test2_sets(windows: pd.DataFrame) -> dict[str, int]:
+    """Test2 set name -> windows of the test sessions in it (schemas.labels.TEST2_SETS)."""
+    labelled = windows[windows[LS.COL_RESPONSE] >= 0]
+    return {name: len(_test2_windows(labelled, col)) for name, col in LS.TEST2_SETS.items()}
+
+
+def format_stats(frame: pd.DataFrame, title: str, unlabelled: int = 0,
+                 totals: dict[str, int] | None = None) -> str:
     cells = [[s, c] + ["/" if v == 0 and s == "Test2" else f"{v:,}" for v in row]
              for (s, c), row in zip(frame.index, frame.values.tolist())]
     header = ["set", "cause"] + list(COLUMNS)
@@ -50,6 +71,9 @@ def format_stats(frame: pd.DataFrame, title: str, unlabelled: int = 0) -> str:
     out = [title, line(header), line(["-" * w for w in widths])] + [line(r) for r in cells]
     out.append("Intention: " + ", ".join(f"({a}) {n}" for a, n in zip(ABBREV, L.INTENTION_CLASSES))
                + ". Response: (STP) stop, (G) go. Counts are windows (their last frame).")
+    if totals is not None:
+        out.append("Test2 sets (test sessions): " + ", ".join(f"{n} {v:,}" for n, v in totals.items())
+                   + "; Test2 rows above are `test2` (one window per stop event and risk object).")
     if unlabelled:
         out.append(f"{unlabelled:,} windows without labels (not counted).")
     return "\n".join(out)
@@ -85,7 +109,8 @@ def stats_command(catalog_path: str, source: str | None) -> None:
     by_source, missing = collect_windows(project, source)
     for name, windows in sorted(by_source.items()):
         unl = int((windows[LS.COL_RESPONSE] < 0).sum())
-        click.echo(format_stats(stats_frame(windows), f"source {name!r}: {len(windows):,} windows", unl))
+        click.echo(format_stats(stats_frame(windows), f"source {name!r}: {len(windows):,} windows", unl,
+                                totals_of_test2_sets(windows)))
         click.echo("")
     if missing:
         click.echo(f"{len(missing)} clip(s) have no current labels artifact (e.g. {missing[0]}); "

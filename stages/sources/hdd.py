@@ -6,8 +6,10 @@ catalog key with a default from schemas/hdd_layout.py.  Listing a release:
 1. find session folders (``session_glob`` under ``root``); the session id is
    the first 12 digits of the folder name (``2017-06-06-16-47-..`` ->
    ``201706061647``), else the sanitised folder name;
-2. assign splits from the session lists (``splits: {train: file, test: file}``
-   or ``train_sessions`` / ``test_sessions``); sessions in no list are skipped;
+2. assign splits from the session lists (``splits: {train: file, val: file,
+   test: file}`` or ``train_sessions`` / ``val_sessions`` / ``test_sessions``);
+   the default ``<root>/splits/val.txt`` is optional (none = no validation
+   split), a session in two lists is an error, sessions in no list are skipped;
 3. probe each session's video once (cached in env.cache by file identity), build
    its ms timeline (timestamps.csv, else PTS, else index/fps), sample it at
    ``sample_fps`` with the shared rule and cut it into clips.
@@ -17,9 +19,9 @@ meta carries the error, so that one bad file fails one clip, not the listing.
 Relative paths given in the catalog resolve against the catalog's folder;
 defaults resolve against ``root``.  A clip's media identity hashes the source
 kind, the sampling params, the video's and timestamps' identities and the clip
-bounds; its "labels" facet adds the annotation files, event maps and split, so
-editing the annotations re-runs `labels` (and what reads it) but never the
-perception caches.
+bounds; its "labels" facet adds the annotation files, the CAN table (the labels
+read ego speed from it), event maps and split, so editing them re-runs `labels`
+(and what reads it) but never the perception caches.
 """
 from __future__ import annotations
 
@@ -48,12 +50,14 @@ class HddParams:
     video_glob: str = L.VIDEO_GLOB
     timestamps_file: str = L.TIMESTAMPS_FILE
     calibration_file: str = L.CALIBRATION_FILE
+    can_file: str = L.CAN_FILE  # per session, optional: ego speed for the labels
     # None -> <root>/annotations/events.parquet|.csv, <root>/annotations/eaf, risk_boxes.parquet|.csv if present
     events: str | None = field(default=None, metadata={"path": "file"})
     eaf_dir: str | None = field(default=None, metadata={"path": "dir"})
     risk_boxes: str | None = field(default=None, metadata={"path": "file"})
-    splits: Mapping[str, str] | None = None  # split -> session list file; None -> <root>/splits/*.txt
+    splits: Mapping[str, str] | None = None  # train/val/test -> session list file; None -> <root>/splits/*.txt
     train_sessions: tuple[str, ...] | None = None
+    val_sessions: tuple[str, ...] | None = None
     test_sessions: tuple[str, ...] | None = None
     goal_events: Mapping[int, str] | None = None
     cause_events: Mapping[int, str] | None = None
@@ -114,27 +118,41 @@ class ReleaseReader:
         return path
 
     def splits(self) -> dict[str, str]:
-        """session id -> 'train' | 'test'."""
+        """session id -> 'train' | 'val' | 'test'."""
         p = self.p
-        out: dict[str, str] = {}
-        if p.train_sessions is not None or p.test_sessions is not None:
-            for split, ids in (("train", p.train_sessions or ()), ("test", p.test_sessions or ())):
-                for s in ids:
-                    out[C.validate_id(str(s), "session id")] = split
-            return out
-        files = dict(p.splits) if p.splits is not None else None
-        if files is None:
-            files = {k: os.path.join(self.root, v) for k, v in L.SPLIT_FILES.items()}
-            for split, path in files.items():
-                if not os.path.isfile(path):
-                    raise CatalogError(self.env.name, "splits", f"session list for {split!r} not found: {path}",
-                                       "give `splits: {train: FILE, test: FILE}` or train_sessions/test_sessions")
+        if p.train_sessions is not None or p.val_sessions is not None or p.test_sessions is not None:
+            key = "train_sessions/val_sessions/test_sessions"
+            lists = {split: [C.validate_id(str(s), "session id") for s in ids or ()]
+                     for split, ids in (("train", p.train_sessions), ("val", p.val_sessions),
+                                        ("test", p.test_sessions))}
+            where = {split: f"{split}_sessions" for split in lists}
         else:
-            files = {k: self._given(f"splits.{k}", v) for k, v in files.items()}
-        for split, path in files.items():
-            if split not in ("train", "test"):
-                raise CatalogError(self.env.name, "splits", f"unknown split {split!r}", "use train and test")
-            for s in _read_list(path):
+            key = "splits"
+            if p.splits is None:
+                files = {}
+                for split, rel in L.SPLIT_FILES.items():
+                    path = os.path.join(self.root, rel)
+                    if os.path.isfile(path):
+                        files[split] = path
+                    elif split not in L.OPTIONAL_SPLITS:
+                        raise CatalogError(self.env.name, "splits", f"session list for {split!r} not found: {path}",
+                                           "give `splits: {train: FILE, val: FILE, test: FILE}` (val optional) "
+                                           "or train_sessions/val_sessions/test_sessions")
+            else:
+                unknown = sorted(str(k) for k in p.splits if k not in L.SPLIT_FILES)
+                if unknown:
+                    raise CatalogError(self.env.name, "splits", f"unknown split {unknown[0]!r}",
+                                       "use train, val and test")
+                files = {k: self._given(f"splits.{k}", v) for k, v in p.splits.items()}
+            lists = {split: _read_list(path) for split, path in files.items()}
+            where = dict(files)
+        out: dict[str, str] = {}
+        for split in L.SPLIT_FILES:  # train, val, test
+            for s in lists.get(split, ()):
+                if out.get(s, split) != split:
+                    raise CatalogError(self.env.name, key,
+                                       f"session {s} is in two splits, {out[s]!r} ({where[out[s]]}) and "
+                                       f"{split!r} ({where[split]})", "a session belongs to one split only")
                 out[s] = split
         return out
 
@@ -189,9 +207,11 @@ class ReleaseReader:
         gt = os.path.join(self.root, L.GROUND_TRUTH_DIR, sid) if self.ground_truth else None
         gt = gt if gt and os.path.isdir(gt) else None
         cf = os.path.join(gt, "counterfactual.parquet") if gt else None
+        can = os.path.join(folder, p.can_file)
+        can = can if os.path.isfile(can) else None
         base = {
             "kind": self.kind, "session_dir": folder, "timestamps": ts_file,
-            "calibration": calib if os.path.isfile(calib) else None,
+            "calibration": calib if os.path.isfile(calib) else None, "can": can,
             "ground_truth_dir": gt,
             "annotations": {"events": events, "eaf": eaf, "risk_boxes": risk,
                             "counterfactual": cf if cf and os.path.isfile(cf) else None,
@@ -202,6 +222,7 @@ class ReleaseReader:
                  "params": {"sample_fps": p.sample_fps, "window": p.window, "clip_seconds": p.clip_seconds},
                  "timestamps": env.file_identity(ts_file) if ts_file else None}
         labels = {**shared_ids, "eaf": env.file_identity(eaf) if eaf else None,
+                  "can": env.file_identity(can) if can else None,
                   "event_fps": p.event_fps, "maps": json_maps}
         videos = sorted(glob.glob(os.path.join(folder, p.video_glob)))
         if not videos:

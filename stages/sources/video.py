@@ -180,6 +180,21 @@ def read_timestamps_csv(path: str) -> tuple[np.ndarray, np.ndarray]:
     return frame[ok].astype(np.int64), ts[ok]
 
 
+def timeline_from_csv(timestamps_csv: str, n_frames: int, fps: float) -> np.ndarray | None:
+    """The timestamps.csv branch of `timeline_ms` (None when the CSV holds no usable row)."""
+    frame, ts = read_timestamps_csv(timestamps_csv)
+    keep = (frame >= 0) & (frame < n_frames)
+    frame, ts = frame[keep], ts[keep]
+    if len(frame) < 1:
+        return None
+    order = np.argsort(frame, kind="stable")
+    frame, ts = frame[order], ts[order]
+    if np.any(np.diff(ts) < 0):
+        raise VideoError(f"{timestamps_csv}: timestamps are not non-decreasing in frame order")
+    out = _interpolate(frame.astype(np.float64), ts, int(n_frames), 1000.0 / float(fps))
+    return out - out[0]
+
+
 def timeline_ms(pr: Probe, timestamps_csv: str | None = None) -> np.ndarray:
     """(n_frames,) float64 ms per source frame, relative to frame 0, non-decreasing.
 
@@ -190,16 +205,9 @@ def timeline_ms(pr: Probe, timestamps_csv: str | None = None) -> np.ndarray:
     n = pr.n_frames
     step_ms = 1000.0 / pr.fps
     if timestamps_csv:
-        frame, ts = read_timestamps_csv(timestamps_csv)
-        keep = (frame >= 0) & (frame < n)
-        frame, ts = frame[keep], ts[keep]
-        if len(frame) >= 1:
-            order = np.argsort(frame, kind="stable")
-            frame, ts = frame[order], ts[order]
-            if np.any(np.diff(ts) < 0):
-                raise VideoError(f"{timestamps_csv}: timestamps are not non-decreasing in frame order")
-            out = _interpolate(frame.astype(np.float64), ts, n, step_ms)
-            return out - out[0]
+        out = timeline_from_csv(timestamps_csv, n, pr.fps)
+        if out is not None:
+            return out
     if pr.pts0 is not None:
         if pr.pts_step is not None:
             return np.arange(n, dtype=np.float64) * (pr.pts_step * pr.time_base * 1000.0)

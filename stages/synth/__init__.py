@@ -42,6 +42,7 @@ class SynthParams:
     fps: float = 30.0
     duration: float = 60.0               # seconds per session
     test_fraction: float = 0.3
+    val_fraction: float = 0.1            # share of all sessions held out for validation / tuning
     hfov_deg: float = 80.0
     camera_height_m: float = 1.45
     pitch_deg: float = 1.5               # camera tilted down
@@ -61,6 +62,9 @@ class SynthParams:
             raise ValueError(f"SynthParams.fps and duration must be > 0; got {self.fps}, {self.duration}")
         if not 0.0 <= self.test_fraction < 1.0:
             raise ValueError(f"SynthParams.test_fraction must be in [0, 1); got {self.test_fraction}")
+        if not self.val_fraction >= 0.0 or not self.test_fraction + self.val_fraction < 1.0:
+            raise ValueError(f"SynthParams.val_fraction must be >= 0 with test_fraction + val_fraction < 1; "
+                             f"got val_fraction={self.val_fraction}, test_fraction={self.test_fraction}")
 
 
 def session_infos(params: SynthParams):
@@ -77,13 +81,29 @@ def session_infos(params: SynthParams):
     return out
 
 
+def _spread(ids: list[str], n: int) -> list[str]:
+    """n of ids, evenly spread (the scenario cycles rotate with the index)."""
+    picks = sorted({int((q + 0.5) * len(ids) / n) for q in range(n)}) if n else []
+    return [ids[p] for p in picks]
+
+
 def test_sessions(params: SynthParams, ids: list[str]) -> list[str]:
-    """Evenly spread test sessions (the scenario cycles rotate with the index)."""
+    """Evenly spread test sessions; with test_fraction > 0 at least one, and one left over."""
     n_test = int(round(len(ids) * params.test_fraction))
     if params.test_fraction > 0 and len(ids) > 1:
         n_test = min(max(n_test, 1), len(ids) - 1)
-    picks = sorted({int((q + 0.5) * len(ids) / n_test) for q in range(n_test)}) if n_test else []
-    return [ids[p] for p in picks]
+    return _spread(ids, n_test)
+
+
+def val_sessions(params: SynthParams, ids: list[str]) -> list[str]:
+    """Evenly spread validation sessions among the non-test ones (val_fraction of all sessions);
+    with val_fraction > 0 and at least two non-test sessions, at least one val and one train."""
+    test = set(test_sessions(params, ids))
+    rest = [i for i in ids if i not in test]
+    n_val = int(round(len(ids) * params.val_fraction))
+    if params.val_fraction > 0 and len(rest) > 1:
+        n_val = max(n_val, 1)
+    return _spread(rest, min(n_val, max(len(rest) - 1, 0)))
 
 
 def _params_json(params: SynthParams) -> dict:
@@ -142,12 +162,15 @@ def generate(out_dir: str, params: SynthParams) -> dict:
     write_parquet(events, os.path.join(tmp, HL.EVENTS_FILE))
     write_parquet(risk, os.path.join(tmp, HL.RISK_BOXES_FILE))
     ids = [i.session_id for i in infos]
+    # the split is decided here, after the sessions are written: no session's content depends on it
     test = test_sessions(params, ids)
-    train = [i for i in ids if i not in test]
-    for name, lst in (("train", train), ("test", test)):
+    val = val_sessions(params, ids)
+    train = [i for i in ids if i not in test and i not in val]
+    for name, lst in (("train", train), ("val", val), ("test", test)):
         with open(os.path.join(tmp, HL.SPLIT_FILES[name]), "w") as fh:
             fh.write("".join(f"{x}\n" for x in lst))
-    summary = {"params": _params_json(params), "sessions": len(ids), "train": len(train), "test": len(test),
+    summary = {"params": _params_json(params), "sessions": len(ids), "train": len(train), "val": len(val),
+               "test": len(test),
                "frames": int(sum(r["frames"] for r in results)), "events": int(len(events)),
                "risk_boxes": int(len(risk)), "schema_version": S.SCHEMA_VERSION}
     with open(os.path.join(tmp, S.SUMMARY_FILE), "w") as fh:

@@ -144,6 +144,8 @@ def fabricate_clip(root: str, clip_id: str, n_frames: int = 40, size: int = 224,
     graphs.write_array(GS.NODE_TRACK_ID, track)
     graphs.write_array(GS.NODE_VALID, valid)
     graphs.write_array(GS.NODE_BOX, box)
+    graphs.write_array(GS.NODE_POS, np.broadcast_to(np.arange(n, dtype=np.float32)[None, :, None],
+                                                    (n_frames, n, 3)).copy())
     graphs.write_array(GS.THING_ADJ, adj)
     graphs.write_array(GS.STUFF_MASK, stuff_mask)
     graphs.write_array(GS.STUFF_ADJ, stuff_adj)

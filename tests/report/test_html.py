@@ -10,18 +10,18 @@ from schemas import labels as LB
 from schemas import scores as SC
 from stages.evaluate import compute_tables
 from stages.report import html as H
-from tests.stages.test_evaluate import _risk_rows, _window
+from tests.stages.evalrows import risk_rows, window_row
 
 
 def _inputs():
-    windows = pd.DataFrame([_window("c1", 200, "crossing pedestrian", (0, 0, 100, 100)),
-                            _window("c1", 300, "congestion", (200, 0, 300, 100))])
+    windows = pd.DataFrame([window_row("c1", 200, "crossing pedestrian", (0, 0, 100, 100)),
+                            window_row("c1", 300, "congestion", (200, 0, 300, 100))])
     tracks = {1: (0, 0, 100, 100), 2: (200, 0, 300, 100), 3: (0, 0, 60, 100)}
-    risk = pd.DataFrame(_risk_rows("c1", 200, tracks, [0.9, 0.1, 0.3], [0.1, 0.2, 0.7])
-                        + _risk_rows("c1", 300, tracks, [0.8, 0.5, 0.1], [0.1, 0.9, 0.0]))
+    risk = pd.DataFrame(risk_rows("c1", 200, tracks, [0.9, 0.1, 0.3], [0.1, 0.2, 0.7])
+                        + risk_rows("c1", 300, tracks, [0.8, 0.5, 0.1], [0.1, 0.9, 0.0]))
     rng = np.random.default_rng(0)
     p_go = rng.random(40)
-    preds = pd.DataFrame({SC.COL_SPLIT: "test1", SC.COL_RESPONSE: (p_go + rng.normal(0, 0.3, 40) < 0.5).astype(int),
+    preds = pd.DataFrame({SC.COL_CLIP_ID: "t", SC.COL_WINDOW_END_FRAME: np.arange(40), SC.COL_SPLIT: "test1", SC.COL_RESPONSE: (p_go + rng.normal(0, 0.3, 40) < 0.5).astype(int),
                           SC.COL_P_GO: p_go, SC.COL_P_STOP: 1 - p_go,
                           SC.COL_INTENTION: rng.integers(0, 12, 40),
                           SC.COL_INTENTION_PROB: list(rng.dirichlet(np.ones(12), 40))})
@@ -53,8 +53,12 @@ def test_report_has_every_table_and_figure():
     assert len(embedded) == len(expected)
     assert base64.b64decode(embedded[0])[:4] == b"\x89PNG"
     assert got == [("c1", 20), ("c1", 30)]
-    # the Tables 4/5 layout: one row per method, scenario column groups
-    layout = H.droid_paper_layout(tables[EV.DROID_TABLE])
+    # Table 4 blocks per scenario, with n and intervals; a scenario without frames shows "—"
+    assert 'id="table-droid_metrics-congestion"' in doc and "crossing vehicle: n = 0 frames" in doc
+    # the Table 4 layout of one set: one row per method, scenario column groups
+    droid = tables[EV.DROID_TABLE]
+    layout = H.droid_paper_layout(droid[(droid[EV.COL_SPLIT] == EV.SPLIT_TEST) & (droid[EV.COL_SET] == "test2_dense")
+                                        & (droid[EV.COL_SUBSET] == EV.SUBSET_ALL)])
     assert list(layout[EV.COL_METHOD]) == list(SC.METHODS)
     assert "congestion mAcc" in layout.columns and "all Acc@0.5" in layout.columns
 
@@ -71,7 +75,7 @@ def test_report_without_frames_or_test2_still_renders():
 def test_sample_windows_are_evenly_spaced_and_deterministic():
     rows = []
     for f in range(10):
-        rows += _risk_rows("c1", 100 * f, {1: (0, 0, 1, 1)}, [0.5], [0.5])
+        rows += risk_rows("c1", 100 * f, {1: (0, 0, 1, 1)}, [0.5], [0.5])
     risk = pd.DataFrame(rows)
     picks = H.sample_windows(risk, 3)
     assert picks == [("c1", 0), ("c1", 400), ("c1", 900)]  # linspace 0, 4.5, 9 rounds half to even

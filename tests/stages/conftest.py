@@ -5,10 +5,11 @@ config with its preset schedule) -> score -> evaluate, through
 `Project.from_dict(...).run(scheduler="sync")`.  Built once per test session
 (about 6 minutes on 2 cores), so the expensive part of CI is paid once.
 
-Why 24 sessions of 20 s rather than fewer, longer ones: held-out accuracy needs
+Why 26 sessions of 20 s rather than fewer, longer ones: held-out accuracy needs
 many different scenes to train on.  On 8 sessions of 30 s the tiny model fits
 the train windows (accuracy 0.81) but is at chance on the held-out sessions; on
-24 x 20 s (697 train windows, 287 held-out in 6 unseen sessions) it generalises.
+24 x 20 s (18 train sessions) it generalises.  26 sessions keep 18 for training
+beside 2 validation and 6 test sessions.
 """
 from __future__ import annotations
 
@@ -18,7 +19,8 @@ from pathlib import Path
 
 import pytest
 
-E2E_SYNTH = {"kind": "synth", "sessions": 24, "seed": 0, "size": [320, 180], "fps": 10, "duration": 20}
+E2E_SYNTH = {"kind": "synth", "sessions": 26, "seed": 0, "size": [320, 180], "fps": 10, "duration": 20,
+             "test_fraction": 0.25, "val_fraction": 0.08}
 # the `tiny` preset (60 + 150 steps of 8 windows); one DataLoader worker process
 E2E_TRAIN = {"config": "tiny", "num_workers": 1}
 
@@ -32,7 +34,7 @@ def e2e_catalog(root: Path) -> dict:
             "tracks": {"backend": "sim"}, "segmentation": {"backend": "sim"}, "depth": {"backend": "sim"},
             "unproject": {"params": {"position": "center"}}, "graphs": {},
             "train": {"device": "cpu", "params": dict(E2E_TRAIN)},
-            "score": {"params": {"chunk_size": 8}},
+            "score": {"params": {"chunk_size": 8, "windows": "test2_dense", "frame_stride": 9}},
             "evaluate": {"params": {"samples": 3}},
         },
     }

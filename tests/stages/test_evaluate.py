@@ -1,4 +1,6 @@
-"""Evaluate-stage table functions on hand-made score/label tables."""
+"""Evaluate-stage tables on hand-made score/label tables (expected values worked out by hand)."""
+import os
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -6,113 +8,205 @@ import pytest
 from schemas import evaluation as EV
 from schemas import labels as LB
 from schemas import scores as SC
-from stages.evaluate import agreement_table, compute_tables, confusion_table, droid_picks, response_table
+from schemas.hdd_layout import TEST2_CAUSES
+from stages.evaluate import (
+    EvaluateParams,
+    agreement_table,
+    compute_tables,
+    confusion_table,
+    frame_results,
+    response_table,
+    set_frames,
+)
+from tests.stages.evalrows import prediction_rows, risk_rows, window_row
 
-
-def _window(clip, end_frame, cause, box, test2=True, response=1):
-    return {LB.COL_SESSION: "s", LB.COL_CLIP_ID: clip, LB.COL_WINDOW_END_IDX: end_frame // 10,
-            LB.COL_WINDOW_END_FRAME: end_frame, LB.COL_TIMESTAMP_MS: end_frame * 33, LB.COL_INTENTION: 1,
-            LB.COL_RESPONSE: response, LB.COL_CAUSE: cause, LB.COL_SPLIT: "test1", LB.COL_TEST2: test2,
-            **dict(zip(LB.RISK_BOX, box)), LB.COL_RISK_TRACK_ID: -1}
-
-
-def _risk_rows(clip, end_frame, tracks, go_removed, attention, go_baseline=0.2):
-    """tracks: {track_id: box}; causation ranks by go_removed, correlation by attention, random by track order."""
-    rows = []
-    tids = list(tracks)
-    for method, scores in ((SC.METHOD_CAUSATION, go_removed), (SC.METHOD_CORRELATION, attention),
-                           (SC.METHOD_RANDOM, list(range(len(tids), 0, -1)))):
-        order = np.argsort(-np.asarray(scores, float), kind="stable")
-        rank = np.empty(len(tids), int)
-        rank[order] = np.arange(1, len(tids) + 1)
-        for k, tid in enumerate(tids):
-            rows.append({SC.COL_CLIP_ID: clip, SC.COL_WINDOW_END_FRAME: end_frame, SC.COL_TRACK_ID: tid,
-                         **dict(zip(SC.BOX, tracks[tid])), SC.COL_GO_BASELINE: go_baseline,
-                         SC.COL_GO_REMOVED: go_removed[k], SC.COL_RISK_SCORE: float(scores[k]),
-                         SC.COL_RANK: int(rank[k]), SC.COL_METHOD: method, SC.COL_TEST2: True,
-                         SC.COL_WINDOW_END_IDX: end_frame // 10})
-    return rows
+GT_A = (0, 0, 100, 100)
+GT_B = (200, 0, 300, 100)
 
 
 @pytest.fixture
 def tables():
-    gt_a = (0, 0, 100, 100)
+    """Four test2 frames of three events (+ excluded windows, + one val frame):
+    W200 crossing pedestrian: causation right (IoU 1); correlation picks an IoU of exactly 0.5.
+    W300 congestion: causation wrong; correlation's favourite (track 2, the GT) is no
+         candidate, so its pick is track 1 (wrong); no candidate matches: ceiling 0.
+    W400 parked vehicle: not scored -> a miss for every method; no candidates.
+    W700 congestion, same event as W300: causation picks IoU 1/3 (wrong), correlation IoU 1."""
     windows = pd.DataFrame([
-        _window("c1", 200, "crossing pedestrian", gt_a),
-        _window("c1", 300, "congestion", (200, 0, 300, 100)),
-        _window("c1", 400, "parked vehicle", (0, 0, 50, 50)),      # no tracklet scored -> miss
-        _window("c1", 500, "sign", gt_a),                          # not one of the four scenarios
-        _window("c1", 600, "congestion", (np.nan,) * 4),           # no GT box
+        window_row("c1", 200, "crossing pedestrian", GT_A, event=1000),
+        window_row("c1", 300, "congestion", GT_B, event=2000),
+        window_row("c1", 400, "parked vehicle", (0, 0, 50, 50), event=3000),
+        window_row("c1", 500, "sign", GT_A, event=4000),                  # not one of the four scenarios
+        window_row("c1", 600, "congestion", (np.nan,) * 4, event=5000),  # no GT box
+        window_row("c1", 700, "congestion", GT_B, event=2000),
+        window_row("c1", 800, "congestion", GT_B, event=6000, test2=False, mid=False, dense=True),
+        window_row("v1", 200, "crossing pedestrian", GT_A, event=1000, split=LB.SPLIT_VAL, session="v"),
     ])
-    tracks = {1: (0, 0, 100, 100), 2: (200, 0, 300, 100), 3: (0, 0, 60, 100)}
     risk = pd.DataFrame(
-        # window 200: causation picks 1 (GT, IoU 1), correlation picks 3 (IoU 0.6)
-        _risk_rows("c1", 200, tracks, [0.9, 0.1, 0.3], [0.1, 0.2, 0.7])
-        # window 300: causation picks 1 (wrong), correlation picks 2 (right)
-        + _risk_rows("c1", 300, tracks, [0.8, 0.5, 0.1], [0.1, 0.9, 0.0]))
-    return risk, windows
+        risk_rows("c1", 200, {1: GT_A, 2: GT_B, 3: (0, 0, 50, 100)}, [0.9, 0.1, 0.3], [0.1, 0.2, 0.7])
+        + risk_rows("c1", 300, {1: GT_A, 2: GT_B, 3: (0, 0, 60, 100)}, [0.8, 0.5, 0.1], [0.1, 0.9, 0.0],
+                    candidate=[True, False, True])
+        + risk_rows("c1", 700, {4: GT_B, 5: (250, 0, 350, 100)}, [0.3, 0.6], [0.7, 0.2], go_baseline=0.7)
+        + risk_rows("v1", 200, {1: GT_A}, [0.9], [0.1], split=LB.SPLIT_VAL))
+    preds = pd.DataFrame(prediction_rows([("c1", 200, 0.2), ("c1", 300, 0.2), ("c1", 400, 0.3),
+                                          ("c1", 700, 0.7)]))
+    return risk, windows, preds
 
 
-def test_droid_picks_count_missing_windows_as_misses(tables):
-    risk, windows = tables
-    picks = droid_picks(risk, windows)
-    assert len(picks) == 3 * len(SC.METHODS)  # only the three evaluable Test2 windows
-    cau = picks[picks[EV.COL_METHOD] == SC.METHOD_CAUSATION].set_index(LB.COL_WINDOW_END_FRAME)
-    assert cau.loc[200, "iou"] == pytest.approx(1.0)
-    assert cau.loc[300, "iou"] == 0.0
-    assert cau.loc[400, "iou"] == 0.0 and not cau.loc[400, "picked"]
+def _droid(tables, **where):
+    risk, windows, preds = tables
+    out = compute_tables(risk, preds, windows, None, "droid", EvaluateParams(bootstrap=200))
+    d = out[EV.DROID_TABLE]
+    for k, v in {"split": EV.SPLIT_TEST, "set": EV.SET_DEFAULT, "subset": EV.SUBSET_ALL, **where}.items():
+        d = d[d[k] == v]
+    return d.set_index([EV.COL_METHOD, EV.COL_SCENARIO]), out
 
 
-def test_droid_table_per_scenario(tables):
-    risk, windows = tables
-    out = compute_tables(risk, pd.DataFrame(columns=list(SC.PREDICTIONS_COLUMNS)), windows, None, "droid")
-    droid = out[EV.DROID_TABLE].set_index([EV.COL_METHOD, EV.COL_SCENARIO])
-    assert droid.loc[(SC.METHOD_CAUSATION, "crossing pedestrian"), EV.COL_MACC] == 1.0
-    assert droid.loc[(SC.METHOD_CAUSATION, "congestion"), EV.COL_ACC_50] == 0.0
-    # correlation: window 200 IoU 0.6 (correct at 0.5, 0.55 only), window 300 IoU 1
-    assert droid.loc[(SC.METHOD_CORRELATION, "crossing pedestrian"), EV.COL_MACC] == pytest.approx(0.2)
-    assert droid.loc[(SC.METHOD_CORRELATION, "congestion"), EV.COL_ACC_75] == 1.0
-    assert droid.loc[(SC.METHOD_CAUSATION, EV.SCENARIO_ALL), EV.COL_WINDOWS] == 3
-    assert droid.loc[(SC.METHOD_CAUSATION, EV.SCENARIO_ALL), EV.COL_ACC_50] == pytest.approx(1 / 3)
-    assert np.isnan(droid.loc[(SC.METHOD_RANDOM, "crossing vehicle"), EV.COL_MACC])
-    curves = out[EV.DROID_CURVE_TABLE]
-    assert len(curves) == len(SC.METHODS) * 5 * 10
+def test_set_frames_select_split_set_cause_and_box(tables):
+    _, windows, _ = tables
+    test2 = set_frames(windows, EV.SPLIT_TEST, "test2")
+    assert list(test2[LB.COL_WINDOW_END_FRAME]) == [200, 300, 400, 700]
+    assert test2["event_key"].nunique() == 3  # 300 and 700 are one event
+    assert list(set_frames(windows, EV.SPLIT_TEST, "test2_dense")[LB.COL_WINDOW_END_FRAME]) == [200, 300, 400,
+                                                                                                700, 800]
+    assert list(set_frames(windows, EV.SPLIT_VAL, "test2")[LB.COL_CLIP_ID]) == ["v1"]
+
+
+def test_accuracy_counts_misses_and_uses_strictly_greater_iou(tables):
+    d, _ = _droid(tables)
+    cau, cor = SC.METHOD_CAUSATION, SC.METHOD_CORRELATION
+    assert d.loc[(cau, "all"), EV.COL_WINDOWS] == 4 and d.loc[(cau, "all"), EV.COL_EVENTS] == 3
+    assert d.loc[(cau, "all"), EV.COL_ACC_50] == pytest.approx(0.25)   # only W200
+    assert d.loc[(cau, "all"), EV.COL_MACC] == pytest.approx(0.25)
+    # correlation: W200 IoU exactly 0.5 is wrong at 0.5; W700 IoU 1 right everywhere
+    assert d.loc[(cor, "crossing pedestrian"), EV.COL_ACC_50] == 0.0
+    assert d.loc[(cor, "congestion"), EV.COL_MACC] == pytest.approx(0.5)
+    assert d.loc[(cau, "congestion"), EV.COL_MACC] == 0.0
+    assert d.loc[(cau, "parked vehicle"), EV.COL_MACC] == 0.0 and d.loc[(cau, "parked vehicle"), EV.COL_WINDOWS] == 1
+    # a scenario without frames is undefined, never 0
+    assert d.loc[(cau, "crossing vehicle"), EV.COL_WINDOWS] == 0
+    assert np.isnan(d.loc[(cau, "crossing vehicle"), EV.COL_MACC])
+
+
+def test_ceiling_chance_candidates_and_normalised_score(tables):
+    d, _ = _droid(tables)
+    cau, cor = SC.METHOD_CAUSATION, SC.METHOD_CORRELATION
+    cong = d.loc[(cor, "congestion")]
+    # W300: candidates 1, 3 both miss -> ceiling 0, chance 0; W700: 4 hits, 5 misses -> ceiling 1, chance 1/2
+    assert cong["ceiling_macc"] == pytest.approx(0.5) and cong["chance_macc"] == pytest.approx(0.25)
+    assert cong["norm_macc"] == pytest.approx(1.0)                       # (0.5 - 0.25) / (0.5 - 0.25)
+    assert d.loc[(cau, "congestion"), "norm_macc"] == pytest.approx(-1.0)  # (0 - 0.25) / 0.25
+    ped = d.loc[(cau, "crossing pedestrian")]
+    # W200 candidates IoU 1, 0, 0.5: ceiling 1, chance 1/3 at every threshold
+    assert ped["ceiling_50"] == 1.0 and ped["chance_75"] == pytest.approx(1 / 3)
+    assert np.isnan(d.loc[(cau, "parked vehicle"), "norm_macc"])          # ceiling = chance = 0
+    assert d.loc[(cau, "all"), EV.COL_CANDIDATES] == pytest.approx((3 + 2 + 0 + 2) / 4)
+
+
+def test_predicted_stop_subset_uses_the_models_own_prediction(tables):
+    d, _ = _droid(tables, subset=EV.SUBSET_PREDICTED_STOP)
+    # P(go) 0.2, 0.2, 0.3 (prediction table, W400 unscored), 0.7 -> W700 leaves
+    assert d.loc[(SC.METHOD_CAUSATION, "all"), EV.COL_WINDOWS] == 3
+    assert d.loc[(SC.METHOD_CAUSATION, "all"), EV.COL_ACC_50] == pytest.approx(1 / 3)
+    assert d.loc[(SC.METHOD_CORRELATION, "all"), EV.COL_ACC_50] == 0.0
+
+
+def test_intervals_bracket_the_estimate_and_paired_differences(tables):
+    d, out = _droid(tables)
+    row = d.loc[(SC.METHOD_CAUSATION, "all")]
+    assert row[EV.COL_MACC + EV.LO] <= row[EV.COL_MACC] <= row[EV.COL_MACC + EV.HI]
+    assert row[EV.COL_MACC + EV.LO] < row[EV.COL_MACC + EV.HI]
+    one_event = d.loc[(SC.METHOD_CAUSATION, "parked vehicle")]
+    assert np.isnan(one_event[EV.COL_MACC + EV.LO])  # one event: nothing to resample
+    paired = out[EV.PAIRED_TABLE]
+    p = paired[(paired[EV.COL_SPLIT] == EV.SPLIT_TEST) & (paired[EV.COL_SET] == EV.SET_DEFAULT)
+               & (paired[EV.COL_SUBSET] == EV.SUBSET_ALL) & (paired[EV.COL_SCENARIO] == "all")
+               & (paired[EV.COL_METHOD] == SC.METHOD_CAUSATION)].set_index(EV.COL_BASELINE)
+    # causation - correlation per frame: +1 (W200), 0, 0, -1 (W700) -> 0
+    assert p.loc[SC.METHOD_CORRELATION, "diff_acc_50"] == pytest.approx(0.0)
+    assert p.loc[SC.METHOD_CORRELATION, "diff_acc_50_lo"] < 0 < p.loc[SC.METHOD_CORRELATION, "diff_acc_50_hi"]
+    # against itself-ranked placebo twin: identical picks -> a zero-width interval at 0
+    assert p.loc[SC.METHOD_CAUSATION_PLACEBO, ["diff_macc", "diff_macc_lo", "diff_macc_hi"]].tolist() == [0, 0, 0]
+    # same seed, same intervals
+    risk, windows, preds = tables
+    again = compute_tables(risk, preds, windows, None, "droid", EvaluateParams(bootstrap=200))[EV.PAIRED_TABLE]
+    pd.testing.assert_frame_equal(paired, again)
+
+
+def test_val_split_is_reported_separately(tables):
+    d, _ = _droid(tables, split=EV.SPLIT_VAL)
+    assert d.loc[(SC.METHOD_CAUSATION, "all"), EV.COL_WINDOWS] == 1
+    assert d.loc[(SC.METHOD_CAUSATION, "all"), EV.COL_MACC] == 1.0  # IoU 1 > every threshold up to 0.95
 
 
 def test_agreement_against_counterfactual(tables):
-    risk, windows = tables
+    risk, windows, preds = tables
     cf = pd.DataFrame({
-        LB.COL_CLIP_ID: "c1", LB.COL_WINDOW_END_FRAME: [200, 200, 300, 300],
-        LB.COL_INSTANCE_ID: [10, 11, 10, 12], LB.COL_CLASS: "person",
-        "x1": [0, 200, 0, 200], "y1": 0, "x2": [100, 300, 100, 300], "y2": 100,
-        LB.COL_CAUSAL: [True, True, False, True]})
-    out = agreement_table(risk, windows, cf, "droid").set_index([EV.COL_METHOD, EV.COL_PREDICTED_SET])
+        LB.COL_CLIP_ID: "c1", LB.COL_WINDOW_END_FRAME: [200, 200, 300, 300, 700],
+        LB.COL_INSTANCE_ID: [10, 11, 10, 12, 13], LB.COL_CLASS: "person",
+        "x1": [0, 200, 0, 200, 200], "y1": 0, "x2": [100, 300, 100, 300, 300], "y2": 100,
+        LB.COL_CAUSAL: [True, True, False, True, False]})
+    results = {(EV.SPLIT_TEST, "test2"): frame_results(risk, preds, set_frames(windows, EV.SPLIT_TEST, "test2"))}
+    out = agreement_table(risk, results, cf, "droid").set_index([EV.COL_METHOD, EV.COL_PREDICTED_SET])
     cau = out.loc[(SC.METHOD_CAUSATION, EV.PREDICTED_SET_TOP_K)]
-    assert cau[EV.COL_WINDOWS] == 2 and cau[EV.COL_MULTI_CAUSAL] == 1
-    assert cau[EV.COL_TOP1] == 0.5  # right on 200, wrong on 300
-    # top-k sets: window 200 k=2 -> {1, 3}: tp 1; window 300 k=1 -> {1}: tp 0
+    # W200 (2 causal), W300 (1 causal); W700 has none; W400 has no counterfactual rows
+    assert cau[EV.COL_WINDOWS] == 2 and cau[EV.COL_NO_CAUSAL] == 1 and cau[EV.COL_MULTI_CAUSAL] == 1
+    assert cau[EV.COL_TOP1] == 0.5  # right on 200 (track 1), wrong on 300 (track 1 is not causal there)
+    # top-k candidates: W200 k=2 -> {1, 3}: track 1 hits; W300 k=1 -> {1}: miss. 1 of 3 predicted, 1 of 3 causal
     assert cau[EV.COL_PRECISION] == pytest.approx(1 / 3) and cau[EV.COL_RECALL] == pytest.approx(1 / 3)
     flip = out.loc[(SC.METHOD_CAUSATION, EV.PREDICTED_SET_GO_FLIP)]
-    # go > 0.5: window 200 {1}, window 300 {1} -> tp 1 of 2 predicted, 1 of 3 causal
+    # baseline 0.2: go_removed >= 0.5 flips -> W200 {1}, W300 {1} (2 is no candidate): 1 hit of 2 predicted
     assert flip[EV.COL_PRECISION] == 0.5 and flip[EV.COL_RECALL] == pytest.approx(1 / 3)
-    assert out.loc[(SC.METHOD_CORRELATION, EV.PREDICTED_SET_TOP_K)][EV.COL_TOP1] == 0.5
+    # correlation's pick on W300 is track 1 (its favourite, track 2, is no candidate): top-1 1/2 ... on W200 track 3
+    assert out.loc[(SC.METHOD_CORRELATION, EV.PREDICTED_SET_TOP_K)][EV.COL_TOP1] == 0.0
 
 
-def test_response_and_confusion_tables():
-    preds = pd.DataFrame({
-        SC.COL_SPLIT: ["test1"] * 4 + ["train"], SC.COL_RESPONSE: [0, 0, 1, 1, 1],
-        SC.COL_P_GO: [0.9, 0.4, 0.3, 0.8, 0.1], SC.COL_P_STOP: [0.1, 0.6, 0.7, 0.2, 0.9],
-        SC.COL_INTENTION: [0, 1, 1, -1, 0],
-        SC.COL_INTENTION_PROB: [[0.9, 0.1], [0.2, 0.8], [0.6, 0.4], [0.5, 0.5], [1.0, 0.0]]})
-    t = response_table(preds, "droid").iloc[0]
-    assert t[EV.COL_WINDOWS] == 4
-    assert t[EV.COL_MICRO_ACCURACY] == 0.5 and t[EV.COL_MACRO_ACCURACY] == 0.5
-    nll = -np.mean(np.log([0.9, 0.4, 0.7, 0.2]))
-    assert t[EV.COL_PERPLEXITY] == pytest.approx(nll)
+def test_go_flip_needs_a_stop_baseline():
+    from stages.metrics.droid import go_flip
+
+    base = np.array([0.2, 0.2, 0.6, 0.6, 0.49])
+    removed = np.array([0.5, 0.49, 0.9, 0.4, 0.51])
+    assert go_flip(base, removed).tolist() == [True, False, False, False, True]
+
+
+def test_response_table_model_rows_and_kinematics_fitted_on_val():
+    windows = pd.DataFrame(
+        [window_row("v", f, "none", (np.nan,) * 4, split=LB.SPLIT_VAL, response=r, speed=s, accel=0.0,
+                    test2=False) for f, r, s in ((10, 1, 0.0), (20, 1, 1.0), (30, 0, 10.0), (40, 0, 12.0))]
+        + [window_row("t", f, "none", (np.nan,) * 4, response=r, response_next=n, speed=s, accel=0.0, test2=False)
+           for f, r, n, s in ((10, 0, 0, 11.0), (20, 0, 1, 9.0), (30, 1, 1, 0.5), (40, 1, 1, 0.2))])
+    preds = pd.DataFrame(prediction_rows([("t", 10, 0.9), ("t", 20, 0.4), ("t", 30, 0.3), ("t", 40, 0.8)])
+                         + prediction_rows([("v", 10, 0.5)], split=LB.SPLIT_VAL))
+    preds[SC.COL_RESPONSE] = [0, 0, 1, 1, 1]
+    out = response_table(preds, windows, "droid").set_index([EV.COL_SPLIT, EV.COL_METHOD, EV.COL_LABEL_OFFSET])
+    model = out.loc[(EV.SPLIT_TEST, EV.RESPONSE_METHOD_MODEL, 0)]
+    assert model[EV.COL_WINDOWS] == 4
+    assert model[EV.COL_MICRO_ACCURACY] == 0.5 and model[EV.COL_MACRO_ACCURACY] == 0.5
+    assert model[EV.COL_PERPLEXITY] == pytest.approx(-np.mean(np.log([0.9, 0.4, 0.7, 0.2])))
+    assert model[EV.COL_STOP_AUC] == pytest.approx(0.75)  # stop 0.7, 0.2 vs go 0.1, 0.6: 3 of 4 pairs ordered
+    nxt = out.loc[(EV.SPLIT_TEST, EV.RESPONSE_METHOD_MODEL, 1)]  # labels 0 1 1 1
+    assert nxt[EV.COL_MICRO_ACCURACY] == pytest.approx(0.75)
+    # stop iff slow on val (0, 1 m/s stop; 10, 12 go): on test 11, 9 go and 0.5, 0.2 stop
+    kin = out.loc[(EV.SPLIT_TEST, EV.RESPONSE_METHOD_KINEMATICS, 0)]
+    assert kin[EV.COL_MICRO_ACCURACY] == 1.0 and kin[EV.COL_STOP_AUC] == 1.0 and kin[EV.COL_WINDOWS] == 4
+    assert out.loc[(EV.SPLIT_VAL, EV.RESPONSE_METHOD_MODEL, 0), EV.COL_WINDOWS] == 1
     c = confusion_table(preds)
     resp = c[c[EV.COL_TASK] == EV.TASK_RESPONSE].set_index([EV.COL_TRUE, EV.COL_PRED])[EV.COL_COUNT]
     assert resp.loc[(0, 0)] == 1 and resp.loc[(0, 1)] == 1 and resp.loc[(1, 0)] == 1 and resp.loc[(1, 1)] == 1
-    assert c[c[EV.COL_TASK] == EV.TASK_INTENTION][EV.COL_COUNT].sum() == 3
+
+
+def test_placebo_table_means(tables):
+    risk, windows, preds = tables
+    risk = risk.copy()
+    # W200 candidates: go_placebo 0.3, 0.2, NaN (none placed); baseline 0.2
+    sel = (risk[SC.COL_CLIP_ID] == "c1") & (risk[SC.COL_WINDOW_END_FRAME] == 200)
+    risk.loc[sel, SC.COL_GO_PLACEBO] = np.tile([0.3, 0.2, np.nan], len(SC.METHODS))
+    out = compute_tables(risk, preds, windows, None, "droid", EvaluateParams(bootstrap=50))[EV.PLACEBO_TABLE]
+    row = out[(out[EV.COL_SPLIT] == EV.SPLIT_TEST) & (out[EV.COL_SET] == EV.SET_DEFAULT)].iloc[0]
+    assert row[EV.COL_CANDIDATES] == 7 and row[EV.COL_PLACEBOS] == 2
+    assert row[EV.COL_MEAN_PLACEBO_DELTA] == pytest.approx(0.05)       # (0.1 + 0.0) / 2
+    # deltas of the 7 candidates: 0.7 -0.1 0.1 | 0.6 -0.1 | -0.4 -0.1
+    assert row[EV.COL_MEAN_DELTA] == pytest.approx((0.7 - 0.1 + 0.1 + 0.6 - 0.1 - 0.4 - 0.1) / 7)
 
 
 # ---------------------------------------------------------------- end to end on SynthHDD ----
@@ -121,16 +215,54 @@ def test_response_and_confusion_tables():
 
 
 @pytest.mark.slow
-def test_e2e_causation_beats_random_on_test2(synth_e2e):
+def test_e2e_protocol_tables_on_synthhdd(synth_e2e):
+    """Structure, not model quality (claims about methods live in bench/ with intervals):
+    every table has both splits and every set; n of test2 = the Table-1 count = one frame per
+    (event, risk object); accuracies never exceed the perception ceiling; the kinematics rows
+    are fitted; the placebo ran."""
+    from stages.sources.cli import collect_windows, stats_frame
+    from stages.synth.stats import table1
+
     project = synth_e2e.project
-    droid = project.reader("evaluate").table(EV.DROID_TABLE).to_pandas()
-    overall = droid[droid[EV.COL_SCENARIO] == EV.SCENARIO_ALL].set_index(EV.COL_METHOD)
-    assert overall.loc[SC.METHOD_CAUSATION, EV.COL_WINDOWS] > 0
-    assert overall.loc[SC.METHOD_CAUSATION, EV.COL_MACC] > overall.loc[SC.METHOD_RANDOM, EV.COL_MACC], overall
-    response = project.reader("evaluate").table(EV.RESPONSE_TABLE).to_pandas().iloc[0]
-    assert response[EV.COL_WINDOWS] > 0 and np.isfinite(response[EV.COL_PERPLEXITY])
-    agreement = project.reader("evaluate").table(EV.AGREEMENT_TABLE).to_pandas()
-    assert len(agreement) == len(SC.METHODS) + 1 and (agreement[EV.COL_WINDOWS] > 0).all()
+    evaluation = project.reader("evaluate")
+    droid = evaluation.table(EV.DROID_TABLE).to_pandas()
+    assert set(droid[EV.COL_SPLIT]) == set(EV.SPLITS) and set(droid[EV.COL_SET]) == set(LB.TEST2_SETS)
+    main = droid[(droid[EV.COL_SPLIT] == EV.SPLIT_TEST) & (droid[EV.COL_SET] == EV.SET_DEFAULT)
+                 & (droid[EV.COL_SUBSET] == EV.SUBSET_ALL)].set_index([EV.COL_METHOD, EV.COL_SCENARIO])
+    n_all = int(main.loc[(SC.METHOD_CAUSATION, EV.SCENARIO_ALL), EV.COL_WINDOWS])
+    assert n_all > 0
+    # the evaluated set is exactly what Table 1 counts, from the labels and from the release
+    windows = collect_windows(project)[0]["demo"]
+    table = stats_frame(windows)
+    clip = project.clips()[0]
+    release = table1(os.path.dirname(os.path.dirname(clip.meta["ground_truth_dir"])))
+    for cause in TEST2_CAUSES:
+        n = int(main.loc[(SC.METHOD_CAUSATION, cause), EV.COL_WINDOWS])
+        assert n == table.loc[("Test2", cause.title()), "STP"] == int(release["test2"][cause]), cause
+    test2 = windows[windows[LB.COL_TEST2] & (windows[LB.COL_SPLIT] == LB.SPLIT_TEST1)]
+    assert len(test2) == n_all and not test2.duplicated([LB.COL_SESSION, LB.COL_EVENT_ID,
+                                                         LB.COL_RISK_TRACK_ID]).any()
+    ok = main[main[EV.COL_WINDOWS] > 0]
+    for col, ceiling in zip(EV.ACCURACY_COLUMNS, EV.CEILING_COLUMNS):
+        assert (ok[col] <= ok[ceiling] + 1e-9).all() and (ok[EV.CHANCE_COLUMNS[0]] <= ok["ceiling_50"] + 1e-9).all()
+    assert (ok[EV.COL_MACC + EV.LO] <= ok[EV.COL_MACC] + 1e-9).all()
+    response = evaluation.table(EV.RESPONSE_TABLE).to_pandas().set_index(
+        [EV.COL_SPLIT, EV.COL_METHOD, EV.COL_LABEL_OFFSET])
+    for method in EV.RESPONSE_METHODS:
+        for offset in (0, 1):
+            row = response.loc[(EV.SPLIT_TEST, method, offset)]
+            assert row[EV.COL_WINDOWS] > 0 and np.isfinite(row[EV.COL_STOP_AUC]), (method, offset)
+    placebo = evaluation.table(EV.PLACEBO_TABLE).to_pandas()
+    mine = placebo[(placebo[EV.COL_SPLIT] == EV.SPLIT_TEST) & (placebo[EV.COL_SET] == EV.SET_DEFAULT)].iloc[0]
+    assert mine[EV.COL_PLACEBOS] > 0 and np.isfinite(mine[EV.COL_MEAN_PLACEBO_DELTA])
+    agreement = evaluation.table(EV.AGREEMENT_TABLE).to_pandas()
+    assert len(agreement) == (len(SC.METHODS) + 1) * len(EV.SPLITS) * len(LB.TEST2_SETS)
+    frame_level = evaluation.table(EV.FRAME_LEVEL_TABLE).to_pandas()
+    assert (frame_level[frame_level[EV.COL_SPLIT] == EV.SPLIT_TEST][EV.COL_WINDOWS] > 0).all()
+    # the summary prints the paper's tables with n beside every number
+    from stages.results import summary_text
+    text = summary_text(project)
+    assert "Table 2" in text and "Table 4" in text and f"all: n = {n_all} frames" in text
 
 
 @pytest.mark.slow
@@ -161,6 +293,12 @@ def test_e2e_risk_scores_read_back_in_duckdb(synth_e2e):
         bad = con.execute(f"SELECT count(*) FROM read_parquet('{path}') WHERE "
                           "x2 < x1 OR y2 < y1 OR x1 < -1 OR x2 > 321 * 4 OR rank < 1").fetchone()[0]
         assert bad == 0
+        # rank 1 is a candidate in every (window, method) that has one
+        misranked = con.execute(
+            f"SELECT count(*) FROM (SELECT window_end_frame, method, bool_or(candidate) AS any_cand, "
+            f"bool_or(rank = 1 AND candidate) AS top_cand FROM read_parquet('{path}') "
+            "GROUP BY window_end_frame, method) WHERE any_cand AND NOT top_cand").fetchone()[0]
+        assert misranked == 0
     everything = project.reader("evaluate").local_path(f"{EV.RISK_SCORES_ALL_TABLE}.parquet")
     n = con.execute(f"SELECT count(DISTINCT clip_id) FROM read_parquet('{everything}')").fetchone()[0]
     assert n == len(project.readers("score"))

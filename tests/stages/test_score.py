@@ -56,6 +56,7 @@ def clip_graphs(n_frames: int, tracks: dict[int, range], seed: int = 0):
     box = np.zeros((n_frames, n, 4), np.float32)
     box[:, 0] = (0, 0, SIZE, SIZE)
     cls = np.full((n_frames, n), -1, np.int8)
+    pos = np.zeros((n_frames, n, 3), np.float32)  # ego at the origin; tracklet k at (k, 0, 2k): k * sqrt(5) away
     for f in range(n_frames):
         present = [k for k, frames in tracks.items() if f in frames]
         slots = 1 + rng.permutation(K)[: len(present)]
@@ -63,8 +64,9 @@ def clip_graphs(n_frames: int, tracks: dict[int, range], seed: int = 0):
             x, y = (7 * k + 2 * f) % (SIZE - 20), (3 * k) % (SIZE - 20)
             box[f, s] = (x + 0.3, y + 0.6, x + 12.5, y + 18.2)
             tid[f, s], valid[f, s], cls[f, s] = k, 1, k % 2
+            pos[f, s] = (k, 0, 2 * k)
     return {
-        GR.NODE_TRACK_ID: tid, GR.NODE_VALID: valid, GR.NODE_BOX: box, GR.NODE_CLASS: cls,
+        GR.NODE_TRACK_ID: tid, GR.NODE_VALID: valid, GR.NODE_BOX: box, GR.NODE_CLASS: cls, GR.NODE_POS: pos,
         GR.THING_ADJ: (rng.random((n_frames, n, n)) < 0.6).astype(np.uint8),
         GR.STUFF_MASK: (rng.random((n_frames, 8, 28, 28)) < 0.3).astype(np.uint8),
         GR.STUFF_ADJ: (rng.random((n_frames, 8)) < 0.5).astype(np.uint8),
@@ -94,6 +96,9 @@ def assert_same_scores(a, b):
     np.testing.assert_allclose(a.intention_prob, b.intention_prob, atol=1e-5)
     np.testing.assert_array_equal(a.box_model, b.box_model)
     np.testing.assert_array_equal(a.last_frame, b.last_frame)
+    np.testing.assert_array_equal(a.candidate, b.candidate)
+    np.testing.assert_allclose(a.go_placebo, b.go_placebo, atol=1e-5)  # NaN where none: equal too
+    np.testing.assert_array_equal(a.placebo_clear, b.placebo_clear)
 
 
 @pytest.mark.parametrize("chunk", [1, 3, 64])
@@ -106,6 +111,9 @@ def test_batched_equals_sequential(model, chunk):
     bat = score_window_batched(m, w, chunk_size=chunk)
     assert list(bat.track_ids) == [11, 12, 13, 14]
     assert_same_scores(bat, seq)
+    # candidates = nodes of the last frame: 11 and 13; only they get a placebo
+    assert bat.candidate.tolist() == [True, False, True, False]
+    assert np.isfinite(bat.go_placebo).tolist() == [True, False, True, False]
     # the interventions change the model's input, so they change its output
     assert np.ptp(np.r_[bat.go_baseline, bat.go_removed]) > 0
 
@@ -157,6 +165,13 @@ def test_random_baseline_is_stable_and_uniform():
 
 def test_ranks_descending_with_track_id_tie_break():
     np.testing.assert_array_equal(ranks(np.array([0.2, 0.9, 0.2, 0.5]), np.array([8, 3, 5, 1])), [4, 1, 3, 2])
+
+
+def test_ranks_put_candidates_first_and_nan_last():
+    scores, tids = np.array([0.2, 0.9, 0.2, 0.5]), np.array([8, 3, 5, 1])
+    # candidates 8 and 5 tie at 0.2 -> 5 first; then the others by score
+    np.testing.assert_array_equal(ranks(scores, tids, np.array([True, False, True, False])), [2, 3, 1, 4])
+    np.testing.assert_array_equal(ranks(np.array([np.nan, 0.1]), np.array([1, 2])), [2, 1])
 
 
 # ---------------------------------------------------------------- the stage on real files ----
@@ -232,10 +247,22 @@ def test_score_stage_writes_risk_scores(tmp_path, model):
     cau = df[df[SC.COL_METHOD] == SC.METHOD_CAUSATION]
     np.testing.assert_allclose(cau[SC.COL_RISK_SCORE], cau[SC.COL_GO_REMOVED])
     np.testing.assert_allclose(df[SC.COL_DELTA], df[SC.COL_GO_REMOVED] - df[SC.COL_GO_BASELINE], atol=1e-6)
+    # candidates = nodes at the label frame: window 150 ends at frame 15, where 8 is gone
+    w150 = cau[cau[SC.COL_WINDOW_END_FRAME] == 150].set_index(SC.COL_TRACK_ID)
+    assert w150[SC.COL_CANDIDATE].to_dict() == {7: True, 8: False, 9: True}
+    assert np.isnan(w150.loc[8, SC.COL_GO_PLACEBO]) and np.isfinite(w150.loc[[7, 9], SC.COL_GO_PLACEBO]).all()
+    np.testing.assert_allclose(w150[SC.COL_DISTANCE], np.array([7, 8, 9]) * np.sqrt(5), rtol=1e-6)
     for _, grp in df.groupby([SC.COL_WINDOW_END_FRAME, SC.COL_METHOD]):
         assert sorted(grp[SC.COL_RANK]) == list(range(1, len(grp) + 1))
-        top = grp.loc[grp[SC.COL_RISK_SCORE].idxmax()]
-        assert top[SC.COL_RANK] == 1
+        cand = grp[grp[SC.COL_CANDIDATE]]
+        assert (grp[~grp[SC.COL_CANDIDATE]][SC.COL_RANK] > len(cand)).all()  # candidates rank first
+        assert cand.loc[cand[SC.COL_RISK_SCORE].idxmax(), SC.COL_RANK] == 1
+    by = df[df[SC.COL_WINDOW_END_FRAME] == 150].set_index([SC.COL_METHOD, SC.COL_TRACK_ID])[SC.COL_RISK_SCORE]
+    assert by[(SC.METHOD_NEAREST, 7)] == pytest.approx(-7 * np.sqrt(5), rel=1e-6)
+    box7 = w150.loc[7, list(SC.BOX)].to_numpy(float)
+    assert by[(SC.METHOD_LARGEST_BOX, 7)] == pytest.approx((box7[2] - box7[0]) * (box7[3] - box7[1]), rel=1e-5)
+    placebo_score = w150.loc[7, SC.COL_GO_REMOVED] - w150.loc[7, SC.COL_GO_PLACEBO]
+    assert by[(SC.METHOD_CAUSATION_PLACEBO, 7)] == pytest.approx(placebo_score, abs=1e-6)
     # boxes in source px: last frame where the tracklet is a node (8 ends at frame 10)
     row = cau[(cau[SC.COL_WINDOW_END_FRAME] == 150) & (cau[SC.COL_TRACK_ID] == 8)].iloc[0]
     assert row[SC.COL_LAST_FRAME_IDX] == 10 and row[SC.COL_FRAMES_PRESENT] == 3
@@ -291,6 +318,14 @@ def test_predicted_stop_mode_scores_only_stop_windows(tmp_path, model):
     assert set(risk[SC.COL_WINDOW_END_IDX]) == stop_windows
     assert summary["scored"] == len(stop_windows)
     assert risk[SC.COL_PREDICTED_STOP].all()
+
+
+def test_frame_stride_adds_evenly_spaced_windows(tmp_path, model):
+    summary, out, _, _ = run_stage(tmp_path, model, frame_stride=4, chunk_size=8)
+    risk = out.table(SC.RISK_SCORES_TABLE).to_pandas()
+    # test2 windows end at 10 and 15; every 4th window end: 8, 12
+    assert sorted(set(risk[SC.COL_WINDOW_END_IDX])) == [8, 10, 12, 15] and summary["scored"] == 4
+    assert out.json(SC.SCORE_INFO)["frame_stride"] == 4
 
 
 def test_bad_params_are_rejected():

@@ -1,4 +1,5 @@
-"""The written release: HDD layout, video, labels, determinism, stats, counterfactual."""
+"""The written release: HDD layout, video, labels, determinism, counterfactual (splits and stats:
+test_splits_and_stats.py)."""
 from __future__ import annotations
 
 import filecmp
@@ -14,7 +15,7 @@ import pandas as pd
 from schemas import hdd_layout as HL
 from schemas import synth as S
 from stages.synth import SynthParams, generate
-from stages.synth.stats import label_frames, table1
+from stages.synth.stats import label_frames
 
 
 def _sessions(root):
@@ -50,7 +51,7 @@ def test_layout_and_session_ids(tiny_release, tiny_params):
     for name, rel in HL.SPLIT_FILES.items():
         for line in open(os.path.join(tiny_release, rel)):
             split[line.strip()] = name
-    assert sorted(split) == sorted(ids) and "test" in split.values() and "train" in split.values()
+    assert sorted(split) == sorted(ids) and set(split.values()) == {"train", "val", "test"}
     ev = pd.read_parquet(os.path.join(tiny_release, HL.EVENTS_FILE))
     assert list(ev.columns) == list(HL.EVENT_COLUMNS)
     assert set(ev["layer"]) <= {HL.LAYER_GOAL, HL.LAYER_STIMULUS, HL.LAYER_CAUSE}
@@ -123,43 +124,6 @@ def test_generate_is_idempotent(tiny_release, tiny_params):
     summary = generate(tiny_release, tiny_params)
     assert os.path.getmtime(os.path.join(tiny_release, S.SUCCESS_MARKER)) == before
     assert summary["sessions"] == tiny_params.sessions
-
-
-def test_stats_table_counts_match_label_tables(tiny_release):
-    tabs = table1(tiny_release)
-    ir = tabs["intention_response"]
-    ev = pd.read_parquet(os.path.join(tiny_release, HL.EVENTS_FILE))
-    rb = pd.read_parquet(os.path.join(tiny_release, HL.RISK_BOXES_FILE))
-    splits = {l.strip(): n for n, rel in HL.SPLIT_FILES.items() for l in open(os.path.join(tiny_release, rel))}
-    # independent count: 3 fps samples with >= 19 samples before them inside a stimulus event
-    stop = {"train": 0, "test": 0}
-    total = {"train": 0, "test": 0}
-    t2 = 0
-    for sdir in _sessions(tiny_release):
-        sid = glob.glob(os.path.join(sdir, HL.VIDEO_GLOB))[0].rsplit("/", 1)[1][:-4]
-        ts = pd.read_csv(os.path.join(sdir, HL.TIMESTAMPS_FILE))
-        fps = 1000.0 / ts["timestamp_ms"].diff().median()
-        dur_ms = ts["timestamp_ms"].iloc[-1] + 1000.0 / fps
-        e = ev[(ev.session_id == sid) & (ev.layer == HL.LAYER_STIMULUS)]
-        c = ev[(ev.session_id == sid) & (ev.layer == HL.LAYER_CAUSE)]
-        boxes = set(rb.loc[rb.session_id == sid, "frame"])
-        k = 19
-        while round(k * 1000 / 3) < dur_ms:
-            ms = round(k * 1000 / 3)
-            total[splits[sid]] += 1
-            if ((e.start_ms <= ms) & (e.end_ms > ms)).any():
-                stop[splits[sid]] += 1
-                cause = c[(c.start_ms <= ms) & (c.end_ms > ms)]
-                if splits[sid] == "test" and len(cause) and \
-                        HL.DEFAULT_CAUSE_EVENTS[int(cause.event_type.iloc[-1])] in HL.TEST2_CAUSES and \
-                        min(round(k / 3 * fps), len(ts) - 1) in boxes:
-                    t2 += 1
-            k += 1
-    assert ir.loc["train", "stop"].sum() == stop["train"]
-    assert ir.loc["test1", "stop"].sum() == stop["test"]
-    assert ir.loc["train"].to_numpy().sum() == total["train"]
-    assert int(tabs["test2"].sum()) == t2
-    assert stop["train"] > 0 and total["train"] > stop["train"]
 
 
 def test_risk_object_is_on_the_planned_path(tiny_release):
