@@ -24,7 +24,9 @@ from matplotlib.patches import Rectangle  # noqa: E402
 GT_COLOR = "red"
 CAUSATION_COLOR = "green"
 CORRELATION_COLOR = "blue"
-METHOD_COLORS = {"causation": CAUSATION_COLOR, "correlation": CORRELATION_COLOR, "random": "gray"}
+METHOD_COLORS = {"causation": CAUSATION_COLOR, "causation_placebo": "limegreen", "correlation": CORRELATION_COLOR,
+                 "correlation_mean": "lightskyblue", "random": "gray", "nearest": "orange", "largest_box": "brown",
+                 "hole_volume": "purple"}
 
 
 def _png(fig) -> bytes:
@@ -99,11 +101,14 @@ def accuracy_curves_figure(curves, thresholds_col="threshold", accuracy_col="acc
         if "ceiling" in sub.columns and len(sub):
             g = sub.drop_duplicates(thresholds_col).sort_values(thresholds_col)
             ax.plot(g[thresholds_col], g["ceiling"], color="black", ls="--", lw=1, label="perception ceiling")
-        ax.set_title(scenario, fontsize=9)
+        ax.set_title(scenario if len(sub) and sub[accuracy_col].notna().any() else f"{scenario} (n = 0)", fontsize=9)
         ax.set_xlabel("IoU threshold", fontsize=8)
+        ax.set_xlim(0.48, 0.97)
         ax.set_ylim(0, 1)
     axes[0][0].set_ylabel("accuracy", fontsize=8)
-    axes[0][0].legend(fontsize=7)
+    handles, labels = max((ax.get_legend_handles_labels() for ax in axes[0]), key=lambda hl: len(hl[0]))
+    if handles:
+        fig.legend(handles, labels, fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5))
     return _png(fig)
 
 

@@ -9,7 +9,7 @@ sampled and cut exactly like HDD sessions.
 Optional ``labels``: a CSV/Parquet table with one row per labelled frame:
 ``video`` (file name) or ``session`` (id), ``frame`` or ``timestamp_ms``, and
 any of ``intention`` (class index or name), ``response`` (0/1 or
-go/stop/deviate), ``cause``, ``split`` (train/test).  A sampled frame takes the
+go/stop/deviate), ``cause``, ``split`` (train/val/test; anything else is test).  A sampled frame takes the
 label of the last labelled frame at or before it (labels hold until the next
 row).  Sessions without labels are split "test" and their windows are
 unlabelled (-1), so every window is scored.
@@ -51,7 +51,8 @@ def _label_splits(path: str) -> tuple[set[str], dict[str, str]]:
     splits = {}
     if "split" in table:
         for s, sp in zip(table["session"].map(session_key), table["split"].astype(str)):
-            splits[s] = "train" if sp.strip().lower() == "train" else "test"
+            name = sp.strip().lower()
+            splits[s] = name if name in ("train", "val") else "test"
     return sessions, splits
 
 

@@ -161,3 +161,16 @@ def test_videos_source_labels_table_and_unlabelled(tmp_path):
     w = reader.table(LS.WINDOWS_TABLE).to_pandas()
     assert len(w) == 11 and set(w[LS.COL_RESPONSE]) == {-1} and set(w[LS.COL_INTENTION]) == {-1}
     assert set(w[LS.COL_SPLIT]) == {"test1"}
+
+
+def test_videos_source_val_split_gives_val_windows(tmp_path):
+    folder = tmp_path / "vids"
+    folder.mkdir()
+    write_video(folder / "a.mp4", 300, fps=30)
+    labels = tmp_path / "labels.csv"
+    pd.DataFrame({"video": ["a.mp4"], "frame": [0], "response": ["go"], "split": ["Val"]}).to_csv(labels, index=False)
+    env = make_env(tmp_path / "wd", tmp_path)
+    (clip,) = VideosSource(VideosParams(path=str(folder), labels=str(labels)), env).clips()
+    assert clip.split == "val"
+    _, reader, _ = run_stage(LB.STAGE, clip, LB.LabelsParams(), tmp_path / "a")
+    assert set(reader.table(LS.WINDOWS_TABLE).to_pandas()[LS.COL_SPLIT]) == {LS.SPLIT_VAL}
