@@ -18,6 +18,7 @@ import dataclasses
 import enum
 import hashlib
 import importlib
+import importlib.util
 import json
 import math
 import os
@@ -77,11 +78,17 @@ def code_hash(module_names: Iterable[str]) -> str:
     parts = []
     for name in sorted(set(module_names)):
         if name not in _code_cache:
-            module = importlib.import_module(name)
+            # find the file without running the module: hashing must not import heavy libraries
             try:
-                with open(module.__file__, encoding="utf-8") as f:  # the file itself, not a stale linecache
+                spec = importlib.util.find_spec(name)
+            except (ImportError, ValueError) as exc:
+                raise FingerprintError(f"cannot find module {name!r}: {exc}") from None
+            if spec is None or not spec.origin:
+                raise FingerprintError(f"cannot find the source of module {name!r}")
+            try:
+                with open(spec.origin, encoding="utf-8") as f:  # the file itself, not a stale linecache
                     source = f.read()
-            except (OSError, TypeError) as exc:
+            except (OSError, TypeError, UnicodeDecodeError) as exc:
                 raise FingerprintError(f"cannot read the source of module {name!r}: {exc}") from None
             _code_cache[name] = hashlib.sha256(_strip_docstrings(source).encode()).hexdigest()
         parts.append(f"{name}:{_code_cache[name]}")

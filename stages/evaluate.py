@@ -56,7 +56,6 @@ from stages.metrics.droid import (
     summarize_agreement,
     window_agreement,
 )
-from stages.report.html import build_report
 
 SPLIT_WINDOWS = {EV.SPLIT_VAL: LB.SPLIT_VAL, EV.SPLIT_TEST: LB.SPLIT_TEST1}  # table split -> window split
 PAIRED_METHODS = (SC.METHOD_CAUSATION, SC.METHOD_CAUSATION_PLACEBO)
@@ -489,6 +488,8 @@ def compute_tables(risk, predictions, windows, counterfactual, variant, params: 
 
 
 def run(ctx: StageContext) -> dict:
+    from stages.report.html import build_report  # matplotlib: only where the task runs
+
     params: EvaluateParams = ctx.params
     scores = ctx.inputs["score"]
     if not scores:

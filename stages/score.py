@@ -38,10 +38,10 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pyarrow as pa
-import torch
 
 from pipeline.stage import Stage, StageContext
 from schemas import frames as FR
@@ -50,12 +50,13 @@ from schemas import labels as LB
 from schemas import scores as SC
 from schemas import train as TR
 from schemas.labelspace import THING_CLASSES
-from stages.driver_model.batch import WindowBatch
-from stages.driver_model.checkpoint import load_checkpoint
-from stages.driver_model.windows import load_window
 from stages.metrics.droid import box_iou
+from stages.scoring import DEFAULT_CHUNK_SIZE
 from stages.scoring.baselines import box_area, random_scores, ranks, window_seed
-from stages.scoring.droid import DEFAULT_CHUNK_SIZE, WindowScores, score_window_batched
+
+if TYPE_CHECKING:  # torch is imported where a task runs, never to declare the stage
+    from stages.driver_model.batch import WindowBatch
+    from stages.scoring.droid import WindowScores
 
 WINDOW_MODES = ("test2", "test2_dense", "predicted_stop", "all")
 
@@ -148,6 +149,10 @@ def _node_facts(end_idx: int, T: int, scores: WindowScores, node_tid: np.ndarray
 
 def _predict(model, windows: list[WindowBatch], device) -> list[tuple]:
     """Baseline outputs of windows stacked as one batch: [(p (2,), intention (C,), ego_attn (T, N))]."""
+    import torch
+
+    from stages.driver_model.batch import WindowBatch
+
     with torch.inference_mode():
         out = model(WindowBatch.cat(windows).to(device))
         probs = torch.softmax(out.response_logits.float(), -1).cpu().numpy()
@@ -157,6 +162,10 @@ def _predict(model, windows: list[WindowBatch], device) -> list[tuple]:
 
 
 def run(ctx: StageContext) -> dict:
+    from stages.driver_model.checkpoint import load_checkpoint
+    from stages.driver_model.windows import load_window
+    from stages.scoring.droid import score_window_batched
+
     params: ScoreParams = ctx.params
     clip = ctx.clip
     train, frames, graphs = ctx.inputs["train"], ctx.inputs["frames"], ctx.inputs["graphs"]

@@ -32,16 +32,13 @@ from typing import Any, Mapping
 
 import numpy as np
 import pyarrow as pa
-import torch
 
 from pipeline.stage import Stage, StageContext
 from schemas import graphs as GS
 from schemas import hdd_layout as HL
 from schemas import labels as LS
 from schemas import train as TS
-from stages.driver_model.windows import WindowDataset, window_refs
 from stages.metrics import response as RM
-from stages.training.loop import LoopSettings, predict, response_counts, run_training
 
 # (stage1_iters, stage2_iters, batch_size) per named model config
 PRESETS = {"paper": (50_000, 20_000, 32), "tiny": (60, 150, 8)}  # tiny: `make demo` in ~10 min on 2 cores
@@ -100,6 +97,8 @@ def _check_params(p: TrainParams) -> None:
 
 def _collect(ctx: StageContext, split: str):
     """(clip readers for clips that hold `split` windows, window refs) over all clips."""
+    from stages.driver_model.windows import window_refs
+
     clips, refs = {}, []
     for clip in ctx.clips:
         cid = clip.clip_id
@@ -161,8 +160,13 @@ def validation_rows(pred: Mapping[str, np.ndarray], split: str, variant: str, ma
 
 
 def run(ctx: StageContext) -> dict:
+    # torch and the model are imported where the task runs, never to declare the stage
+    import torch
+
     from stages.driver_model.checkpoint import save_checkpoint
     from stages.driver_model.model import build_model
+    from stages.driver_model.windows import WindowDataset
+    from stages.training.loop import LoopSettings, predict, response_counts, run_training
 
     p: TrainParams = ctx.params
     _check_params(p)

@@ -38,7 +38,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 import pyarrow as pa
 
@@ -200,6 +199,7 @@ def _tracks_frame(tracks) -> dict:
 
 
 def run(ctx: StageContext) -> dict:
+    import cv2  # only where the task runs: declaring the stage stays light
     p: UnprojectParams = ctx.params
     clip_id = ctx.clip.clip_id if ctx.clip else "?"
     depth_r, seg_r, tracks_r = ctx.inputs["depth"], ctx.inputs["segmentation"], ctx.inputs["tracks"]

@@ -33,7 +33,6 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 # 0.5, 0.55, ..., 0.95 — rounded so that 0.7 is 0.7, not 0.7000000000000001
 IOU_THRESHOLDS = tuple(float(t) for t in np.round(np.arange(0.5, 0.951, 0.05), 2))
@@ -112,6 +111,8 @@ def match_instances(pred_boxes: np.ndarray, gt_boxes: np.ndarray, min_iou: float
     """
     pred_boxes = np.asarray(pred_boxes, dtype=np.float64).reshape(-1, 4)
     gt_boxes = np.asarray(gt_boxes, dtype=np.float64).reshape(-1, 4)
+    from scipy.optimize import linear_sum_assignment
+
     match = np.full(len(pred_boxes), -1, dtype=np.int64)
     if len(pred_boxes) == 0 or len(gt_boxes) == 0:
         return match

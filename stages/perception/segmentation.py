@@ -30,7 +30,6 @@ import zlib
 from dataclasses import dataclass
 from typing import Protocol
 
-import cv2
 import numpy as np
 
 from schemas.labelspace import LABEL_INDEX
@@ -82,6 +81,7 @@ class SimNoise:
 
 def boundary_noise(labels: np.ndarray, max_px: float, rng: np.random.Generator) -> np.ndarray:
     """Wobble class boundaries: sample labels (H, W) at positions displaced by <= max_px."""
+    import cv2
     if max_px <= 0:
         return labels
     h, w = labels.shape
@@ -96,6 +96,7 @@ def boundary_noise(labels: np.ndarray, max_px: float, rng: np.random.Generator) 
 
 def class_noise(labels: np.ndarray, prob: float, rng: np.random.Generator) -> np.ndarray:
     """Relabel whole connected regions (H, W) to their confusable class with probability prob."""
+    import cv2
     if prob <= 0:
         return labels
     out = labels.copy()

@@ -35,7 +35,6 @@ from schemas import evaluation as EV
 from schemas import labels as LB
 from schemas import scores as SC
 from schemas.hdd_layout import INTENTION_CLASSES, RESPONSE_CLASSES
-from stages.report import figures
 from stages.report import paper_tables as PT
 
 REPORT_TABLES = (EV.RESPONSE_TABLE, EV.DROID_TABLE, EV.PAIRED_TABLE, EV.PLACEBO_TABLE, EV.AGREEMENT_TABLE,
@@ -144,6 +143,8 @@ def sample_windows(risk: pd.DataFrame, samples: int) -> list[tuple[str, int]]:
 
 
 def _sample_sections(risk, windows, frame_getter, samples, figs) -> list[str]:
+    from stages.report import figures
+
     parts = []
     for n, (clip_id, end_frame) in enumerate(sample_windows(risk, samples)):
         rows = risk[(risk[SC.COL_CLIP_ID] == clip_id) & (risk[SC.COL_WINDOW_END_FRAME] == end_frame)]
@@ -191,6 +192,8 @@ def build_report(tables: dict[str, pd.DataFrame], risk: pd.DataFrame, prediction
     tables: EV table name -> DataFrame; risk: all risk_scores rows; predictions:
     all PREDICTIONS_TABLE rows; windows: the labels windows (for GT boxes and causes).
     """
+    from stages.report import figures  # matplotlib: only when a report is drawn
+
     figs: dict[str, bytes] = {}
     parts = [f"<h1>{html.escape(title)}</h1>"]
 

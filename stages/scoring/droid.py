@@ -32,10 +32,9 @@ import torch
 
 from stages.driver_model.batch import WindowBatch
 from stages.driver_model.intervention import intervention_batch, remove_boxes, remove_tracklet
+from stages.scoring import DEFAULT_CHUNK_SIZE
 from stages.scoring.baselines import tracklet_attention
 from stages.scoring.placebo import placebo_boxes
-
-DEFAULT_CHUNK_SIZE = 8  # rows per forward; see bench/bench_score.py
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 EMBEDDERS = ("hist", "cnn")
@@ -55,6 +54,7 @@ class HistEmbedder:
 
     def __call__(self, image: np.ndarray, boxes: np.ndarray) -> np.ndarray:
         """image (H, W, 3) uint8 RGB, boxes (N, 4) xyxy px -> (N, D) float32."""
+        import cv2
         height, width = image.shape[:2]
         boxes = np.asarray(boxes, dtype=float).reshape(-1, 4)
         m = self.params.crop_margin
@@ -103,6 +103,7 @@ class CnnEmbedder:
 
     def __call__(self, image: np.ndarray, boxes: np.ndarray) -> np.ndarray:
         """image (H, W, 3) uint8 RGB, boxes (N, 4) xyxy px -> (N, D) float32."""
+        import cv2
         torch = self._torch
         height, width = image.shape[:2]
         ch, cw = self.params.crop_size

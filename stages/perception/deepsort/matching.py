@@ -11,7 +11,6 @@ from __future__ import annotations
 from typing import Callable, Sequence
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from stages.perception.deepsort.kalman import CHI2INV95, KalmanFilter
 
@@ -51,6 +50,8 @@ def min_cost_matching(
 
     Returns (matches, unmatched track indices, unmatched detection indices).
     """
+    from scipy.optimize import linear_sum_assignment  # where tracking runs, not to declare the stage
+
     track_indices, detection_indices = list(track_indices), list(detection_indices)
     if not track_indices or not detection_indices:
         return [], track_indices, detection_indices
