@@ -67,7 +67,7 @@ class Project:
         self.catalog = catalog
         self.project_module = project_module = project_module_name(project_module)
         self._module = importlib.import_module(project_module)
-        self.graph = StageGraph(self._module.stages())
+        self.graph = StageGraph(self._module.stages(), getattr(self._module, "CODE_PACKAGES", None))
         self.store = Store(catalog.store_url, catalog.store_options)
         self._clips: list[Clip] | None = None
 
@@ -183,7 +183,7 @@ class Project:
                 fingerprint=node.fingerprint, inputs=node.inputs, upstream=tuple(upstream), stage_config=config,
                 store=self.store, clip=node.clip, clips=node.clips, scratch_root=scratch_root,
                 force=node.stage in force, lock_wait_s=lock_wait_s, show_progress=progress,
-                code_version=code_version, in_process=scheduler == "sync"))
+                code_version=code_version, in_process=scheduler == "sync", code_modules=node.code_modules))
             keys.append(node.key)
             deps[node.key] = [nodes[u].key for u in node.upstream if u in planned]
             if stage.gpu and config.device == "cuda":

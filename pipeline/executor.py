@@ -25,7 +25,7 @@ import socket
 import tempfile
 import time
 import traceback
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Sequence
 
 from pipeline.catalog import StageConfig
@@ -56,6 +56,7 @@ class TaskSpec:
     show_progress: bool = False
     code_version: str = ""
     in_process: bool = False  # sync scheduler: the task may use every core
+    code_modules: Mapping = field(default_factory=dict)  # source file -> digest (the manifest's)
 
 
 _stage_cache: dict[tuple[str, str], Stage] = {}
@@ -120,6 +121,7 @@ def execute_task(spec: TaskSpec, *upstream_results: Mapping) -> dict:
             "timings": {"started": started, "seconds": round(time.time() - started, 3)},
             "created": time.time(), "libraries": _library_versions(), "host": socket.gethostname(),
             "python": platform.python_version(), "code_version": spec.code_version,
+            "code_modules": dict(spec.code_modules),
         }
         writer.commit(manifest)
         shutil.rmtree(scratch, ignore_errors=True)

@@ -43,7 +43,17 @@ def explain(project: "Project", stage: str, clip_id: str | None, depth: int = 0)
     if old.get("version") != new.get("version"):
         lines.append(f"{pad2}stage version changed: {old.get('version')!r} -> {new.get('version')!r}")
     if old.get("code") != new.get("code"):
-        lines.append(f"{pad2}the stage's code changed")
+        old_mods, new_mods = manifests[0].get("code_modules") or {}, node.code_modules or {}
+        if old_mods and new_mods:
+            for path in sorted(set(old_mods) | set(new_mods)):
+                if path not in old_mods:
+                    lines.append(f"{pad2}code: {path} is now imported")
+                elif path not in new_mods:
+                    lines.append(f"{pad2}code: {path} is no longer imported")
+                elif old_mods[path] != new_mods[path]:
+                    lines.append(f"{pad2}code: {path} changed")
+        else:
+            lines.append(f"{pad2}the stage's code changed")
     if old.get("schema_version") != new.get("schema_version"):
         lines.append(f"{pad2}schema version changed: {old.get('schema_version')!r} -> {new.get('schema_version')!r}")
     old_up = {(u[0], u[1]): u[2] for u in old.get("upstream", [])}

@@ -24,7 +24,7 @@ import math
 import os
 import threading
 from pathlib import PurePath
-from typing import Any, Iterable, Mapping, MutableMapping
+from typing import Any, Iterable, Mapping, MutableMapping, Sequence
 
 import fsspec
 
@@ -70,28 +70,111 @@ def digest(value: Any) -> str:
     return hashlib.sha256(canonical_json(value).encode()).hexdigest()
 
 
-_code_cache: dict[str, str] = {}
+_code_cache: dict[str, str] = {}   # module name -> digest of its source (docstrings/comments excluded)
+_imports_cache: dict[tuple, tuple[str, ...]] = {}  # (module, packages) -> project-local modules it imports
+
+
+def module_file(name: str) -> str | None:
+    """The source file of module ``name``, found without importing it or its parent packages
+    (planning must not run stage code: it may import heavy libraries)."""
+    parts = name.split(".")
+    try:
+        spec = importlib.util.find_spec(parts[0])
+    except (ImportError, ValueError):
+        return None
+    if spec is None:
+        return None
+    if len(parts) == 1:
+        return spec.origin if spec.origin and spec.origin.endswith(".py") else None
+    for root in spec.submodule_search_locations or ():
+        for candidate in (os.path.join(root, *parts[1:]) + ".py", os.path.join(root, *parts[1:], "__init__.py")):
+            if os.path.isfile(candidate):
+                return candidate
+    return None
+
+
+def _source(name: str) -> str:
+    path = module_file(name)
+    if path is None:
+        raise FingerprintError(f"cannot find the source of module {name!r}")
+    try:
+        with open(path, encoding="utf-8") as f:  # the file itself, not a stale linecache
+            return f.read()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise FingerprintError(f"cannot read the source of module {name!r}: {exc}") from None
+
+
+def module_digest(name: str) -> str:
+    if name not in _code_cache:
+        _code_cache[name] = hashlib.sha256(_strip_docstrings(_source(name)).encode()).hexdigest()
+    return _code_cache[name]
+
+
+def _is_package(name: str) -> bool:
+    path = module_file(name)
+    return bool(path) and os.path.basename(path) == "__init__.py"
+
+
+def local_imports(name: str, packages: Sequence[str]) -> tuple[str, ...]:
+    """Modules of ``packages`` that module ``name`` imports anywhere in its body (imports inside
+    functions included: that is where stages import what only a running task needs), with the
+    parent packages of each (their ``__init__`` runs too)."""
+    key = (name, tuple(packages))
+    if key in _imports_cache:
+        return _imports_cache[key]
+    tree = ast.parse(_source(name))
+    here = name if _is_package(name) else name.rpartition(".")[0]
+    found: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            targets = [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = here.split(".")[: len(here.split(".")) - node.level + 1]
+                module = ".".join(base + ([node.module] if node.module else []))
+            else:
+                module = node.module or ""
+            # `from pkg import sub` names a submodule when such a file exists
+            targets = [module] + [f"{module}.{alias.name}" for alias in node.names
+                                  if module_file(f"{module}.{alias.name}")]
+        else:
+            continue
+        for target in targets:
+            parts = target.split(".")
+            if parts[0] in packages:
+                found.update(".".join(parts[:k]) for k in range(1, len(parts) + 1))
+    out = tuple(sorted(m for m in found if module_file(m) and m != name))
+    _imports_cache[key] = out
+    return out
+
+
+def module_closure(roots: Iterable[str], packages: Sequence[str]) -> list[str]:
+    """``roots`` and every project-local module they import, transitively, sorted."""
+    seen: set[str] = set()
+    todo = list(roots)
+    while todo:
+        name = todo.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        todo.extend(local_imports(name, packages))
+    return sorted(seen)
+
+
+def code_digests(roots: Iterable[str], packages: Sequence[str]) -> dict[str, str]:
+    """Source file (relative to its package root, e.g. ``stages/graphs.py``) -> digest, for the
+    closure of ``roots``: what `explain` names when a stage's code changed."""
+    out = {}
+    for name in module_closure(roots, packages):
+        path = module_file(name)
+        rel = "/".join(name.split(".")) + ("/__init__.py" if os.path.basename(path) == "__init__.py" else ".py")
+        out[rel] = module_digest(name)
+    return out
 
 
 def code_hash(module_names: Iterable[str]) -> str:
     """Hash of the named modules' source, docstrings and comments excluded."""
-    parts = []
-    for name in sorted(set(module_names)):
-        if name not in _code_cache:
-            # find the file without running the module: hashing must not import heavy libraries
-            try:
-                spec = importlib.util.find_spec(name)
-            except (ImportError, ValueError) as exc:
-                raise FingerprintError(f"cannot find module {name!r}: {exc}") from None
-            if spec is None or not spec.origin:
-                raise FingerprintError(f"cannot find the source of module {name!r}")
-            try:
-                with open(spec.origin, encoding="utf-8") as f:  # the file itself, not a stale linecache
-                    source = f.read()
-            except (OSError, TypeError, UnicodeDecodeError) as exc:
-                raise FingerprintError(f"cannot read the source of module {name!r}: {exc}") from None
-            _code_cache[name] = hashlib.sha256(_strip_docstrings(source).encode()).hexdigest()
-        parts.append(f"{name}:{_code_cache[name]}")
+    parts = [f"{name}:{module_digest(name)}" for name in sorted(set(module_names))]
     return hashlib.sha256("\n".join(parts).encode()).hexdigest()
 
 
@@ -99,8 +182,11 @@ def forget_code(module_names: Iterable[str] | None = None) -> None:
     """Drop cached code hashes (after editing a module in a running process, e.g. in tests)."""
     if module_names is None:
         _code_cache.clear()
+        _imports_cache.clear()
     for name in module_names or ():
         _code_cache.pop(name, None)
+        for key in [k for k in _imports_cache if k[0] == name]:
+            _imports_cache.pop(key, None)
 
 
 def _strip_docstrings(source: str) -> str:

@@ -14,7 +14,7 @@ from typing import Iterable, Mapping, Sequence
 
 from pipeline.catalog import Catalog
 from pipeline.errors import StageGraphError, UnknownStageError
-from pipeline.fingerprint import code_hash, fingerprint_inputs, fingerprint_of, normalize
+from pipeline.fingerprint import code_digests, digest, fingerprint_inputs, fingerprint_of, normalize
 from pipeline.errors import PipelineError
 from pipeline.stage import ALL_CLIPS, SOURCE, Clip, Stage, is_source_input
 from pipeline.store import Store
@@ -23,9 +23,16 @@ FRESH, STALE, MISSING, FAILED = "fresh", "stale", "missing", "failed"
 
 
 class StageGraph:
-    """Stages checked when the graph is built: unique names, known inputs, no cycles."""
+    """Stages checked when the graph is built: unique names, known inputs, no cycles.
 
-    def __init__(self, stages: Sequence[Stage]):
+    ``code_packages``: the top-level packages whose modules are the project's own code; a
+    stage's code fingerprint covers every module of them that its module imports,
+    transitively (default: the package of each stage's module).
+    """
+
+    def __init__(self, stages: Sequence[Stage], code_packages: Sequence[str] | None = None):
+        self.code_packages = tuple(code_packages) if code_packages else tuple(
+            sorted({s.run.__module__.split(".")[0] for s in stages}))
         self.stages: dict[str, Stage] = {}
         for s in stages:
             if s.name in self.stages:
@@ -107,6 +114,7 @@ class Node:
     upstream: tuple[tuple[str, str], ...]  # (stage, clip_id) nodes this one reads
     clip: Clip | None = None
     clips: tuple[Clip, ...] = ()
+    code_modules: Mapping[str, str] = field(default_factory=dict)  # file -> digest (one dict per stage)
 
     @property
     def key(self) -> str:
@@ -127,7 +135,8 @@ def compute_nodes(graph: StageGraph, catalog: Catalog, clips: Sequence[Clip],
             continue
         stage = graph[name]
         config = catalog.stages[name]
-        code = code_hash([stage.run.__module__, *stage.code])
+        modules = code_digests([stage.run.__module__, *stage.code], graph.code_packages)
+        code = digest(modules)
         params = normalize(config.params, f"{name}.params")
         selected = [c for c in clips if stage.splits is None or c.split in stage.splits]
 
@@ -136,7 +145,8 @@ def compute_nodes(graph: StageGraph, catalog: Catalog, clips: Sequence[Clip],
             inputs = fingerprint_inputs(stage=name, version=stage.version, code=code, params=params,
                                         backend=config.backend, schema_version=stage.schema_version,
                                         upstream=upstream_fps, params_normalized=True)
-            nodes[(name, clip_id)] = Node(name, clip_id, fingerprint_of(inputs), inputs, tuple(upstream), clip, fan)
+            nodes[(name, clip_id)] = Node(name, clip_id, fingerprint_of(inputs), inputs, tuple(upstream), clip, fan,
+                                          modules)
 
         if stage.fan_in:
             if not selected:

@@ -71,7 +71,10 @@ class Stage:
     fan_in: bool = False  # one task over every clip selected by `splits`
     splits: tuple[str, ...] | None = None  # clip splits this stage runs on; None = all
     schema_version: str = "1"
-    code: tuple[str, ...] = ()  # extra modules whose source is part of the fingerprint
+    # extra modules whose source is part of the fingerprint; every module of the project's
+    # code packages that the stage's module imports (anywhere, transitively) already is --
+    # this is for modules reached only by name (importlib)
+    code: tuple[str, ...] = ()
     gpu: bool = False  # honours `device: cuda` in the catalog
     description: str = ""
 

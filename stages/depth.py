@@ -125,7 +125,6 @@ STAGE = Stage(
     params=DepthParams,
     backends=("sim", "ground-plane", "hf"),
     schema_version=D.SCHEMA_VERSION,
-    code=("stages.perception.depth", "stages.perception.camera", "stages.segmentation"),
     gpu=True,
     description="per-frame depth maps (attr kind: metric or relative inverse depth)",
 )

@@ -529,8 +529,6 @@ STAGE = Stage(
     fan_in=True,
     splits=("val", "test"),
     schema_version=EV.SCHEMA_VERSION,
-    code=("stages.metrics.droid", "stages.metrics.response", "stages.metrics.bootstrap",
-          "stages.metrics.frame_level", "stages.report.html", "stages.report.figures"),
     description="Test1 response + ego-kinematics rows, Test2 sets with intervals, ceilings, placebo, "
                 "counterfactual agreement, frame-level metrics, HTML report",
 )

@@ -159,5 +159,4 @@ def run(ctx: StageContext) -> dict:
 
 STAGE = Stage(name="frames", run=run, version="1", inputs=(SOURCE,), params=FramesParams,
               schema_version=FS.SCHEMA_VERSION,
-              code=("stages.sources.video", "stages.sources.clips"),
               description="sampled RGB at perception and model size + frame index")

@@ -276,6 +276,4 @@ def run(ctx: StageContext) -> dict:
 
 STAGE = Stage(name="labels", run=run, version="2", inputs=(source_facet(C.LABELS_FACET),), params=LabelsParams,
               schema_version=LS.SCHEMA_VERSION,
-              code=("stages.sources.annotations", "stages.sources.labels_table", "stages.sources.clips",
-                    "stages.sources.video", "stages.metrics.test2_sets"),
               description="HDDS per-frame labels and windows (train/val/test1, the Test2 sets, ego kinematics)")

@@ -8,6 +8,10 @@ from __future__ import annotations
 
 import importlib
 
+# the project's own code: a stage's fingerprint covers every module of these packages that
+# its module imports, transitively (schemas included: a layout change changes what is written)
+CODE_PACKAGES = ("stages", "schemas")
+
 STAGE_MODULES = (
     "stages.frames",
     "stages.labels",

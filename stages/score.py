@@ -310,9 +310,6 @@ STAGE = Stage(
     params=ScoreParams,
     splits=("val", "test"),
     schema_version=SC.SCHEMA_VERSION,
-    code=("stages.scoring.droid", "stages.scoring.baselines", "stages.driver_model.intervention",
-          "stages.driver_model.model", "stages.driver_model.windows", "stages.driver_model.checkpoint",
-          "stages.metrics.droid", "stages.scoring.placebo"),
     gpu=True,
     description="DROID risk scores (1+N interventions + placebos per window) and the baselines",
 )

@@ -119,7 +119,6 @@ STAGE = Stage(
     params=SegmentationParams,
     backends=("sim", "hf"),
     schema_version=S.SCHEMA_VERSION,
-    code=("stages.perception.segmentation", "stages.perception.label_maps"),
     gpu=True,
     description="per-frame semantic label maps in the canonical label space",
 )

@@ -230,13 +230,6 @@ STAGE = Stage(
     params=TracksParams,
     backends=detection.DETECTION_BACKENDS,
     schema_version=ts.SCHEMA_VERSION,
-    code=(
-        "stages.perception.detection",
-        "stages.perception.deepsort.kalman",
-        "stages.perception.deepsort.matching",
-        "stages.perception.deepsort.tracker",
-        "stages.perception.deepsort.embedders",
-    ),
     gpu=True,
     description="Thing detection (sim / Mask R-CNN) + Deep SORT tracks at the sampled rate",
 )

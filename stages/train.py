@@ -265,21 +265,6 @@ STAGE = Stage(
     fan_in=True,
     splits=(LS.SPLIT_TRAIN, LS.SPLIT_VAL),  # clip splits: train windows fitted, val windows validated
     schema_version=TS.SCHEMA_VERSION,
-    code=(
-        "stages.driver_model.batch",
-        "stages.driver_model.config",
-        "stages.driver_model.partial_conv",
-        "stages.driver_model.i3d",
-        "stages.driver_model.graphs",
-        "stages.driver_model.trn",
-        "stages.driver_model.model",
-        "stages.driver_model.intervention",
-        "stages.driver_model.checkpoint",
-        "stages.driver_model.windows",
-        "stages.training.schedule",
-        "stages.training.loop",
-        "stages.metrics.response",
-    ),
     gpu=True,
     description="two-stage fit of the driver behavior model on train clips + validation metrics on val clips",
 )

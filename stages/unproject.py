@@ -317,6 +317,5 @@ STAGE = Stage(
     inputs=("tracks", "depth", "segmentation"),
     params=UnprojectParams,
     schema_version=U.SCHEMA_VERSION,
-    code=("stages.perception.camera",),
     description="Thing and ego 3D positions, Ego-Stuff 28x28 masks and min distance to ego",
 )

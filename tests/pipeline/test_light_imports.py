@@ -25,12 +25,11 @@ def _heavy_after(code: str) -> list[str]:
 
 def test_registry_params_and_code_hashes_import_no_heavy_library():
     code = """
-import dataclasses
 import stages.project as P
-from pipeline.fingerprint import code_hash
+from pipeline.fingerprint import code_digests
 for stage in P.stages():
     stage.params()  # the defaults are constructible
-    code_hash([stage.run.__module__, *stage.code])
+    assert code_digests([stage.run.__module__, *stage.code], ("stages", "schemas"))
 P.sources(); P.commands()
 """
     assert _heavy_after(code) == []

@@ -47,7 +47,17 @@ def test_source_edit_of_one_stage_invalidates_it_and_downstream(toy):
     project = toy.project()
     stale = planned(project, only=CORE + ["boom"])
     assert {s for s, _ in stale} == {"square", "total", "report"}
-    assert any("code changed" in line for line in project.explain("square", "a"))
+    assert any(f"code: {toy.package}/square.py changed" in line for line in project.explain("square", "a"))
+
+
+def test_edit_of_a_module_the_stage_imports_transitively_is_named(toy):
+    toy.project().run(only=CORE + ["boom"], scheduler="sync")
+    toy.edit_stage_source("units", "np.asarray(values, dtype=np.float64)", "np.asarray(values, dtype=float)")
+    project = toy.project()
+    assert {s for s, _ in planned(project, only=CORE + ["boom"])} == {"square", "total", "report"}
+    lines = project.explain("square", "a")
+    assert f"code: {toy.package}/units.py changed" in "\n".join(lines), lines
+    assert not any("square.py" in line for line in lines)
 
 
 def test_docstring_and_comment_edits_do_not_invalidate(toy):

@@ -5,6 +5,7 @@ plus `boom` (fails on files that say so) and `slowwrite` (writes slowly, for cra
 """
 from __future__ import annotations
 
+import importlib
 import os
 import time
 from dataclasses import dataclass, field
@@ -17,7 +18,10 @@ from pipeline.errors import StageInputError
 from pipeline.fingerprint import digest
 from pipeline.stage import SOURCE, Clip, Stage, source_facet
 
-from .square import SquareParams, square
+# found by name, as a project registry does (stages/project.py): so project.py's own stages do
+# not import square.py, and editing it stales `square` and its downstream only
+_square = importlib.import_module(f"{__package__}.square")
+SquareParams, square = _square.SquareParams, _square.square
 
 
 @dataclass(frozen=True)

@@ -9,6 +9,8 @@ class SquareParams:
 
 
 def square(ctx):
-    values = ctx.inputs["parse"].table("values").column("value").to_numpy()
+    from .units import as_float  # imported where the task runs: still part of the fingerprint
+
+    values = as_float(ctx.inputs["parse"].table("values").column("value").to_numpy())
     ctx.out.write_array("squares", values ** 2 + ctx.params.offset, chunks=(ctx.params.chunk,))
     ctx.out.set_attrs(count=len(values))

@@ -1,0 +1,72 @@
+"""Code fingerprints complete by construction: every project-local module a stage imports,
+transitively, found without importing anything."""
+from __future__ import annotations
+
+import sys
+import textwrap
+
+import pytest
+
+from pipeline import fingerprint as F
+
+
+@pytest.fixture
+def pkg(tmp_path, monkeypatch):
+    """proj/{__init__, stage, helper, deep/{__init__, leaf}, heavy}: stage imports helper at module
+    level and deep.leaf inside a function (relative), helper imports nothing local; heavy would
+    fail to import (it is never imported, only read)."""
+    root = tmp_path / "src"
+    files = {
+        "proj/__init__.py": "",
+        "proj/stage.py": """
+            import json
+            from proj import helper
+            from . import deep
+
+            def run(ctx):
+                from .deep.leaf import value
+                return value() + helper.x
+            """,
+        "proj/helper.py": "x = 1\n",
+        "proj/deep/__init__.py": "",
+        "proj/deep/leaf.py": '"""Leaf."""\nimport proj.heavy  # noqa\n\ndef value():\n    return 2\n',
+        "proj/heavy.py": "raise ImportError('planning must never import me')\n",
+        "proj/unused.py": "y = 3\n",
+    }
+    for rel, text in files.items():
+        path = root / rel
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(textwrap.dedent(text))
+    monkeypatch.syspath_prepend(str(root))
+    F.forget_code()
+    yield root
+    F.forget_code()
+    for name in [m for m in sys.modules if m == "proj" or m.startswith("proj.")]:
+        del sys.modules[name]
+
+
+def test_closure_follows_function_level_relative_and_from_imports(pkg):
+    closure = F.module_closure(["proj.stage"], ("proj",))
+    assert closure == ["proj", "proj.deep", "proj.deep.leaf", "proj.heavy", "proj.helper", "proj.stage"]
+    assert "proj.heavy" not in sys.modules  # read, never imported
+    assert F.module_closure(["proj.stage"], ("other",)) == ["proj.stage"]
+
+
+def test_digests_name_files_and_change_with_any_module_in_the_closure(pkg):
+    before = F.code_digests(["proj.stage"], ("proj",))
+    assert sorted(before) == ["proj/__init__.py", "proj/deep/__init__.py", "proj/deep/leaf.py", "proj/heavy.py",
+                              "proj/helper.py", "proj/stage.py"]
+    (pkg / "proj/deep/leaf.py").write_text('"""Leaf, documented again."""\nimport proj.heavy  # a comment\n\n'
+                                           "def value():\n    return 2\n")
+    F.forget_code()
+    assert F.code_digests(["proj.stage"], ("proj",)) == before  # docstrings and comments do not count
+    (pkg / "proj/deep/leaf.py").write_text("import proj.heavy\n\ndef value():\n    return 3\n")
+    (pkg / "proj/unused.py").write_text("y = 4\n")
+    F.forget_code()
+    after = F.code_digests(["proj.stage"], ("proj",))
+    assert [k for k in after if after[k] != before[k]] == ["proj/deep/leaf.py"]
+
+
+def test_a_missing_module_is_a_clear_error(pkg):
+    with pytest.raises(F.FingerprintError, match="proj.nope"):
+        F.code_digests(["proj.nope"], ("proj",))
