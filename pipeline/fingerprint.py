@@ -23,43 +23,107 @@ import json
 import math
 import os
 import threading
+import typing
 from pathlib import PurePath
-from typing import Any, Iterable, Mapping, MutableMapping, Sequence
+from typing import Any, Callable, Iterable, Mapping, MutableMapping, Sequence
 
 import fsspec
 
 from pipeline.errors import FingerprintError
 
 
+# one normaliser per type: (type, fn(value, where) -> plain JSON); looked up along the MRO
+_NORMALIZERS: dict[type, Callable[[Any, str], Any]] = {}
+EXECUTION = "execution"  # dataclass field metadata key: a knob that does not change results (not hashed)
+EXECUTION_EXACT = "exact"  # results byte-identical whatever its value (worker counts, checkpoint cadence)
+EXECUTION_BATCH = "batch"  # changes batch shapes only: results equal within TOLERANCE
+
+
+def register(tp: type, fn: Callable[[Any, str], Any]) -> None:
+    """Teach `normalize` a type: ``fn(value, where)`` returns plain JSON types (use `normalize`
+    for nested values).  Unregistered types are refused, never hashed by repr()."""
+    _NORMALIZERS[tp] = fn
+
+
 def normalize(value: Any, where: str = "value") -> Any:
     """Turn `value` into plain JSON types deterministically, or raise FingerprintError."""
-    if value is None or isinstance(value, (bool, str)):
-        return value
-    if isinstance(value, int):
-        return value
-    if isinstance(value, float):
-        if not math.isfinite(value):
-            raise FingerprintError(f"{where}: cannot fingerprint non-finite float {value!r}")
-        return value  # json writes repr(): shortest round-trip form, deterministic
-    if isinstance(value, enum.Enum):
-        return normalize(value.value, where)
-    if isinstance(value, PurePath):
-        return str(value)
+    if value is None:
+        return None
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {f.name: normalize(getattr(value, f.name), f"{where}.{f.name}") for f in dataclasses.fields(value)}
-    if isinstance(value, dict) or isinstance(value, Mapping):
-        out = {}
-        for k in value:
-            if not isinstance(k, str):
-                raise FingerprintError(f"{where}: mapping keys must be strings, found {k!r}")
-            out[k] = normalize(value[k], f"{where}.{k}")
-        return dict(sorted(out.items()))
-    if isinstance(value, (list, tuple)):
-        return [normalize(v, f"{where}[{i}]") for i, v in enumerate(value)]
-    if isinstance(value, (set, frozenset)):
-        items = [normalize(v, where) for v in value]
-        return sorted(items, key=lambda x: json.dumps(x, sort_keys=True))
-    raise FingerprintError(f"{where}: cannot fingerprint a value of type {type(value).__name__}: {value!r}")
+        return _normalize_dataclass(value, where)
+    for tp in type(value).__mro__:
+        fn = _NORMALIZERS.get(tp)
+        if fn is not None:
+            return fn(value, where)
+    raise FingerprintError(f"{where}: cannot fingerprint a value of type {type(value).__name__}: {value!r} "
+                           f"(register a normaliser with pipeline.fingerprint.register)")
+
+
+def _float(value: float, where: str) -> float:
+    if not math.isfinite(value):
+        raise FingerprintError(f"{where}: cannot fingerprint non-finite float {value!r}")
+    return float(value)  # json writes repr(): shortest round-trip form, deterministic
+
+
+def _mapping(value: Mapping, where: str) -> dict:
+    out = {}
+    for k in value:
+        if not isinstance(k, str):
+            raise FingerprintError(f"{where}: mapping keys must be strings, found {k!r}")
+        out[k] = normalize(value[k], f"{where}.{k}")
+    return dict(sorted(out.items()))
+
+
+def _unordered(value, where: str) -> list:
+    items = [normalize(v, where) for v in value]
+    return sorted(items, key=lambda x: json.dumps(x, sort_keys=True))
+
+
+for _tp, _fn in ((bool, lambda v, w: v), (str, lambda v, w: v), (int, lambda v, w: int(v)), (float, _float),
+                 (enum.Enum, lambda v, w: normalize(v.value, w)), (PurePath, lambda v, w: str(v)),
+                 (Mapping, _mapping), (dict, _mapping),
+                 (list, lambda v, w: [normalize(x, f"{w}[{i}]") for i, x in enumerate(v)]),
+                 (tuple, lambda v, w: [normalize(x, f"{w}[{i}]") for i, x in enumerate(v)]),
+                 (set, _unordered), (frozenset, _unordered)):
+    register(_tp, _fn)
+
+
+_FLOAT_FIELDS: dict[type, frozenset] = {}
+
+
+def _float_fields(cls: type) -> frozenset:
+    """Names of the fields declared float (or float | None): an int there means that float."""
+    if cls not in _FLOAT_FIELDS:
+        try:
+            hints = typing.get_type_hints(cls)
+        except Exception:  # unresolvable annotations: no coercion
+            hints = {}
+        names = set()
+        for f in dataclasses.fields(cls):
+            tp = hints.get(f.name)
+            args = set(typing.get_args(tp)) - {type(None)}
+            if tp is float or (args == {float}):
+                names.add(f.name)
+        _FLOAT_FIELDS[cls] = frozenset(names)
+    return _FLOAT_FIELDS[cls]
+
+
+def _normalize_dataclass(value: Any, where: str) -> dict:
+    floats = _float_fields(type(value))
+    out = {}
+    for f in dataclasses.fields(value):
+        if EXECUTION in f.metadata:
+            continue  # an execution knob: changing it must not make anything stale
+        v = getattr(value, f.name)
+        if f.name in floats and isinstance(v, int) and not isinstance(v, bool):
+            v = float(v)  # 1 and 1.0 in a float field are the same setting
+        out[f.name] = normalize(v, f"{where}.{f.name}")
+    return out
+
+
+def execution_fields(cls: type) -> dict[str, str]:
+    """field name -> EXECUTION_EXACT / EXECUTION_BATCH of a params dataclass."""
+    return {f.name: f.metadata[EXECUTION] for f in dataclasses.fields(cls) if EXECUTION in f.metadata}
 
 
 def canonical_json(value: Any) -> str:

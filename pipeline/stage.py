@@ -30,6 +30,22 @@ def is_source_input(name: str) -> bool:
     return name == SOURCE or name.startswith(SOURCE + ":")
 ALL_CLIPS = "_all"  # clip id under which a fan-in stage stores its one artifact
 
+# Results-neutral params ("execution knobs") are declared in the params dataclass and left out
+# of the fingerprint, so tuning them never rebuilds a cache.  Policy (tested per knob):
+# EXACT knobs (worker counts, checkpoint cadence, storage chunking) give byte-identical
+# results; BATCH knobs (rows per forward) may change float kernels, and results agree within
+# TOLERANCE (absolute, on probabilities and scores).
+TOLERANCE = 1e-5
+
+
+def execution_knob(default: Any, kind: str = "exact") -> Any:
+    """A params field that does not change results: ``kind`` "exact" or "batch" (see above)."""
+    from pipeline.fingerprint import EXECUTION, EXECUTION_BATCH, EXECUTION_EXACT
+
+    if kind not in (EXECUTION_EXACT, EXECUTION_BATCH):
+        raise ValueError(f"execution_knob kind must be {EXECUTION_EXACT!r} or {EXECUTION_BATCH!r}, got {kind!r}")
+    return field(default=default, metadata={EXECUTION: kind})
+
 
 @dataclass(frozen=True)
 class NoParams:

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.stage import Stage, StageContext
+from pipeline.stage import Stage, StageContext, execution_knob
 from schemas import depth as D
 from schemas import frames as F
 from stages.perception import camera as cam
@@ -42,7 +42,7 @@ class DepthParams:
     seed: int = 0
     # hf backend
     model_dir: str | None = None
-    batch_size: int = 4
+    batch_size: int = execution_knob(4, "batch")
     calibrate: bool = True  # fit relative output to the ground plane -> metric
     fit_bottom_fraction: float = 0.4
     fit_center_fraction: float = 0.5

@@ -43,7 +43,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pyarrow as pa
 
-from pipeline.stage import Stage, StageContext
+from pipeline.stage import Stage, StageContext, execution_knob
 from schemas import frames as FR
 from schemas import graphs as GR
 from schemas import labels as LB
@@ -64,7 +64,7 @@ WINDOW_MODES = ("test2", "test2_dense", "predicted_stop", "all")
 @dataclass(frozen=True)
 class ScoreParams:
     windows: str = "test2"              # see module docstring
-    chunk_size: int = DEFAULT_CHUNK_SIZE  # rows per forward (interventions and baseline predictions)
+    chunk_size: int = execution_knob(DEFAULT_CHUNK_SIZE, "batch")  # rows per forward (interventions, predictions)
     predict_all: bool = True           # baseline prediction for every window (Test1 metrics)
     frame_stride: int = 0               # > 0: also every k-th window (frame-level metrics); see module doc
     placebo: bool = True                # placebo removal per candidate (causation_placebo)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.stage import Stage, StageContext
+from pipeline.stage import Stage, StageContext, execution_knob
 from schemas import frames as F
 from schemas import segmentation as S
 from schemas.labelspace import LABELS
@@ -31,7 +31,7 @@ class SegmentationParams:
     seed: int = 0
     # hf backend
     model_dir: str | None = None  # local directory with config.json + weights + preprocessor
-    batch_size: int = 4
+    batch_size: int = execution_knob(4, "batch")
 
 
 def load_truth(ctx: StageContext):

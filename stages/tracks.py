@@ -22,7 +22,7 @@ from typing import Literal
 import numpy as np
 import pyarrow as pa
 
-from pipeline.stage import Stage, StageContext
+from pipeline.stage import Stage, StageContext, execution_knob
 from schemas import frames as fs
 from schemas import tracks as ts
 from schemas.labelspace import THING_CLASSES
@@ -42,7 +42,7 @@ class TracksParams:
     # detection (both backends)
     score_threshold: float = 0.5
     top_k: int = 50  # per frame; graphs keeps its own top 20 of these
-    batch_size: int = 4  # frames per detector call
+    batch_size: int = execution_knob(4, "batch")  # frames per detector call
     # sim backend (stages.perception.detection.SimDetectorParams)
     sim_seed: int = _SIM.seed
     sim_p_max: float = _SIM.p_max

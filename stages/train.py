@@ -33,7 +33,7 @@ from typing import Any, Mapping
 import numpy as np
 import pyarrow as pa
 
-from pipeline.stage import Stage, StageContext
+from pipeline.stage import Stage, StageContext, execution_knob
 from schemas import graphs as GS
 from schemas import hdd_layout as HL
 from schemas import labels as LS
@@ -60,12 +60,12 @@ class TrainParams:
     intention_loss_weight: float = 1.0         # stage 2, variants with joint intention
     response_weighting: str = "none"           # "none" | "balanced" (see module doc)
     seed: int = 0
-    num_workers: int = 2                       # DataLoader worker processes (0 = in-process)
-    checkpoint_every: int = 50                 # steps between resumable checkpoints
+    num_workers: int = execution_knob(2)       # DataLoader worker processes (0 = in-process)
+    checkpoint_every: int = execution_knob(50)  # steps between resumable checkpoints
     amp: bool = True                           # mixed precision, cuda only
     train_split: str = LS.SPLIT_TRAIN          # window split fitted
     val_split: str = LS.SPLIT_VAL              # window split validated (never a test split: SPEC 8)
-    val_batch_size: int = 16
+    val_batch_size: int = execution_knob(16, "batch")
     max_val_windows: int | None = None         # evenly spaced subset for a quick validation
     i3d_weights: str | None = None             # local pytorch-i3d rgb_imagenet.pt (paper: ImageNet-inflated I3D)
 

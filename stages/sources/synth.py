@@ -23,6 +23,7 @@ import json
 import os
 import typing
 
+from pipeline.fingerprint import execution_fields
 from pipeline.source import SourceEnv
 from pipeline.stage import Clip
 from schemas import synth as SY
@@ -36,7 +37,7 @@ except ImportError:  # generator not merged yet
     SynthParams = generate = None
 
 # generator keys that change how fast a release is built, not what it contains
-_NOT_CONTENT = ("workers",)
+_NOT_CONTENT = tuple(execution_fields(SynthParams)) if SynthParams is not None else ("workers",)
 
 _OWN_FIELDS = (
     ("sample_fps", float, C.DEFAULT_SAMPLE_FPS),
@@ -60,8 +61,8 @@ def _build_params() -> type:
     hints = typing.get_type_hints(base)
     fields = []
     for f in dataclasses.fields(base):
-        default = (dataclasses.field(default_factory=f.default_factory) if f.default_factory
-                   is not dataclasses.MISSING else dataclasses.field(default=f.default))
+        default = (dataclasses.field(default_factory=f.default_factory, metadata=f.metadata) if f.default_factory
+                   is not dataclasses.MISSING else dataclasses.field(default=f.default, metadata=f.metadata))
         fields.append((f.name, hints[f.name], default))
     names = {f[0] for f in fields}
     fields += [(n, t, dataclasses.field(default=d)) for n, t, d in _OWN_FIELDS if n not in names]

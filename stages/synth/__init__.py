@@ -28,6 +28,8 @@ from datetime import datetime, timedelta
 import numpy as np
 import pandas as pd
 
+from pipeline.fingerprint import execution_fields
+from pipeline.stage import execution_knob
 from schemas import hdd_layout as HL
 from schemas import synth as S
 
@@ -49,7 +51,7 @@ class SynthParams:
     vibration: float = 1.0               # scale of pitch/roll/bounce jitter (0 = rigid camera)
     noise_sigma: float = 3.0             # sensor noise (uint8 levels)
     counterfactual: bool = True
-    workers: int = 0                     # processes; 0 = min(2, cpus), 1 = in-process
+    workers: int = execution_knob(0)     # processes; 0 = min(2, cpus), 1 = in-process
 
     def __post_init__(self):
         size = tuple(int(x) for x in self.size)
@@ -109,7 +111,8 @@ def val_sessions(params: SynthParams, ids: list[str]) -> list[str]:
 def _params_json(params: SynthParams) -> dict:
     d = asdict(params)
     d["size"] = list(params.size)
-    d.pop("workers")  # does not change the output
+    for name in execution_fields(SynthParams):
+        d.pop(name)  # does not change the output
     return d
 
 

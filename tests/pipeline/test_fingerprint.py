@@ -70,3 +70,61 @@ def test_digests_name_files_and_change_with_any_module_in_the_closure(pkg):
 def test_a_missing_module_is_a_clear_error(pkg):
     with pytest.raises(F.FingerprintError, match="proj.nope"):
         F.code_digests(["proj.nope"], ("proj",))
+
+
+# ---------------------------------------------------------------- the normaliser ----
+
+def test_unregistered_types_are_refused_and_registered_ones_normalised():
+    class Point:
+        def __init__(self, x, y):
+            self.x, self.y = x, y
+
+    with pytest.raises(F.FingerprintError, match="cannot fingerprint a value of type Point"):
+        F.normalize({"p": Point(1, 2)}, "stage.params")
+    F.register(Point, lambda v, where: [F.normalize(v.x, where), F.normalize(v.y, where)])
+    try:
+        assert F.normalize({"p": Point(1, 2.5)}) == {"p": [1, 2.5]}
+    finally:
+        del F._NORMALIZERS[Point]
+    with pytest.raises(F.FingerprintError, match="non-finite"):
+        F.normalize(float("nan"))
+
+
+def test_an_int_in_a_float_field_hashes_like_the_float():
+    import dataclasses
+
+    @dataclasses.dataclass(frozen=True)
+    class P:
+        mu: float = 1.0
+        maybe: float | None = None
+        count: int = 1
+
+    assert F.digest(P(mu=1, maybe=2)) == F.digest(P(mu=1.0, maybe=2.0))
+    assert F.normalize(P(count=3)) == {"mu": 1.0, "maybe": None, "count": 3}
+    assert F.digest(P(mu=1.5)) != F.digest(P(mu=1))
+
+
+def test_execution_knobs_are_left_out_of_the_fingerprint():
+    import dataclasses
+
+    from pipeline.stage import execution_knob
+
+    @dataclasses.dataclass(frozen=True)
+    class P:
+        lr: float = 1e-3
+        workers: int = execution_knob(2)
+        chunk: int = execution_knob(8, "batch")
+
+    assert F.digest(P()) == F.digest(P(workers=0, chunk=1)) != F.digest(P(lr=1e-4))
+    assert F.execution_fields(P) == {"workers": "exact", "chunk": "batch"}
+    with pytest.raises(ValueError, match="kind"):
+        execution_knob(1, "fast")
+
+
+def test_droid_knobs_are_declared():
+    from stages.score import ScoreParams
+    from stages.train import TrainParams
+
+    assert F.execution_fields(TrainParams) == {"num_workers": "exact", "checkpoint_every": "exact",
+                                               "val_batch_size": "batch"}
+    assert F.execution_fields(ScoreParams) == {"chunk_size": "batch"}

@@ -149,3 +149,8 @@ def test_a_source_facet_change_invalidates_only_the_stages_reading_it(toy):
     # a media change reaches the facet too (its identity includes the media's)
     toy.write("b.txt", "1")
     assert ("tags", "b") in planned(toy.project(), only=["tags"])
+
+
+def test_an_execution_knob_change_makes_nothing_stale(toy):
+    toy.project().run(only=CORE, scheduler="sync")
+    assert toy.project(square={"params": {"chunk": 2}}).plan(only=CORE).tasks == []

@@ -10,7 +10,7 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from pipeline.stage import Clip, StageContext
+from pipeline.stage import TOLERANCE, Clip, StageContext
 from schemas import frames as FR
 from schemas import graphs as GR
 from schemas import labels as LB
@@ -88,16 +88,17 @@ def window_from(g: dict, end: int, seed: int = 0) -> WindowBatch:
         intention=torch.tensor([-1]), response=torch.tensor([-1]))
 
 
-def assert_same_scores(a, b):
+def assert_same_scores(a, b, atol=TOLERANCE):
+    """Equal within the tolerance policy of batch-shape knobs (pipeline.stage.TOLERANCE)."""
     np.testing.assert_array_equal(a.track_ids, b.track_ids)
-    assert a.go_baseline == pytest.approx(b.go_baseline, abs=1e-5)
-    np.testing.assert_allclose(a.go_removed, b.go_removed, atol=1e-5)
-    np.testing.assert_allclose(a.attention, b.attention, atol=1e-5)
-    np.testing.assert_allclose(a.intention_prob, b.intention_prob, atol=1e-5)
+    assert a.go_baseline == pytest.approx(b.go_baseline, abs=atol)
+    np.testing.assert_allclose(a.go_removed, b.go_removed, atol=atol)
+    np.testing.assert_allclose(a.attention, b.attention, atol=atol)
+    np.testing.assert_allclose(a.intention_prob, b.intention_prob, atol=atol)
     np.testing.assert_array_equal(a.box_model, b.box_model)
     np.testing.assert_array_equal(a.last_frame, b.last_frame)
     np.testing.assert_array_equal(a.candidate, b.candidate)
-    np.testing.assert_allclose(a.go_placebo, b.go_placebo, atol=1e-5)  # NaN where none: equal too
+    np.testing.assert_allclose(a.go_placebo, b.go_placebo, atol=atol)  # NaN where none: equal too
     np.testing.assert_array_equal(a.placebo_clear, b.placebo_clear)
 
 

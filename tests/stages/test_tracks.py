@@ -147,6 +147,10 @@ def test_track_clip_with_no_detections_and_many_detections():
     d = dets.to_pandas()
     assert (d.groupby(TS.COL_FRAME).size() <= 8).all() and len(d) > 0
     assert tracks.num_rows > 0 and tracks.column(TS.COL_TRACK_ID).to_numpy().max() < tracks.num_rows
+    # batch_size is an execution knob (left out of the fingerprint): any value, the same tables
+    for batch_size in (1, 5):
+        again = track_clip(crowded, HistEmbedder(), images, np.arange(6), TrackerParams(), batch_size=batch_size)
+        assert again[0].equals(dets) and again[1].equals(tracks), batch_size
 
 
 # ------------------------------------------------------------------ SynthHDD ---

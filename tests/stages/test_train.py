@@ -160,6 +160,42 @@ def test_resume_after_kill_equals_uninterrupted_run(tmp_path, reference_run):
     assert log_ref[TS.COL_LOSS].tolist() == log_res[TS.COL_LOSS].tolist()
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("knob", [{"num_workers": 1}, {"checkpoint_every": 1000}, {"val_batch_size": 1}])
+def test_execution_knobs_do_not_change_the_model(tmp_path, reference_run, knob):
+    """The knobs left out of the fingerprint (pipeline.stage.execution_knob): worker count and
+    checkpoint cadence give a byte-identical model; the validation batch size changes batch
+    shapes only, so the validation metrics agree within the tolerance policy."""
+    from pipeline.stage import TOLERANCE
+
+    _, out_ref = reference_run
+    _, out = _run_script(tmp_path, "knob", tmp_path / "scratch_knob", extra=knob)
+    ref, got = load_file(str(out_ref / TS.CHECKPOINT_FILE)), load_file(str(out / TS.CHECKPOINT_FILE))
+    assert ref.keys() == got.keys() and all(torch.equal(ref[k], got[k]) for k in ref)
+    val_ref = pq.read_table(out_ref / f"{TS.VALIDATION_TABLE}.parquet").to_pandas()
+    val = pq.read_table(out / f"{TS.VALIDATION_TABLE}.parquet").to_pandas()
+    if "val_batch_size" not in knob:
+        assert val[TS.COL_VALUE].equals(val_ref[TS.COL_VALUE])
+        return
+    # rank metrics (AP) can jump when near-tied scores swap; the policy is on probabilities,
+    # so compare a smooth metric here and the probabilities themselves below
+    ppl = lambda v: float(v.loc[v[TS.COL_METRIC] == TS.METRIC_PERPLEXITY, TS.COL_VALUE].iloc[0])  # noqa: E731
+    assert abs(ppl(val) - ppl(val_ref)) <= TOLERANCE
+    from stages.driver_model.checkpoint import load_checkpoint
+    from stages.driver_model.windows import WindowDataset, window_refs
+    from stages.training.fixtures import DirArtifact
+    from stages.training.loop import predict
+
+    model, config, _ = load_checkpoint(str(out_ref / TS.CHECKPOINT_FILE))
+    art, cid = out_ref.parent / "art_ref", "201706061642_000000"  # RUN_SCRIPT's val clip
+    clip = (DirArtifact(str(art / "frames" / cid), "frames", cid), DirArtifact(str(art / "graphs" / cid), "graphs", cid))
+    refs = window_refs(DirArtifact(str(art / "labels" / cid), "labels", cid))
+    data = WindowDataset({cid: clip}, refs, T=config.frames)
+    one, many = (predict(model, data, device="cpu", batch_size=b) for b in (1, 16))
+    for key in ("response", "intention"):
+        np.testing.assert_allclose(one[key], many[key], atol=TOLERANCE, rtol=0)
+
+
 # ---------------------------------------------------------------------------------------
 # End to end on SynthHDD: the shared `synth_e2e` run (tests/stages/conftest.py) trains the
 # `tiny` config with its preset schedule on 18 sessions, validates on 2 val sessions and is

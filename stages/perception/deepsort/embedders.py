@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.stage import execution_knob
+
 EMBEDDERS = ("hist", "cnn")
 
 
@@ -32,7 +34,7 @@ class EmbedderParams:
     cnn_arch: str = "resnet18"
     weights: str | None = None  # cnn: local state dict path
     crop_size: tuple[int, int] = (128, 128)  # cnn input (H, W)
-    batch_size: int = 64  # cnn crops per forward pass
+    batch_size: int = execution_knob(64, "batch")  # cnn crops per forward pass
 
 
 def _clip_boxes(boxes: np.ndarray, width: int, height: int) -> np.ndarray:

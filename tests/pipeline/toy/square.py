@@ -1,11 +1,13 @@
 """The `square` toy stage, in its own module so tests can edit its source."""
 from dataclasses import dataclass
 
+from pipeline.stage import execution_knob
+
 
 @dataclass(frozen=True)
 class SquareParams:
     offset: float = 0.0
-    chunk: int = 4
+    chunk: int = execution_knob(4)  # Zarr chunking: storage layout, the same values
 
 
 def square(ctx):
