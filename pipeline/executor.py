@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Sequence
 
 from pipeline.catalog import StageConfig
+from pipeline.fingerprint import stale_code
 from pipeline.stage import Clip, Stage, StageContext
 from pipeline.store import Store
 
@@ -78,6 +79,13 @@ def execute_task(spec: TaskSpec, *upstream_results: Mapping) -> dict:
             cause = r.get("cause") or f"{r['stage']}/{r['clip_id']}"
             return {**base, "status": SKIPPED, "cause": cause,
                     "error": {"type": "UpstreamFailed", "message": f"skipped: upstream {cause} failed"}}
+    stale = stale_code(spec.code_modules)
+    if stale:  # a long-lived worker still runs code imported before an edit: never commit its output
+        return {**base, "status": FAILED, "error": {
+            "type": "StaleWorkerCode", "traceback": "",
+            "message": (f"worker {socket.gethostname()} (pid {os.getpid()}) runs other code than the client "
+                        f"planned with: {', '.join(stale[:3])}{' ...' if len(stale) > 3 else ''} changed since "
+                        f"it imported them; restart the workers (dask worker processes / SLURM jobs) and rerun")}}
     store = spec.store
     stage = _stage(spec.project_module, spec.stage)
     lock = store.acquire(spec.stage, spec.clip_id, spec.fingerprint, wait_s=spec.lock_wait_s)

@@ -236,6 +236,28 @@ def code_digests(roots: Iterable[str], packages: Sequence[str]) -> dict[str, str
     return out
 
 
+def module_name(path: str) -> str:
+    """``stages/perception/__init__.py`` -> ``stages.perception`` (the inverse of code_digests' keys)."""
+    rel = path[: -len("/__init__.py")] if path.endswith("/__init__.py") else path[: -len(".py")]
+    return rel.replace("/", ".")
+
+
+def stale_code(expected: Mapping[str, str]) -> list[str]:
+    """The files of ``expected`` (code_digests of the planning process) whose code differs from
+    what this process runs.  A process hashes a module the first time it is asked and keeps
+    that digest: in a long-lived worker that is the code it imported, so a module edited on
+    disk afterwards is reported here although the file itself now matches."""
+    out = []
+    for path, want in sorted(expected.items()):
+        try:
+            have = module_digest(module_name(path))
+        except FingerprintError:
+            have = None
+        if have != want:
+            out.append(path)
+    return out
+
+
 def code_hash(module_names: Iterable[str]) -> str:
     """Hash of the named modules' source, docstrings and comments excluded."""
     parts = [f"{name}:{module_digest(name)}" for name in sorted(set(module_names))]

@@ -79,3 +79,48 @@ def test_local_cluster_default(toy):
     report = project.run(only=["parse", "square", "total", "report"], scheduler="local", workers=2)
     assert report.ok and len(report.executed) == 10
     assert report.dashboard and report.dashboard.startswith("http")
+
+
+def _start_worker(address: str, name: str) -> subprocess.Popen:
+    return subprocess.Popen([str(BIN / "dask"), "worker", address, "--nthreads", "1", "--no-nanny", "--host",
+                             "127.0.0.1", "--no-dashboard", "--name", name], env=dict(os.environ),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def test_a_worker_running_stale_code_refuses_until_restarted(toy):
+    """A long-lived worker keeps the stage modules it imported: after an edit it must refuse the
+    task (nothing committed) instead of writing old-code output under the new fingerprint."""
+    from distributed import Client
+
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    scheduler = subprocess.Popen([str(BIN / "dask"), "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                                  "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    procs = [scheduler]
+    try:
+        time.sleep(1.5)
+        procs.append(_start_worker(address, "w0"))
+        with Client(address, timeout="30s") as client:
+            client.wait_for_workers(1, timeout=60)
+        only = ["parse", "square"]
+        assert toy.project().run(only=only, scheduler=address).ok  # the worker imports square.py
+        toy.edit_stage_source("square", "values ** 2 + ctx.params.offset", "values ** 2 + ctx.params.offset + 1.0")
+        report = toy.project().run(only=only, scheduler=address)
+        assert not report.ok and {f["stage"] for f in report.failures} == {"square"}
+        error = report.failures[0]["error"]
+        assert error["type"] == "StaleWorkerCode" and f"{toy.package}/square.py" in error["message"]
+        assert "restart the workers" in error["message"]
+        assert toy.project().status()["square"][FRESH] == 0  # nothing committed at the new fingerprint
+        procs[1].kill()
+        procs[1].wait()
+        procs.append(_start_worker(address, "w1"))
+        with Client(address, timeout="30s") as client:
+            client.wait_for_workers(1, timeout=60)
+        project = toy.project()
+        assert project.run(only=only, scheduler=address).ok
+        np.testing.assert_array_equal(project.reader("square", "a").array("squares")[:], [2.0, 5.0, 10.0])
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+            p.wait()
