@@ -88,7 +88,10 @@ def execute_task(spec: TaskSpec, *upstream_results: Mapping) -> dict:
                         f"it imported them; restart the workers (dask worker processes / SLURM jobs) and rerun")}}
     store = spec.store
     stage = _stage(spec.project_module, spec.stage)
-    lock = store.acquire(spec.stage, spec.clip_id, spec.fingerprint, wait_s=spec.lock_wait_s)
+    try:
+        lock = store.acquire(spec.stage, spec.clip_id, spec.fingerprint, wait_s=spec.lock_wait_s)
+    except Exception as exc:  # noqa: BLE001 - a lock we cannot take fails this task, not the run
+        return {**base, "status": FAILED, "error": _error_record(exc)}
     if lock is None:  # another run committed it while we waited
         return {**base, "status": REUSED, "manifest": store.manifest(spec.stage, spec.clip_id, spec.fingerprint)}
     try:

@@ -13,8 +13,9 @@ Layout of one artifact::
 No manifest = no artifact: readers refuse to open an artifact without one, so
 a writer killed half-way is invisible.  Manifests are written atomically
 (rename on local disk, one PUT on object stores).  A lock file per artifact
-keeps two concurrent runs from building the same artifact; a lock whose owner
-process is gone (same host) or that is older than ``stale_after_s`` is broken.
+keeps two concurrent runs from building the same artifact (see `Store.acquire`):
+created exclusively, refreshed by a heartbeat, broken when its owner process is
+gone (same host) or its heartbeat is older than ``LOCK_TIMEOUT_S``.
 """
 from __future__ import annotations
 
@@ -22,9 +23,10 @@ import json
 import os
 import socket
 import tempfile
+import threading
 import time
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 import fsspec
@@ -38,6 +40,8 @@ MANIFEST = "_manifest.json"
 FAILURE = "_failure.json"
 ZARR_GROUP = "data.zarr"
 LOCK_SUFFIX = ".lock"
+HEARTBEAT_S = 5.0        # how often a lock's owner refreshes it
+LOCK_TIMEOUT_S = 180.0   # a lock not refreshed for this long is broken (its host died)
 
 
 def zarr_compressor(dtype="uint8") -> "object":
@@ -210,19 +214,26 @@ class Store:
         self.write_json(f"{self.artifact_dir(stage, clip_id, fingerprint)}/{FAILURE}", dict(record))
 
     # ---- locks ------------------------------------------------------------------------
+    # A lock is a small JSON file beside the artifact (host, pid, token, heartbeat time).  It is
+    # created exclusively -- a hard link of a complete temp file locally (never visible empty),
+    # a conditional PUT (If-None-Match: *) on object stores -- and its owner refreshes the
+    # heartbeat every HEARTBEAT_S.  A lock whose heartbeat is older than `timeout_s`, or whose
+    # owner process on this host is gone, is broken; one that cannot be read is held.
     def acquire(self, stage: str, clip_id: str, fingerprint: str, *, wait_s: float = 3600.0,
-                stale_after_s: float = 12 * 3600.0, poll_s: float = 0.25) -> "ArtifactLock | None":
+                timeout_s: float = LOCK_TIMEOUT_S, poll_s: float = 0.25) -> "ArtifactLock | None":
         """Lock the artifact for building.  Returns None if it got committed while we waited."""
         path = f"{self.artifact_dir(stage, clip_id, fingerprint)}{LOCK_SUFFIX}"
         token = {"host": socket.gethostname(), "pid": os.getpid(), "time": time.time(), "token": uuid.uuid4().hex}
         deadline = time.monotonic() + wait_s
+        holder = None
         while True:
+            token["time"] = time.time()
             if self._try_create(path, token):
-                return ArtifactLock(self, path, token)
+                return ArtifactLock(self, path, token).start()
             if self.manifest(stage, clip_id, fingerprint) is not None:
                 return None
-            holder = self.read_json(path)
-            if holder is not None and _lock_is_stale(holder, stale_after_s):
+            holder = self._read_lock(path)
+            if holder is not None and _lock_is_stale(holder, timeout_s):
                 self._remove_if_same(path, holder)
                 continue
             if time.monotonic() > deadline:
@@ -231,26 +242,67 @@ class Store:
                                 f"for more than {wait_s:.0f} s; if that run is dead, delete {self.full_url(path)}")
             time.sleep(poll_s)
 
+    def _read_lock(self, path: str) -> dict | None:
+        """The lock's holder; a lock being written or unreadable counts as held (None = gone)."""
+        try:
+            with self.fs.open(path, "rb") as f:
+                data = f.read()
+        except FileNotFoundError:
+            return None
+        try:
+            holder = json.loads(data.decode())
+            if isinstance(holder, dict):
+                return holder
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            pass
+        try:  # damaged: held until it is as old as a dead heartbeat
+            written = self.fs.modified(path).timestamp()
+        except (OSError, NotImplementedError, AttributeError, ValueError):
+            written = time.time()
+        return {"unreadable": True, "time": written}
+
     def _try_create(self, path: str, token: dict) -> bool:
         data = json.dumps(token).encode()
         if self.is_local:
             os.makedirs(os.path.dirname(path), exist_ok=True)
+            tmp = f"{path}.tmp-{token['token']}"
+            with open(tmp, "wb") as f:
+                f.write(data)
             try:
-                fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+                os.link(tmp, path)  # atomic and exclusive: the lock appears complete or not at all
+                return True
             except FileExistsError:
                 return False
-            with os.fdopen(fd, "wb") as f:
+            finally:
+                os.unlink(tmp)
+        try:
+            with self.fs.open(path, "xb") as f:  # conditional PUT: fails if the object exists
                 f.write(data)
             return True
-        # object stores have no O_EXCL: write, then read back to see who won the race
-        if self.fs.exists(path):
+        except FileExistsError:
             return False
-        self.fs.pipe_file(path, data)
-        time.sleep(0.05)
-        return (self.read_json(path) or {}).get("token") == token["token"]
+        except OSError as exc:  # s3fs reports a lost precondition as an OSError with 412
+            if "412" in str(exc) or "PreconditionFailed" in str(exc):
+                return False
+            raise
+
+    def _heartbeat(self, path: str, token: dict) -> bool:
+        """Refresh our lock's time; False if it is no longer ours."""
+        current = self._read_lock(path)
+        if not current or current.get("token") != token["token"]:
+            return False
+        data = json.dumps({**token, "time": time.time()}).encode()
+        if self.is_local:
+            tmp = f"{path}.hb-{token['token']}"
+            with open(tmp, "wb") as f:
+                f.write(data)
+            os.replace(tmp, path)  # atomic: a reader sees the old heartbeat or the new one
+        else:
+            self.fs.pipe_file(path, data)
+        return True
 
     def _remove_if_same(self, path: str, holder: dict) -> None:
-        current = self.read_json(path)
+        current = self._read_lock(path)
         if current and current.get("token") == holder.get("token"):
             try:
                 self.fs.rm(path)
@@ -258,10 +310,10 @@ class Store:
                 pass
 
 
-def _lock_is_stale(holder: Mapping, stale_after_s: float) -> bool:
-    if time.time() - float(holder.get("time", 0)) > stale_after_s:
-        return True
-    if holder.get("host") == socket.gethostname():
+def _lock_is_stale(holder: Mapping, timeout_s: float) -> bool:
+    if time.time() - float(holder.get("time", 0)) > timeout_s:
+        return True  # heartbeat stopped: its host died, or the process hangs
+    if not holder.get("unreadable") and holder.get("host") == socket.gethostname():
         return not _process_alive(int(holder.get("pid", -1)))
     return False
 
@@ -285,8 +337,25 @@ class ArtifactLock:
     store: Store
     path: str
     token: dict
+    _stop: threading.Event = field(default_factory=threading.Event)
+    _thread: threading.Thread | None = None
+
+    def start(self) -> "ArtifactLock":
+        def beat():
+            while not self._stop.wait(HEARTBEAT_S):
+                try:
+                    if not self.store._heartbeat(self.path, self.token):
+                        return
+                except Exception:  # a missed beat is retried; the lock only ages
+                    continue
+        self._thread = threading.Thread(target=beat, name=f"lock-heartbeat {self.path}", daemon=True)
+        self._thread.start()
+        return self
 
     def release(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=10)
         self.store._remove_if_same(self.path, self.token)
 
 

@@ -68,3 +68,86 @@ def test_two_concurrent_runs_build_each_artifact_once(toy, start_run):
         clip_dir = os.path.dirname(project.store.artifact_dir("slowwrite", clip, "x"))
         assert [n for n in os.listdir(clip_dir) if n.endswith(".lock")] == []
         np.testing.assert_array_equal(project.reader("slowwrite", clip).array("data")[:, 0], np.arange(10.0))
+
+
+def _race(toy, start_run, catalog, n: int):
+    """n processes run parse + slowwrite at once; -> every (stage, clip, status) they report."""
+    procs = [start_run(toy, catalog, only=["parse", "slowwrite"], scheduler="sync", lock_wait_s=120)
+             for _ in range(n)]
+    results = []
+    for p in procs:
+        out, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err[-3000:]
+        results += json.loads(out.strip().splitlines()[-1])
+    return results
+
+
+def _built_once(results, n):
+    done = [(s, c) for s, c, status in results if status == "done"]
+    assert len(results) == 6 * n and {st for _, _, st in results} <= {"done", "reused"}
+    assert sorted(done) == sorted({(s, c) for s in ("parse", "slowwrite") for c in ("a", "b", "c_test")})
+
+
+@pytest.mark.slow
+def test_many_processes_racing_build_each_artifact_once_local(toy, start_run):
+    catalog = toy.catalog(slowwrite={"params": {"seconds": 0.5}})
+    _built_once(_race(toy, start_run, catalog, 6), 6)
+    project = toy.project(catalog)
+    for stage in ("parse", "slowwrite"):
+        assert project.status()[stage][FRESH] == 3
+        for clip in ("a", "b", "c_test"):
+            clip_dir = os.path.dirname(project.store.artifact_dir(stage, clip, "x"))
+            assert [n for n in os.listdir(clip_dir) if ".lock" in n] == []  # no lock, no temp left
+
+
+def test_a_lock_whose_heartbeat_stopped_is_broken_and_an_unreadable_one_is_held(toy):
+    import socket
+    import time
+
+    from pipeline import store as ST
+
+    project = toy.project()
+    store = project.store
+    node = project.current_node("parse", "a")
+    path = store.artifact_dir("parse", "a", node.fingerprint) + ST.LOCK_SUFFIX
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    # a host that died: its process cannot be checked, its heartbeat is old
+    dead = {"host": "gone-" + socket.gethostname(), "pid": 1, "token": "t0", "time": time.time() - 2 * ST.LOCK_TIMEOUT_S}
+    with open(path, "w") as f:
+        json.dump(dead, f)
+    lock = store.acquire("parse", "a", node.fingerprint, wait_s=5)
+    assert lock is not None and json.load(open(path))["token"] == lock.token["token"]
+    lock.release()
+    assert not os.path.exists(path)
+    # the same host's live lock with a fresh heartbeat is held
+    alive = {**dead, "host": "gone-" + socket.gethostname(), "time": time.time()}
+    with open(path, "w") as f:
+        json.dump(alive, f)
+    with pytest.raises(Exception, match="being built by host"):
+        store.acquire("parse", "a", node.fingerprint, wait_s=0.5, poll_s=0.1)
+    # a damaged (unreadable) lock is held, never a crash ...
+    with open(path, "w") as f:
+        f.write("{not json")
+    with pytest.raises(Exception, match="being built"):
+        store.acquire("parse", "a", node.fingerprint, wait_s=0.5, poll_s=0.1)
+    # ... until it is as old as a dead heartbeat
+    old = time.time() - 2 * ST.LOCK_TIMEOUT_S
+    os.utime(path, (old, old))
+    lock = store.acquire("parse", "a", node.fingerprint, wait_s=5)
+    assert lock is not None
+    lock.release()
+
+
+def test_the_owner_refreshes_its_heartbeat(toy, monkeypatch):
+    import time
+
+    from pipeline import store as ST
+
+    monkeypatch.setattr(ST, "HEARTBEAT_S", 0.05)
+    project = toy.project()
+    node = project.current_node("parse", "a")
+    lock = project.store.acquire("parse", "a", node.fingerprint, wait_s=5)
+    first = json.load(open(lock.path))["time"]
+    time.sleep(0.3)
+    assert json.load(open(lock.path))["time"] > first
+    lock.release()

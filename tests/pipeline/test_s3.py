@@ -72,3 +72,16 @@ def test_pipeline_on_s3_store(toy, s3):
     assert len(p2.gc()) >= 3
     with pytest.raises(ArtifactMissingError):
         p2.store.reader("square", "a", project.current_node("square", "a").fingerprint)
+
+
+def test_many_processes_racing_on_s3_build_each_artifact_once(toy, s3, start_run):
+    """Conditional PUT (If-None-Match: *) makes the lock exclusive on an object store."""
+    from tests.pipeline.test_crash_and_concurrency import _built_once, _race
+
+    catalog = toy.catalog(slowwrite={"params": {"seconds": 0.5}})
+    catalog["store"] = "s3://droid/race"
+    catalog["store_options"] = {"endpoint_url": s3}
+    _built_once(_race(toy, start_run, catalog, 5), 5)
+    project = toy.project(catalog)
+    assert project.status()["slowwrite"][FRESH] == 3
+    assert [p for p in project.store.fs.find("droid/race") if p.endswith(".lock")] == []
