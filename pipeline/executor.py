@@ -95,15 +95,18 @@ def execute_task(spec: TaskSpec, *upstream_results: Mapping) -> dict:
     if lock is None:  # another run committed it while we waited
         return {**base, "status": REUSED, "manifest": store.manifest(spec.stage, spec.clip_id, spec.fingerprint)}
     try:
-        if not spec.force:
-            existing = store.manifest(spec.stage, spec.clip_id, spec.fingerprint)
-            if existing is not None:
-                return {**base, "status": REUSED, "manifest": existing}
-        store.clear(spec.stage, spec.clip_id, spec.fingerprint)  # leftovers of a killed attempt
+        existing = store.manifest(spec.stage, spec.clip_id, spec.fingerprint)
+        if existing is not None and not spec.force:
+            return {**base, "status": REUSED, "manifest": existing}
+        # --force over a committed artifact builds beside it and replaces it only once complete
+        staging = (store.staging_dir(spec.stage, spec.clip_id, spec.fingerprint, lock.token["token"])
+                   if existing is not None else None)
+        if staging is None:
+            store.clear(spec.stage, spec.clip_id, spec.fingerprint)  # leftovers of a killed attempt
         scratch = os.path.join(spec.scratch_root, spec.stage, spec.clip_id, spec.fingerprint)
         os.makedirs(scratch, exist_ok=True)
         started = time.time()
-        writer = store.writer(spec.stage, spec.clip_id, spec.fingerprint, stage.schema_version)
+        writer = store.writer(spec.stage, spec.clip_id, spec.fingerprint, stage.schema_version, directory=staging)
         try:
             ctx = StageContext(
                 stage=spec.stage, fingerprint=spec.fingerprint, params=spec.stage_config.params,
@@ -119,6 +122,10 @@ def execute_task(spec: TaskSpec, *upstream_results: Mapping) -> dict:
                 raise
             record = {**base, "status": FAILED, "error": _error_record(exc), "time": time.time(),
                       "host": socket.gethostname()}
+            if staging is not None:  # the previous artifact stays as it was, readable and fresh
+                if store.fs.exists(staging):
+                    store.fs.rm(staging, recursive=True)
+                return record
             store.clear(spec.stage, spec.clip_id, spec.fingerprint)
             store.write_failure(spec.stage, spec.clip_id, spec.fingerprint, record)
             return record
@@ -135,6 +142,8 @@ def execute_task(spec: TaskSpec, *upstream_results: Mapping) -> dict:
             "code_modules": dict(spec.code_modules),
         }
         writer.commit(manifest)
+        if staging is not None:
+            store.promote(staging, spec.stage, spec.clip_id, spec.fingerprint)
         shutil.rmtree(scratch, ignore_errors=True)
         return {**base, "status": DONE, "manifest": manifest}
     finally:

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import socket
 import tempfile
 import threading
@@ -149,7 +150,7 @@ class Store:
             parts = rel.split("/")
             if len(parts) == 2 and parts[1].endswith(LOCK_SUFFIX):
                 out.setdefault(parts[0], {}).setdefault(parts[1][: -len(LOCK_SUFFIX)], set()).add("lock")
-            elif len(parts) == 3 and parts[2] in (MANIFEST, FAILURE):
+            elif len(parts) == 3 and parts[2] in (MANIFEST, FAILURE) and not parts[1].startswith("."):
                 kind = "manifest" if parts[2] == MANIFEST else "failure"
                 out.setdefault(parts[0], {}).setdefault(parts[1], set()).add(kind)
         return out
@@ -195,8 +196,46 @@ class Store:
             raise ArtifactMissingError(stage, clip_id, fingerprint)
         return Reader(self, stage, clip_id, fingerprint, manifest)
 
-    def writer(self, stage: str, clip_id: str, fingerprint: str, schema_version: str) -> "Writer":
-        return Writer(self, stage, clip_id, fingerprint, schema_version)
+    def writer(self, stage: str, clip_id: str, fingerprint: str, schema_version: str,
+               directory: str | None = None) -> "Writer":
+        """A writer into the artifact's directory, or into ``directory`` (a staging folder)."""
+        return Writer(self, stage, clip_id, fingerprint, schema_version, directory)
+
+    def staging_dir(self, stage: str, clip_id: str, fingerprint: str, token: str) -> str:
+        """Where a forced rebuild is written before it replaces the committed artifact (listings
+        skip names starting with a dot, so it is never mistaken for an artifact)."""
+        return self.path(stage, clip_id, f".staging-{fingerprint}-{token}")
+
+    def promote(self, staging: str, stage: str, clip_id: str, fingerprint: str) -> None:
+        """Replace the committed artifact by the complete one in ``staging`` (committed there).
+
+        Locally two renames swap the folders, so a reader finds the old artifact or the new
+        one; the old files go last.  On object stores the old manifest is removed first (the
+        artifact reads as missing, never as half old and half new), the new files are copied in,
+        the manifest last, then the old files the new artifact does not have are removed."""
+        final = self.artifact_dir(stage, clip_id, fingerprint)
+        if self.is_local:
+            old = self.path(stage, clip_id, f".replaced-{fingerprint}-{uuid.uuid4().hex}")
+            if os.path.exists(final):
+                os.rename(final, old)
+            os.rename(staging, final)
+            shutil.rmtree(old, ignore_errors=True)
+            return
+        new_files = [p for p in self.fs.find(staging)]
+        rel = {p: p[len(staging.rstrip("/")) + 1:] for p in new_files}
+        try:
+            self.fs.rm(f"{final}/{MANIFEST}")
+        except FileNotFoundError:
+            pass
+        for p in new_files:
+            if rel[p] != MANIFEST:
+                self.fs.copy(p, f"{final}/{rel[p]}")
+        self.fs.copy(f"{staging}/{MANIFEST}", f"{final}/{MANIFEST}")
+        keep = set(rel.values())
+        for p in self.fs.find(final):
+            if p[len(final.rstrip("/")) + 1:] not in keep:
+                self.fs.rm(p)
+        self.fs.rm(staging, recursive=True)
 
     def clear(self, stage: str, clip_id: str, fingerprint: str) -> None:
         """Remove an artifact directory (leftovers of a killed attempt, or gc)."""
@@ -432,10 +471,11 @@ class Reader:
 class Writer:
     """ArtifactWriter into the artifact directory; `commit` writes the manifest last."""
 
-    def __init__(self, store: Store, stage: str, clip_id: str, fingerprint: str, schema_version: str):
+    def __init__(self, store: Store, stage: str, clip_id: str, fingerprint: str, schema_version: str,
+                 directory: str | None = None):
         self.store, self.stage, self.clip_id, self.fingerprint = store, stage, clip_id, fingerprint
         self.schema_version = schema_version
-        self.dir = store.artifact_dir(stage, clip_id, fingerprint)
+        self.dir = directory or store.artifact_dir(stage, clip_id, fingerprint)
         self.files: dict[str, dict] = {}
         self.arrays: dict[str, Any] = {}
         self._group = None

@@ -85,3 +85,22 @@ def test_many_processes_racing_on_s3_build_each_artifact_once(toy, s3, start_run
     project = toy.project(catalog)
     assert project.status()["slowwrite"][FRESH] == 3
     assert [p for p in project.store.fs.find("droid/race") if p.endswith(".lock")] == []
+
+
+def test_forced_rebuild_on_s3_replaces_only_when_complete(toy, s3, monkeypatch):
+    catalog = toy.catalog()
+    catalog["store"] = "s3://droid/force"
+    catalog["store_options"] = {"endpoint_url": s3}
+    project = toy.project(catalog)
+    assert project.run(only=["parse", "square"], scheduler="sync").ok
+    created = project.reader("square", "a").manifest["created"]
+    monkeypatch.setenv("TOY_SQUARE_FAILS", "1")
+    assert not project.run(only=["square"], force=["square"], scheduler="sync").ok
+    monkeypatch.delenv("TOY_SQUARE_FAILS")
+    assert toy.project(catalog).status()["square"][FRESH] == 3
+    assert project.reader("square", "a").manifest["created"] == created
+    assert project.run(only=["square"], force=["square"], scheduler="sync").ok
+    reader = project.reader("square", "a")
+    assert reader.manifest["created"] > created
+    np.testing.assert_array_equal(reader.array("squares")[:], [1.0, 4.0, 9.0])
+    assert [p for p in project.store.fs.find("droid/force") if "/." in p] == []  # no staging left

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import os
 
+import numpy as np
+
 from pipeline.plan import FRESH
 
 
@@ -154,3 +156,30 @@ def test_a_source_facet_change_invalidates_only_the_stages_reading_it(toy):
 def test_an_execution_knob_change_makes_nothing_stale(toy):
     toy.project().run(only=CORE, scheduler="sync")
     assert toy.project(square={"params": {"chunk": 2}}).plan(only=CORE).tasks == []
+
+
+def _no_staging_left(project, stage):
+    base = project.store.path(stage)
+    return [n for clip in os.listdir(base) for n in os.listdir(os.path.join(base, clip)) if n.startswith(".")]
+
+
+def test_a_forced_rebuild_that_fails_keeps_the_previous_artifact(toy, monkeypatch):
+    project = toy.project()
+    assert project.run(only=["parse", "square"], scheduler="sync").ok
+    before = {c: project.reader("square", c).manifest["created"] for c in ("a", "b", "c_test")}
+    monkeypatch.setenv("TOY_SQUARE_FAILS", "1")
+    report = project.run(only=["square"], force=["square"], scheduler="sync")
+    assert not report.ok and len(report.failures) == 3
+    monkeypatch.delenv("TOY_SQUARE_FAILS")
+    assert toy.project().status()["square"][FRESH] == 3
+    reader = project.reader("square", "a")
+    assert reader.manifest["created"] == before["a"]
+    np.testing.assert_array_equal(reader.array("squares")[:], [1.0, 4.0, 9.0])
+    assert project.store.failure("square", "a", reader.fingerprint) is None
+    assert _no_staging_left(project, "square") == []
+    # a forced rebuild that succeeds replaces it in place
+    assert project.run(only=["square"], force=["square"], scheduler="sync").ok
+    reader = project.reader("square", "a")
+    assert reader.manifest["created"] > before["a"]
+    np.testing.assert_array_equal(reader.array("squares")[:], [1.0, 4.0, 9.0])
+    assert _no_staging_left(project, "square") == []
