@@ -128,7 +128,12 @@ class Project:
 
     # ---- fingerprints, status, plan ------------------------------------------------------
     def nodes(self, clips: str | None = None, stages: Iterable[str] | None = None) -> dict[tuple[str, str], Node]:
-        return compute_nodes(self.graph, self.catalog, filter_clips(self.clips(), clips), stages)
+        clip_list = filter_clips(self.clips(), clips)
+        identity_path = os.path.join(self.workdir, "_file_identity.json")
+        identity = FileIdentity(_read_json_file(identity_path))  # content digests cached by path, size, mtime
+        nodes = compute_nodes(self.graph, self.catalog, clip_list, stages, identity)
+        _write_json_file(identity_path, identity.cache)
+        return nodes
 
     def status(self, clips: str | None = None) -> dict[str, dict[str, int]]:
         """stage -> {fresh, stale, missing, failed} counts (one listing per stage, no data reads)."""

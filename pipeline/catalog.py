@@ -92,7 +92,7 @@ def catalog_from_dict(raw: Any, stages: list[Stage], source_kinds: Mapping[str, 
         workdir = str(Path(base_dir, str(workdir)).resolve())
 
     sources = _sources(raw.get("sources"), source_kinds, path, base_dir)
-    stage_configs = _stages(raw.get("stages") or {}, stages, path)
+    stage_configs = _stages(raw.get("stages") or {}, stages, path, base_dir)
     return Catalog(path=path, base_dir=base_dir, store_url=store_url, store_options=store_options,
                    workdir=workdir, sources=sources, stages=stage_configs, raw=raw)
 
@@ -153,7 +153,7 @@ def _check_paths(params: Any, path: str, key: str, base_dir: str) -> None:
                                f"not found: {full}", "check the path or the environment variable it uses")
 
 
-def _stages(raw: Any, stages: list[Stage], path: str) -> dict[str, StageConfig]:
+def _stages(raw: Any, stages: list[Stage], path: str, base_dir: str) -> dict[str, StageConfig]:
     if not isinstance(raw, dict):
         raise CatalogError(path, "stages", f"expected a mapping of stage -> settings, found {type(raw).__name__}")
     names = [s.name for s in stages]
@@ -181,6 +181,7 @@ def _stages(raw: Any, stages: list[Stage], path: str) -> dict[str, StageConfig]:
         if device not in DEVICES:
             raise CatalogError(path, f"{key}.device", f"expected one of {', '.join(DEVICES)}, found {device!r}")
         params = build_params(stage.params, entry.get("params") or {}, path, f"{key}.params")
+        _check_paths(params, path, f"{key}.params", base_dir)
         out[stage.name] = StageConfig(backend=backend, device=device, params=params)
     return out
 

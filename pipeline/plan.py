@@ -8,13 +8,15 @@ selected stages.
 """
 from __future__ import annotations
 
+import dataclasses
 import fnmatch
+import os
 from dataclasses import dataclass, field
-from typing import Iterable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from pipeline.catalog import Catalog
 from pipeline.errors import StageGraphError, UnknownStageError
-from pipeline.fingerprint import code_digests, digest, fingerprint_inputs, fingerprint_of, normalize
+from pipeline.fingerprint import FileIdentity, code_digests, digest, fingerprint_inputs, fingerprint_of, normalize
 from pipeline.errors import PipelineError
 from pipeline.stage import ALL_CLIPS, SOURCE, Clip, Stage, is_source_input
 from pipeline.store import Store
@@ -121,8 +123,35 @@ class Node:
         return f"{self.stage}-{self.clip_id}-{self.fingerprint[:12]}"
 
 
+def content_digests(params: Any, backend: str | None, base_dir: str,
+                    file_identity: Callable[[str], str]) -> dict[str, str]:
+    """name -> content digest of the weights files / model directories a stage's params name
+    (fields made with `pipeline.stage.content_path`, plus the params' ``content_paths(backend)``);
+    a directory digests its files' relative paths and digests."""
+    paths: dict[str, str] = {}
+    for f in dataclasses.fields(params):
+        value = getattr(params, f.name)
+        if f.metadata.get("content") and value not in (None, ""):
+            paths[f.name] = str(value)
+    extra = getattr(params, "content_paths", None)
+    if callable(extra):
+        paths.update({k: str(v) for k, v in (extra(backend) or {}).items() if v})
+    out = {}
+    for name, value in sorted(paths.items()):
+        full = value if "://" in value else os.path.join(base_dir, value)
+        if os.path.isdir(full):
+            files = sorted(os.path.relpath(os.path.join(d, n), full) for d, _, ns in os.walk(full) for n in ns)
+            out[name] = digest([[rel, file_identity(os.path.join(full, rel))] for rel in files])
+        elif "://" in full or os.path.isfile(full):
+            out[name] = file_identity(full)
+        else:
+            raise PipelineError(f"{name}: {full} does not exist (needed to fingerprint the stage's weights)")
+    return out
+
+
 def compute_nodes(graph: StageGraph, catalog: Catalog, clips: Sequence[Clip],
-                  stages: Iterable[str] | None = None) -> dict[tuple[str, str], Node]:
+                  stages: Iterable[str] | None = None,
+                  file_identity: Callable[[str], str] | None = None) -> dict[tuple[str, str], Node]:
     """Fingerprint every (stage, clip); `stages` limits which stages (their ancestors are added)."""
     wanted = set(graph.order)
     if stages is not None:
@@ -138,6 +167,10 @@ def compute_nodes(graph: StageGraph, catalog: Catalog, clips: Sequence[Clip],
         modules = code_digests([stage.run.__module__, *stage.code], graph.code_packages)
         code = digest(modules)
         params = normalize(config.params, f"{name}.params")
+        contents = content_digests(config.params, config.backend, catalog.base_dir,
+                                   file_identity or FileIdentity())
+        if contents:
+            params = {**params, "@content": contents}  # replacing a weights file makes the stage stale
         selected = [c for c in clips if stage.splits is None or c.split in stage.splits]
 
         def make(clip_id: str, upstream_fps: list[tuple[str, str, str]], upstream: list[tuple[str, str]],

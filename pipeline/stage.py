@@ -38,6 +38,17 @@ ALL_CLIPS = "_all"  # clip id under which a fan-in stage stores its one artifact
 TOLERANCE = 1e-5
 
 
+def content_path(default: str | None = None, kind: str = "file") -> Any:
+    """A params field naming a weights file or model directory (``kind`` "file" / "dir"): the
+    catalog checks it exists and the fingerprint hashes its *content* (cached by path, size and
+    mtime), so replacing the file in place makes the stage stale.  A params class may also
+    define ``content_paths(backend) -> {name: path}`` for files it loads by default (a torch hub
+    cache file)."""
+    if kind not in ("file", "dir"):
+        raise ValueError(f"content_path kind must be 'file' or 'dir', got {kind!r}")
+    return field(default=default, metadata={"path": kind, "content": kind})
+
+
 def execution_knob(default: Any, kind: str = "exact") -> Any:
     """A params field that does not change results: ``kind`` "exact" or "batch" (see above)."""
     from pipeline.fingerprint import EXECUTION, EXECUTION_BATCH, EXECUTION_EXACT

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.stage import Stage, StageContext, execution_knob
+from pipeline.stage import Stage, StageContext, content_path, execution_knob
 from schemas import depth as D
 from schemas import frames as F
 from stages.perception import camera as cam
@@ -41,7 +41,7 @@ class DepthParams:
     noise_rel: float = 0.0  # multiplicative log-normal depth noise (sigma)
     seed: int = 0
     # hf backend
-    model_dir: str | None = None
+    model_dir: str | None = content_path(kind="dir")
     batch_size: int = execution_knob(4, "batch")
     calibrate: bool = True  # fit relative output to the ground plane -> metric
     fit_bottom_fraction: float = 0.4

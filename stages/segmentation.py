@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.stage import Stage, StageContext, execution_knob
+from pipeline.stage import Stage, StageContext, content_path, execution_knob
 from schemas import frames as F
 from schemas import segmentation as S
 from schemas.labelspace import LABELS
@@ -30,7 +30,7 @@ class SegmentationParams:
     class_flip_prob: float = 0.02  # per connected region; 0 = no class noise
     seed: int = 0
     # hf backend
-    model_dir: str | None = None  # local directory with config.json + weights + preprocessor
+    model_dir: str | None = content_path(kind="dir")  # local directory with config.json + weights + preprocessor
     batch_size: int = execution_knob(4, "batch")
 
 

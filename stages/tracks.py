@@ -16,13 +16,14 @@ long clip never sits in memory.
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 import pyarrow as pa
 
-from pipeline.stage import Stage, StageContext, execution_knob
+from pipeline.stage import Stage, StageContext, content_path, execution_knob
 from schemas import frames as fs
 from schemas import tracks as ts
 from schemas.labelspace import THING_CLASSES
@@ -55,14 +56,14 @@ class TracksParams:
     # torchvision backend (TorchvisionDetectorParams)
     arch: str = _TV.arch
     backbone: str | None = _TV.backbone
-    weights: str | None = _TV.weights
+    weights: str | None = content_path(_TV.weights)
     allow_download: bool = _TV.allow_download
     min_size: int = _TV.min_size
     max_size: int = _TV.max_size
     # appearance
     embedder: Literal["hist", "cnn"] = "hist"
     embedder_arch: str = "resnet18"
-    embedder_weights: str | None = None
+    embedder_weights: str | None = content_path()
     # Deep SORT (TrackerParams / KalmanParams; defaults retuned for 3 fps)
     max_cosine_distance: float = _TRK.max_cosine_distance
     nn_budget: int = _TRK.nn_budget
@@ -73,6 +74,13 @@ class TracksParams:
     std_weight_position: float = _KF.std_weight_position
     std_weight_velocity: float = _KF.std_weight_velocity
     std_weight_measurement: float = _KF.std_weight_measurement
+
+    def content_paths(self, backend: str | None) -> dict[str, str]:
+        """The torch hub COCO file the torchvision backend loads when `weights` is unset."""
+        if backend == "torchvision" and not self.weights and self.backbone in (None, "resnet50"):
+            path = detection.hub_weights_path(self.arch)
+            return {"weights@hub": path} if os.path.isfile(path) else {}
+        return {}
 
     def tracker(self) -> TrackerParams:
         kalman = KalmanParams(self.std_weight_position, self.std_weight_velocity, self.std_weight_measurement)

@@ -33,7 +33,7 @@ from typing import Any, Mapping
 import numpy as np
 import pyarrow as pa
 
-from pipeline.stage import Stage, StageContext, execution_knob
+from pipeline.stage import Stage, StageContext, content_path, execution_knob
 from schemas import graphs as GS
 from schemas import hdd_layout as HL
 from schemas import labels as LS
@@ -67,7 +67,7 @@ class TrainParams:
     val_split: str = LS.SPLIT_VAL              # window split validated (never a test split: SPEC 8)
     val_batch_size: int = execution_knob(16, "batch")
     max_val_windows: int | None = None         # evenly spaced subset for a quick validation
-    i3d_weights: str | None = None             # local pytorch-i3d rgb_imagenet.pt (paper: ImageNet-inflated I3D)
+    i3d_weights: str | None = content_path()   # local pytorch-i3d rgb_imagenet.pt (paper: ImageNet-inflated I3D)
 
     def resolved(self) -> tuple[int, int, int]:
         preset = PRESETS.get(self.config, PRESETS["paper"])

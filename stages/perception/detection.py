@@ -255,6 +255,20 @@ def coco_to_thing() -> np.ndarray:
     return table
 
 
+# torchvision's official COCO files (the basename of each weights enum's url; a test checks
+# them against torchvision), so the hub cache path is known without importing torch
+OFFICIAL_FILES = {"maskrcnn_resnet50_fpn": "maskrcnn_resnet50_fpn_coco-bf2d0c1e.pth",
+                  "maskrcnn_resnet50_fpn_v2": "maskrcnn_resnet50_fpn_v2_coco-73cbd019.pth"}
+
+
+def hub_weights_path(arch: str) -> str:
+    """Where torch.hub keeps the official COCO file of ``arch`` (torch.hub.get_dir()'s rule:
+    $TORCH_HOME/hub, else $XDG_CACHE_HOME/torch/hub, else ~/.cache/torch/hub)."""
+    home = os.environ.get("TORCH_HOME") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"), "torch")
+    return os.path.join(home, "hub", "checkpoints", OFFICIAL_FILES.get(arch, f"{arch}.pth"))
+
+
 def _official_weights(arch: str):
     from torchvision.models import detection
 

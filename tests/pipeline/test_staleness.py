@@ -183,3 +183,38 @@ def test_a_forced_rebuild_that_fails_keeps_the_previous_artifact(toy, monkeypatc
     assert reader.manifest["created"] > before["a"]
     np.testing.assert_array_equal(reader.array("squares")[:], [1.0, 4.0, 9.0])
     assert _no_staging_left(project, "square") == []
+
+
+def test_replacing_a_weights_file_in_place_makes_the_stage_stale(toy):
+    import time
+
+    import pytest
+
+    from pipeline.errors import CatalogError
+
+    weights = toy.root / "w.bin"
+    weights.write_bytes(b"model v1")
+    toy.project(square={"params": {"weights": str(weights)}}).run(only=CORE, scheduler="sync")
+    assert toy.project(square={"params": {"weights": str(weights)}}).plan(only=CORE).tasks == []
+    os.utime(weights, (time.time() + 5, time.time() + 5))  # touched, same bytes: not a change
+    assert toy.project(square={"params": {"weights": str(weights)}}).plan(only=CORE).tasks == []
+    weights.write_bytes(b"model v2")  # same path, new content
+    project = toy.project(square={"params": {"weights": str(weights)}})
+    assert {s for s, _ in planned(project, only=CORE)} == {"square", "total", "report"}
+    assert any("param '@content' changed" in line for line in project.explain("square", "a"))
+    with pytest.raises(CatalogError, match="square.params.weights"):
+        toy.project(square={"params": {"weights": str(toy.root / "missing.bin")}})
+
+
+def test_the_torch_hub_file_path_is_known_without_torch(monkeypatch, tmp_path):
+    import torch
+    from torchvision.models import detection as tvd
+
+    from stages.perception.detection import OFFICIAL_FILES, hub_weights_path
+
+    assert OFFICIAL_FILES == {"maskrcnn_resnet50_fpn": os.path.basename(tvd.MaskRCNN_ResNet50_FPN_Weights.COCO_V1.url),
+                              "maskrcnn_resnet50_fpn_v2":
+                                  os.path.basename(tvd.MaskRCNN_ResNet50_FPN_V2_Weights.COCO_V1.url)}
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "th"))
+    assert hub_weights_path("maskrcnn_resnet50_fpn") == os.path.join(torch.hub.get_dir(), "checkpoints",
+                                                                     OFFICIAL_FILES["maskrcnn_resnet50_fpn"])

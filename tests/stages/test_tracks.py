@@ -11,6 +11,8 @@ from __future__ import annotations
 
 from fractions import Fraction
 
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -255,3 +257,26 @@ def test_sim_tracking_mota_idf1_hota_on_synthhdd(synth_project):
         assert ours["MOTA"] >= 0.35 and ours["MOTA"] >= oracle["MOTA"] - 0.3, (clip_id, ours, oracle)
         assert ours["IDF1"] >= 0.4 and ours["IDF1"] >= oracle["IDF1"] - 0.4, (clip_id, ours, oracle)
         assert ours["HOTA"] >= 0.28, (clip_id, ours, oracle)
+
+
+def test_the_default_hub_weights_file_is_part_of_the_fingerprint(tmp_path, monkeypatch):
+    """weights unset + torchvision: the torch hub COCO file that would be loaded is hashed by content."""
+    from pipeline.fingerprint import FileIdentity
+    from pipeline.plan import content_digests
+    from stages.perception.detection import hub_weights_path
+    from stages.tracks import TracksParams
+
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "th"))
+    params = TracksParams()
+    assert params.content_paths("torchvision") == {} and params.content_paths("sim") == {}
+    path = hub_weights_path(params.arch)
+    os.makedirs(os.path.dirname(path))
+    with open(path, "wb") as f:
+        f.write(b"coco v1")
+    assert params.content_paths("torchvision") == {"weights@hub": path}
+    assert params.content_paths("sim") == {}
+    first = content_digests(params, "torchvision", str(tmp_path), FileIdentity())
+    with open(path, "wb") as f:
+        f.write(b"coco v2")
+    assert content_digests(params, "torchvision", str(tmp_path), FileIdentity()) != first
+    assert content_digests(params, "sim", str(tmp_path), FileIdentity()) == {}

@@ -2,13 +2,14 @@
 import os
 from dataclasses import dataclass
 
-from pipeline.stage import execution_knob
+from pipeline.stage import content_path, execution_knob
 
 
 @dataclass(frozen=True)
 class SquareParams:
     offset: float = 0.0
     chunk: int = execution_knob(4)  # Zarr chunking: storage layout, the same values
+    weights: str | None = content_path()  # a "weights file": hashed by content, not read
 
 
 def square(ctx):
