@@ -100,7 +100,10 @@ class Store:
             raise PipelineError(f"{self.full_url(path)}: corrupt JSON ({exc})") from None
 
     def write_json(self, path: str, obj: Any) -> None:
-        data = json.dumps(obj, indent=1, sort_keys=True, default=str).encode()
+        try:  # numpy scalars and tuples are JSON; anything else is an error, never its str()
+            data = json.dumps(obj, indent=1, sort_keys=True, default=_json_default, allow_nan=True).encode()
+        except (TypeError, ValueError) as exc:
+            raise PipelineError(f"{self.full_url(path)}: cannot write JSON: {exc}") from None
         if self.is_local:
             os.makedirs(os.path.dirname(path), exist_ok=True)
             tmp = f"{path}.tmp-{uuid.uuid4().hex}"
@@ -529,6 +532,9 @@ class Writer:
         data = np.asarray(data)
         if chunks is None:
             chunks = data.shape if data.ndim else ()
+        if len(tuple(chunks)) != data.ndim:  # zip() would silently drop the extra axes
+            raise PipelineError(f"{self.stage}/{self.clip_id}: array {name!r} has {data.ndim} dimensions "
+                                f"{data.shape} but chunks {tuple(chunks)} has {len(tuple(chunks))}")
         chunks = tuple(max(1, min(int(c), int(s))) if s else 1 for c, s in zip(chunks, data.shape))
         arr = self.create_array(name, data.shape, data.dtype, chunks, attrs=attrs)
         if data.size:

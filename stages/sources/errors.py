@@ -5,9 +5,12 @@ key or clip and what was expected, so a failure record reads on its own.
 """
 from __future__ import annotations
 
+from pipeline.errors import PipelineError
 
-class SourceError(Exception):
-    """Base class for every error of this package."""
+
+class SourceError(PipelineError):
+    """Base class for every error of this package: a user-facing error (the CLI prints one red
+    line and exits 1, like every pipeline error)."""
 
 
 class CatalogError(SourceError):

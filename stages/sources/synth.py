@@ -18,6 +18,7 @@ the catalog loadable and listing raises a clear error.
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import hashlib
 import json
 import os
@@ -109,7 +110,14 @@ class SynthSource:
             raise SourceError(f"source {self.env.name!r}: stages.synth.generate is not available, "
                               f"cannot build SynthHDD into {self.root}")
         os.makedirs(os.path.dirname(self.root), exist_ok=True)
-        generate(self.root, synth_params(self.params))
+        # one generator per release: two runs on a fresh store wait for each other, not race
+        with open(f"{self.root}.lock", "a+") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            try:
+                if not os.path.isfile(os.path.join(self.root, SY.SUCCESS_MARKER)):
+                    generate(self.root, synth_params(self.params))
+            finally:
+                fcntl.flock(lock, fcntl.LOCK_UN)
         return self.root
 
     def clips(self) -> list[Clip]:

@@ -112,3 +112,24 @@ def test_can_table_is_in_the_meta_and_the_labels_facet(release, tmp_path):
         assert e.identity == c.identity  # no perception cache is invalidated
         same_labels = e.facets[C.LABELS_FACET] == c.facets[C.LABELS_FACET]
         assert same_labels == (c.session == SESSION_B), c.clip_id
+
+
+def test_a_bad_hdd_root_is_one_line_and_exit_code_1_through_the_cli(tmp_path):
+    import subprocess
+    import sys
+
+    import yaml
+
+    repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "splits").mkdir()
+    catalog = tmp_path / "catalog.yaml"
+    catalog.write_text(yaml.safe_dump({"store": str(tmp_path / "store"),
+                                       "sources": {"hdd": {"kind": "hdd", "root": str(tmp_path / "empty"),
+                                                           "train_sessions": ["201706061647"]}}}))
+    out = subprocess.run([sys.executable, "-c", "from pipeline.cli import main; main()", "status", "--catalog",
+                          str(catalog)], cwd=repo, env={**os.environ, "PYTHONPATH": repo}, capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 1, out.stderr
+    lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "no session folders match" in lines[0] and "Traceback" not in out.stderr

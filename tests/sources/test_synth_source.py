@@ -60,3 +60,30 @@ def test_generated_release_end_to_end_labels(tmp_path):
         frames = reader.table(LS.FRAMES_TABLE).to_pandas()
         assert len(frames) == c.meta["n_sampled"]
         assert set(frames[LS.COL_RESPONSE]) <= {0, 1}
+
+
+def test_two_processes_listing_a_fresh_synth_source_generate_once(tmp_path):
+    import subprocess
+    import sys
+
+    repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    script = f"""
+import sys
+sys.path.insert(0, {repo!r})
+import stages.sources.synth as S
+from tests.sources.localctx import make_env
+real = S.generate
+def counting(*a, **k):
+    print("GENERATED", flush=True)
+    return real(*a, **k)
+S.generate = counting
+params = S.Params(sessions=2, seed=5, size=(64, 36), fps=5.0, duration=8.0, counterfactual=False, workers=1)
+clips = S.SynthSource(params, make_env({str(tmp_path / "wd")!r}, {str(tmp_path)!r})).clips()
+print("CLIPS", len(clips), flush=True)
+"""
+    procs = [subprocess.Popen([sys.executable, "-c", script], cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True, env={**os.environ, "PYTHONPATH": repo}) for _ in range(2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [o[1][-2000:] for o in outs]
+    text = "".join(o[0] for o in outs)
+    assert text.count("GENERATED") == 1 and text.count("CLIPS 2") == 2
