@@ -41,6 +41,10 @@ MANIFEST = "_manifest.json"
 FAILURE = "_failure.json"
 ZARR_GROUP = "data.zarr"
 LOCK_SUFFIX = ".lock"
+# object stores: `{stage}/@index/{clip_id}/{fingerprint}.{manifest|failure}`, one empty object per
+# committed artifact or failure record, so `status` lists these and never the Zarr chunks ('@' is
+# not allowed in clip ids, so the name cannot clash)
+INDEX = "@index"
 HEARTBEAT_S = 5.0        # how often a lock's owner refreshes it
 LOCK_TIMEOUT_S = 180.0   # a lock not refreshed for this long is broken (its host died)
 
@@ -143,7 +147,10 @@ class Store:
                         if FAILURE in names:
                             kinds.add("failure")
             return out
-        try:
+        indexed = self._scan_index(stage)
+        if indexed is not None:
+            return indexed
+        try:  # a store written before the index existed: list everything once
             paths = self.fs.find(base)
         except FileNotFoundError:
             return out
@@ -156,6 +163,43 @@ class Store:
             elif len(parts) == 3 and parts[2] in (MANIFEST, FAILURE) and not parts[1].startswith("."):
                 kind = "manifest" if parts[2] == MANIFEST else "failure"
                 out.setdefault(parts[0], {}).setdefault(parts[1], set()).add(kind)
+        return out
+
+    def _index_key(self, stage: str, clip_id: str, fingerprint: str, kind: str) -> str:
+        return self.path(stage, INDEX, clip_id, f"{fingerprint}.{kind}")
+
+    def index(self, stage: str, clip_id: str, fingerprint: str, kind: str, present: bool = True) -> None:
+        """Record (or drop) a manifest / failure in the object-store index; nothing locally."""
+        if self.is_local:
+            return
+        key = self._index_key(stage, clip_id, fingerprint, kind)
+        if present:
+            self.fs.pipe_file(key, b"")
+        else:
+            try:
+                self.fs.rm(key)
+            except FileNotFoundError:
+                pass
+
+    def _scan_index(self, stage: str) -> dict[str, dict[str, set[str]]] | None:
+        """scan_stage from the index (one listing of small keys), or None if the stage has none."""
+        base = self.path(stage, INDEX)
+        try:
+            keys = self.fs.find(base)
+        except FileNotFoundError:
+            return None
+        if not keys:
+            return None
+        out: dict[str, dict[str, set[str]]] = {}
+        prefix = base.rstrip("/") + "/"
+        for key in keys:
+            rel = key[len(prefix):] if key.startswith(prefix) else key
+            parts = rel.split("/")
+            if len(parts) != 2 or "." not in parts[1]:
+                continue
+            fp, kind = parts[1].rsplit(".", 1)
+            if kind in ("manifest", "failure"):
+                out.setdefault(parts[0], {}).setdefault(fp, set()).add(kind)
         return out
 
     def manifest(self, stage: str, clip_id: str, fingerprint: str) -> dict | None:
@@ -234,6 +278,7 @@ class Store:
             if rel[p] != MANIFEST:
                 self.fs.copy(p, f"{final}/{rel[p]}")
         self.fs.copy(f"{staging}/{MANIFEST}", f"{final}/{MANIFEST}")
+        self.index(stage, clip_id, fingerprint, "manifest")
         keep = set(rel.values())
         for p in self.fs.find(final):
             if p[len(final.rstrip("/")) + 1:] not in keep:
@@ -243,6 +288,8 @@ class Store:
     def clear(self, stage: str, clip_id: str, fingerprint: str) -> None:
         """Remove an artifact directory (leftovers of a killed attempt, or gc)."""
         d = self.artifact_dir(stage, clip_id, fingerprint)
+        for kind in ("manifest", "failure"):  # first: the index never names a half-deleted artifact
+            self.index(stage, clip_id, fingerprint, kind, present=False)
         if self.fs.exists(d):
             self.fs.rm(d, recursive=True)
 
@@ -254,6 +301,7 @@ class Store:
 
     def write_failure(self, stage: str, clip_id: str, fingerprint: str, record: Mapping) -> None:
         self.write_json(f"{self.artifact_dir(stage, clip_id, fingerprint)}/{FAILURE}", dict(record))
+        self.index(stage, clip_id, fingerprint, "failure")
 
     # ---- locks ------------------------------------------------------------------------
     # A lock is a small JSON file beside the artifact (host, pid, token, heartbeat time).  It is
@@ -575,6 +623,8 @@ class Writer:
 
     def commit(self, manifest: Mapping) -> None:
         self.store.write_json(f"{self.dir}/{MANIFEST}", dict(manifest))
+        if self.dir == self.store.artifact_dir(self.stage, self.clip_id, self.fingerprint):
+            self.store.index(self.stage, self.clip_id, self.fingerprint, "manifest")  # after the manifest
 
 
 def _zarr_store(store: Store, path: str, read_only: bool = False):

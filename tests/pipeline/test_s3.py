@@ -104,3 +104,42 @@ def test_forced_rebuild_on_s3_replaces_only_when_complete(toy, s3, monkeypatch):
     assert reader.manifest["created"] > created
     np.testing.assert_array_equal(reader.array("squares")[:], [1.0, 4.0, 9.0])
     assert [p for p in project.store.fs.find("droid/force") if "/." in p] == []  # no staging left
+
+
+def test_status_on_s3_lists_the_index_not_the_chunks(toy, s3, monkeypatch):
+    """List requests of `status` do not grow with the number of objects inside artifacts."""
+    import s3fs
+
+    catalog = toy.catalog()
+    catalog["store"] = "s3://droid/index"
+    catalog["store_options"] = {"endpoint_url": s3}
+    project = toy.project(catalog)
+    assert project.run(only=["parse", "square", "slowwrite"], scheduler="sync").ok
+    calls = []
+    real = s3fs.S3FileSystem._call_s3
+
+    async def counting(self, method, *args, **kwargs):
+        calls.append(getattr(method, "__name__", str(method)))
+        return await real(self, method, *args, **kwargs)
+
+    monkeypatch.setattr(s3fs.S3FileSystem, "_call_s3", counting)
+
+    def lists_for_status():
+        calls.clear()
+        fresh = toy.project(catalog)
+        fresh.store.fs.invalidate_cache()
+        status = fresh.status()
+        return sum("list" in c for c in calls), status
+
+    before, status = lists_for_status()
+    assert status["slowwrite"][FRESH] == 3 and status["square"][FRESH] == 3
+    # 2,500 more objects inside one artifact (a big Zarr array's chunks)
+    store = project.store
+    art = store.artifact_dir("slowwrite", "a", project.current_node("slowwrite", "a").fingerprint)
+    store.fs.pipe({f"{art}/data.zarr/extra/c/{i}": b"x" for i in range(2500)})
+    after, status = lists_for_status()
+    assert status["slowwrite"][FRESH] == 3
+    assert after == before, (before, after)
+    # gc and a cleared artifact keep the index right
+    store.clear("slowwrite", "a", project.current_node("slowwrite", "a").fingerprint)
+    assert toy.project(catalog).status()["slowwrite"][FRESH] == 2
