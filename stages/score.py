@@ -31,8 +31,10 @@ size, so a box is scaled by source/model per axis (the model frame is the whole
 source frame resized, aspect not kept).  The box of a tracklet is the one at
 the last frame of the window where it is a valid node.
 
-Memory: the 1 + N rows of a window go through the model `chunk_size` rows at a
-time; the baseline predictions of all windows go `chunk_size` windows at a time.
+Memory: the clip's model-size frames (about 150 KB a frame at 224 px) and graph
+arrays are held in memory, read once; the 1 + N rows of a window go through the
+model `chunk_size` rows at a time; the baseline predictions of all windows go
+`chunk_size` windows at a time.
 """
 from __future__ import annotations
 
@@ -52,7 +54,7 @@ from schemas import train as TR
 from schemas.labelspace import THING_CLASSES
 from stages.driver_model.batch import WindowBatch
 from stages.driver_model.checkpoint import load_checkpoint
-from stages.driver_model.windows import load_window
+from stages.driver_model.windows import GRAPH_ARRAYS, assemble_window
 from stages.metrics.droid import box_iou
 from stages.scoring.baselines import box_area, random_scores, ranks, window_seed
 from stages.scoring.droid import DEFAULT_CHUNK_SIZE, WindowScores, score_window_batched
@@ -182,6 +184,10 @@ def run(ctx: StageContext) -> dict:
     node_tid = np.asarray(graphs.array(GR.NODE_TRACK_ID)[:])    # (F, K+1)
     node_class = np.asarray(graphs.array(GR.NODE_CLASS)[:])     # (F, K+1)
     node_pos = np.asarray(graphs.array(GR.NODE_POS)[:])         # (F, K+1, 3)
+    # the clip's model-size frames and graph arrays, read once: consecutive windows share 19 of
+    # their 20 frames, so reading per window would read every frame 20 times
+    frames_arr = np.asarray(frames.array(FR.RGB_MODEL)[:])
+    graph_arrs = {name: np.asarray(graphs.array(name)[:]) for name in GRAPH_ARRAYS}
     if node_tid.shape[0] < int(np.max(cols[LB.COL_WINDOW_END_IDX], initial=-1)) + 1:
         raise ValueError(f"score: clip {clip.clip_id}: graphs has {node_tid.shape[0]} frames but a window "
                          f"ends at sampled idx {int(np.max(cols[LB.COL_WINDOW_END_IDX]))}")
@@ -192,7 +198,8 @@ def run(ctx: StageContext) -> dict:
     todo = np.flatnonzero(predict)
     for start in range(0, len(todo), params.chunk_size):
         idxs = todo[start:start + params.chunk_size]
-        windows = [load_window(frames, graphs, int(cols[LB.COL_WINDOW_END_IDX][i]), T, None) for i in idxs]
+        windows = [assemble_window(frames_arr, graph_arrs, int(cols[LB.COL_WINDOW_END_IDX][i]), T, None,
+                                   f"clip {clip.clip_id}") for i in idxs]
         baselines = _predict(model, windows, ctx.device)
         for i, window, base in zip(idxs, windows, baselines):
             p, intention, _ = base
