@@ -32,7 +32,7 @@ def touch(ctx):
     ctx.out.write_json("v", {"clip": ctx.clip.clip_id})
 
 
-NAMES = [f"s{i}" for i in range(8)]
+NAMES = [f"s{i}" for i in range(int(os.environ.get("BENCH_STAGES", "8")))]
 STAGES = [Stage(name, touch, inputs=(NAMES[i - 1] if i else SOURCE,)) for i, name in enumerate(NAMES)]
 
 

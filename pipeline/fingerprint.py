@@ -301,6 +301,31 @@ def fingerprint_inputs(*, stage: str, version: str, code: str, params: Any, back
     }
 
 
+# one encoder: json.dumps() with non-default separators builds a new encoder per call
+_COMPACT = json.JSONEncoder(separators=(",", ":"), ensure_ascii=True)
+
+
+class FingerprintTemplate:
+    """`fingerprint_of` for many nodes of one stage: everything but ``upstream`` is the same, so
+    its canonical JSON is built once and only the upstream list is encoded per node (the same
+    string, hence the same fingerprint, as `fingerprint_of(fingerprint_inputs(...))`)."""
+
+    def __init__(self, *, stage: str, version: str, code: str, params: Any, backend: str | None,
+                 schema_version: str):
+        dump = lambda v: json.dumps(v, sort_keys=True, separators=(",", ":"), ensure_ascii=True)  # noqa: E731
+        self._head = (f'{{"backend":{dump(backend)},"code":{dump(code)},"params":{dump(params)},'
+                      f'"schema_version":{dump(schema_version)},"stage":{dump(stage)},"upstream":')
+        self._tail = f',"version":{dump(version)}}}'
+        self._fields = dict(stage=stage, version=version, code=code, params=params, backend=backend,
+                            schema_version=schema_version)
+
+    def __call__(self, upstream: Iterable[tuple[str, str, str]]) -> tuple[str, dict]:
+        """(fingerprint, inputs) of one node."""
+        ups = sorted([list(u) for u in upstream])
+        blob = self._head + _COMPACT.encode(ups) + self._tail
+        return hashlib.sha256(blob.encode()).hexdigest(), {**self._fields, "upstream": ups}
+
+
 def fingerprint_of(inputs: Mapping[str, Any]) -> str:
     """sha256 of `fingerprint_inputs(...)`, which is already plain JSON (no second normalisation:
     this runs once per (stage, clip), 16,000 times for 2,000 clips)."""
@@ -323,7 +348,18 @@ class FileIdentity:
         self._lock = threading.Lock()
 
     def __call__(self, path: str) -> str:
-        fs, p = fsspec.core.url_to_fs(str(path), **self.storage_options)
+        path = str(path)
+        if "://" not in path:  # local file: one stat, the same key as fsspec's info() gives
+            try:
+                st = os.stat(path)
+            except FileNotFoundError:
+                raise FileNotFoundError(f"source file not found: {path}") from None
+            key = f"{path}|{st.st_size}|{st.st_mtime}"
+            with self._lock:
+                cached = self.cache.get(key)
+            if cached:
+                return cached
+        fs, p = fsspec.core.url_to_fs(path, **self.storage_options)
         try:
             info = fs.info(p)
         except FileNotFoundError:

@@ -16,7 +16,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from pipeline.catalog import Catalog
 from pipeline.errors import StageGraphError, UnknownStageError
-from pipeline.fingerprint import FileIdentity, code_digests, digest, fingerprint_inputs, fingerprint_of, normalize
+from pipeline.fingerprint import FileIdentity, FingerprintTemplate, code_digests, digest, normalize
 from pipeline.errors import PipelineError
 from pipeline.stage import ALL_CLIPS, SOURCE, Clip, Stage, is_source_input
 from pipeline.store import Store
@@ -173,13 +173,13 @@ def compute_nodes(graph: StageGraph, catalog: Catalog, clips: Sequence[Clip],
             params = {**params, "@content": contents}  # replacing a weights file makes the stage stale
         selected = [c for c in clips if stage.splits is None or c.split in stage.splits]
 
+        template = FingerprintTemplate(stage=name, version=stage.version, code=code, params=params,
+                                       backend=config.backend, schema_version=stage.schema_version)
+
         def make(clip_id: str, upstream_fps: list[tuple[str, str, str]], upstream: list[tuple[str, str]],
                  clip: Clip | None = None, fan: tuple[Clip, ...] = ()) -> None:
-            inputs = fingerprint_inputs(stage=name, version=stage.version, code=code, params=params,
-                                        backend=config.backend, schema_version=stage.schema_version,
-                                        upstream=upstream_fps, params_normalized=True)
-            nodes[(name, clip_id)] = Node(name, clip_id, fingerprint_of(inputs), inputs, tuple(upstream), clip, fan,
-                                          modules)
+            fp, inputs = template(upstream_fps)
+            nodes[(name, clip_id)] = Node(name, clip_id, fp, inputs, tuple(upstream), clip, fan, modules)
 
         if stage.fan_in:
             if not selected:
