@@ -84,10 +84,12 @@ def bare_pyav(path: str) -> tuple[int, float]:
 
 
 def list_clip(path: str, work: str):
+    from pipeline.fingerprint import FileIdentity
+    from pipeline.source import SourceEnv
     from stages.sources.videos import VideosParams, VideosSource
-    from tests.sources.localctx import make_env
 
-    env = make_env(os.path.join(work, "wd"), work)
+    env = SourceEnv(name="bench", workdir=os.path.join(work, "wd"), file_identity=FileIdentity(), cache={},
+                    catalog_dir=work)
     folder = os.path.dirname(path)
     clips = VideosSource(VideosParams(path=folder, clip_seconds=3600.0), env).clips()
     assert len(clips) == 1
@@ -96,20 +98,19 @@ def list_clip(path: str, work: str):
 
 def frames_stage(path: str, work: str) -> tuple[int, float, dict]:
     import stages.frames as FR
-    from tests.sources.localctx import run_stage
+    from pipeline.executor import run_stage_once
 
     clip = list_clip(path, work)
     out = tempfile.mkdtemp(dir=work)
     t = time.perf_counter()
-    summary, _, warnings = run_stage(FR.STAGE, clip, FR.FramesParams(), out)
+    summary, _ = run_stage_once(FR.STAGE, clip, FR.FramesParams(), out)
     dt = time.perf_counter() - t
-    assert not warnings, warnings
     return int(clip.meta["n_frames"]), dt, summary
 
 
 def child(mode: str, path: str, work: str) -> None:
-    import stages.frames  # noqa: F401  same imports in both modes
-    import tests.sources.localctx  # noqa: F401
+    import pipeline.executor  # noqa: F401  same imports in both modes
+    import stages.frames  # noqa: F401
     if mode == "run":
         frames_stage(path, work)
     # VmHWM (peak RSS of this process image); ru_maxrss would include the parent's

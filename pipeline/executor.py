@@ -30,7 +30,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 from pipeline.catalog import StageConfig
 from pipeline.fingerprint import stale_code
-from pipeline.stage import Clip, Stage, StageContext
+from pipeline.stage import ALL_CLIPS, Clip, Stage, StageContext
 from pipeline.store import Store
 
 log = logging.getLogger("pipeline.executor")
@@ -148,6 +148,25 @@ def execute_task(spec: TaskSpec, *upstream_results: Mapping) -> dict:
         return {**base, "status": DONE, "manifest": manifest}
     finally:
         lock.release()
+
+
+def run_stage_once(stage: Stage, clip: Clip | None, params: Any, store_root: str, *, inputs: Mapping | None = None,
+                   backend: str | None = None, device: str = "cpu", fingerprint: str = "adhoc",
+                   log: logging.Logger | None = None) -> tuple[Mapping, Any]:
+    """Run one stage function on one clip into the real store at ``store_root``, outside any
+    plan (unit tests, benchmarks): the store's Writer, a manifest committed last, its Reader.
+    Returns (summary, reader)."""
+    store = Store(store_root)
+    clip_id = clip.clip_id if clip is not None else ALL_CLIPS
+    writer = store.writer(stage.name, clip_id, fingerprint, stage.schema_version)
+    ctx = StageContext(stage=stage.name, fingerprint=fingerprint, params=params, backend=backend, device=device,
+                       inputs=dict(inputs or {}), out=writer, scratch=f"{store_root}.scratch", clip=clip,
+                       log=log or logging.getLogger(f"stages.{stage.name}"))
+    summary = stage.run(ctx) or {}
+    files, arrays = writer.describe()
+    writer.commit({"stage": stage.name, "clip_id": clip_id, "fingerprint": fingerprint, "files": files,
+                   "arrays": arrays, "zarr_group": writer.has_zarr_group, "summary": _jsonable(summary)})
+    return summary, store.reader(stage.name, clip_id, fingerprint)
 
 
 def _inputs(spec: TaskSpec, stage: Stage) -> dict[str, Any]:

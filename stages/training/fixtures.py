@@ -1,11 +1,10 @@
-"""Directory-backed artifacts and fabricated inputs, for tests and benchmarks.
+"""Store-backed artifacts and fabricated inputs, for tests and benchmarks.
 
-`DirArtifact` implements the ArtifactReader/ArtifactWriter protocols of
-pipeline/stage.py on a plain local directory (Parquet tables as
-`<name>.parquet`, Zarr arrays as `<name>.zarr`, attrs in `attrs.json`), so the
-window loader and the train stage can be exercised on real files before (or
-without) the orchestration's store.  It pickles as its path, like the real
-readers must.
+`DirArtifact` is one artifact of the real store (pipeline/store.py) at a given
+directory, written through the store's Writer and read through its Reader, so
+the window loader, the train and the score stage are exercised on exactly what
+the orchestration writes (schema metadata, Zarr layout, manifest).  It pickles
+as its path, like the real readers must.
 
 `fabricate_clip` writes frames/graphs/labels artifacts whose content encodes
 where it came from (pixel value = sampled index, track id = 1000 * frame +
@@ -13,15 +12,13 @@ slot), so a test can check which frames and nodes a window holds.
 """
 from __future__ import annotations
 
-import json
 import os
-import shutil
 from typing import Any, Sequence
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
-import zarr
+
+from pipeline.store import Store
 
 from schemas import frames as FS
 from schemas import graphs as GS
@@ -30,79 +27,102 @@ from schemas.labelspace import STUFF_CLASSES
 
 
 class DirArtifact:
-    """Reader and writer of one artifact stored in a local directory."""
+    """One artifact of the real store (pipeline.store) whose directory is exactly ``path``: tests
+    write it through the store's Writer (schema metadata, Zarr layout, manifest, the checks the
+    orchestration applies) and read it back through the store's Reader.  Reading commits what
+    has been written so far; writing again re-commits.  Files put straight into
+    ``local_path(name)`` (a checkpoint saved by a test) are listed at commit too.
 
-    def __init__(self, path: str, stage: str = "?", clip_id: str = "?", fingerprint: str = "fixture"):
+    The store root and the (stage, clip, fingerprint) of the store's layout are the last three
+    folders of ``path``; ``stage`` and ``clip_id`` are what messages name.
+    """
+
+    def __init__(self, path: str, stage: str = "?", clip_id: str = "?", fingerprint: str = "fixture",
+                 schema_version: str = "1"):
         self.path, self.stage, self.clip_id, self.fingerprint = str(path), stage, clip_id, fingerprint
-        self.manifest: dict = {}
         os.makedirs(self.path, exist_ok=True)
+        parts = os.path.abspath(self.path).split(os.sep)
+        self._root, self._key = os.sep.join(parts[:-3]) or os.sep, tuple(parts[-3:])
+        self._store = Store(self._root)
+        self._schema_version = schema_version
+        self._writer = self._reader = None
+        if self._store.manifest(*self._key) is not None:  # an artifact committed before: read it
+            self._reader = self._store.reader(*self._key)
+        else:
+            self._writer = self._store.writer(*self._key, schema_version)
 
-    def _p(self, name: str) -> str:
-        return os.path.join(self.path, name)
+    # ---- writer (the store's) ---------------------------------------------------------
+    def _write(self, method: str, *args, **kwargs):
+        if self._writer is None:  # writing over a committed artifact: build it again from scratch
+            self._store.clear(*self._key)
+            self._writer = self._store.writer(*self._key, self._schema_version)
+        self._reader = None
+        return getattr(self._writer, method)(*args, **kwargs)
 
-    # reader
-    def table(self, name: str, columns: Sequence[str] | None = None):
-        return pq.read_table(self._p(f"{name}.parquet"), columns=list(columns) if columns else None)
+    def write_table(self, name, table, schema=None):
+        return self._write("write_table", name, table, schema)
 
-    def array(self, name: str):
-        path = self._p(f"{name}.zarr")
-        if not os.path.exists(path):
-            raise KeyError(f"{self.stage}/{self.clip_id}: no array {name!r}")
-        return zarr.open_array(path, mode="r")
-
-    def attrs(self):
-        path = self._p("attrs.json")
-        return json.load(open(path)) if os.path.exists(path) else {}
-
-    def json(self, name: str) -> Any:
-        with open(self._p(name)) as f:
-            return json.load(f)
-
-    def open(self, name: str):
-        return open(self._p(name), "rb")
-
-    def local_path(self, name: str) -> str:
-        return self._p(name)
-
-    def exists(self, name: str) -> bool:
-        return any(os.path.exists(self._p(n)) for n in (name, f"{name}.parquet", f"{name}.zarr"))
-
-    # writer
-    def write_table(self, name: str, table, schema=None) -> None:
-        if schema is not None:
-            table = table.cast(schema)
-        pq.write_table(table, self._p(f"{name}.parquet"))
-
-    def write_array(self, name: str, data, chunks=None, attrs=None) -> None:
-        arr = zarr.create_array(self._p(f"{name}.zarr"), data=np.asarray(data), chunks=chunks or "auto",
-                                overwrite=True)
-        if attrs:
-            arr.attrs.update(dict(attrs))
+    def write_array(self, name, data, chunks=None, attrs=None):
+        return self._write("write_array", name, data, chunks, attrs)
 
     def create_array(self, name, shape, dtype, chunks, fill_value=0, attrs=None):
-        arr = zarr.create_array(self._p(f"{name}.zarr"), shape=shape, dtype=dtype, chunks=chunks,
-                                fill_value=fill_value, overwrite=True)
-        if attrs:
-            arr.attrs.update(dict(attrs))
-        return arr
+        return self._write("create_array", name, shape, dtype, chunks, fill_value, attrs)
 
-    def set_attrs(self, **attrs) -> None:
-        merged = {**self.attrs(), **attrs}
-        with open(self._p("attrs.json"), "w") as f:
-            json.dump(merged, f)
+    def set_attrs(self, **attrs):
+        return self._write("set_attrs", **attrs)
 
-    def write_json(self, name: str, obj) -> None:
-        with open(self._p(name), "w") as f:
-            json.dump(obj, f)
+    def write_json(self, name, obj):
+        return self._write("write_json", name, obj)
 
-    def write_bytes(self, name: str, data: bytes) -> None:
-        with open(self._p(name), "wb") as f:
-            f.write(data)
+    def write_bytes(self, name, data):
+        return self._write("write_bytes", name, data)
 
-    def write_file(self, name: str, local_path: str) -> None:
-        shutil.copyfile(local_path, self._p(name))
+    def write_file(self, name, local_path):
+        return self._write("write_file", name, local_path)
 
-    def __reduce__(self):
+    # ---- reader (the store's, over what is committed) ----------------------------------
+    def _read(self):
+        if self._reader is None:
+            files, arrays = self._writer.describe()
+            for name in os.listdir(self.path):  # files a test put there directly
+                full = os.path.join(self.path, name)
+                if os.path.isfile(full) and not name.startswith("_") and name not in files:
+                    files[name] = {"bytes": os.path.getsize(full)}
+            self._writer.commit({"stage": self.stage, "clip_id": self.clip_id, "fingerprint": self.fingerprint,
+                                 "files": files, "arrays": arrays, "zarr_group": self._writer.has_zarr_group})
+            self._reader = self._store.reader(*self._key)
+        return self._reader
+
+    @property
+    def manifest(self) -> dict:
+        return self._read().manifest
+
+    def table(self, name: str, columns: Sequence[str] | None = None):
+        return self._read().table(name, columns)
+
+    def array(self, name: str):
+        try:
+            return self._read().array(name)
+        except (KeyError, FileNotFoundError) as exc:
+            raise KeyError(f"{self.stage}/{self.clip_id}: no array {name!r}") from exc
+
+    def attrs(self):
+        return self._read().attrs()
+
+    def json(self, name: str) -> Any:
+        return self._read().json(name)
+
+    def open(self, name: str):
+        return self._read().open(name)
+
+    def exists(self, name: str) -> bool:
+        return self._read().exists(name)
+
+    def local_path(self, name: str) -> str:
+        return os.path.join(self.path, name)  # writable before commit: fixtures save checkpoints here
+
+    def __reduce__(self):  # DataLoader workers: reopen the committed artifact (read-only)
+        self._read()
         return (DirArtifact, (self.path, self.stage, self.clip_id, self.fingerprint))
 
 

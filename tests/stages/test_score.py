@@ -226,7 +226,7 @@ def write_clip(root, model_and_cfg, with_labels=True):
 
 def run_stage(tmp_path, model_and_cfg, with_labels=True, **params):
     clip, inputs, g = write_clip(str(tmp_path / "in"), model_and_cfg, with_labels)
-    out = DirArtifact(str(tmp_path / "out"), "score", clip.clip_id)
+    out = DirArtifact(str(tmp_path / "out"), "score", clip.clip_id, schema_version=S.STAGE.schema_version)
     ctx = StageContext(stage="score", fingerprint="fp-score", params=S.ScoreParams(**params), backend=None,
                        device="cpu", inputs=inputs, out=out, scratch=str(tmp_path / "scratch"), clip=clip,
                        show_progress=False)
