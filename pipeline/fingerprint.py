@@ -301,8 +301,8 @@ def fingerprint_inputs(*, stage: str, version: str, code: str, params: Any, back
     }
 
 
-# one encoder: json.dumps() with non-default separators builds a new encoder per call
-_COMPACT = json.JSONEncoder(separators=(",", ":"), ensure_ascii=True)
+# json's own quoting of one string with ensure_ascii (the C implementation when available)
+_quote = json.encoder.encode_basestring_ascii
 
 
 class FingerprintTemplate:
@@ -319,11 +319,14 @@ class FingerprintTemplate:
         self._fields = dict(stage=stage, version=version, code=code, params=params, backend=backend,
                             schema_version=schema_version)
 
-    def __call__(self, upstream: Iterable[tuple[str, str, str]]) -> tuple[str, dict]:
+    def __call__(self, upstream: Sequence[tuple[str, str, str]]) -> tuple[str, dict]:
         """(fingerprint, inputs) of one node."""
-        ups = sorted([list(u) for u in upstream])
-        blob = self._head + _COMPACT.encode(ups) + self._tail
-        return hashlib.sha256(blob.encode()).hexdigest(), {**self._fields, "upstream": ups}
+        ups = sorted(upstream) if len(upstream) > 1 else list(upstream)
+        # json.dumps of a list of string triples, written out: the C string encoder gives the
+        # same bytes as the generic encoder at a fraction of the cost per node
+        body = ",".join(["[" + _quote(a) + "," + _quote(b) + "," + _quote(c) + "]" for a, b, c in ups])
+        blob = self._head + "[" + body + "]" + self._tail
+        return hashlib.sha256(blob.encode()).hexdigest(), {**self._fields, "upstream": [list(u) for u in ups]}
 
 
 def fingerprint_of(inputs: Mapping[str, Any]) -> str:

@@ -2,14 +2,15 @@
 
 Fingerprints are computed from the catalog and the clips alone, top-down in
 topological order: a stage's fingerprint needs only its upstream
-fingerprints, never their data.  Staleness is then one listing per stage
-(`Store.scan_stage`).  The plan holds only the stale (stage, clip) tasks of the
+fingerprints, never their data.  Staleness is then one lookup per stage
+(`Store.lookup`: a stat per node locally, one listing on object stores).  The plan holds only the stale (stage, clip) tasks of the
 selected stages.
 """
 from __future__ import annotations
 
 import dataclasses
 import fnmatch
+import gc
 import os
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Mapping, Sequence
@@ -153,6 +154,17 @@ def compute_nodes(graph: StageGraph, catalog: Catalog, clips: Sequence[Clip],
                   stages: Iterable[str] | None = None,
                   file_identity: Callable[[str], str] | None = None) -> dict[tuple[str, str], Node]:
     """Fingerprint every (stage, clip); `stages` limits which stages (their ancestors are added)."""
+    gc_was_enabled = gc.isenabled()
+    gc.disable()  # a million small containers and no cycles: collections would only rescan them
+    try:
+        return _compute_nodes(graph, catalog, clips, stages, file_identity)
+    finally:
+        if gc_was_enabled:
+            gc.enable()
+
+
+def _compute_nodes(graph: StageGraph, catalog: Catalog, clips: Sequence[Clip], stages: Iterable[str] | None,
+                   file_identity: Callable[[str], str] | None) -> dict[tuple[str, str], Node]:
     wanted = set(graph.order)
     if stages is not None:
         wanted = set()
@@ -196,13 +208,14 @@ def compute_nodes(graph: StageGraph, catalog: Catalog, clips: Sequence[Clip],
                         ups.append((inp, up.clip_id))
             make(ALL_CLIPS, sorted(set(fps)), sorted(set(ups)), fan=tuple(selected))
             continue
+        inputs = [(inp, is_source_input(inp), not is_source_input(inp) and graph[inp].fan_in) for inp in stage.inputs]
         for c in selected:
             fps, ups, complete = [], [], True
-            for inp in stage.inputs:
-                if is_source_input(inp):
+            for inp, from_source, from_fan_in in inputs:
+                if from_source:
                     fps.append((inp, c.clip_id, source_identity(c, inp, name)))
                     continue
-                up = nodes.get((inp, ALL_CLIPS)) if graph[inp].fan_in else nodes.get((inp, c.clip_id))
+                up = nodes.get((inp, ALL_CLIPS)) if from_fan_in else nodes.get((inp, c.clip_id))
                 if up is None:
                     complete = False  # upstream does not cover this clip (split filter)
                     break
@@ -236,20 +249,12 @@ def node_states(nodes: Mapping[tuple[str, str], Node], store: Store,
     by_stage: dict[str, list[Node]] = {}
     for node in nodes.values():
         by_stage.setdefault(node.stage, []).append(node)
+    kind_state = {"manifest": FRESH, "failure": FAILED, "other": STALE, None: MISSING}
     for stage in stages:
-        listing = store.scan_stage(stage)
-        for node in by_stage.get(stage, ()):
-            s, clip_id = node.stage, node.clip_id
-            found = listing.get(clip_id, {})
-            kinds = found.get(node.fingerprint, set())
-            if "manifest" in kinds:
-                states[(s, clip_id)] = FRESH
-            elif "failure" in kinds:
-                states[(s, clip_id)] = FAILED
-            elif any("manifest" in k for k in found.values()):
-                states[(s, clip_id)] = STALE
-            else:
-                states[(s, clip_id)] = MISSING
+        stage_nodes = by_stage.get(stage, ())
+        found = store.lookup(stage, {node.clip_id: node.fingerprint for node in stage_nodes})
+        for node in stage_nodes:
+            states[(stage, node.clip_id)] = kind_state[found[node.clip_id]]
     return states
 
 

@@ -165,6 +165,52 @@ class Store:
                 out.setdefault(parts[0], {}).setdefault(parts[1], set()).add(kind)
         return out
 
+    def lookup(self, stage: str, wanted: Mapping[str, str]) -> dict[str, str | None]:
+        """For each clip_id -> fingerprint in ``wanted``: "manifest" or "failure" at that fingerprint,
+        "other" when only another fingerprint has a manifest, or None.
+
+        Locally this probes the wanted paths (one stat for a fresh artifact) instead of listing
+        every fingerprint folder of every clip: at 100,000 clips the listing was most of `status`.
+        Object stores answer from one listing of the stage (`scan_stage`)."""
+        out: dict[str, str | None] = {}
+        if not self.is_local:
+            listing = self.scan_stage(stage)
+            for clip_id, fingerprint in wanted.items():
+                found = listing.get(clip_id, {})
+                kinds = found.get(fingerprint, ())
+                if "manifest" in kinds:
+                    out[clip_id] = "manifest"
+                elif "failure" in kinds:
+                    out[clip_id] = "failure"
+                elif any("manifest" in k for k in found.values()):
+                    out[clip_id] = "other"
+                else:
+                    out[clip_id] = None
+            return out
+        base = self.path(stage) + os.sep
+        exists, sep = os.path.exists, os.sep
+        for clip_id, fingerprint in wanted.items():
+            folder = base + clip_id + sep
+            if exists(folder + fingerprint + sep + MANIFEST):
+                out[clip_id] = "manifest"
+            elif exists(folder + fingerprint + sep + FAILURE):
+                out[clip_id] = "failure"
+            else:
+                out[clip_id] = self._other_manifest(folder, fingerprint)
+        return out
+
+    @staticmethod
+    def _other_manifest(folder: str, fingerprint: str) -> str | None:
+        try:
+            names = os.listdir(folder)
+        except (FileNotFoundError, NotADirectoryError):
+            return None
+        for name in names:
+            if name != fingerprint and not name.startswith(".") and not name.endswith(LOCK_SUFFIX) \
+                    and os.path.exists(os.path.join(folder, name, MANIFEST)):
+                return "other"
+        return None
+
     def _index_key(self, stage: str, clip_id: str, fingerprint: str, kind: str) -> str:
         return self.path(stage, INDEX, clip_id, f"{fingerprint}.{kind}")
 

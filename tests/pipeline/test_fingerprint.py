@@ -134,7 +134,7 @@ def test_the_per_stage_template_gives_the_fingerprint_of_the_full_inputs():
     fields = dict(stage="graphs", version="2", code="c0de", params={"mu": 1.5, "k": [1, 2], "z": {"b": 1, "a": None}},
                   backend=None, schema_version="1")
     template = F.FingerprintTemplate(**fields)
-    for upstream in ([], [("unproject", "c1", "ab"), ("tracks", "c1", "cd")], [("source", "x", "é")]):
+    for upstream in ([], [("unproject", "c1", "ab"), ("tracks", "c1", "cd")], [("source", "x", "é")], [("source", "a\"b\\c", "\u0001")]):
         fp, inputs = template(upstream)
         expected = F.fingerprint_inputs(**fields, upstream=upstream)
         assert inputs == expected and fp == F.fingerprint_of(expected)

@@ -5,7 +5,9 @@ import numpy as np
 import pytest
 
 from pipeline.errors import PipelineError
-from pipeline.store import MANIFEST, Store
+from pipeline.store import FAILURE, LOCK_SUFFIX, MANIFEST, Store
+
+from .test_s3 import s3  # noqa: F401  (the moto server fixture)
 
 
 @pytest.fixture
@@ -37,3 +39,35 @@ def test_corrupt_json_is_a_clear_error(store, tmp_path):
         f.write("{broken")
     with pytest.raises(PipelineError, match="corrupt JSON"):
         store.read_json(path)
+
+
+def populate_for_lookup(store):
+    """fresh (a), failed (b), stale (c: only an older fingerprint), missing (d: nothing but a lock
+    and a staging folder), absent (e: no folder at all)."""
+    store.write_json(store.path("s", "a", "fa", MANIFEST), {"ok": True})
+    store.write_json(store.path("s", "b", "fb", FAILURE), {"error": "x"})
+    store.write_json(store.path("s", "c", "old", MANIFEST), {"ok": True})
+    store.write_json(store.path("s", "d", ".staging-fd-1", MANIFEST), {"ok": True})
+    store.write_json(store.path("s", "d", "fd-failed-only", FAILURE), {"error": "x"})
+    for clip, fp, kind in [("a", "fa", "manifest"), ("b", "fb", "failure"), ("c", "old", "manifest"),
+                           ("d", "fd-failed-only", "failure")]:
+        store.index("s", clip, fp, kind)
+
+
+WANTED = {"a": "fa", "b": "fb", "c": "fc", "d": "fd", "e": "fe"}
+EXPECTED = {"a": "manifest", "b": "failure", "c": "other", "d": None, "e": None}
+
+
+def test_lookup_tells_fresh_failed_stale_and_missing_apart(store):
+    populate_for_lookup(store)
+    with open(store.path("s", "d", "fd" + LOCK_SUFFIX), "w") as f:
+        f.write("{}")
+    assert store.lookup("s", WANTED) == EXPECTED
+    assert store.lookup("never-ran", {"a": "fa"}) == {"a": None}
+
+
+@pytest.mark.slow
+def test_lookup_on_s3_answers_like_the_local_store(s3):
+    s3_store = Store("s3://droid/lookup", {"endpoint_url": s3})
+    populate_for_lookup(s3_store)
+    assert s3_store.lookup("s", WANTED) == EXPECTED
