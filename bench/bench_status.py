@@ -43,8 +43,11 @@ def build(root: Path, n_clips: int, env: dict, fabricate: bool) -> Path:
         project = Project.load(catalog, project_module="status_project")
         for node in project.nodes().values():
             d = project.store.artifact_dir(node.stage, node.clip_id, node.fingerprint)
+            path = os.path.join(d, MANIFEST)
+            if os.path.exists(path):  # a BENCH_DIR kept from an earlier run
+                continue
             os.makedirs(d, exist_ok=True)
-            with open(os.path.join(d, MANIFEST), "w") as f:
+            with open(path, "w") as f:
                 f.write('{"fabricated": true}')
     else:
         subprocess.run([sys.executable, "-m", "pipeline.cli", "run", "--catalog", str(catalog), "--scheduler", "sync"],
@@ -60,6 +63,7 @@ def main() -> None:
     ap.add_argument("--stages", type=int, default=8)
     ap.add_argument("--fabricate", action="store_true")
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--build-only", action="store_true", help="build the caches (under BENCH_DIR) and stop")
     args = ap.parse_args()
     env = {**os.environ, "PYTHONPATH": f"{HERE}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
            "PIPELINE_PROJECT": "status_project", "BENCH_STAGES": str(args.stages)}
@@ -67,6 +71,8 @@ def main() -> None:
     for n_clips in args.clips:
         root = Path(os.environ.get("BENCH_DIR") or tempfile.mkdtemp(prefix="bench-status-")) / f"n{n_clips}"
         catalog = build(root, n_clips, env, args.fabricate)
+        if args.build_only:
+            continue
         nodes = n_clips * args.stages
         for label, cmd in [("pipeline status", ["status"]), ("no-op pipeline run", ["run", "--scheduler", "sync"]),
                            ("pipeline run --dry-run", ["run", "--dry-run"])]:
