@@ -86,27 +86,34 @@ def main() -> None:
     reference, left = artifacts(ref_root / "store")
     assert not left, left
     print(f"clean run: {len(reference)} data files in {clean_s:.1f} s")
-    p = run(catalog(ref_root, work))  # the warm-start time (release exists) bounds the kill delays
     t0 = time.perf_counter()
-    p.wait()
-    ok = 0
+    warm_root = base / "warm"
+    warm_root.mkdir()
+    p = run(catalog(warm_root, work))  # a fresh store, the release exists: what each kill interrupts
+    assert p.wait() == 0, p.stderr.read()
+    warm_s = time.perf_counter() - t0
+    print(f"warm run (fresh store, release already generated): {warm_s:.1f} s; kills land in [0.5, {0.9 * warm_s:.1f}] s")
+    ok = landed = 0
     for k in range(args.kills):
         root = base / f"kill{k}"
         root.mkdir()
         cat = catalog(root, work)
-        delay = rng.uniform(0.5, max(1.0, clean_s * 0.8))
+        delay = rng.uniform(0.5, max(1.0, warm_s * 0.9))
         p = run(cat)
         time.sleep(delay)
         if args.worker:
             # a worker process of this run's LocalCluster: a child of the run's process group
             pids = subprocess.run(["pgrep", "-g", str(os.getpgid(p.pid))], capture_output=True, text=True).stdout.split()
             workers = [int(x) for x in pids if int(x) != p.pid]
+            running = p.poll() is None
             if workers:
                 os.kill(rng.choice(workers), signal.SIGKILL)
             first = p.wait()
+            landed += bool(workers) and running
         else:
             os.killpg(os.getpgid(p.pid), signal.SIGKILL)
             first = p.wait()
+            landed += first != 0  # 0: the run had finished before the kill came
         rerun = run(cat)
         code = rerun.wait()
         got, left = artifacts(root / "store")
@@ -119,7 +126,8 @@ def main() -> None:
               + (f" e.g. {(missing or different or left)[:2]}" if not good else ""), flush=True)
         shutil.rmtree(root, ignore_errors=True)
     print(f"{ok}/{args.kills} identical to the clean run with nothing left behind "
-          f"({'a worker' if args.worker else 'the whole run'} killed; goal {args.kills}/{args.kills})")
+          f"({'a worker' if args.worker else 'the whole run'} killed; goal {args.kills}/{args.kills}); "
+          f"{landed} of the {args.kills} kills hit a run that had not finished")
 
 
 if __name__ == "__main__":

@@ -151,12 +151,14 @@ class Project:
         stages = self.graph.select(until, from_, only)
         nodes = self.nodes(clips, stages)
         states = node_states(nodes, self.store, stages)
+        by_stage: dict[str, list[Node]] = {stage: [] for stage in stages}
+        for (stage, _), node in nodes.items():
+            if stage in by_stage:
+                by_stage[stage].append(node)
         tasks, fresh = [], []
         for stage in stages:
-            for (s, _), node in nodes.items():
-                if s != stage:
-                    continue
-                if states[(s, node.clip_id)] == FRESH and stage not in force:
+            for node in by_stage[stage]:
+                if states[(stage, node.clip_id)] == FRESH and stage not in force:
                     fresh.append(node)
                 else:
                     tasks.append(node)
@@ -172,6 +174,7 @@ class Project:
             ) -> RunReport:
         plan = self.plan(until, from_, only, clips, force)
         nodes: dict = plan.nodes  # type: ignore[attr-defined]
+        self._drop_dead_locks(plan)
         planned = {(t.stage, t.clip_id) for t in plan.tasks}
         code_version = code_version_string()
         scratch_root = default_scratch_root(self.store)
@@ -211,6 +214,15 @@ class Project:
                 on_start(plan, report.dashboard)
             report.results = run_dask(specs, deps, keys, resources, client, callback)
         return report
+
+    def _drop_dead_locks(self, plan: Plan) -> None:
+        """A run killed between a commit and the lock's release leaves the lock beside a fresh
+        artifact; nothing would ever take it again, so the next run removes it."""
+        committed: dict[str, dict[str, str]] = {}
+        for node in plan.fresh:
+            committed.setdefault(node.stage, {})[node.clip_id] = node.fingerprint
+        for stage, wanted in committed.items():
+            self.store.drop_dead_locks(stage, wanted)
 
     # ---- reading ----------------------------------------------------------------------
     def current_node(self, stage: str, clip_id: str | None = None) -> Node:

@@ -244,7 +244,7 @@ class Store:
             if len(parts) != 2 or "." not in parts[1]:
                 continue
             fp, kind = parts[1].rsplit(".", 1)
-            if kind in ("manifest", "failure"):
+            if kind in ("manifest", "failure", "lock"):
                 out.setdefault(parts[0], {}).setdefault(fp, set()).add(kind)
         return out
 
@@ -365,12 +365,13 @@ class Store:
         while True:
             token["time"] = time.time()
             if self._try_create(path, token):
-                return ArtifactLock(self, path, token).start()
+                self.index(stage, clip_id, fingerprint, "lock")  # object stores: found by drop_dead_locks
+                return ArtifactLock(self, path, token, (stage, clip_id, fingerprint)).start()
             if self.manifest(stage, clip_id, fingerprint) is not None:
                 return None
             holder = self._read_lock(path)
             if holder is not None and _lock_is_stale(holder, timeout_s):
-                self._remove_if_same(path, holder)
+                self._remove_if_same(path, holder, (stage, clip_id, fingerprint))
                 continue
             if time.monotonic() > deadline:
                 who = f"host {holder.get('host')} pid {holder.get('pid')}" if holder else "another run"
@@ -437,13 +438,38 @@ class Store:
             self.fs.pipe_file(path, data)
         return True
 
-    def _remove_if_same(self, path: str, holder: dict) -> None:
+    def _remove_if_same(self, path: str, holder: dict, artifact: tuple[str, str, str] | None = None) -> None:
         current = self._read_lock(path)
         if current and current.get("token") == holder.get("token"):
             try:
                 self.fs.rm(path)
             except FileNotFoundError:
                 pass
+            if artifact is not None:
+                self.index(*artifact, "lock", present=False)
+
+    def drop_dead_locks(self, stage: str, committed: Mapping[str, str],
+                        timeout_s: float = LOCK_TIMEOUT_S) -> int:
+        """Remove the locks left beside committed artifacts (clip_id -> fingerprint) by a run that
+        died between its commit and its release; a live owner's lock stays.  Returns how many."""
+        if self.is_local:
+            base, sep = self.path(stage) + os.sep, os.sep
+            candidates = [cid for cid, fp in committed.items()
+                          if os.path.exists(base + cid + sep + fp + LOCK_SUFFIX)]
+        else:
+            listing = self._scan_index(stage) or {}
+            candidates = [cid for cid, fp in committed.items() if "lock" in listing.get(cid, {}).get(fp, ())]
+        dropped = 0
+        for clip_id in candidates:
+            fingerprint = committed[clip_id]
+            path = f"{self.artifact_dir(stage, clip_id, fingerprint)}{LOCK_SUFFIX}"
+            holder = self._read_lock(path)
+            if holder is None:
+                self.index(stage, clip_id, fingerprint, "lock", present=False)
+            elif _lock_is_stale(holder, timeout_s):
+                self._remove_if_same(path, holder, (stage, clip_id, fingerprint))
+                dropped += 1
+        return dropped
 
 
 def _lock_is_stale(holder: Mapping, timeout_s: float) -> bool:
@@ -473,6 +499,7 @@ class ArtifactLock:
     store: Store
     path: str
     token: dict
+    artifact: tuple[str, str, str] | None = None  # (stage, clip_id, fingerprint): its index key
     _stop: threading.Event = field(default_factory=threading.Event)
     _thread: threading.Thread | None = None
 
@@ -492,7 +519,7 @@ class ArtifactLock:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=10)
-        self.store._remove_if_same(self.path, self.token)
+        self.store._remove_if_same(self.path, self.token, self.artifact)
 
 
 class Reader:

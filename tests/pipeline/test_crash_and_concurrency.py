@@ -151,3 +151,36 @@ def test_the_owner_refreshes_its_heartbeat(toy, monkeypatch):
     time.sleep(0.3)
     assert json.load(open(lock.path))["time"] > first
     lock.release()
+
+
+def dead_pid() -> int:
+    import subprocess
+    import sys
+
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    return child.pid
+
+
+def test_a_run_removes_locks_a_dead_run_left_beside_committed_artifacts(toy):
+    """Killed between its commit and its release, a run leaves a lock beside a fresh artifact;
+    the next run removes it when the owner is gone, and keeps a live owner's."""
+    import socket
+
+    from pipeline import store as ST
+
+    project = toy.project()
+    assert project.run(only=["parse", "square"], scheduler="sync").ok
+    here = socket.gethostname()
+    locks = {}
+    for clip, owner in (("a", {"host": here, "pid": dead_pid()}), ("b", {"host": here, "pid": os.getpid()}),
+                        ("c_test", {"host": "elsewhere", "pid": 1})):
+        node = project.current_node("square", clip)
+        locks[clip] = project.store.artifact_dir("square", clip, node.fingerprint) + ST.LOCK_SUFFIX
+        with open(locks[clip], "w") as f:
+            json.dump({**owner, "token": clip, "time": time.time()}, f)
+    report = toy.project().run(only=["parse", "square"], scheduler="sync")
+    assert report.ok and report.results == []  # nothing to build ...
+    assert not os.path.exists(locks["a"])  # ... and the dead owner's lock is gone
+    assert os.path.exists(locks["b"]) and os.path.exists(locks["c_test"])  # live here / fresh heartbeat elsewhere
+    assert toy.project().status()["square"][FRESH] == 3

@@ -143,3 +143,29 @@ def test_status_on_s3_lists_the_index_not_the_chunks(toy, s3, monkeypatch):
     # gc and a cleared artifact keep the index right
     store.clear("slowwrite", "a", project.current_node("slowwrite", "a").fingerprint)
     assert toy.project(catalog).status()["slowwrite"][FRESH] == 2
+
+
+def test_a_run_on_s3_removes_a_dead_runs_lock_beside_a_committed_artifact(toy, s3):
+    import json
+    import socket
+
+    from pipeline import store as ST
+
+    catalog = toy.catalog()
+    catalog["store"] = "s3://droid/deadlock"
+    catalog["store_options"] = {"endpoint_url": s3}
+    project = toy.project(catalog)
+    assert project.run(only=["parse"], scheduler="sync").ok
+    store = project.store
+    assert not any(k.endswith(".lock") for k in store.fs.find(store.path("parse")))  # released and unindexed
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    fp = project.current_node("parse", "a").fingerprint
+    lock = store.artifact_dir("parse", "a", fp) + ST.LOCK_SUFFIX
+    store.fs.pipe_file(lock, json.dumps({"host": socket.gethostname(), "pid": child.pid, "token": "x",
+                                         "time": time.time()}).encode())
+    store.index("parse", "a", fp, "lock")
+    assert toy.project(catalog).run(only=["parse"], scheduler="sync").results == []
+    store.fs.invalidate_cache()
+    assert not any(k.endswith(".lock") for k in store.fs.find(store.path("parse")))
+    assert toy.project(catalog).status()["parse"][FRESH] == 3
