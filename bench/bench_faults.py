@@ -93,7 +93,7 @@ def main() -> None:
     assert p.wait() == 0, p.stderr.read()
     warm_s = time.perf_counter() - t0
     print(f"warm run (fresh store, release already generated): {warm_s:.1f} s; kills land in [0.5, {0.9 * warm_s:.1f}] s")
-    ok = landed = 0
+    ok = landed = finished_alone = 0
     for k in range(args.kills):
         root = base / f"kill{k}"
         root.mkdir()
@@ -110,6 +110,9 @@ def main() -> None:
                 os.kill(rng.choice(workers), signal.SIGKILL)
             first = p.wait()
             landed += bool(workers) and running
+            finished_alone += first == 0
+            if first != 0:  # the run should survive a lost worker: say why it did not
+                print("  run failed: " + " | ".join(p.stderr.read().strip().splitlines()[-3:]), flush=True)
         else:
             os.killpg(os.getpgid(p.pid), signal.SIGKILL)
             first = p.wait()
@@ -127,7 +130,8 @@ def main() -> None:
         shutil.rmtree(root, ignore_errors=True)
     print(f"{ok}/{args.kills} identical to the clean run with nothing left behind "
           f"({'a worker' if args.worker else 'the whole run'} killed; goal {args.kills}/{args.kills}); "
-          f"{landed} of the {args.kills} kills hit a run that had not finished")
+          f"{landed} of the {args.kills} kills hit a run that had not finished"
+          + (f"; {finished_alone}/{args.kills} runs finished on their own" if args.worker else ""))
 
 
 if __name__ == "__main__":

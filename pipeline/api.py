@@ -103,14 +103,16 @@ class Project:
         kinds = self._module.sources()
         os.makedirs(self.workdir, exist_ok=True)
         identity_path = os.path.join(self.workdir, "_file_identity.json")
-        identity = FileIdentity(_read_json_file(identity_path))
+        identity_loaded = _read_json_file(identity_path)
+        identity = FileIdentity(dict(identity_loaded))
         seen: dict[str, str] = {}
         clips: list[Clip] = []
         for name, config in self.catalog.sources.items():
             workdir = os.path.join(self.workdir, name)
             os.makedirs(workdir, exist_ok=True)
             cache_path = os.path.join(workdir, "_cache.json")
-            cache = _read_json_file(cache_path)
+            cache_loaded = _read_json_file(cache_path)
+            cache = dict(cache_loaded)
             env = SourceEnv(name=name, workdir=workdir, file_identity=identity, cache=cache,
                             catalog_dir=self.catalog.base_dir)
             source = kinds[config.kind](config.params, env)
@@ -121,8 +123,10 @@ class Project:
                                         f"{name!r}; clip ids must be unique across sources")
                 seen[clip.clip_id] = name
                 clips.append(clip)
-            _write_json_file(cache_path, cache)
-        _write_json_file(identity_path, identity.cache)
+            if cache != cache_loaded:  # rewritten only when it changed (100,000 entries cost a second)
+                _write_json_file(cache_path, cache)
+        if identity.cache != identity_loaded:
+            _write_json_file(identity_path, identity.cache)
         self._clips = sorted(clips, key=lambda c: c.clip_id)
         return self._clips
 
@@ -130,7 +134,8 @@ class Project:
     def nodes(self, clips: str | None = None, stages: Iterable[str] | None = None) -> dict[tuple[str, str], Node]:
         clip_list = filter_clips(self.clips(), clips)
         identity_path = os.path.join(self.workdir, "_file_identity.json")
-        identity = FileIdentity(_read_json_file(identity_path))  # content digests cached by path, size, mtime
+        identity_loaded = _read_json_file(identity_path)
+        identity = FileIdentity(dict(identity_loaded))  # content digests cached by path, size, mtime
         nodes = compute_nodes(self.graph, self.catalog, clip_list, stages, identity)
         _write_json_file(identity_path, identity.cache)
         return nodes

@@ -319,14 +319,23 @@ class FingerprintTemplate:
         self._fields = dict(stage=stage, version=version, code=code, params=params, backend=backend,
                             schema_version=schema_version)
 
-    def __call__(self, upstream: Sequence[tuple[str, str, str]]) -> tuple[str, dict]:
-        """(fingerprint, inputs) of one node."""
-        ups = sorted(upstream) if len(upstream) > 1 else list(upstream)
+    def fingerprint(self, upstream: Sequence[tuple[str, str, str]]) -> tuple[str, tuple]:
+        """(fingerprint, the sorted upstream that was hashed) of one node."""
+        ups = tuple(sorted(upstream)) if len(upstream) > 1 else tuple(upstream)
         # json.dumps of a list of string triples, written out: the C string encoder gives the
         # same bytes as the generic encoder at a fraction of the cost per node
         body = ",".join(["[" + _quote(a) + "," + _quote(b) + "," + _quote(c) + "]" for a, b, c in ups])
         blob = self._head + "[" + body + "]" + self._tail
-        return hashlib.sha256(blob.encode()).hexdigest(), {**self._fields, "upstream": [list(u) for u in ups]}
+        return hashlib.sha256(blob.encode()).hexdigest(), ups
+
+    def inputs(self, hashed_upstream: Sequence[tuple[str, str, str]]) -> dict:
+        """`fingerprint_inputs(...)` of a node, from the upstream `fingerprint` returned."""
+        return {**self._fields, "upstream": [list(u) for u in hashed_upstream]}
+
+    def __call__(self, upstream: Sequence[tuple[str, str, str]]) -> tuple[str, dict]:
+        """(fingerprint, inputs) of one node."""
+        fp, ups = self.fingerprint(upstream)
+        return fp, self.inputs(ups)
 
 
 def fingerprint_of(inputs: Mapping[str, Any]) -> str:

@@ -113,11 +113,18 @@ class Node:
     stage: str
     clip_id: str
     fingerprint: str
-    inputs: Mapping  # what was hashed (stored in the manifest for `explain`)
+    hashed_upstream: tuple  # (input, clip_id, fingerprint or source identity), sorted, as hashed
+    template: FingerprintTemplate  # the stage's constant part of what is hashed
     upstream: tuple[tuple[str, str], ...]  # (stage, clip_id) nodes this one reads
     clip: Clip | None = None
     clips: tuple[Clip, ...] = ()
     code_modules: Mapping[str, str] = field(default_factory=dict)  # file -> digest (one dict per stage)
+
+    @property
+    def inputs(self) -> dict:
+        """What was hashed (stored in the manifest for `explain`); built on demand, since a
+        status over 100,000 clips needs only the fingerprints."""
+        return self.template.inputs(self.hashed_upstream)
 
     @property
     def key(self) -> str:
@@ -190,8 +197,8 @@ def _compute_nodes(graph: StageGraph, catalog: Catalog, clips: Sequence[Clip], s
 
         def make(clip_id: str, upstream_fps: list[tuple[str, str, str]], upstream: list[tuple[str, str]],
                  clip: Clip | None = None, fan: tuple[Clip, ...] = ()) -> None:
-            fp, inputs = template(upstream_fps)
-            nodes[(name, clip_id)] = Node(name, clip_id, fp, inputs, tuple(upstream), clip, fan, modules)
+            fp, hashed = template.fingerprint(upstream_fps)
+            nodes[(name, clip_id)] = Node(name, clip_id, fp, hashed, template, tuple(upstream), clip, fan, modules)
 
         if stage.fan_in:
             if not selected:
