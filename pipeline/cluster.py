@@ -15,6 +15,8 @@ from typing import Iterator
 
 from pipeline.errors import PipelineError
 
+LOCAL_START_ATTEMPTS = 3
+
 
 @contextlib.contextmanager
 def connect(scheduler: str, workers: int | None = None, needs_gpu: bool = False) -> Iterator["object"]:
@@ -23,8 +25,17 @@ def connect(scheduler: str, workers: int | None = None, needs_gpu: bool = False)
     if scheduler == "local":
         n = workers or os.cpu_count() or 1
         resources = {"GPU": 1} if _cuda_available() else None
-        with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
-                          resources=resources, silence_logs=40) as cluster, Client(cluster) as client:
+        cluster = None
+        for attempt in range(LOCAL_START_ATTEMPTS):
+            try:  # a worker process that dies while the cluster starts fails the whole start: retry
+                cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
+                                       resources=resources, silence_logs=40)
+                break
+            except RuntimeError as exc:
+                failure = exc
+        if cluster is None:
+            raise PipelineError(f"the local Dask cluster failed to start {LOCAL_START_ATTEMPTS} times: {failure}")
+        with cluster, Client(cluster) as client:
             _check_gpu(client, needs_gpu)
             yield client
         return
