@@ -177,13 +177,24 @@ def confusion_table(predictions: pd.DataFrame) -> pd.DataFrame:
 
 # ---------------------------------------------------------------- Test2 ----
 
-def set_frames(windows: pd.DataFrame, split: str, set_name: str) -> pd.DataFrame:
-    """The frames of one Test2 set on one split's sessions, with their event key."""
+# which Test2 sets a clip's interventions cover, by its score `windows` mode (stages/score.py):
+# a frame of a set its clip did not score would count as a miss of every method
+SETS_SCORED_BY_MODE = {"test2": ("test2", "test2_mid"), "test2_dense": tuple(LB.TEST2_SETS),
+                       "all": tuple(LB.TEST2_SETS), "predicted_stop": tuple(LB.TEST2_SETS)}
+
+
+def set_frames(windows: pd.DataFrame, split: str, set_name: str,
+               sampling: dict[str, tuple[str, int]] | None = None) -> pd.DataFrame:
+    """The frames of one Test2 set on one split's sessions, with their event key; with
+    ``sampling`` (clip_id -> (score windows mode, stride)) only the clips whose mode scored it."""
     flag = LB.TEST2_SETS[set_name]
     if windows.empty or flag not in windows.columns:
         return windows.iloc[0:0].assign(event_key=pd.Series(dtype=str))
     sel = windows[(windows[LB.COL_SPLIT] == SPLIT_WINDOWS[split]) & windows[flag].astype(bool)
                   & windows[LB.COL_CAUSE].isin(TEST2_CAUSES)]
+    if sampling:
+        covered = [c for c, (mode, _) in sampling.items() if set_name in SETS_SCORED_BY_MODE.get(mode, ())]
+        sel = sel[sel[LB.COL_CLIP_ID].isin(covered)]
     sel = sel[np.isfinite(sel[list(LB.RISK_BOX)].to_numpy(np.float64)).all(axis=1)]
     event = sel[LB.COL_EVENT_ID].to_numpy(np.int64) if LB.COL_EVENT_ID in sel else np.full(len(sel), -1)
     # a frame outside any event (possible in test2_dense) is its own unit
@@ -472,7 +483,7 @@ def compute_tables(risk, predictions, windows, counterfactual, variant, params: 
                    sampling: dict | None = None) -> dict[str, pd.DataFrame]:
     """Every table of schemas/evaluation.py from the concatenated score and label tables."""
     params = params or EvaluateParams()
-    results = {(split, set_name): frame_results(risk, predictions, set_frames(windows, split, set_name))
+    results = {(split, set_name): frame_results(risk, predictions, set_frames(windows, split, set_name, sampling))
                for split in EV.SPLITS for set_name in LB.TEST2_SETS}
     droid, curves, paired = droid_tables(results, variant, params)
     return {

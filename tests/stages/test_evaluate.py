@@ -72,6 +72,20 @@ def test_set_frames_select_split_set_cause_and_box(tables):
     assert list(set_frames(windows, EV.SPLIT_VAL, "test2")[LB.COL_CLIP_ID]) == ["v1"]
 
 
+def test_a_set_the_clip_did_not_score_is_left_out_not_counted_as_misses(tables):
+    risk, windows, preds = tables
+    scored_test2_only = {"c1": ("test2", 30), "v1": ("test2", 30)}
+    assert len(set_frames(windows, EV.SPLIT_TEST, "test2_dense", scored_test2_only)) == 0
+    assert list(set_frames(windows, EV.SPLIT_TEST, "test2_mid", scored_test2_only)[LB.COL_WINDOW_END_FRAME]) \
+        == list(set_frames(windows, EV.SPLIT_TEST, "test2_mid")[LB.COL_WINDOW_END_FRAME])
+    dense = {"c1": ("test2_dense", 0), "v1": ("all", 0)}
+    assert len(set_frames(windows, EV.SPLIT_TEST, "test2_dense", dense)) == 5
+    out = compute_tables(risk, preds, windows, None, "droid", EvaluateParams(bootstrap=50), scored_test2_only)
+    droid = out[EV.DROID_TABLE]
+    assert (droid[EV.COL_SET] == "test2_dense").sum() == 0 or \
+        (droid.loc[droid[EV.COL_SET] == "test2_dense", EV.COL_WINDOWS] == 0).all()
+
+
 def test_accuracy_counts_misses_and_uses_strictly_greater_iou(tables):
     d, _ = _droid(tables)
     cau, cor = SC.METHOD_CAUSATION, SC.METHOD_CORRELATION
