@@ -168,9 +168,78 @@ def _source(name: str) -> str:
         raise FingerprintError(f"cannot read the source of module {name!r}: {exc}") from None
 
 
+class SourceAnalysis:
+    """What planning needs from a module's source -- its digest (docstrings and comments
+    excluded) and its import statements -- kept on disk by the source's bytes, so a fresh
+    `pipeline status` does not parse ~80 modules twice (3 s of a 4 s status on the demo).
+    The cache is plain JSON keyed by a hash of the exact source text and the Python version
+    (the AST dump differs between versions); an entry of the wrong shape is recomputed."""
+
+    VERSION = 1
+
+    def __init__(self, path: str | None = None):
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+        self.path = path or os.path.join(base, "droid-pipeline", "source-analysis.json")
+        self._entries: dict | None = None
+        self._dirty = False
+        self._lock = threading.Lock()
+
+    def _load(self) -> dict:
+        if self._entries is None:
+            try:
+                with open(self.path, encoding="utf-8") as f:
+                    data = json.load(f)
+                ok = isinstance(data, dict) and data.get("version") == self.VERSION \
+                    and isinstance(data.get("entries"), dict)
+                self._entries = data["entries"] if ok else {}
+            except (OSError, ValueError):
+                self._entries = {}
+        return self._entries
+
+    def __call__(self, source: str) -> tuple[str, list]:
+        """(digest, [[level, module, [names]], ...]) of one module's source."""
+        import sys
+        key = hashlib.sha256(f"{sys.version_info[:2]}\0{source}".encode()).hexdigest()
+        with self._lock:
+            entry = self._load().get(key)
+        if isinstance(entry, list) and len(entry) == 2 and isinstance(entry[0], str) and isinstance(entry[1], list):
+            return entry[0], entry[1]
+        tree = ast.parse(source)
+        imports = []
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                imports.append([0, None, [alias.name for alias in node.names]])
+            elif isinstance(node, ast.ImportFrom):
+                imports.append([node.level, node.module, [alias.name for alias in node.names]])
+        digest_ = hashlib.sha256(_strip_docstrings_tree(tree).encode()).hexdigest()
+        with self._lock:
+            self._load()[key] = [digest_, imports]
+            self._dirty = True
+        return digest_, imports
+
+    def save(self) -> None:
+        """Write new entries (atomically; a cache that cannot be written is only slower)."""
+        with self._lock:
+            if not self._dirty or self._entries is None:
+                return
+            entries = dict(list(self._entries.items())[-4000:])  # bounded: the newest entries
+            self._dirty = False
+        try:
+            os.makedirs(os.path.dirname(self.path), exist_ok=True)
+            tmp = f"{self.path}.tmp-{os.getpid()}"
+            with open(tmp, "w", encoding="utf-8") as f:
+                json.dump({"version": self.VERSION, "entries": entries}, f)
+            os.replace(tmp, self.path)
+        except OSError:
+            pass
+
+
+source_analysis = SourceAnalysis()
+
+
 def module_digest(name: str) -> str:
     if name not in _code_cache:
-        _code_cache[name] = hashlib.sha256(_strip_docstrings(_source(name)).encode()).hexdigest()
+        _code_cache[name] = source_analysis(_source(name))[0]
     return _code_cache[name]
 
 
@@ -186,23 +255,21 @@ def local_imports(name: str, packages: Sequence[str]) -> tuple[str, ...]:
     key = (name, tuple(packages))
     if key in _imports_cache:
         return _imports_cache[key]
-    tree = ast.parse(_source(name))
+    _, statements = source_analysis(_source(name))
     here = name if _is_package(name) else name.rpartition(".")[0]
     found: set[str] = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            targets = [alias.name for alias in node.names]
-        elif isinstance(node, ast.ImportFrom):
-            if node.level:
-                base = here.split(".")[: len(here.split(".")) - node.level + 1]
-                module = ".".join(base + ([node.module] if node.module else []))
-            else:
-                module = node.module or ""
-            # `from pkg import sub` names a submodule when such a file exists
-            targets = [module] + [f"{module}.{alias.name}" for alias in node.names
-                                  if module_file(f"{module}.{alias.name}")]
+    for level, from_module, names in statements:
+        if level == 0 and from_module is None:  # import a, b.c
+            targets = list(names)
         else:
-            continue
+            if level:
+                base = here.split(".")[: len(here.split(".")) - level + 1]
+                module = ".".join(base + ([from_module] if from_module else []))
+            else:
+                module = from_module or ""
+            # `from pkg import sub` names a submodule when such a file exists
+            targets = [module] + [f"{module}.{alias}" for alias in names
+                                  if module.split(".")[0] in packages and module_file(f"{module}.{alias}")]
         for target in targets:
             parts = target.split(".")
             if parts[0] in packages:
@@ -233,6 +300,7 @@ def code_digests(roots: Iterable[str], packages: Sequence[str]) -> dict[str, str
         path = module_file(name)
         rel = "/".join(name.split(".")) + ("/__init__.py" if os.path.basename(path) == "__init__.py" else ".py")
         out[rel] = module_digest(name)
+    source_analysis.save()
     return out
 
 
@@ -275,8 +343,8 @@ def forget_code(module_names: Iterable[str] | None = None) -> None:
             _imports_cache.pop(key, None)
 
 
-def _strip_docstrings(source: str) -> str:
-    tree = ast.parse(source)
+def _strip_docstrings_tree(tree: ast.AST) -> str:
+    """The AST dump without docstrings (modifies ``tree``)."""
     for node in ast.walk(tree):
         if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)):
             body = node.body

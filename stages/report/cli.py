@@ -24,10 +24,12 @@ import json
 import os
 from typing import Any, Mapping, Sequence
 
+import typing
+
 import click
-import pandas as pd
-import pyarrow as pa
-import pyarrow.parquet as pq
+
+if typing.TYPE_CHECKING:  # pandas/pyarrow are imported where a command runs: declaring the CLI stays light
+    import pandas as pd
 
 from schemas import evaluation as EV
 from schemas import labels as LB
@@ -122,6 +124,10 @@ def ablation_row(name: str, overrides: Mapping, evaluation) -> dict:
 def run_ablations(raw: Mapping, base_dir: str, names: Sequence[str], out_dir: str, scheduler: str = "sync",
                   echo=print) -> pd.DataFrame:
     """Train + score + evaluate each named ablation; write ABLATION_TABLE (Parquet + CSV) under out_dir."""
+    import pandas as pd
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
     from pipeline.api import Project
 
     unknown = [n for n in names if n not in ABLATIONS]
@@ -168,6 +174,8 @@ def report_command(catalog_path: str, out_dir: str, samples: int) -> None:
 @click.option("--scheduler", default="sync", show_default=True, help="sync | local | tcp://host:port")
 def ablate_command(catalog_path: str, variants: tuple[str, ...], out_dir: str, scheduler: str) -> None:
     """Train, score and evaluate the paper's ablation variants; write one table."""
+    import pandas as pd
+
     from pipeline.api import Project
 
     project = Project.load(catalog_path)

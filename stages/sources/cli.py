@@ -13,8 +13,12 @@ counted on a separate line.
 """
 from __future__ import annotations
 
+import typing
+
 import click
-import pandas as pd
+
+if typing.TYPE_CHECKING:  # pandas is imported where a command runs: declaring the CLI stays light
+    import pandas as pd
 
 from schemas import hdd_layout as L
 from schemas import labels as LS
@@ -31,6 +35,8 @@ def _counts(w: pd.DataFrame) -> list[int]:
 
 def _flag(w: pd.DataFrame, col: str) -> pd.Series:
     """A bool column of the windows table; absent (an older labels artifact) = all False."""
+    import pandas as pd
+
     return w[col].fillna(False).astype(bool) if col in w else pd.Series(False, index=w.index)
 
 
@@ -52,6 +58,8 @@ def stats_frame(windows: pd.DataFrame) -> pd.DataFrame:
         index.append(("Test2", cause.title()))
     rows.append(_counts(t2))
     index.append(("Test2", "All"))
+    import pandas as pd
+
     return pd.DataFrame(rows, columns=list(COLUMNS), index=pd.MultiIndex.from_tuples(index, names=["set", "cause"]))
 
 
@@ -91,6 +99,8 @@ def collect_windows(project, source: str | None = None) -> tuple[dict[str, pd.Da
             missing.append(clip_id)
             continue
         parts.setdefault(clip.source, []).append(reader.table(LS.WINDOWS_TABLE).to_pandas())
+    import pandas as pd
+
     return {s: pd.concat(p, ignore_index=True) for s, p in parts.items()}, sorted(missing)
 
 

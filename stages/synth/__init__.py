@@ -26,7 +26,6 @@ from dataclasses import asdict, dataclass
 from datetime import datetime, timedelta
 
 import numpy as np
-import pandas as pd
 
 from pipeline.fingerprint import execution_fields
 from pipeline.stage import execution_knob
@@ -155,6 +154,8 @@ def generate(out_dir: str, params: SynthParams) -> dict:
                 results = list(ex.map(_one, jobs))
     if results is None:
         results = [_one(j) for j in jobs]
+    import pandas as pd  # here, not at import: `pipeline status` declares this source without pandas
+
     events = pd.DataFrame([r for res in results for r in res["events"]], columns=list(HL.EVENT_COLUMNS))
     events = events.astype({"event_type": np.int64, "start_ms": np.int64, "end_ms": np.int64})
     risk = pd.DataFrame([r for res in results for r in res["risk_boxes"]], columns=list(HL.RISK_BOX_COLUMNS))

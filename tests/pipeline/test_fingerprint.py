@@ -138,3 +138,37 @@ def test_the_per_stage_template_gives_the_fingerprint_of_the_full_inputs():
         fp, inputs = template(upstream)
         expected = F.fingerprint_inputs(**fields, upstream=upstream)
         assert inputs == expected and fp == F.fingerprint_of(expected)
+
+
+SOURCE = '''"""Module docstring."""
+from . import sibling
+import stages.graphs as g
+
+
+def f():
+    """Function docstring."""
+    from schemas import labels  # a comment
+    return 1
+'''
+
+
+def test_source_analysis_is_cached_on_disk_by_the_exact_source(tmp_path):
+    path = tmp_path / "cache" / "source-analysis.json"
+    first = F.SourceAnalysis(str(path))
+    digest, imports = first(SOURCE)
+    assert sorted((lvl, str(mod), tuple(names)) for lvl, mod, names in imports) == \
+        [(0, "None", ("stages.graphs",)), (0, "schemas", ("labels",)), (1, "None", ("sibling",))]
+    first.save()
+    assert path.exists()
+    again = F.SourceAnalysis(str(path))
+    assert again(SOURCE) == (digest, imports)
+    assert not again._dirty  # answered from the file
+    # docstrings and comments do not change the digest; code does
+    assert again(SOURCE.replace("Function docstring.", "Other words.").replace("# a comment", ""))[0] == digest
+    assert again(SOURCE.replace("return 1", "return 2"))[0] != digest
+    # a damaged cache file is ignored, never trusted
+    path.write_text('{"version": 1, "entries": {"x": 3}}')
+    damaged = F.SourceAnalysis(str(path))
+    assert damaged(SOURCE) == (digest, imports)
+    path.write_text("not json")
+    assert F.SourceAnalysis(str(path))(SOURCE) == (digest, imports)
