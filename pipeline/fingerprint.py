@@ -22,6 +22,7 @@ import importlib.util
 import json
 import math
 import os
+import sys
 import threading
 import typing
 from pathlib import PurePath
@@ -198,7 +199,6 @@ class SourceAnalysis:
 
     def __call__(self, source: str) -> tuple[str, list]:
         """(digest, [[level, module, [names]], ...]) of one module's source."""
-        import sys
         key = hashlib.sha256(f"{sys.version_info[:2]}\0{source}".encode()).hexdigest()
         with self._lock:
             entry = self._load().get(key)
