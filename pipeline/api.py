@@ -137,7 +137,8 @@ class Project:
         identity_loaded = _read_json_file(identity_path)
         identity = FileIdentity(dict(identity_loaded))  # content digests cached by path, size, mtime
         nodes = compute_nodes(self.graph, self.catalog, clip_list, stages, identity)
-        _write_json_file(identity_path, identity.cache)
+        if identity.cache != identity_loaded:  # weights digests added: rewrite, else leave the file
+            _write_json_file(identity_path, identity.cache)
         return nodes
 
     def status(self, clips: str | None = None) -> dict[str, dict[str, int]]:
