@@ -16,11 +16,23 @@ track id EMPTY_TRACK_ID and valid = 0.
   STUFF_PRESENT   (F, S) uint8
   STUFF_DIST      (F, S) float32       min 3D distance of mask pixels to ego (inf if absent)
   STUFF_ADJ       (F, S) uint8         1[STUFF_DIST <= mu_stuff]
+  NODE_OBJECT_ID  (F, K+1) int64       object of each node (ego EGO_TRACK_ID, empty EMPTY_TRACK_ID)
+  OBJECT_ID       (F, M) int64         object of every tracked box of the frame, EMPTY_TRACK_ID padded
+  OBJECT_TRACK_ID (F, M) int64         the tracklet (fragment) each of those boxes belongs to
+  OBJECT_BOX      (F, M, 4) float32    xyxy at model size; M = most boxes in one frame of the clip (>= 1)
 Group attrs: ATTR_* below.
+
+Objects: the unit of an intervention.  An object is one or more tracklets (its
+fragments); removing it removes, in every frame of the window, every box of every
+fragment (OBJECT_BOX where OBJECT_ID matches, so also the frames in which it is not
+among the top-K nodes) and every valid node whose NODE_OBJECT_ID matches.  Until
+tracks carry a stitched identity (an ``object_id`` column in the tracks table),
+each tracklet is its own object: OBJECT_ID = OBJECT_TRACK_ID and NODE_OBJECT_ID =
+NODE_TRACK_ID.  risk_scores rows are per object (its id in ``track_id``).
 """
 from __future__ import annotations
 
-SCHEMA_VERSION = "1"
+SCHEMA_VERSION = "2"   # 2: object arrays
 
 NODE_TRACK_ID = "node_track_id"
 NODE_VALID = "node_valid"
@@ -33,6 +45,10 @@ STUFF_MASK = "stuff_mask"
 STUFF_PRESENT = "stuff_present"
 STUFF_DIST = "stuff_dist"
 STUFF_ADJ = "stuff_adj"
+NODE_OBJECT_ID = "node_object_id"
+OBJECT_ID = "object_id"
+OBJECT_TRACK_ID = "object_track_id"
+OBJECT_BOX = "object_box"
 
 EGO_TRACK_ID = -2
 EMPTY_TRACK_ID = -1

@@ -79,6 +79,24 @@ def select_top_k(frame: np.ndarray, track_id: np.ndarray, score: np.ndarray, n_f
     return slots
 
 
+def object_slots(frame: np.ndarray, track_id: np.ndarray, score: np.ndarray, box: np.ndarray,
+                 n_frames: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every tracked box per frame: (F, M) track ids (EMPTY_TRACK_ID padded) and (F, M, 4) boxes,
+    by descending score within a frame; M = the most boxes in one frame (at least 1)."""
+    counts = np.bincount(frame, minlength=n_frames) if len(frame) else np.zeros(n_frames, np.int64)
+    m = max(1, int(counts.max(initial=0)))
+    tids = np.full((n_frames, m), G.EMPTY_TRACK_ID, np.int64)
+    boxes = np.zeros((n_frames, m, 4), np.float32)
+    if len(frame):
+        order = np.lexsort((track_id, -score, frame))
+        f = frame[order]
+        first = np.searchsorted(f, f, side="left")
+        slot = np.arange(len(f)) - first
+        tids[f, slot] = track_id[order]
+        boxes[f, slot] = box[order]
+    return tids, boxes
+
+
 def adjacency(pos: np.ndarray, valid: np.ndarray, mu: float) -> np.ndarray:
     """(F, N, N) uint8 spatial indicator from positions (F, N, 3) and validity (F, N).
 
@@ -153,10 +171,12 @@ def run(ctx: StageContext) -> dict:
     node_score[:, 0] = 1.0
     node_box[:, 0] = [0.0, 0.0, model_size[0], model_size[1]]
     node_pos[:, 0] = np.asarray(un.array(U.EGO_POS)[:], dtype=np.float32)
-    if len(things) and k:
+    box = np.zeros((0, 4))
+    if len(things):
         box = things[list(T.BOX_COLUMNS)].to_numpy(np.float64) * np.array([sx, sy, sx, sy])
         box[:, [0, 2]] = np.clip(box[:, [0, 2]], 0, model_size[0])
         box[:, [1, 3]] = np.clip(box[:, [1, 3]], 0, model_size[1])
+    if len(things) and k:
         pos = things[list(U.POS_COLUMNS)].to_numpy(np.float32)
         pos = np.where(things[U.COL_VALID].to_numpy(bool)[:, None], pos, np.nan)
         node_tid[:, 1:] = np.where(filled, tid[rows], G.EMPTY_TRACK_ID)
@@ -166,6 +186,9 @@ def run(ctx: StageContext) -> dict:
         node_box[:, 1:] = np.where(filled[..., None], box[rows], 0.0)
         node_pos[:, 1:] = np.where(filled[..., None], pos[rows], 0.0)  # NaN: detected, depth invalid
     thing_adj = adjacency(node_pos, node_valid, mu_t)  # (F, N, N)
+    object_tid, object_box = object_slots(frame, tid, score, box, n)
+    # one tracklet = one object until tracks carry a stitched identity (schemas/graphs.py, "Objects")
+    object_id, node_object_id = object_tid, node_tid
 
     stuff_present = np.asarray(un.array(U.STUFF_PRESENT)[:], dtype=np.uint8)
     stuff_dist = np.asarray(un.array(U.STUFF_DIST)[:], dtype=np.float32)
@@ -180,6 +203,11 @@ def run(ctx: StageContext) -> dict:
     out.write_array(G.NODE_BOX, node_box, chunks=(chunk, nn, 4))
     out.write_array(G.NODE_POS, node_pos, chunks=(chunk, nn, 3))
     out.write_array(G.THING_ADJ, thing_adj, chunks=(chunk, nn, nn))
+    m = object_tid.shape[1]
+    out.write_array(G.NODE_OBJECT_ID, node_object_id, chunks=(chunk, nn))
+    out.write_array(G.OBJECT_ID, object_id, chunks=(chunk, m))
+    out.write_array(G.OBJECT_TRACK_ID, object_tid, chunks=(chunk, m))
+    out.write_array(G.OBJECT_BOX, object_box, chunks=(chunk, m, 4))
     s = len(STUFF_CLASSES)
     masks = out.create_array(G.STUFF_MASK, shape=(n, s, G.MASK_SIZE, G.MASK_SIZE), dtype="uint8",
                              chunks=(chunk, s, G.MASK_SIZE, G.MASK_SIZE))
@@ -220,7 +248,7 @@ def run(ctx: StageContext) -> dict:
 STAGE = Stage(
     name="graphs",
     run=run,
-    version="1",
+    version="2",
     inputs=("unproject", "tracks", "frames"),
     params=GraphsParams,
     schema_version=G.SCHEMA_VERSION,

@@ -165,7 +165,7 @@ def _predict(model, windows: list[WindowBatch], device) -> list[tuple]:
 
 def run(ctx: StageContext) -> dict:
     from stages.driver_model.checkpoint import load_checkpoint
-    from stages.driver_model.windows import GRAPH_ARRAYS, assemble_window
+    from stages.driver_model.windows import GRAPH_ARRAYS, assemble_window, optional_object_arrays
     from stages.scoring.droid import score_window_batched
 
     params: ScoreParams = ctx.params
@@ -197,6 +197,8 @@ def run(ctx: StageContext) -> dict:
     # their 20 frames, so reading per window would read every frame 20 times
     frames_arr = np.asarray(frames.array(FR.RGB_MODEL)[:])
     graph_arrs = {name: np.asarray(graphs.array(name)[:]) for name in GRAPH_ARRAYS}
+    graph_arrs.update({name: np.asarray(arr[:]) for name, arr in
+                       optional_object_arrays(graphs, f"clip {clip.clip_id}").items()})
     if node_tid.shape[0] < int(np.max(cols[LB.COL_WINDOW_END_IDX], initial=-1)) + 1:
         raise ValueError(f"score: clip {clip.clip_id}: graphs has {node_tid.shape[0]} frames but a window "
                          f"ends at sampled idx {int(np.max(cols[LB.COL_WINDOW_END_IDX]))}")

@@ -1,10 +1,14 @@
 """Intervention: remove a tracklet from a window (paper §5, SPEC 7) — ONE function for
 training-time augmentation and for DROID scoring, so the two can never drift apart.
 
-Removing tracklet k from a window, in every frame where k is one of the nodes:
-* the partial-conv mask and the pixels are zeroed inside its box, so the backbone treats
-  the region as a hole (not as a black object);
-* its node is dropped from the graphs: node_valid False, track id EMPTY_TRACK_ID.
+Removing object k from a window (an object is a tracklet, or several once fragments
+are stitched; schemas/graphs.py, "Objects"), in every frame of the window:
+* the partial-conv mask and the pixels are zeroed inside every box of k in that frame:
+  its node boxes and its object boxes (the tracks' boxes, so also in the frames where
+  it is not among the top-K nodes), so the backbone treats the region as a hole (not
+  as a black object);
+* its valid nodes are dropped from the graphs: node_valid False, track id EMPTY_TRACK_ID.
+  Only valid nodes match: an empty slot never carries k.
 
 Box rasterisation (boxes are xyxy in model px, continuous; pixel i covers [i, i+1)):
 columns floor(x1) .. ceil(x2)-1 and rows floor(y1) .. ceil(y2)-1, after clamping to
@@ -33,28 +37,44 @@ def box_pixels(box: torch.Tensor, height: int, width: int) -> tuple[int, int, in
 
 
 def remove_tracklet(batch: WindowBatch, track_ids: torch.Tensor) -> WindowBatch:
-    """For each row b with track_ids[b] >= 0, remove that tracklet (see module note).
+    """For each row b with track_ids[b] >= 0, remove that object (see module note).
 
-    track_ids: (B,) int64; a negative id leaves the row untouched.
+    track_ids: (B,) int64 object ids (= track ids until fragments are stitched); a negative
+    id leaves the row untouched.
     """
     track_ids = torch.as_tensor(track_ids, dtype=torch.int64).reshape(-1)
     if track_ids.shape[0] != batch.batch_size:
         raise ValueError(f"remove_tracklet: {track_ids.shape[0]} track ids for a batch of {batch.batch_size}")
     frames, mask = batch.frames.clone(), batch.mask.clone()
     valid, tid = batch.node_valid.clone(), batch.node_track_id.clone()
+    node_object_id = None if batch.node_object_id is None else batch.node_object_id.clone()
     h, w = frames.shape[2:4]
     boxes = batch.node_box.detach().cpu()
+    node_object = batch.node_object.detach().cpu()
+    node_valid = batch.node_valid.detach().cpu()
+    object_id = None if batch.object_id is None else batch.object_id.detach().cpu()
+    object_box = None if batch.object_box is None else batch.object_box.detach().cpu()
     for b, k in enumerate(track_ids.tolist()):
         if k < 0:
             continue
-        hits = (batch.node_track_id[b] == k).nonzero().tolist()              # [(t, n), ...]
+        hits = ((node_object[b] == k) & node_valid[b]).nonzero().tolist()     # [(t, n), ...]
+        cuts = [boxes[b, t, n] for t, n in hits]
         for t, n in hits:
-            x1, y1, x2, y2 = box_pixels(boxes[b, t, n], h, w)
-            mask[b, t, y1:y2, x1:x2] = 0
-            frames[b, t, y1:y2, x1:x2] = 0
             valid[b, t, n] = False
             tid[b, t, n] = EMPTY_TRACK_ID
-    return replace(batch, frames=frames, mask=mask, node_valid=valid, node_track_id=tid)
+            if node_object_id is not None:
+                node_object_id[b, t, n] = EMPTY_TRACK_ID
+        cut_frames = [t for t, _ in hits]
+        if object_id is not None:
+            for t, m in (object_id[b] == k).nonzero().tolist():
+                cuts.append(object_box[b, t, m])
+                cut_frames.append(t)
+        for t, box in zip(cut_frames, cuts):
+            x1, y1, x2, y2 = box_pixels(box, h, w)
+            mask[b, t, y1:y2, x1:x2] = 0
+            frames[b, t, y1:y2, x1:x2] = 0
+    return replace(batch, frames=frames, mask=mask, node_valid=valid, node_track_id=tid,
+                   node_object_id=node_object_id)
 
 
 def remove_boxes(batch: WindowBatch, boxes: torch.Tensor) -> WindowBatch:
@@ -75,14 +95,14 @@ def remove_boxes(batch: WindowBatch, boxes: torch.Tensor) -> WindowBatch:
 
 
 def window_track_ids(window: WindowBatch) -> torch.Tensor:
-    """Distinct tracklet ids (>= 0) among the valid nodes of a one-window batch, sorted."""
-    ids = window.node_track_id[0][window.node_valid[0]]
+    """Distinct object ids (>= 0) among the valid nodes of a one-window batch, sorted."""
+    ids = window.node_object[0][window.node_valid[0]]
     return torch.unique(ids[ids >= 0], sorted=True)
 
 
 def intervention_batch(window: WindowBatch) -> tuple[WindowBatch, torch.Tensor]:
     """(B=1 window) -> (1+N rows, track_ids (1+N,)): row 0 untouched (id -1), row i removes
-    the i-th tracklet of the window in ascending track-id order."""
+    the i-th object of the window in ascending id order."""
     if window.batch_size != 1:
         raise ValueError(f"intervention_batch expects one window, got a batch of {window.batch_size}")
     ids = window_track_ids(window)

@@ -31,6 +31,9 @@ from schemas import labels as LS
 from stages.driver_model.batch import WindowBatch
 
 GRAPH_ARRAYS = (GS.NODE_TRACK_ID, GS.NODE_VALID, GS.NODE_BOX, GS.THING_ADJ, GS.STUFF_MASK, GS.STUFF_ADJ)
+# the objects an intervention removes (schemas/graphs.py, "Objects"); every graphs artifact
+# written by the graphs stage has them, hand-built arrays may leave them out
+OBJECT_ARRAYS = (GS.NODE_OBJECT_ID, GS.OBJECT_ID, GS.OBJECT_BOX)
 
 
 class WindowError(ValueError):
@@ -73,9 +76,21 @@ def _read(arr, first: int, end_idx: int, pad: int) -> np.ndarray:
     return data
 
 
+def future_labels(frame_response: np.ndarray, end_idx: int, T: int, steps: int) -> np.ndarray:
+    """(T, steps) int64: the response label of frame f+1 .. f+steps for each frame f of the window
+    ending at ``end_idx`` (``frame_response[f]``; -1 outside the clip or where unlabelled)."""
+    f = end_idx - T + 1 + np.arange(T)[:, None] + np.arange(1, steps + 1)[None, :]
+    inside = (f >= 0) & (f < len(frame_response))
+    return np.where(inside, np.asarray(frame_response, np.int64)[np.clip(f, 0, max(len(frame_response) - 1, 0))],
+                    -1).astype(np.int64)
+
+
 def assemble_window(frames_arr, graph_arrs: Mapping[str, Any], end_idx: int, T: int = LS.WINDOW_LENGTH,
-                    labels: tuple[int, int] | None = None, where: str = "window") -> WindowBatch:
-    """Build a B=1 WindowBatch from opened arrays (zarr or numpy); see module doc."""
+                    labels: tuple[int, int] | None = None, where: str = "window",
+                    future: np.ndarray | None = None) -> WindowBatch:
+    """Build a B=1 WindowBatch from opened arrays (zarr or numpy); see module doc.
+
+    ``future`` (T, D) = `future_labels` of the window, for TRN decoder supervision."""
     n_frames = frames_arr.shape[0]
     for name, arr in graph_arrs.items():
         if arr.shape[0] != n_frames:
@@ -88,7 +103,16 @@ def assemble_window(frames_arr, graph_arrs: Mapping[str, Any], end_idx: int, T: 
     g = {name: _read(arr, first, end_idx, pad) for name, arr in graph_arrs.items()}
     T_, H, W = rgb.shape[:3]
     intention, response = labels if labels is not None else (-1, -1)
-    return WindowBatch(
+    objects = {}
+    if GS.OBJECT_ID in g:
+        objects = dict(
+            node_object_id=torch.from_numpy(g[GS.NODE_OBJECT_ID].astype(np.int64))[None],   # (1, T, N)
+            object_id=torch.from_numpy(g[GS.OBJECT_ID].astype(np.int64))[None],             # (1, T, M)
+            object_box=torch.from_numpy(g[GS.OBJECT_BOX].astype(np.float32))[None],         # (1, T, M, 4)
+        )
+    if future is not None:
+        objects["future_response"] = torch.from_numpy(np.asarray(future, np.int64))[None]   # (1, T, D)
+    return WindowBatch(**objects,
         frames=torch.from_numpy(np.ascontiguousarray(rgb))[None],                        # (1, T, H, W, 3) uint8
         mask=torch.ones(1, T_, H, W, dtype=torch.float32),                                # (1, T, H, W) 1 = keep
         node_box=torch.from_numpy(g[GS.NODE_BOX].astype(np.float32))[None],               # (1, T, N, 4) model px
@@ -109,7 +133,20 @@ def _open_arrays(frames_reader, graphs_reader, where: str):
         graph_arrs = {name: graphs_reader.array(name) for name in GRAPH_ARRAYS}
     except (KeyError, FileNotFoundError) as exc:
         raise WindowError(f"{where}: cached artifact lacks an array needed for windows: {exc}") from exc
+    graph_arrs.update(optional_object_arrays(graphs_reader, where))
     return frames_arr, graph_arrs
+
+
+def optional_object_arrays(graphs_reader, where: str) -> dict[str, Any]:
+    """The object arrays of a graphs artifact: all of them, or none (then nodes alone are removed)."""
+    found = {}
+    for name in OBJECT_ARRAYS:
+        if graphs_reader.exists(name):
+            found[name] = graphs_reader.array(name)
+    if found and len(found) != len(OBJECT_ARRAYS):
+        raise WindowError(f"{where}: graphs artifact has only some object arrays ({sorted(found)}); "
+                          f"expected all of {list(OBJECT_ARRAYS)}")
+    return found
 
 
 def load_window(frames_reader, graphs_reader, end_idx: int, T: int = LS.WINDOW_LENGTH,
@@ -135,13 +172,23 @@ class WindowDataset(Dataset):
     """
 
     def __init__(self, clips: Mapping[str, tuple[Any, Any]], refs: Sequence[WindowRef],
-                 T: int = LS.WINDOW_LENGTH):
+                 T: int = LS.WINDOW_LENGTH, future_steps: int = 0):
         missing = sorted({r.clip_id for r in refs} - set(clips))
         if missing:
             raise WindowError(f"windows refer to clips without frames/graphs artifacts: {missing[:5]}")
         self.clips = dict(clips)
         self.refs = list(refs)
         self.T = T
+        self.future_steps = int(future_steps)
+        # response label of each sampled frame = that of the window ending there (the refs' own labels)
+        self._frame_response: dict[str, np.ndarray] = {}
+        if self.future_steps:
+            last: dict[str, int] = {}
+            for r in self.refs:
+                last[r.clip_id] = max(last.get(r.clip_id, -1), r.end_idx)
+            self._frame_response = {c: np.full(n + 1, -1, np.int64) for c, n in last.items()}
+            for r in self.refs:
+                self._frame_response[r.clip_id][r.end_idx] = r.response
         self._open: dict[str, tuple[Any, dict]] = {}  # per-process cache of opened arrays
 
     def __len__(self) -> int:
@@ -153,7 +200,15 @@ class WindowDataset(Dataset):
         if ref.clip_id not in self._open:
             self._open[ref.clip_id] = _open_arrays(*self.clips[ref.clip_id], where)
         frames_arr, graph_arrs = self._open[ref.clip_id]
-        return assemble_window(frames_arr, graph_arrs, ref.end_idx, self.T, (ref.intention, ref.response), where)
+        future = None
+        if self.future_steps:
+            responses = self._frame_response[ref.clip_id]
+            n_frames = frames_arr.shape[0]
+            if len(responses) < n_frames:   # frames after the last labelled window: unknown
+                responses = np.concatenate([responses, np.full(n_frames - len(responses), -1, np.int64)])
+            future = future_labels(responses[:n_frames], ref.end_idx, self.T, self.future_steps)
+        return assemble_window(frames_arr, graph_arrs, ref.end_idx, self.T, (ref.intention, ref.response), where,
+                               future)
 
     def __getstate__(self):
         state = dict(self.__dict__)

@@ -66,13 +66,13 @@ class WindowScores:
 
 def present_tracklets(window: WindowBatch) -> np.ndarray:
     """Distinct track ids (>= 0) that are valid nodes in some frame of the window, ascending."""
-    tid = window.node_track_id[0]  # (T, N)
+    tid = window.node_object[0]  # (T, N)
     valid = window.node_valid[0] & (tid >= 0)
     return np.unique(tid[valid].cpu().numpy()).astype(np.int64)
 
 
 def _tracklet_geometry(window: WindowBatch, track_ids: np.ndarray):
-    tid = window.node_track_id[0].cpu().numpy()      # (T, N)
+    tid = window.node_object[0].cpu().numpy()      # (T, N)
     valid = window.node_valid[0].cpu().numpy()       # (T, N)
     box = window.node_box[0].cpu().numpy()           # (T, N, 4)
     boxes = np.zeros((len(track_ids), 4), np.float32)
@@ -83,17 +83,24 @@ def _tracklet_geometry(window: WindowBatch, track_ids: np.ndarray):
         t_idx, n_idx = np.nonzero((tid == k) & valid)
         j = int(np.argmax(t_idx))  # latest frame; a tracklet occupies one slot per frame
         boxes[i], last[i], count[i] = box[t_idx[j], n_idx[j]], t_idx[j], len(t_idx)
-        b = box[t_idx, n_idx]
+        b = tracklet_boxes(window, int(k))
+        b = b[np.isfinite(b).all(axis=1)]
         area[i] = float(np.sum(np.clip(b[:, 2] - b[:, 0], 0, None) * np.clip(b[:, 3] - b[:, 1], 0, None)))
     return boxes, last, count, area, tid, valid
 
 
 def tracklet_boxes(window: WindowBatch, track_id: int) -> np.ndarray:
-    """(T, 4) float32 boxes of one tracklet in a B=1 window, NaN where it is not a valid node."""
-    tid = window.node_track_id[0].cpu().numpy()
+    """(T, 4) float32 box of one object per frame of a B=1 window (its node box, else its first
+    object box: the frames where it is tracked but not among the top-K nodes), NaN where absent."""
+    tid = window.node_object[0].cpu().numpy()
     valid = window.node_valid[0].cpu().numpy()
     box = window.node_box[0].cpu().numpy()
     out = np.full((tid.shape[0], 4), np.nan, np.float32)
+    if window.object_id is not None:
+        oid = window.object_id[0].cpu().numpy()
+        obox = window.object_box[0].cpu().numpy()
+        o_t, o_m = np.nonzero(oid == track_id)
+        out[o_t[::-1]] = obox[o_t[::-1], o_m[::-1]]   # reversed: the first box of a frame is written last
     t_idx, n_idx = np.nonzero((tid == track_id) & valid)
     out[t_idx] = box[t_idx, n_idx]
     return out
@@ -101,9 +108,12 @@ def tracklet_boxes(window: WindowBatch, track_id: int) -> np.ndarray:
 
 def candidate_placebos(window: WindowBatch, track_ids: np.ndarray, candidate: np.ndarray, seed: int):
     """Placebo (T, 4) boxes for each candidate (None where none can be placed); see placebo.py."""
-    tid = window.node_track_id[0].cpu().numpy()
+    tid = window.node_object[0].cpu().numpy()
     valid = window.node_valid[0].cpu().numpy() & (tid >= 0)  # Thing nodes, not the ego
     box = window.node_box[0].cpu().numpy()
+    if window.object_id is not None:   # every tracked box, also those outside the top-K nodes
+        box = np.concatenate([box, window.object_box[0].cpu().numpy()], axis=1)
+        valid = np.concatenate([valid, window.object_id[0].cpu().numpy() >= 0], axis=1)
     h, w = window.frames.shape[2:4]
     out = []
     for k, is_cand in zip(track_ids, candidate):
@@ -134,7 +144,7 @@ def _finish(window, track_ids, go, p_stop0, intention0, attention0, go_placebo, 
 
 def window_candidates(window: WindowBatch, track_ids: np.ndarray) -> np.ndarray:
     """(N,) bool: the tracklet is a valid node at the window's last frame."""
-    tid = window.node_track_id[0, -1].cpu().numpy()
+    tid = window.node_object[0, -1].cpu().numpy()
     valid = window.node_valid[0, -1].cpu().numpy()
     return np.isin(track_ids, tid[valid])
 

@@ -102,7 +102,7 @@ def choose_interventions(batch: WindowBatch, rng: np.random.Generator, prob: flo
     for b in range(B):
         if int(batch.response[b]) != LS.RESPONSE_GO:
             continue
-        ids = batch.node_track_id[b][batch.node_valid[b] & (batch.node_track_id[b] >= 0)]
+        ids = batch.node_object[b][batch.node_valid[b] & (batch.node_object[b] >= 0)]
         tracks = torch.unique(ids)  # sorted
         if tracks.numel() <= 1:
             continue

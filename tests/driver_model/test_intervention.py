@@ -81,3 +81,43 @@ def test_intervention_batch_rows_in_sorted_track_order(make_batch):
         # every other tracklet is still there
         others = set(present) - {k}
         assert others <= {int(v) for v in rows.node_track_id[i][rows.node_valid[i]]}
+
+
+def test_remove_object_also_where_it_is_not_a_node_and_only_valid_nodes(make_batch):
+    """An object outside the top-K in some frames loses its pixels there too; a stale id in an
+    invalid slot is neither dropped nor cut out."""
+    window = make_batch(b=1, t=3, k=3, size=40, n_tracks=0)
+    window.node_box[0, :, 1] = torch.tensor([2.0, 2.0, 10.0, 10.0])
+    window.node_valid[0, 0, 1] = True                  # object 5 is a node in frame 0 only
+    window.node_track_id[0, 0, 1] = 5
+    window.node_track_id[0, 1, 2] = 5                  # frame 1: id left in an invalid slot
+    window.node_box[0, 1, 2] = torch.tensor([30.0, 30.0, 38.0, 38.0])
+    object_id = torch.full((1, 3, 2), -1, dtype=torch.int64)
+    object_box = torch.zeros(1, 3, 2, 4)
+    object_id[0, 0, 0], object_box[0, 0, 0] = 5, torch.tensor([2.0, 2.0, 10.0, 10.0])
+    object_id[0, 2, 1], object_box[0, 2, 1] = 5, torch.tensor([20.0, 4.0, 26.5, 9.0])   # tracked, not a node
+    object_id[0, 2, 0], object_box[0, 2, 0] = 6, torch.tensor([0.0, 20.0, 8.0, 30.0])    # another object
+    from dataclasses import replace
+    window = replace(window, node_object_id=window.node_track_id.clone(), object_id=object_id, object_box=object_box)
+    out = remove_tracklet(window, torch.tensor([5]))
+    want = torch.ones(3, 40, 40)
+    want[0, 2:10, 2:10] = 0
+    want[2, 4:9, 20:27] = 0                            # ceil(26.5) = 27
+    assert torch.equal(out.mask[0], want)
+    assert not out.node_valid[0, 0, 1] and out.node_track_id[0, 0, 1] == EMPTY_TRACK_ID
+    assert out.node_track_id[0, 1, 2] == 5             # the invalid slot is not touched
+    assert window_track_ids(window).tolist() == [5]    # only valid nodes make the window's objects
+
+
+def test_cat_pads_object_slots_between_clips(make_batch):
+    from dataclasses import replace
+    a = make_batch(b=1, t=2, k=2, size=16, n_tracks=1, seed=3)
+    b = make_batch(b=1, t=2, k=2, size=16, n_tracks=1, seed=4)
+    a = replace(a, node_object_id=a.node_track_id.clone(), object_id=torch.full((1, 2, 1), 7),
+                object_box=torch.ones(1, 2, 1, 4))
+    b = replace(b, node_object_id=b.node_track_id.clone(), object_id=torch.full((1, 2, 3), 8),
+                object_box=torch.full((1, 2, 3, 4), 2.0))
+    both = type(a).cat([a, b])
+    assert both.object_id.shape == (2, 2, 3) and both.object_box.shape == (2, 2, 3, 4)
+    assert both.object_id[0].tolist() == [[7, -1, -1], [7, -1, -1]] and (both.object_box[0, :, 1:] == 0).all()
+    assert torch.equal(both.select([1]).object_id, b.object_id)

@@ -419,3 +419,26 @@ def test_synth_hf_backends_with_tiny_models_through_the_stages(synth_run, tmp_pa
     assert depth.attrs()[D.ATTR_KIND] == D.KIND_RELATIVE
     # unproject read the 320x180 labels at the 160x90 depth size
     assert project.reader("unproject", clip.clip_id).attrs()[U.ATTR_MAP_SIZE] == [160, 90]
+
+
+def test_object_arrays_hold_every_tracked_box_also_beyond_top_k(tmp_path):
+    store, inputs, rows, *_ = build(tmp_path)
+    g, _ = run_graphs(store, inputs, "clip_obj")
+    oid = np.asarray(g.array(G.OBJECT_ID)[:])
+    otid = np.asarray(g.array(G.OBJECT_TRACK_ID)[:])
+    obox = np.asarray(g.array(G.OBJECT_BOX)[:])
+    assert oid.shape == (N_FRAMES, 25) and obox.shape == (N_FRAMES, 25, 4)   # M = 25 boxes in frame 0
+    # frame 0: all 25 tracks (5 of them are not among the 20 nodes), best score first
+    f0 = sorted((r for r in rows if r["frame"] == 0), key=lambda r: (-np.float32(r["score"]), r["track_id"]))
+    assert otid[0].tolist() == [r["track_id"] for r in f0]
+    outside = [r for r in f0[20:]]
+    node_ids = set(np.asarray(g.array(G.NODE_TRACK_ID)[0]).tolist())
+    assert len(outside) == 5 and not node_ids & {r["track_id"] for r in outside}
+    for slot, r in enumerate(f0):
+        np.testing.assert_allclose(obox[0, slot], np.array(r["box"]) * np.array([224 / PW, 224 / PH] * 2), rtol=1e-6)
+    # frame 1: nothing; frame 2: tracks 3 and 30 then padding
+    assert (otid[1] == G.EMPTY_TRACK_ID).all()
+    assert otid[2, :2].tolist() == [3, 30] and (otid[2, 2:] == G.EMPTY_TRACK_ID).all()
+    # one tracklet = one object until fragments are stitched
+    np.testing.assert_array_equal(oid, otid)
+    np.testing.assert_array_equal(np.asarray(g.array(G.NODE_OBJECT_ID)[:]), np.asarray(g.array(G.NODE_TRACK_ID)[:]))
