@@ -24,12 +24,13 @@ COL_STAGE = "stage"                  # int8: 1 backbone on intention, 2 full mod
 COL_LOSS = "loss"                    # float64, total loss of the batch
 COL_RESPONSE_LOSS = "response_loss"  # float64, NaN in stage 1
 COL_INTENTION_LOSS = "intention_loss"  # float64, NaN when the variant has no intention loss
+COL_FUTURE_LOSS = "future_loss"        # float64, TRN decoder loss; NaN without a supervised decoder
 COL_LR = "lr"                        # float64
 COL_WINDOWS_PER_S = "windows_per_s"  # float64, batch size / step wall time
 COL_AUGMENTED = "augmented"          # int32, windows of the batch with a tracklet removed
 COL_BATCH_SIZE = "batch_size"        # int32
 TRAIN_LOG_COLUMNS = (COL_STEP, COL_GLOBAL_STEP, COL_STAGE, COL_LOSS, COL_RESPONSE_LOSS,
-                     COL_INTENTION_LOSS, COL_LR, COL_WINDOWS_PER_S, COL_AUGMENTED, COL_BATCH_SIZE)
+                     COL_INTENTION_LOSS, COL_FUTURE_LOSS, COL_LR, COL_WINDOWS_PER_S, COL_AUGMENTED, COL_BATCH_SIZE)
 
 # VALIDATION_TABLE columns
 COL_METRIC = "metric"      # string, see METRIC_* (per-class APs: f"{METRIC_INTENTION_AP}/{class name}")

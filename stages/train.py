@@ -58,6 +58,7 @@ class TrainParams:
     augment: bool = True                       # intervention augmentation (paper Algorithm 1)
     augment_prob: float = 1.0                  # Algorithm 1 removes one from *every* eligible Go window
     intention_loss_weight: float = 1.0         # stage 2, variants with joint intention
+    future_loss_weight: float = 1.0            # stage 2, TRN head: decoder vs labels of frames t+1..t+dec
     response_weighting: str = "none"           # "none" | "balanced" (see module doc)
     seed: int = 0
     num_workers: int = execution_knob(2)       # DataLoader worker processes (0 = in-process)
@@ -199,10 +200,13 @@ def run(ctx: StageContext) -> dict:
     settings = LoopSettings(
         stage1_iters=s1, stage1_lr=p.stage1_lr, stage2_iters=s2, stage2_lr=p.stage2_lr, batch_size=bs,
         seed=p.seed, augment=p.augment, augment_prob=p.augment_prob,
-        intention_loss_weight=p.intention_loss_weight, response_class_weights=class_weights,
+        intention_loss_weight=p.intention_loss_weight, future_loss_weight=p.future_loss_weight,
+        response_class_weights=class_weights,
         num_workers=p.num_workers, checkpoint_every=p.checkpoint_every, amp=p.amp,
         fingerprint=ctx.fingerprint)
-    dataset = WindowDataset(train_clips, train_refs, T=config.frames)
+    # the TRN decoder forecasts frames t+1 .. t+dec_steps of every step: their labels come with the window
+    future_steps = config.dec_steps if config.head == "trn" and p.future_loss_weight else 0
+    dataset = WindowDataset(train_clips, train_refs, T=config.frames, future_steps=future_steps)
 
     from tqdm.auto import tqdm
     threads_before = torch.get_num_threads()

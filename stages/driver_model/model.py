@@ -46,7 +46,7 @@ class ModelOutput:
     response_logits: torch.Tensor                  # (B, 2) [go, stop]
     intention_logits: torch.Tensor                 # (B, num_intentions)
     ego_attention: torch.Tensor                    # (B, T, N) G(ego, j), 0 on invalid nodes
-    future_logits: Optional[torch.Tensor] = None   # (B, dec_steps, 2) TRN decoder, else None
+    future_logits: Optional[torch.Tensor] = None   # (B, T, dec_steps, 2) TRN decoder per step, else None
 
     @property
     def go_score(self) -> torch.Tensor:

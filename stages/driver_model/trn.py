@@ -18,7 +18,9 @@ code runs it, with the DROID change to the decoder's initial hidden state:
 
 The STA concatenation is TRN's: the encoder reads [current, future] at each step and its
 hidden state is the accumulated history; the final classifier reads all three.
-The decoder scores are returned (`future_logits`) so training may supervise them.
+The decoder scores of every step are returned (`future_logits`, (B, T, dec_steps, C)):
+as in TRN, training supervises the forecast of step t, j with the label of frame t + j
+(stages/training/loop.py, `future_loss_weight`).
 
 `LSTMHead` is the encoder LSTM alone (I3D+LSTM, GCN) and, with `intention_dim`, the
 multi-head baseline (response from [interaction, intention]).
@@ -36,7 +38,7 @@ def fc_relu(i: int, o: int) -> nn.Sequential:
 
 
 class TRNHead(nn.Module):
-    """x (B, T, D) ego features, intention (B, I) -> (logits (B, C), future_logits (B, dec, C))."""
+    """x (B, T, D) ego features, intention (B, I) -> (logits (B, C), future_logits (B, T, dec, C))."""
 
     def __init__(self, d: int, intention_dim: int, hidden: int, dec_steps: int,
                  num_classes: int = 2, dropout: float = 0.1) -> None:
@@ -71,12 +73,13 @@ class TRNHead(nn.Module):
         enc_c = x.new_zeros(b, self.hidden)
         future = x.new_zeros(b, self.d)
         h0 = self.h_from_intention(intention)                                # (B, H)
-        scores: list[torch.Tensor] = []
+        per_step: list[torch.Tensor] = []
         for step in range(t):
             enc_h, enc_c = self.enc_cell(self.drop(torch.cat([x[:, step], future], 1)), (enc_h, enc_c))
             future, scores = self._decode(h0, enc_c)
+            per_step.append(torch.stack(scores, dim=1))                      # (B, dec, C)
         sta = torch.cat([enc_h, x[:, -1], future], dim=1)                    # (B, H + 2D)
-        return self.sta_classifier(self.drop(sta)), torch.stack(scores, dim=1)
+        return self.sta_classifier(self.drop(sta)), torch.stack(per_step, dim=1)
 
 
 class LSTMHead(nn.Module):

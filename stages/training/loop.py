@@ -7,7 +7,10 @@ the intention loss for the variants whose head reads the intention
 (`ModelConfig.joint_intention`), with intervention augmentation: every Go
 window with more than one tracklet loses one tracklet chosen at random
 (paper Algorithm 1), through `intervention.remove_tracklet`, the same
-function scoring uses.
+function scoring uses.  With the TRN head the decoder is supervised as in TRN:
+the forecast of step t, j is scored against the response label of frame t + j
+(`future_cross_entropy`, weight `future_loss_weight`; labels past the clip's
+end or before its first window are masked).
 
 Both stages optimise `model.parameters()` with Adam (defaults β = (0.9,
 0.999), ε = 1e-8, as the paper): in stage 1 the graph/head parameters get no
@@ -64,6 +67,7 @@ class LoopSettings:
     augment: bool = True
     augment_prob: float = 1.0
     intention_loss_weight: float = 1.0
+    future_loss_weight: float = 1.0   # TRN decoder forecasts vs the labels of frames t+1..t+dec
     response_class_weights: tuple[float, float] | None = None  # (go, stop); None = plain CE
     num_workers: int = 0
     checkpoint_every: int = 50
@@ -87,6 +91,14 @@ def masked_cross_entropy(logits: torch.Tensor, target: torch.Tensor, weight: tor
     if not bool(keep.any()):
         return logits.sum() * 0.0
     return F.cross_entropy(logits[keep], target[keep], weight=weight)
+
+
+def future_cross_entropy(future_logits: torch.Tensor, future_response: torch.Tensor,
+                         weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean CE of the TRN decoder's forecasts (B, T, dec, C) against the labels of the frames
+    they forecast (B, T, dec), over the known labels (-1: past the clip's end or unlabelled)."""
+    return masked_cross_entropy(future_logits.reshape(-1, future_logits.shape[-1]),
+                                future_response.reshape(-1).to(future_logits.device), weight)
 
 
 def choose_interventions(batch: WindowBatch, rng: np.random.Generator, prob: float = 1.0) -> torch.Tensor:
@@ -241,6 +253,7 @@ def run_training(model, config, dataset: WindowDataset, settings: LoopSettings, 
                         batch = remove_tracklet(batch, track_ids)
                 batch = batch.to(device, non_blocking=True)
                 optimizer.zero_grad(set_to_none=True)
+                future_loss = torch.tensor(float("nan"))
                 with autocast():
                     if stage == 1:
                         intention_loss = masked_cross_entropy(model.forward_backbone_intention(batch),
@@ -256,6 +269,10 @@ def run_training(model, config, dataset: WindowDataset, settings: LoopSettings, 
                             loss = loss + settings.intention_loss_weight * intention_loss
                         else:
                             intention_loss = torch.tensor(float("nan"))
+                        if (settings.future_loss_weight and out.future_logits is not None
+                                and batch.future_response is not None):
+                            future_loss = future_cross_entropy(out.future_logits, batch.future_response, weight)
+                            loss = loss + settings.future_loss_weight * future_loss
                 if not torch.isfinite(loss.detach()):
                     raise FloatingPointError(f"training stage {stage} step {step}: loss is {loss.item()}")
                 if scaler is not None:
@@ -273,6 +290,7 @@ def run_training(model, config, dataset: WindowDataset, settings: LoopSettings, 
                 rows[TS.COL_LOSS].append(loss.item())
                 rows[TS.COL_RESPONSE_LOSS].append(response_loss.item())
                 rows[TS.COL_INTENTION_LOSS].append(intention_loss.item())
+                rows[TS.COL_FUTURE_LOSS].append(future_loss.item())
                 rows[TS.COL_LR].append(lr)
                 rows[TS.COL_WINDOWS_PER_S].append(batch.batch_size / max(now - t0, 1e-9))
                 rows[TS.COL_AUGMENTED].append(n_aug)

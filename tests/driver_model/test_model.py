@@ -26,7 +26,7 @@ def test_tiny_variants_shapes(variant, make_batch):
     assert torch.allclose(out.go_score, torch.softmax(out.response_logits, -1)[:, 0])
     assert torch.isfinite(out.response_logits).all()
     if variant in ("gcn_trn", "droid"):
-        assert out.future_logits.shape == (2, cfg.dec_steps, 2)
+        assert out.future_logits.shape == (2, cfg.frames, cfg.dec_steps, 2)
     if variant == "i3d_lstm":
         assert torch.equal(out.ego_attention, torch.zeros(2, 20, 21))
 
@@ -155,7 +155,7 @@ def test_paper_config_forward_on_cpu(make_batch):
         out = model(batch)
     elapsed = time.perf_counter() - t0
     assert out.response_logits.shape == (1, 2) and out.intention_logits.shape == (1, 12)
-    assert out.ego_attention.shape == (1, 20, 21) and out.future_logits.shape == (1, 3, 2)
+    assert out.ego_attention.shape == (1, 20, 21) and out.future_logits.shape == (1, 20, 3, 2)
     assert torch.allclose(out.ego_attention.sum(-1), torch.ones(1, 20), atol=1e-5)
     print(f"paper forward B=1: {elapsed:.2f} s")
 

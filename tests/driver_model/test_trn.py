@@ -11,7 +11,7 @@ def test_trn_shapes_and_all_parts_get_gradient():
     head = TRNHead(d=16, intention_dim=12, hidden=32, dec_steps=3, num_classes=2, dropout=0.0)
     x, intent = torch.randn(4, 20, 16), torch.randn(4, 12)
     logits, future = head(x, intent)
-    assert logits.shape == (4, 2) and future.shape == (4, 3, 2)
+    assert logits.shape == (4, 2) and future.shape == (4, 20, 3, 2)
     (logits.square().sum() + future.square().sum()).backward()
     for name, p in head.named_parameters():
         assert p.grad is not None and p.grad.abs().sum() > 0, name
@@ -35,7 +35,7 @@ def test_trn_reads_intention_history_and_current_frame():
     late[:, -1] += 1.0
     assert not torch.allclose(base, head(late, intent)[0])
     # decoder length changes the anticipated steps
-    assert TRNHead(8, 6, 16, 1)(x, intent)[1].shape == (2, 1, 2)
+    assert TRNHead(8, 6, 16, 1)(x, intent)[1].shape == (2, 10, 1, 2)
 
 
 def test_lstm_heads():

@@ -82,3 +82,21 @@ def test_dataset_rejects_unknown_clip(clip):
     frames, graphs, labels = clip
     with pytest.raises(WindowError, match="without frames/graphs"):
         WindowDataset({}, window_refs(labels))
+
+
+def test_future_labels_are_the_next_frames_responses_masked_at_clip_ends(clip):
+    """TRN decoder targets: step t of a window, forecast j = the label of frame t + j.  The
+    fabricated clip labels the window ending at frame f with response f % 2 (f >= 19)."""
+    frames, graphs, labels = clip
+    refs = window_refs(labels)
+    ds = WindowDataset({refs[0].clip_id: (frames, graphs)}, refs, T=T, future_steps=3)
+    by_end = {r.end_idx: i for i, r in enumerate(refs)}
+    w = ds[by_end[30]]
+    # frames 12 .. 33; only frames >= 19 end a window, so earlier ones are unlabelled
+    want = [[(11 + t + j) % 2 if 11 + t + j >= 19 else -1 for j in (1, 2, 3)] for t in range(T)]
+    assert w.future_response.shape == (1, T, 3) and w.future_response[0].tolist() == want
+    last = ds[by_end[44]].future_response[0]                               # the clip has frames 0 .. 44
+    assert last[-1].tolist() == [-1, -1, -1] and last[-2].tolist() == [0, -1, -1]   # frame 44: 44 % 2
+    first = ds[by_end[19]].future_response[0]                              # frames 1 .. 18 have no window
+    assert first[0].tolist() == [-1, -1, -1] and first[17].tolist() == [-1, 1, 0]   # frames 18, 19, 20
+    assert WindowDataset({refs[0].clip_id: (frames, graphs)}, refs, T=T)[0].future_response is None

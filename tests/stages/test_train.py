@@ -283,3 +283,38 @@ def test_i3d_weights_param_is_loaded_and_a_mismatched_file_is_a_clear_error(tmp_
     out, err = proc.communicate(timeout=300)
     assert proc.returncode != 0
     assert "I3DWeightsError" in err and str(bad) in err
+
+
+def test_trn_decoder_is_supervised_by_the_next_frames_labels():
+    """future_cross_entropy = CE over the known (t, j) targets only, and its gradient reaches the
+    decoder's classifier (unsupervised before: the response loss alone trains it only through
+    the future gate)."""
+    from stages.driver_model import ModelConfig, build_model
+    from stages.training.loop import future_cross_entropy
+    logits = torch.randn(2, 4, 3, 2)
+    target = torch.full((2, 4, 3), -1, dtype=torch.int64)
+    target[0, 1, 2], target[1, 3, 0], target[1, 0, 1] = 1, 0, 1
+    keep = [(0, 1, 2), (1, 3, 0), (1, 0, 1)]
+    ref = torch.nn.functional.cross_entropy(torch.stack([logits[k] for k in keep]), torch.tensor([1, 0, 1]))
+    assert torch.allclose(future_cross_entropy(logits, target), ref)
+    assert future_cross_entropy(logits, torch.full((2, 4, 3), -1)).item() == 0.0
+
+
+
+def test_trn_decoder_gradient_comes_from_future_labels(tmp_path):
+    from stages.driver_model import ModelConfig, build_model
+    from stages.driver_model.windows import WindowDataset, collate, window_refs
+    from stages.training.fixtures import fabricate_clip
+    from stages.training.loop import future_cross_entropy
+    frames, graphs, labels = fabricate_clip(str(tmp_path), "201706061647_000000", n_frames=30, size=32, top_k=4)
+    refs = window_refs(labels)
+    ds = WindowDataset({refs[0].clip_id: (frames, graphs)}, refs, T=20, future_steps=3)
+    batch = collate([ds[0], ds[3]])
+    torch.manual_seed(0)
+    model = build_model(ModelConfig.tiny(input_size=32, top_k=4))
+    out = model(batch)
+    assert out.future_logits.shape == (2, 20, 3, 2)
+    future_cross_entropy(out.future_logits, batch.future_response).backward()
+    grad = model.head.dec_classifier.weight.grad
+    assert grad is not None and grad.abs().sum() > 0
+    assert model.head.sta_classifier.weight.grad is None     # the response classifier is not involved
