@@ -25,7 +25,13 @@ SPEC 4 columns first, then documented extras:
       random: a uniform draw in [0, 1) seeded by sha256(clip_id, window_end_frame);
       nearest: minus the 3D distance to ego at the box's frame (inf -> lowest);
       largest_box: the box's area (source px^2);
-      hole_volume: box area (model px^2) summed over the frames it is removed in,
+      hole_volume: box area (model px^2) summed over the frames it is removed in;
+      pixel_attention (variant pixel_attention only): the last step's spatial attention
+          mass inside the box at the last frame (stages/driver_model/attention.py);
+      object_attention (variant object_attention only): the object's attention weight
+          at the last frame;
+      driver_attention (score param saliency_dir only): the mean of the user's
+          driver-attention map inside the box at the box's frame (stages/scoring/saliency.py),
   delta float32 — go_removed − go_baseline,
   rank int32 — 1 = most risky within (window, method): candidates first by
       descending score, then the other tracklets; ties broken by track id,
@@ -101,8 +107,15 @@ METHOD_RANDOM = "random"
 METHOD_NEAREST = "nearest"
 METHOD_LARGEST_BOX = "largest_box"
 METHOD_HOLE_VOLUME = "hole_volume"
+METHOD_PIXEL_ATTENTION = "pixel_attention"
+METHOD_OBJECT_ATTENTION = "object_attention"
+METHOD_DRIVER_ATTENTION = "driver_attention"
+# every scored window has these
 METHODS = (METHOD_CAUSATION, METHOD_CAUSATION_PLACEBO, METHOD_CORRELATION, METHOD_CORRELATION_MEAN,
            METHOD_RANDOM, METHOD_NEAREST, METHOD_LARGEST_BOX, METHOD_HOLE_VOLUME)
+# only where they exist: a variant's attention read-out, the user's driver-attention maps
+OPTIONAL_METHODS = (METHOD_PIXEL_ATTENTION, METHOD_OBJECT_ATTENTION, METHOD_DRIVER_ATTENTION)
+ALL_METHODS = METHODS + OPTIONAL_METHODS
 # methods that read the driver model's outputs (the rest need only perception)
 MODEL_METHODS = (METHOD_CAUSATION, METHOD_CAUSATION_PLACEBO, METHOD_CORRELATION, METHOD_CORRELATION_MEAN)
 

@@ -215,6 +215,13 @@ class FrameResults:
     predicted_stop: np.ndarray      # (F,) bool, the model's P(go) < 0.5
 
 
+def scored_methods(risk: pd.DataFrame) -> list[str]:
+    """SC.METHODS, then the optional methods the risk table holds (the attention read-outs exist
+    only for their variants, driver attention only with saliency maps), in SC.ALL_METHODS order."""
+    present = set(risk[SC.COL_METHOD].unique()) if len(risk) else set()
+    return [m for m in SC.ALL_METHODS if m in SC.METHODS or m in present]
+
+
 def frame_results(risk: pd.DataFrame, predictions: pd.DataFrame, frames: pd.DataFrame) -> FrameResults:
     keys = list(zip(frames[LB.COL_CLIP_ID], frames[LB.COL_WINDOW_END_FRAME].astype(int)))
     gt = frames[list(LB.RISK_BOX)].to_numpy(np.float64)
@@ -229,7 +236,7 @@ def frame_results(risk: pd.DataFrame, predictions: pd.DataFrame, frames: pd.Data
     picks = {(c, int(f), m): b for c, f, m, b in zip(top[SC.COL_CLIP_ID], top[SC.COL_WINDOW_END_FRAME],
                                                      top[SC.COL_METHOD], top[list(SC.BOX)].to_numpy(np.float64))}
     correct = {}
-    for method in SC.METHODS:
+    for method in scored_methods(risk):
         ious = np.array([float(box_iou(picks[(c, f, method)][None], g[None])[0, 0]) if (c, f, method) in picks
                          else 0.0 for (c, f), g in zip(keys, gt)])
         correct[method] = correct_at_thresholds(ious)
@@ -268,8 +275,8 @@ def droid_tables(results: dict[tuple[str, str], FrameResults], variant: str, par
                 chance = _summary3(res.chance[sel]).mean(axis=0) if n else _nan3()
                 key = {EV.COL_VARIANT: variant, EV.COL_SPLIT: split, EV.COL_SET: set_name, EV.COL_SUBSET: subset,
                        EV.COL_SCENARIO: scenario}
-                summaries = {m: _summary3(res.correct[m][sel]) for m in SC.METHODS}
-                for method in SC.METHODS:
+                summaries = {m: _summary3(res.correct[m][sel]) for m in res.correct}
+                for method in res.correct:
                     vals = summaries[method]
                     acc = vals.mean(axis=0) if n else _nan3()
                     lo, hi = BS.mean_interval(vals, rs, params.level) if n else (_nan3(), _nan3())
@@ -293,8 +300,8 @@ def droid_tables(results: dict[tuple[str, str], FrameResults], variant: str, par
                                            EV.COL_ACCURACY: float(a), EV.COL_CEILING: float(c),
                                            EV.COL_CHANCE: float(r)})
                 for method in PAIRED_METHODS:
-                    for other in SC.METHODS:
-                        if other == method:
+                    for other in res.correct:
+                        if other == method or method not in res.correct:
                             continue
                         if n:
                             d, lo, hi = BS.paired_difference_interval(summaries[method], summaries[other], rs,
@@ -351,7 +358,8 @@ def agreement_table(risk: pd.DataFrame, results: dict[tuple[str, str], FrameResu
     rows = []
     for (split, set_name), res in results.items():
         keys = list(zip(res.frames[LB.COL_CLIP_ID], res.frames[LB.COL_WINDOW_END_FRAME].astype(int)))
-        sets = [(m, EV.PREDICTED_SET_TOP_K) for m in SC.METHODS] + [(SC.METHOD_CAUSATION, EV.PREDICTED_SET_GO_FLIP)]
+        sets = [(m, EV.PREDICTED_SET_TOP_K) for m in scored_methods(risk)] + \
+            [(SC.METHOD_CAUSATION, EV.PREDICTED_SET_GO_FLIP)]
         for method, pset in sets:
             acc = []
             for key in keys:

@@ -45,7 +45,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pyarrow as pa
 
-from pipeline.stage import Stage, StageContext, execution_knob
+from pipeline.stage import Stage, StageContext, content_path, execution_knob
 from schemas import frames as FR
 from schemas import graphs as GR
 from schemas import labels as LB
@@ -70,6 +70,9 @@ class ScoreParams:
     predict_all: bool = True           # baseline prediction for every window (Test1 metrics)
     frame_stride: int = 0               # > 0: also every k-th window (frame-level metrics); see module doc
     placebo: bool = True                # placebo removal per candidate (causation_placebo)
+    # driver_attention: a directory of the user's per-clip saliency maps (stages/scoring/saliency.py)
+    saliency_dir: str | None = content_path(kind="dir")
+    saliency_reduce: str = "mean"       # "mean" (the paper's average weight in the box) | "mass"
 
     def __post_init__(self):
         if self.windows not in WINDOW_MODES:
@@ -78,6 +81,8 @@ class ScoreParams:
             raise ValueError(f"score: chunk_size must be >= 1, got {self.chunk_size}")
         if self.frame_stride < 0:
             raise ValueError(f"score: frame_stride must be >= 0, got {self.frame_stride}")
+        if self.saliency_reduce not in ("mean", "mass"):
+            raise ValueError(f"score: saliency_reduce must be 'mean' or 'mass', got {self.saliency_reduce!r}")
 
 
 def _windows_rows(ctx: StageContext, T: int) -> tuple[dict[str, np.ndarray], bool]:
@@ -150,17 +155,16 @@ def _node_facts(end_idx: int, T: int, scores: WindowScores, node_tid: np.ndarray
 
 
 def _predict(model, windows: list[WindowBatch], device) -> list[tuple]:
-    """Baseline outputs of windows stacked as one batch: [(p (2,), intention (C,), ego_attn (T, N))]."""
+    """Baseline outputs of windows stacked as one batch:
+    [(p (2,), intention (C,), ego_attn (T', N), attention read-out (T, N) or None)]."""
     import torch
 
     from stages.driver_model.batch import WindowBatch
+    from stages.scoring.droid import forward_outputs, output_row
 
     with torch.inference_mode():
-        out = model(WindowBatch.cat(windows).to(device))
-        probs = torch.softmax(out.response_logits.float(), -1).cpu().numpy()
-        intention = torch.softmax(out.intention_logits.float(), -1).cpu().numpy()
-        attention = out.ego_attention.float().cpu().numpy()
-    return [(probs[i], intention[i], attention[i]) for i in range(len(windows))]
+        outputs = forward_outputs(model, WindowBatch.cat(windows), device)
+    return [output_row(outputs, i) for i in range(len(windows))]
 
 
 def run(ctx: StageContext) -> dict:
@@ -203,6 +207,13 @@ def run(ctx: StageContext) -> dict:
         raise ValueError(f"score: clip {clip.clip_id}: graphs has {node_tid.shape[0]} frames but a window "
                          f"ends at sampled idx {int(np.max(cols[LB.COL_WINDOW_END_IDX]))}")
 
+    saliency = None
+    if params.saliency_dir:
+        from stages.scoring.saliency import load_saliency
+        saliency = load_saliency(params.saliency_dir, clip.clip_id, frames_arr.shape[0])
+    extra = ExtraMethods(config.readout_method, saliency, params.saliency_reduce,
+                         tuple(frames.attrs()[FR.ATTR_SOURCE_SIZE]))
+
     pred_rows: dict[str, list] = {c: [] for c in SC.PREDICTIONS_COLUMNS}
     risk_rows: dict[str, list] = {c: [] for c in SC.RISK_SCORES_COLUMNS}
     n_scored = 0
@@ -213,7 +224,7 @@ def run(ctx: StageContext) -> dict:
                                    f"clip {clip.clip_id}") for i in idxs]
         baselines = _predict(model, windows, ctx.device)
         for i, window, base in zip(idxs, windows, baselines):
-            p, intention, _ = base
+            p, intention = base[0], base[1]
             _append_prediction(pred_rows, cols, i, p, intention, fingerprint)
             go_baseline = float(p[0])
             if not selected[i] or (mode == "predicted_stop" and go_baseline >= 0.5 and not strided[i]):
@@ -224,7 +235,7 @@ def run(ctx: StageContext) -> dict:
             end_idx = int(cols[LB.COL_WINDOW_END_IDX][i])
             classes, distance = _node_facts(end_idx, T, scores, node_tid, node_class, node_pos)
             _append_risk(risk_rows, cols, i, scores, classes, distance, scale, end_idx, T, fingerprint, version,
-                         clip.clip_id)
+                         clip.clip_id, extra)
             n_scored += 1
 
     ctx.out.write_table(SC.RISK_SCORES_TABLE, pa.table(risk_rows, schema=SC.risk_scores_schema(fingerprint)))
@@ -253,10 +264,30 @@ def _append_prediction(rows, cols, i, p, intention, fingerprint) -> None:
     rows[SC.COL_MODEL_FINGERPRINT].append(fingerprint)
 
 
+@dataclass(frozen=True)
+class ExtraMethods:
+    """The optional methods of a clip (schemas/scores.py OPTIONAL_METHODS)."""
+
+    readout_method: str | None = None        # the model variant's attention read-out, if it has one
+    saliency: np.ndarray | None = None       # (F, H, W) the user's driver-attention maps
+    saliency_reduce: str = "mean"
+    source_size: tuple = (0, 0)              # (W, H) source px, what the boxes are in
+
+
 def method_scores(clip_id: str, end_frame: int, scores: WindowScores, boxes_source: np.ndarray,
-                  distance: np.ndarray) -> dict[str, np.ndarray]:
-    """method -> (n,) score, higher = more risky (schemas/scores.py says what each is)."""
+                  distance: np.ndarray, extra: ExtraMethods | None = None,
+                  box_frames: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """method -> (n,) score, higher = more risky (schemas/scores.py says what each is).
+
+    ``box_frames`` (n,) = the sampled index each box comes from (driver attention reads that map)."""
     n = len(scores.track_ids)
+    optional: dict[str, np.ndarray] = {}
+    if extra is not None and extra.readout_method and scores.readout_last is not None:
+        optional[extra.readout_method] = scores.readout_last
+    if extra is not None and extra.saliency is not None:
+        from stages.scoring.saliency import box_saliency
+        optional[SC.METHOD_DRIVER_ATTENTION] = box_saliency(extra.saliency, box_frames, boxes_source,
+                                                            extra.source_size, extra.saliency_reduce)
     delta = scores.go_removed - scores.go_baseline
     placebo_delta = np.nan_to_num(scores.go_placebo - scores.go_baseline, nan=0.0)
     return {
@@ -268,11 +299,12 @@ def method_scores(clip_id: str, end_frame: int, scores: WindowScores, boxes_sour
         SC.METHOD_NEAREST: (-np.nan_to_num(distance.astype(np.float64), nan=np.inf)).astype(np.float32),
         SC.METHOD_LARGEST_BOX: box_area(boxes_source),
         SC.METHOD_HOLE_VOLUME: scores.hole_area,
+        **optional,
     }
 
 
 def _append_risk(rows, cols, i, scores: WindowScores, classes, distance, scale, end_idx, T, fingerprint,
-                 version, clip_id) -> None:
+                 version, clip_id, extra: ExtraMethods | None = None) -> None:
     n = len(scores.track_ids)
     if n == 0:
         return
@@ -299,7 +331,8 @@ def _append_risk(rows, cols, i, scores: WindowScores, classes, distance, scale, 
         SC.COL_PLACEBO_CLEAR: scores.placebo_clear, SC.COL_ATTENTION_LAST: scores.attention_last,
         SC.COL_DISTANCE: distance, SC.COL_HOLE_AREA: scores.hole_area,
     }
-    for method, value in method_scores(clip_id, end_frame, scores, boxes, distance).items():
+    box_frames = end_idx - T + 1 + scores.last_frame.astype(np.int64)
+    for method, value in method_scores(clip_id, end_frame, scores, boxes, distance, extra, box_frames).items():
         rank = ranks(value, scores.track_ids, scores.candidate)
         for k in range(n):
             for c, v in per_window.items():

@@ -22,7 +22,11 @@ the same either way (stride is not a weight).
 
 Variants (paper Table 2/3 ablations), `variant`:
 
-  i3d_lstm       no graphs: whole-frame (ego box) feature -> LSTM -> Go/Stop
+  i3d_lstm       no graphs: Mixed_5c (masked spatial mean per step) -> 2-layer LSTM -> Go/Stop
+                 (paper §7.2.2; `i3d_lstm_layers`)
+  i3d_lstm_multihead  i3d_lstm + intention head trained jointly; response reads the intention too
+  pixel_attention     i3d_lstm with Kim & Canny soft spatial attention (attention.py)
+  object_attention    i3d_lstm with Wang et al. object attention over the Thing nodes (attention.py)
   gcn            graph ego features -> LSTM -> Go/Stop (no intention)
   gcn_multihead  gcn + intention head trained jointly; response reads the intention too
   gcn_trn        gcn + TRN head (decoder initialised from the intention); flags honoured
@@ -37,7 +41,11 @@ import dataclasses
 from dataclasses import dataclass, fields
 from typing import Any, Mapping
 
-VARIANTS = ("i3d_lstm", "gcn", "gcn_multihead", "gcn_trn", "droid")
+VARIANTS = ("i3d_lstm", "i3d_lstm_multihead", "pixel_attention", "object_attention",
+            "gcn", "gcn_multihead", "gcn_trn", "droid")
+GRAPH_VARIANTS = ("gcn", "gcn_multihead", "gcn_trn", "droid")
+# variant -> the risk_scores method its attention read-out is (schemas/scores.py)
+READOUT_METHODS = {"pixel_attention": "pixel_attention", "object_attention": "object_attention"}
 BORDERS = ("ones", "zeros", "replicate")   # see partial_conv.py
 
 
@@ -68,6 +76,7 @@ class ModelConfig:
     # heads
     intention_dim: int = 512           # 1x1x1 conv on Mixed_5c (paper: 512)
     lstm_hidden: int = 512             # encoder LSTM of the LSTM / multi-head variants (= D)
+    i3d_lstm_layers: int = 2           # I3D + LSTM and its attention variants (paper §7.2.2: two layers)
     trn_hidden: int = 1024             # TRN encoder and decoder cells (paper: 1024, TRN: 2000)
     dec_steps: int = 3                 # TRN decoder length
     num_intentions: int = 12           # HDD goal classes incl. background (0)
@@ -96,7 +105,7 @@ class ModelConfig:
         if self.frames % self.temporal_stride_before_mixed3c:
             bad("frames", "must be divisible by temporal_stride_before_mixed3c")
         for name in ("frames", "top_k", "num_stuff", "d_model", "roi_size", "intention_dim",
-                     "lstm_hidden", "trn_hidden", "dec_steps", "num_intentions"):
+                     "lstm_hidden", "i3d_lstm_layers", "trn_hidden", "dec_steps", "num_intentions"):
             if getattr(self, name) < 1:
                 bad(name, "must be >= 1")
         if self.num_responses != 2:
@@ -111,7 +120,7 @@ class ModelConfig:
     # -- derived -----------------------------------------------------------------------
     @property
     def uses_graphs(self) -> bool:
-        return self.variant != "i3d_lstm"
+        return self.variant in GRAPH_VARIANTS
 
     @property
     def graph_thing(self) -> bool:
@@ -123,14 +132,25 @@ class ModelConfig:
 
     @property
     def head(self) -> str:
-        """'lstm', 'multihead' or 'trn' — which projection head reads the ego features."""
-        return {"i3d_lstm": "lstm", "gcn": "lstm", "gcn_multihead": "multihead"}.get(
-            self.variant, "trn")
+        """'lstm', 'multihead', 'trn', 'pixel_attention' or 'object_attention': the projection head."""
+        return {"i3d_lstm": "lstm", "i3d_lstm_multihead": "multihead", "gcn": "lstm",
+                "gcn_multihead": "multihead", "pixel_attention": "pixel_attention",
+                "object_attention": "object_attention"}.get(self.variant, "trn")
+
+    @property
+    def reads_mixed_5c(self) -> bool:
+        """I3D + LSTM (and multi-head): the step features are Mixed_5c's, not graph ego features."""
+        return self.variant in ("i3d_lstm", "i3d_lstm_multihead")
+
+    @property
+    def readout_method(self) -> str | None:
+        """The risk_scores method of this variant's attention read-out (None: no read-out)."""
+        return READOUT_METHODS.get(self.variant)
 
     @property
     def joint_intention(self) -> bool:
         """True when the intention loss belongs in the stage-2 objective (multi-head, TRN)."""
-        return self.head != "lstm"
+        return self.head in ("multihead", "trn")
 
     @property
     def num_nodes(self) -> int:

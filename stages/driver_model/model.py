@@ -14,8 +14,11 @@ forward(batch: WindowBatch) -> ModelOutput, reading top-down:
    RoIAlign + max pool on the 1x1-projected Mixed_3c (holes are 0 there), Stuff features
    by MaskAlign; Ego-Thing and Ego-Stuff GCNs; their updated ego features summed ->
    (B, T, D).  I3D+LSTM uses the ego (whole-frame) feature without graphs.
-5. Head by variant: LSTM (i3d_lstm, gcn), LSTM + intention (gcn_multihead), TRN
-   (gcn_trn, droid) -> Go/Stop logits.
+5. Head by variant: LSTM (gcn), LSTM + intention (gcn_multihead), TRN (gcn_trn, droid)
+   -> Go/Stop logits.  The I3D variants skip the graphs: i3d_lstm (+ multi-head) runs a
+   2-layer LSTM over the masked spatial mean of each Mixed_5c step (paper §7.2.2);
+   pixel_attention / object_attention attend over the Mixed_3c grid / the Thing nodes
+   (attention.py) and return their read-out per node (`readout`, (B, T, N)).
 
 ego_attention is G(ego, j) of the Ego-Thing graph (one G shared by its layers, see
 graphs.py), (B, T, N): a distribution over the valid nodes of each step (ego included
@@ -32,6 +35,7 @@ from torch import nn
 
 from .batch import WindowBatch
 from .config import ModelConfig
+from .attention import ObjectAttentionHead, PixelAttentionHead, box_mass
 from .graphs import EgoStuffGraph, EgoThingGraph, mask_align, roi_max_features
 from .i3d import I3DBackbone
 from .trn import LSTMHead, TRNHead
@@ -47,6 +51,8 @@ class ModelOutput:
     intention_logits: torch.Tensor                 # (B, num_intentions)
     ego_attention: torch.Tensor                    # (B, T, N) G(ego, j), 0 on invalid nodes
     future_logits: Optional[torch.Tensor] = None   # (B, T, dec_steps, 2) TRN decoder per step, else None
+    readout: Optional[torch.Tensor] = None         # (B, T, N) attention read-out per node (attention
+    #                                                variants), 0 on the ego and invalid nodes, else None
 
     @property
     def go_score(self) -> torch.Tensor:
@@ -100,6 +106,15 @@ class DriverModel(nn.Module):
         if cfg.head == "trn":
             self.head = TRNHead(d, cfg.intention_dim, cfg.trn_hidden, cfg.dec_steps,
                                 cfg.num_responses, cfg.dropout)
+        elif cfg.head == "pixel_attention":
+            self.head = PixelAttentionHead(d, cfg.lstm_hidden, cfg.i3d_lstm_layers, cfg.num_responses, cfg.dropout)
+        elif cfg.head == "object_attention":
+            self.head = ObjectAttentionHead(d, cfg.lstm_hidden, cfg.i3d_lstm_layers, cfg.num_responses,
+                                            cfg.dropout)
+        elif cfg.reads_mixed_5c:
+            self.head = LSTMHead(c5, cfg.lstm_hidden, cfg.num_responses,
+                                 cfg.intention_dim if cfg.head == "multihead" else None, cfg.dropout,
+                                 layers=cfg.i3d_lstm_layers)
         else:
             self.head = LSTMHead(d, cfg.lstm_hidden, cfg.num_responses,
                                  cfg.intention_dim if cfg.head == "multihead" else None, cfg.dropout)
@@ -165,9 +180,6 @@ class DriverModel(nn.Module):
         boxes = batch.node_box.to(thing_map.dtype) * box_scale        # (B,T,N,4) model px
         n = boxes.shape[2]
         attention = thing_map.new_zeros(b, t, n)
-        if not cfg.uses_graphs:                                       # I3D+LSTM
-            ego = roi_max_features(thing_map, boxes[:, :, :1].reshape(b * t, 1, 4), size, cfg.roi_size)
-            return ego.view(b, t, -1), attention
         nodes = roi_max_features(thing_map, boxes.reshape(b * t, n, 4), size, cfg.roi_size)   # (BT,N,D)
         valid = batch.node_valid.reshape(b * t, n).clone()
         valid[:, 0] = True                                            # slot 0 is the ego
@@ -188,11 +200,58 @@ class DriverModel(nn.Module):
             ego = ego + self.stuff_graph(nodes[:, 0], stuff, edge)
         return ego.view(b, t, -1), attention
 
+    def _mixed_5c_steps(self, feats: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(B, T5, C5): the masked spatial mean of each Mixed_5c step (I3D + LSTM's input)."""
+        x5, m5 = feats["mixed_5c"], feats["mask_5c"]
+        return ((x5 * m5).sum(dim=(3, 4)) / m5.sum(dim=(3, 4)).clamp_min(1e-6)).transpose(1, 2)
+
+    def _pixel_attention(self, batch: WindowBatch, feats, box_scale: float):
+        """-> logits, read-out (B, T, N): the last-step attention mass inside each node box per frame."""
+        cfg = self.config
+        x3, m3 = feats["mixed_3c"], feats["mask_3c"]
+        grid = self.thing_proj(x3) * m3                                      # (B, D, T3, h, w)
+        logits, alpha = self.head(grid, m3)                                  # alpha (B, T3, h, w)
+        b, t = batch.node_box.shape[:2]
+        step = torch.arange(t, device=alpha.device) // cfg.temporal_stride_before_mixed3c
+        per_frame = alpha[:, step].reshape(b * t, *alpha.shape[2:])
+        boxes = batch.node_box.to(alpha.dtype) * box_scale
+        mass = box_mass(per_frame, boxes.reshape(b * t, -1, 4), cfg.input_size).view(b, t, -1)
+        return logits, self._node_readout(mass, batch)
+
+    def _object_attention(self, batch: WindowBatch, feats, box_scale: float):
+        cfg = self.config
+        x3, m3 = feats["mixed_3c"], feats["mask_3c"]
+        b, t, n = batch.node_valid.shape
+        step = torch.arange(t, device=x3.device) // cfg.temporal_stride_before_mixed3c
+        fmap = (self.thing_proj(x3) * m3)[:, :, step].permute(0, 2, 1, 3, 4)
+        fmap = fmap.reshape(b * t, *fmap.shape[2:])
+        boxes = batch.node_box.to(fmap.dtype) * box_scale
+        nodes = roi_max_features(fmap, boxes.reshape(b * t, n, 4), (cfg.input_size, cfg.input_size), cfg.roi_size)
+        logits, weights = self.head(nodes.view(b, t, n, -1), batch.node_valid)
+        return logits, self._node_readout(weights, batch)
+
+    @staticmethod
+    def _node_readout(values: torch.Tensor, batch: WindowBatch) -> torch.Tensor:
+        valid = batch.node_valid.clone()
+        valid[:, :, 0] = False                                               # the ego is not a candidate
+        return torch.where(valid, values, torch.zeros_like(values))
+
     def forward(self, batch: WindowBatch) -> ModelOutput:
+        cfg = self.config
         x, m, box_scale = self._inputs(batch)
         feats = self.backbone(x, m)
         intention = self._intention(feats)                                    # (B, I)
         intention_logits = self.intention_fc(self.drop(intention))
+        b, t, n = batch.node_valid.shape
+        no_attention = intention.new_zeros(b, t, n)
+        if cfg.head == "pixel_attention":
+            response, readout = self._pixel_attention(batch, feats, box_scale)
+            return ModelOutput(response, intention_logits, no_attention, None, readout)
+        if cfg.head == "object_attention":
+            response, readout = self._object_attention(batch, feats, box_scale)
+            return ModelOutput(response, intention_logits, no_attention, None, readout)
+        if cfg.reads_mixed_5c:
+            return ModelOutput(self.head(self._mixed_5c_steps(feats), intention), intention_logits, no_attention)
         ego, attention = self._ego_features(batch, feats, box_scale)         # (B,T,D), (B,T,N)
         future = None
         if isinstance(self.head, TRNHead):

@@ -86,9 +86,9 @@ class LSTMHead(nn.Module):
     """x (B, T, D) -> logits (B, C); with intention_dim, logits from [h_T, intention]."""
 
     def __init__(self, d: int, hidden: int, num_classes: int = 2, intention_dim: Optional[int] = None,
-                 dropout: float = 0.1) -> None:
+                 dropout: float = 0.1, layers: int = 1) -> None:
         super().__init__()
-        self.lstm = nn.LSTM(d, hidden, batch_first=True)
+        self.lstm = nn.LSTM(d, hidden, num_layers=layers, batch_first=True)
         self.intention_dim = intention_dim
         self.classifier = nn.Linear(hidden + (intention_dim or 0), num_classes)
         self.drop = nn.Dropout(dropout)

@@ -55,6 +55,8 @@ class WindowScores:
     hole_area: np.ndarray        # (N,) float32, sum over frames of its box area (model px^2)
     go_placebo: np.ndarray       # (N,) float32, P(go) with its placebo removed (NaN: none built)
     placebo_clear: np.ndarray    # (N,) bool, the placebo touched no object
+    readout_last: np.ndarray | None = None   # (N,) float32 attention read-out at the last frame
+    #                                          (attention variants; 0 if absent there), else None
 
     @property
     def risk_index(self) -> int | None:
@@ -125,7 +127,21 @@ def candidate_placebos(window: WindowBatch, track_ids: np.ndarray, candidate: np
     return out
 
 
-def _finish(window, track_ids, go, p_stop0, intention0, attention0, go_placebo, placebo_clear) -> WindowScores:
+def _readout_last(readout0: np.ndarray | None, tid: np.ndarray, valid: np.ndarray,
+                  track_ids: np.ndarray) -> np.ndarray | None:
+    """(N,) the read-out of each object's node at the window's last frame (0 where it is not one)."""
+    if readout0 is None:
+        return None
+    out = np.zeros(len(track_ids), np.float32)
+    for i, k in enumerate(track_ids):
+        slot = np.flatnonzero((tid[-1] == k) & valid[-1])
+        if len(slot):
+            out[i] = float(readout0[-1, slot[0]])
+    return out
+
+
+def _finish(window, track_ids, go, p_stop0, intention0, attention0, go_placebo, placebo_clear,
+            readout0=None) -> WindowScores:
     boxes, last, count, area, tid, valid = _tracklet_geometry(window, track_ids)
     # the model's graphs run at the Mixed_3c rate: step i <-> frame (i + 1) * stride - 1
     stride = tid.shape[0] // attention0.shape[0]
@@ -139,6 +155,7 @@ def _finish(window, track_ids, go, p_stop0, intention0, attention0, go_placebo, 
         attention=attention, box_model=boxes, last_frame=last, frames_present=count,
         candidate=candidate, attention_last=attention_last, hole_area=area,
         go_placebo=np.asarray(go_placebo, np.float32), placebo_clear=np.asarray(placebo_clear, bool),
+        readout_last=_readout_last(readout0, tid, valid, track_ids),
     )
 
 
@@ -149,18 +166,25 @@ def window_candidates(window: WindowBatch, track_ids: np.ndarray) -> np.ndarray:
     return np.isin(track_ids, tid[valid])
 
 
-def _forward(model, batch: WindowBatch, device):
+def forward_outputs(model, batch: WindowBatch, device):
+    """-> (P(go, stop) (B, 2), intention (B, C), ego attention (B, T', N), read-out (B, T, N) or None)."""
     out = model(batch.to(device))
     probs = torch.softmax(out.response_logits.float(), dim=-1)          # (B, 2)
     intention = torch.softmax(out.intention_logits.float(), dim=-1)      # (B, C_int)
-    return probs.cpu().numpy(), intention.cpu().numpy(), out.ego_attention.float().cpu().numpy()
+    readout = None if out.readout is None else out.readout.float().cpu().numpy()
+    return probs.cpu().numpy(), intention.cpu().numpy(), out.ego_attention.float().cpu().numpy(), readout
+
+
+def output_row(outputs, i: int) -> tuple:
+    """Row i of `_forward`'s outputs: (p (2,), intention (C,), ego_attention (T', N), read-out or None)."""
+    probs, intention, attention, readout = outputs
+    return probs[i], intention[i], attention[i], None if readout is None else readout[i]
 
 
 @torch.inference_mode()
 def score_baseline(model, window: WindowBatch, device="cpu"):
-    """Row 0 only: (p (2,), intention (C,), ego_attention (T, N))."""
-    probs, intention, attention = _forward(model, window, device)
-    return probs[0], intention[0], attention[0]
+    """Row 0 only: (p (2,), intention (C,), ego_attention (T', N), read-out (T, N) or None)."""
+    return output_row(forward_outputs(model, window, device), 0)
 
 
 @torch.inference_mode()
@@ -185,36 +209,37 @@ def score_window_batched(model, window: WindowBatch, chunk_size: int = DEFAULT_C
     first = 1 if baseline is not None else 0
     go_parts, row0 = [], baseline
     for start in range(first, batch.batch_size, chunk_size):
-        probs, intention, attention = _forward(model, batch.select(slice(start, start + chunk_size)), device)
+        outputs = forward_outputs(model, batch.select(slice(start, start + chunk_size)), device)
         if row0 is None:
-            row0 = (probs[0], intention[0], attention[0])
-        go_parts.append(probs[:, 0])
+            row0 = output_row(outputs, 0)
+        go_parts.append(outputs[0][:, 0])
     go_rows = np.concatenate(go_parts) if go_parts else np.zeros(0, np.float32)
     go_all = np.concatenate([[row0[0][0]], go_rows]) if first else go_rows  # (1 + N + P,)
     n = len(track_ids_np)
     go_placebo = np.full(n, np.nan, np.float32)
     go_placebo[with_placebo] = go_all[1 + n:]
     clear = np.array([pl is not None and pl.clear for pl in placebos], bool)
-    return _finish(window, track_ids_np, go_all[:1 + n], row0[0][1], row0[1], row0[2], go_placebo, clear)
+    return _finish(window, track_ids_np, go_all[:1 + n], row0[0][1], row0[1], row0[2], go_placebo, clear,
+                   row0[3])
 
 
 @torch.inference_mode()
 def score_window_sequential(model, window: WindowBatch, device="cpu", placebo: bool = True,
                             seed: int = 0) -> WindowScores:
     """Reference: one forward for the window, then one per removal and one per placebo."""
-    probs0, intention0, attention0 = _forward(model, window, device)
+    probs0, intention0, attention0, readout0 = forward_outputs(model, window, device)
     track_ids = present_tracklets(window)
     go = [probs0[0, 0]]
     for k in track_ids:
         removed = remove_tracklet(window, torch.tensor([k], dtype=torch.int64))
-        go.append(_forward(model, removed, device)[0][0, 0])
+        go.append(forward_outputs(model, removed, device)[0][0, 0])
     candidate = window_candidates(window, track_ids)
     placebos = candidate_placebos(window, track_ids, candidate, seed) if placebo else [None] * len(track_ids)
     go_placebo = np.full(len(track_ids), np.nan, np.float32)
     for i, pl in enumerate(placebos):
         if pl is not None:
             moved = remove_boxes(window, torch.from_numpy(pl.boxes)[None])
-            go_placebo[i] = _forward(model, moved, device)[0][0, 0]
+            go_placebo[i] = forward_outputs(model, moved, device)[0][0, 0]
     clear = np.array([pl is not None and pl.clear for pl in placebos], bool)
     return _finish(window, track_ids, np.asarray(go), probs0[0, 1], intention0[0], attention0[0],
-                   go_placebo, clear)
+                   go_placebo, clear, None if readout0 is None else readout0[0])

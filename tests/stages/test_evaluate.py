@@ -356,3 +356,17 @@ def test_e2e_ablate_trains_and_evaluates_variants_into_one_table(synth_e2e, tmp_
     written = pq.read_table(tmp_path / f"{EV.ABLATION_TABLE}.parquet").to_pandas()
     assert len(written) == 2
     assert {c: r.fingerprint for c, r in project.readers("graphs").items()} == graphs_before
+
+
+def test_an_optional_method_gets_table_4_rows_only_where_the_risk_table_has_it(tables):
+    """A variant's attention read-out (here pixel_attention: rows copied from causation, rank by
+    rank) is evaluated like the core methods; without it there are no rows for it."""
+    risk, windows, preds = tables
+    d, _ = _droid(tables)
+    assert SC.METHOD_PIXEL_ATTENTION not in d.index.get_level_values(0)
+    extra = risk[risk[SC.COL_METHOD] == SC.METHOD_CAUSATION].assign(**{SC.COL_METHOD: SC.METHOD_PIXEL_ATTENTION})
+    d2, out = _droid((pd.concat([risk, extra], ignore_index=True), windows, preds))
+    row = d2.loc[(SC.METHOD_PIXEL_ATTENTION, "all")]
+    assert row[EV.COL_WINDOWS] == 4 and row[EV.COL_ACC_50] == pytest.approx(0.25)   # = causation's
+    paired = out[EV.PAIRED_TABLE]
+    assert (paired[EV.COL_BASELINE] == SC.METHOD_PIXEL_ATTENTION).any()

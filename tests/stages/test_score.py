@@ -24,6 +24,7 @@ from stages.driver_model.config import ModelConfig
 from stages.driver_model.model import build_model
 from stages.scoring.baselines import random_scores, ranks, window_seed
 from stages.scoring.droid import score_window_batched, score_window_sequential
+from stages.driver_model.windows import load_window
 from stages.training.fixtures import DirArtifact
 
 T, SIZE, K = 8, 64, 5          # small windows so that a forward takes ~30 ms on one core
@@ -150,7 +151,8 @@ def test_tracklet_in_some_frames_box_from_its_last_frame(model):
     np.testing.assert_array_equal(s.box_model[i], g[GR.NODE_BOX][3, slot])
     # correlation score = mean ego attention over exactly the frames where it is a node
     from stages.scoring.droid import score_baseline
-    _, _, att = score_baseline(m, w)
+    _, _, att, readout = score_baseline(m, w)
+    assert readout is None                                   # droid has no attention read-out
     rows = [att[t, int(np.flatnonzero(g[GR.NODE_TRACK_ID][t] == 3)[0])] for t in range(1, 4)]
     assert s.attention[i] == pytest.approx(float(np.mean(rows)), abs=1e-6)
 
@@ -334,3 +336,52 @@ def test_bad_params_are_rejected():
         S.ScoreParams(windows="everything")
     with pytest.raises(ValueError, match="chunk_size"):
         S.ScoreParams(chunk_size=0)
+
+
+@pytest.mark.parametrize("variant", ["pixel_attention", "object_attention"])
+def test_attention_variants_write_their_read_out_as_a_method(tmp_path, variant):
+    """The variant's attention at the last frame is its risk score; the core methods are still there."""
+    torch.manual_seed(3)
+    cfg = ModelConfig.tiny(frames=T, input_size=SIZE, top_k=K, variant=variant)
+    m = build_model(cfg).eval()
+    _, out, inputs, g = run_stage(tmp_path, (m, cfg), chunk_size=8)
+    risk = out.table(SC.RISK_SCORES_TABLE).to_pandas()
+    assert set(risk[SC.COL_METHOD]) == set(SC.METHODS) | {variant}
+    mine = risk[(risk[SC.COL_METHOD] == variant) & (risk[SC.COL_WINDOW_END_IDX] == 15)]
+    with torch.inference_mode():
+        readout = m(load_window(inputs["frames"], inputs["graphs"], 15, T)).readout[0, -1].numpy()
+    for tid, score, cand in zip(mine[SC.COL_TRACK_ID], mine[SC.COL_RISK_SCORE], mine[SC.COL_CANDIDATE]):
+        slot = np.flatnonzero(g[GR.NODE_TRACK_ID][15] == tid)
+        want = float(readout[slot[0]]) if cand else 0.0
+        assert score == pytest.approx(want, abs=1e-6)
+    cand = mine[mine[SC.COL_CANDIDATE]]
+    assert (cand[SC.COL_RISK_SCORE] > 0).all()
+    if variant == "object_attention":   # weights over the last frame's Thing nodes sum to 1
+        assert cand[SC.COL_RISK_SCORE].sum() == pytest.approx(1.0, abs=1e-5)
+
+
+def test_driver_attention_reads_the_users_maps(tmp_path, model):
+    """Maps written here: 2.0 on a block that holds tracklet 7's label-frame box, 0 elsewhere, so its
+    mean is 2.0 and it is driver attention's pick; a clip without a map is a clear error."""
+    _, _, _, g = run_stage(tmp_path / "probe", model)   # the graphs the stage will see
+    slot = int(np.flatnonzero(g[GR.NODE_TRACK_ID][15] == 7)[0])
+    box = g[GR.NODE_BOX][15, slot] * np.array([10, 5.625, 10, 5.625]) * 0.1   # source px -> map px (64 x 36)
+    maps = np.zeros((N_FRAMES, 36, 64), np.float32)
+    x1, y1, x2, y2 = int(np.floor(box[0])), int(np.floor(box[1])), int(np.ceil(box[2])), int(np.ceil(box[3]))
+    maps[15, y1:y2, x1:x2] = 2.0
+    sal = tmp_path / "saliency"
+    sal.mkdir()
+    np.save(sal / "201706061647_000000.npy", maps)
+    _, out, _, _ = run_stage(tmp_path / "run", model, saliency_dir=str(sal), chunk_size=8)
+    risk = out.table(SC.RISK_SCORES_TABLE).to_pandas()
+    mine = risk[(risk[SC.COL_METHOD] == SC.METHOD_DRIVER_ATTENTION) & (risk[SC.COL_WINDOW_END_IDX] == 15)]
+    top = mine[mine[SC.COL_RANK] == 1].iloc[0]
+    assert top[SC.COL_TRACK_ID] == 7 and top[SC.COL_RISK_SCORE] == pytest.approx(2.0)
+    assert (mine[mine[SC.COL_TRACK_ID] != 7][SC.COL_RISK_SCORE] < 2.0).all()
+    from stages.scoring.saliency import SaliencyError
+    (sal / "201706061647_000000.npy").unlink()
+    with pytest.raises(SaliencyError, match="201706061647_000000"):
+        run_stage(tmp_path / "missing", model, saliency_dir=str(sal))
+    np.save(sal / "201706061647_000000.npy", maps[:5])
+    with pytest.raises(SaliencyError, match="one map per sampled frame"):
+        run_stage(tmp_path / "short", model, saliency_dir=str(sal))
