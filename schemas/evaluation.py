@@ -13,7 +13,9 @@ RESPONSE_TABLE — paper Table 2 columns, one row per (split, method, label_offs
   (0 = the window's label frame, 1 = the next sampled frame, paper §7.1), windows
   int64, perplexity, macro_accuracy, micro_accuracy, response_map, stop_auc,
   intention_map (12 classes, background included; driver_model only),
-  intention_map_no_bg.
+  intention_map_no_bg, sessions (distinct sessions of the windows), and for
+  perplexity, macro/micro accuracy, response and intention mAP a _lo/_hi 95 %
+  bootstrap interval resampled by session (EvaluateParams.response_bootstrap).
 CONFUSION_TABLE — response and intention confusion counts on the test windows:
   task (response/intention), true int8, pred int8, count int64.
 DROID_TABLE — paper Table 4 layout, one row per (split, set, subset, method, scenario):
@@ -105,15 +107,21 @@ TASK_INTENTION = "intention"
 
 COL_METHOD = "method"
 COL_SCENARIO = "scenario"
+LO, HI = "_lo", "_hi"
+COL_SESSIONS = "sessions"
+# Table 2 metrics with a 95% bootstrap interval resampled by session (windows of one drive are
+# not independent): <metric>_lo / <metric>_hi
+RESPONSE_INTERVAL_METRICS = (COL_PERPLEXITY, COL_MACRO_ACCURACY, COL_MICRO_ACCURACY, COL_RESPONSE_MAP,
+                             COL_INTENTION_MAP)
 RESPONSE_COLUMNS = (COL_VARIANT, COL_SPLIT, COL_METHOD, COL_LABEL_OFFSET, COL_WINDOWS, COL_PERPLEXITY,
                     COL_MACRO_ACCURACY, COL_MICRO_ACCURACY, COL_RESPONSE_MAP, COL_STOP_AUC, COL_INTENTION_MAP,
-                    COL_INTENTION_MAP_NO_BG)
+                    COL_INTENTION_MAP_NO_BG, COL_SESSIONS,
+                    *(m + suffix for m in RESPONSE_INTERVAL_METRICS for suffix in (LO, HI)))
 
 COL_ACC_50 = "acc_50"
 COL_ACC_75 = "acc_75"
 COL_MACC = "macc"
 ACCURACY_COLUMNS = (COL_ACC_50, COL_ACC_75, COL_MACC)
-LO, HI = "_lo", "_hi"
 COL_CANDIDATES = "candidates"
 CEILING_COLUMNS = ("ceiling_50", "ceiling_75", "ceiling_macc")
 CHANCE_COLUMNS = ("chance_50", "chance_75", "chance_macc")

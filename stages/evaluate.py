@@ -67,6 +67,7 @@ class EvaluateParams:
     samples: int = 6                # sample windows shown in the report (Fig. 7 / Fig. 8)
     match_iou: float = 0.5          # tracklet <-> ground-truth instance match threshold (counterfactual)
     bootstrap: int = BS.DEFAULT_REPLICATES  # replicates per interval
+    response_bootstrap: int = 200   # Table 2 intervals (each replicate recomputes every metric)
     bootstrap_seed: int = 0
     level: float = BS.DEFAULT_LEVEL
     bcp_go_threshold: float = 0.5   # frame-level BCP rule: P(go) below this ...
@@ -91,7 +92,38 @@ def _logistic_fit(features: np.ndarray, labels: np.ndarray):
     return LogisticRegression().fit(features[ok], labels[ok])
 
 
-def _response_row(probs: np.ndarray, labels: np.ndarray, intention=None) -> dict:
+def _point_metrics(probs: np.ndarray, labels: np.ndarray, intention=None) -> dict:
+    m = RM.response_metrics(probs, labels)
+    out = {EV.COL_PERPLEXITY: m["perplexity"], EV.COL_MACRO_ACCURACY: m["macro_accuracy"],
+           EV.COL_MICRO_ACCURACY: m["micro_accuracy"], EV.COL_RESPONSE_MAP: m["response_map"]}
+    if intention is not None:
+        out[EV.COL_INTENTION_MAP] = RM.intention_map(*intention).value
+    return out
+
+
+def _response_intervals(probs, labels, intention, sessions, replicates: int, seed: int, level: float) -> dict:
+    """_lo/_hi of the Table 2 metrics, resampling sessions with replacement (all windows of a drawn
+    session, as often as it is drawn); NaN with fewer than two sessions."""
+    rs = BS.resampling(sessions, replicates, seed)
+    names = [m for m in EV.RESPONSE_INTERVAL_METRICS if intention is not None or m != EV.COL_INTENTION_MAP]
+    if rs.n_groups < 2 or not replicates:
+        return {m + suffix: float("nan") for m in names for suffix in (EV.LO, EV.HI)}
+    rows_of = [np.flatnonzero(rs.row_group == g) for g in range(rs.n_groups)]
+    values = np.full((replicates, len(names)), np.nan)
+    for r in range(replicates):
+        idx = np.concatenate([np.tile(rows_of[g], int(c)) for g, c in enumerate(rs.weights[r]) if c])
+        sub = None if intention is None else (intention[0][idx], intention[1][idx])
+        point = _point_metrics(probs[idx], labels[idx], sub)
+        values[r] = [point[m] for m in names]
+    lo, hi = BS.percentile_interval(values, level)
+    out = {}
+    for j, m in enumerate(names):
+        out[m + EV.LO], out[m + EV.HI] = float(lo[j]), float(hi[j])
+    return out
+
+
+def _response_row(probs: np.ndarray, labels: np.ndarray, intention=None, sessions=None,
+                  params: EvaluateParams | None = None) -> dict:
     from sklearn.metrics import roc_auc_score
 
     keep = (labels >= 0) & np.all(np.isfinite(probs), axis=1)
@@ -99,6 +131,9 @@ def _response_row(probs: np.ndarray, labels: np.ndarray, intention=None) -> dict
     row = {EV.COL_WINDOWS: int(len(labels))}
     if not len(labels):
         return row
+    if sessions is not None:
+        sessions = np.asarray(sessions)[keep]
+        row[EV.COL_SESSIONS] = int(len(np.unique(sessions)))
     m = RM.response_metrics(probs, labels)
     row.update({EV.COL_PERPLEXITY: m["perplexity"], EV.COL_MACRO_ACCURACY: m["macro_accuracy"],
                 EV.COL_MICRO_ACCURACY: m["micro_accuracy"], EV.COL_RESPONSE_MAP: m["response_map"],
@@ -108,11 +143,18 @@ def _response_row(probs: np.ndarray, labels: np.ndarray, intention=None) -> dict
         probs_i, labels_i = intention[0][keep], intention[1][keep]
         row[EV.COL_INTENTION_MAP] = RM.intention_map(probs_i, labels_i).value
         row[EV.COL_INTENTION_MAP_NO_BG] = RM.intention_map(probs_i, labels_i, include_background=False).value
+        intention = (probs_i, labels_i)
+    if sessions is not None and params is not None:
+        row.update(_response_intervals(probs, labels, intention, sessions, params.response_bootstrap,
+                                       params.bootstrap_seed, params.level))
     return row
 
 
-def response_table(predictions: pd.DataFrame, windows: pd.DataFrame, variant: str) -> pd.DataFrame:
-    """Paper Table 2 rows: the model and the ego-kinematics baselines, per split and label offset."""
+def response_table(predictions: pd.DataFrame, windows: pd.DataFrame, variant: str,
+                   params: EvaluateParams | None = None) -> pd.DataFrame:
+    """Paper Table 2 rows: the model and the ego-kinematics baselines, per split and label offset,
+    with session-resampled intervals (``params``; None = EvaluateParams())."""
+    params = params or EvaluateParams()
     keys = [LB.COL_CLIP_ID, LB.COL_WINDOW_END_FRAME]
     extra = [c for c in (LB.COL_RESPONSE_NEXT, LB.COL_EGO_SPEED, LB.COL_EGO_ACCEL) if c in windows.columns]
     merged = predictions.merge(windows[keys + extra], on=keys, how="left") if len(predictions) else predictions
@@ -137,8 +179,9 @@ def response_table(predictions: pd.DataFrame, windows: pd.DataFrame, variant: st
             probs = part[[SC.COL_P_GO, SC.COL_P_STOP]].to_numpy(np.float64).reshape(-1, 2)
             intention = ((np.stack(part[SC.COL_INTENTION_PROB].to_numpy()).astype(np.float64),
                           part[SC.COL_INTENTION].to_numpy(np.int64)) if len(part) else None)
+            sessions = part[SC.COL_SESSION].to_numpy() if len(part) else np.zeros(0, object)
             rows.append({**base, EV.COL_METHOD: EV.RESPONSE_METHOD_MODEL,
-                         **_response_row(probs, labels, intention if offset == 0 else None)})
+                         **_response_row(probs, labels, intention if offset == 0 else None, sessions, params)})
             for method, cols in kin.items():
                 fit_labels = val[label_col].fillna(-1).to_numpy(np.int64) if len(val) else np.zeros(0, np.int64)
                 model = _logistic_fit(val[cols].to_numpy(np.float64), fit_labels) if len(val) else None
@@ -150,7 +193,8 @@ def response_table(predictions: pd.DataFrame, windows: pd.DataFrame, variant: st
                     if ok.any():
                         stop = model.predict_proba(x[ok])[:, list(model.classes_).index(LB.RESPONSE_STOP)]
                         p[ok] = np.stack([1.0 - stop, stop], axis=1)
-                    row.update(_response_row(p, part_w[label_col].fillna(-1).to_numpy(np.int64)))
+                    row.update(_response_row(p, part_w[label_col].fillna(-1).to_numpy(np.int64),
+                                             sessions=part_w[LB.COL_SESSION].to_numpy(), params=params))
                 rows.append(row)
     return pd.DataFrame(rows, columns=list(EV.RESPONSE_COLUMNS))
 
@@ -495,7 +539,7 @@ def compute_tables(risk, predictions, windows, counterfactual, variant, params: 
                for split in EV.SPLITS for set_name in LB.TEST2_SETS}
     droid, curves, paired = droid_tables(results, variant, params)
     return {
-        EV.RESPONSE_TABLE: response_table(predictions, windows, variant),
+        EV.RESPONSE_TABLE: response_table(predictions, windows, variant, params),
         EV.CONFUSION_TABLE: confusion_table(predictions),
         EV.DROID_TABLE: droid,
         EV.DROID_CURVE_TABLE: curves,

@@ -21,7 +21,7 @@ def _inputs():
                         + risk_rows("c1", 300, tracks, [0.8, 0.5, 0.1], [0.1, 0.9, 0.0]))
     rng = np.random.default_rng(0)
     p_go = rng.random(40)
-    preds = pd.DataFrame({SC.COL_CLIP_ID: "t", SC.COL_WINDOW_END_FRAME: np.arange(40), SC.COL_SPLIT: "test1", SC.COL_RESPONSE: (p_go + rng.normal(0, 0.3, 40) < 0.5).astype(int),
+    preds = pd.DataFrame({SC.COL_SESSION: "t", SC.COL_CLIP_ID: "t", SC.COL_WINDOW_END_FRAME: np.arange(40), SC.COL_SPLIT: "test1", SC.COL_RESPONSE: (p_go + rng.normal(0, 0.3, 40) < 0.5).astype(int),
                           SC.COL_P_GO: p_go, SC.COL_P_STOP: 1 - p_go,
                           SC.COL_INTENTION: rng.integers(0, 12, 40),
                           SC.COL_INTENTION_PROB: list(rng.dirichlet(np.ones(12), 40))})

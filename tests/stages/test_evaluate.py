@@ -370,3 +370,21 @@ def test_an_optional_method_gets_table_4_rows_only_where_the_risk_table_has_it(t
     assert row[EV.COL_WINDOWS] == 4 and row[EV.COL_ACC_50] == pytest.approx(0.25)   # = causation's
     paired = out[EV.PAIRED_TABLE]
     assert (paired[EV.COL_BASELINE] == SC.METHOD_PIXEL_ATTENTION).any()
+
+
+def test_response_intervals_resample_sessions():
+    """Session a: both windows right; session b: both wrong.  A replicate draws two sessions, so
+    micro accuracy is 1 (a, a), 0.5 or 0 (b, b): the 95% interval is [0, 1]; one session: no interval."""
+    windows = pd.DataFrame([window_row(c, f, "none", (np.nan,) * 4, response=r, test2=False, session=c)
+                            for c, f, r in (("a", 10, 1), ("a", 20, 0), ("b", 10, 1), ("b", 20, 0))])
+    preds = pd.DataFrame(prediction_rows([("a", 10, 0.2), ("a", 20, 0.9), ("b", 10, 0.8), ("b", 20, 0.3)]))
+    preds[SC.COL_SESSION] = ["a", "a", "b", "b"]
+    preds[SC.COL_RESPONSE] = [1, 0, 1, 0]
+    out = response_table(preds, windows, "droid", EvaluateParams(response_bootstrap=200))
+    model = out.set_index([EV.COL_SPLIT, EV.COL_METHOD, EV.COL_LABEL_OFFSET]).loc[
+        (EV.SPLIT_TEST, EV.RESPONSE_METHOD_MODEL, 0)]
+    assert model[EV.COL_SESSIONS] == 2 and model[EV.COL_MICRO_ACCURACY] == 0.5
+    assert model[EV.COL_MICRO_ACCURACY + EV.LO] == 0.0 and model[EV.COL_MICRO_ACCURACY + EV.HI] == 1.0
+    one = response_table(preds[preds[SC.COL_SESSION] == "a"], windows, "droid")
+    row = one[(one[EV.COL_SPLIT] == EV.SPLIT_TEST) & (one[EV.COL_METHOD] == EV.RESPONSE_METHOD_MODEL)].iloc[0]
+    assert row[EV.COL_SESSIONS] == 1 and np.isnan(row[EV.COL_MICRO_ACCURACY + EV.LO])
