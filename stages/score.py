@@ -38,7 +38,6 @@ model `chunk_size` rows at a time; the baseline predictions of all windows go
 """
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 

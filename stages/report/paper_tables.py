@@ -38,7 +38,8 @@ def with_interval(value, lo, hi, digits: int = 3) -> str:
 
 
 def table2(response: pd.DataFrame, split: str = EV.SPLIT_TEST) -> pd.DataFrame:
-    """Paper Table 2 rows of one split (model and ego-kinematics baselines, both label offsets)."""
+    """Paper Table 2 rows of one split (model and ego-kinematics baselines, both label offsets), with the
+    session-bootstrap interval where the table has one."""
     if response is None or response.empty:
         return pd.DataFrame()
     sub = response[response[EV.COL_SPLIT] == split]
@@ -51,7 +52,7 @@ def table2(response: pd.DataFrame, split: str = EV.SPLIT_TEST) -> pd.DataFrame:
         rows.append({"method": d[EV.COL_METHOD], "label": "t" if d[EV.COL_LABEL_OFFSET] == 0 else
                      f"t+{d[EV.COL_LABEL_OFFSET]}", "n": int(d[EV.COL_WINDOWS])
                      if np.isfinite(d[EV.COL_WINDOWS]) else 0,
-                     **{label: num(d[c]) for c, label in cols}})
+                     **{label: with_interval(d[c], d.get(c + EV.LO), d.get(c + EV.HI)) for c, label in cols}})
     return pd.DataFrame(rows)
 
 

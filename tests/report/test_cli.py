@@ -31,9 +31,68 @@ def test_every_ablation_builds_a_valid_model_config(name):
     if name == "ego_stuff_only":
         assert not cfg.graph_thing and cfg.graph_stuff
     if name == "no_spatial":
-        assert not cfg.use_spatial and cfg.variant == "droid"
+        assert not cfg.use_spatial and cfg.variant == "gcn_trn"
+    # Table 3's reference row is Table 2 row 7: only the full model trains with augmentation
+    assert params["augment"] is (name == "droid")
 
 
 def test_unknown_ablation_is_a_clear_error(tmp_path):
     with pytest.raises(click.BadParameter, match="unknown ablation"):
         run_ablations({}, str(tmp_path), ["gcn", "nope"], str(tmp_path / "out"))
+
+
+def _result(name, variant, macc_by_method, perplexity=0.5):
+    """An AblationResult with Table 4 rows: method -> {scenario: (macc, lo, hi, n)}."""
+    import numpy as np
+    import pandas as pd
+
+    from schemas import evaluation as EV
+    from stages.report.ablations import AblationResult
+    rows = []
+    for method, cells in macc_by_method.items():
+        for scenario, (m, lo, hi, n) in cells.items():
+            rows.append({EV.COL_METHOD: method, EV.COL_SCENARIO: scenario, EV.COL_WINDOWS: n,
+                         EV.COL_ACC_50: m + 0.1, EV.COL_ACC_50 + EV.LO: np.nan, EV.COL_ACC_50 + EV.HI: np.nan,
+                         EV.COL_ACC_75: m, EV.COL_ACC_75 + EV.LO: lo, EV.COL_ACC_75 + EV.HI: hi,
+                         EV.COL_MACC: m, EV.COL_MACC + EV.LO: lo, EV.COL_MACC + EV.HI: hi})
+    response = {EV.COL_WINDOWS: 100, EV.COL_SESSIONS: 4, EV.COL_PERPLEXITY: perplexity,
+                EV.COL_PERPLEXITY + EV.LO: perplexity - 0.1, EV.COL_PERPLEXITY + EV.HI: perplexity + 0.1,
+                EV.COL_INTENTION_MAP: 0.3}
+    return AblationResult(name, variant, response, pd.DataFrame(rows), 10.0, 20.0)
+
+
+def test_paper_tables_rows_cells_and_slashes():
+    from stages.report.ablations import paper_tables, tables_text
+    all_ = "all"
+    results = {
+        "i3d_lstm": _result("i3d_lstm", "i3d_lstm", {"causation": {all_: (0.2, 0.1, 0.3, 50)}}, 0.9),
+        "gcn_trn": _result("gcn_trn", "gcn_trn", {"causation": {all_: (0.3, 0.2, 0.4, 50)}}, 0.7),
+        "droid": _result("droid", "droid", {"causation": {all_: (0.4, 0.3, 0.5, 50), "congestion": (0.5, 0.4, 0.6, 9)},
+                                            "correlation": {all_: (0.35, 0.25, 0.45, 50)},
+                                            "random": {all_: (0.1, 0.05, 0.15, 50), "congestion": (0.2, 0.1, 0.3, 0)}},
+                         0.4),
+        "pixel_attention": _result("pixel_attention", "pixel_attention",
+                                   {"pixel_attention": {all_: (0.25, 0.2, 0.3, 50)}}),
+    }
+    t = paper_tables(results)
+    assert list(t[2]["model"]) == ["1. I3D + LSTM", "3. Pixel-level Attention", "7. GCN + TRN Head",
+                                   "8. GCN + TRN Head + Data Augmentation"]
+    assert list(t[2]["intention mAP"]) == ["/", "/", "0.300", "0.300"]      # heads with intention: TRN only here
+    assert t[2]["perplexity"].iloc[0] == "0.900 [0.800, 1.000]"
+    # Table 3: gcn_trn is the reference of three groups; droid the augmentation row
+    assert list(t[3]["model"]) == ["TRN Head", "Ego-Thing Graph + Ego-Stuff Graph", "Appearance + Spatial Relation",
+                                   "Without Augmentation", "With Augmentation"]
+    t4 = t[4].set_index("model")
+    assert list(t4.index) == ["Random Selection", "Pixel-level Attention", "GCN + TRN Head",
+                              "GCN + TRN Head + Data Augmentation"]
+    assert t4.loc["GCN + TRN Head + Data Augmentation", "all mAcc"] == "0.400 [0.300, 0.500]"
+    assert t4.loc["GCN + TRN Head + Data Augmentation", "congestion mAcc"] == "0.500 [0.400, 0.600]"
+    assert t4.loc["Random Selection", "run"] == "droid" and t4.loc["Random Selection", "congestion mAcc"] == "—"
+    assert t4.loc["GCN + TRN Head", "crossing pedestrian mAcc"] == "—"       # no row for that scenario
+    t5 = t[5]
+    assert list(zip(t5["model"], t5["augmentation"], t5["causal inference"])) == [
+        ("I3D + LSTM", "no", "yes"), ("GCN + TRN Head", "no", "yes"), ("GCN + TRN Head", "yes", "no"),
+        ("GCN + TRN Head", "yes", "yes")]
+    assert t5["congestion mAcc"].iloc[3] == "0.500 [0.400, 0.600]" and t5["congestion Acc0.5"].iloc[3] == "0.600"
+    text = tables_text(t)
+    assert "Table 5" in text and "Pixel-level Attention" in text

@@ -289,7 +289,6 @@ def test_trn_decoder_is_supervised_by_the_next_frames_labels():
     """future_cross_entropy = CE over the known (t, j) targets only, and its gradient reaches the
     decoder's classifier (unsupervised before: the response loss alone trains it only through
     the future gate)."""
-    from stages.driver_model import ModelConfig, build_model
     from stages.training.loop import future_cross_entropy
     logits = torch.randn(2, 4, 3, 2)
     target = torch.full((2, 4, 3), -1, dtype=torch.int64)
