@@ -33,7 +33,7 @@ from schemas import evaluation as EV  # noqa: E402
 from schemas import labels as LS  # noqa: E402
 from schemas import scores as SC  # noqa: E402
 from stages.evaluate import load_label_tables  # noqa: E402
-from stages.report.cli import main_rows, merge_train_params  # noqa: E402
+from stages.report.ablations import main_rows, merge_train_params  # noqa: E402
 
 
 def held_out_stop_share(project: Project, split: str) -> float:

@@ -272,7 +272,20 @@ def table5(results: Mapping[str, AblationResult]) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def with_aliases(results: Mapping[str, AblationResult]) -> dict[str, AblationResult]:
+    """``results`` plus every ablation with the same train overrides as one that ran (``no_augmentation``
+    is ``gcn_trn``'s training: one run fills both names' rows)."""
+    out = dict(results)
+    for name, overrides in ABLATIONS.items():
+        if name not in out:
+            same = [n for n in results if ABLATIONS.get(n) == overrides]
+            if same:
+                out[name] = results[same[0]]
+    return out
+
+
 def paper_tables(results: Mapping[str, AblationResult]) -> dict[int, pd.DataFrame]:
+    results = with_aliases(results)
     return {2: table2(results), 3: table3(results), 4: table4(results), 5: table5(results)}
 
 

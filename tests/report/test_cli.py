@@ -96,3 +96,10 @@ def test_paper_tables_rows_cells_and_slashes():
     assert t5["congestion mAcc"].iloc[3] == "0.500 [0.400, 0.600]" and t5["congestion Acc0.5"].iloc[3] == "0.600"
     text = tables_text(t)
     assert "Table 5" in text and "Pixel-level Attention" in text
+
+
+def test_an_alias_run_fills_the_rows_of_its_twin():
+    from stages.report.ablations import paper_tables
+    t = paper_tables({"no_augmentation": _result("no_augmentation", "gcn_trn", {}, 0.7)})
+    assert list(t[2]["model"]) == ["7. GCN + TRN Head"]
+    assert "Without Augmentation" in list(t[3]["model"]) and "TRN Head" in list(t[3]["model"])
