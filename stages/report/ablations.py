@@ -64,6 +64,11 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "no_augmentation": {"variant": "gcn_trn", **NO_AUG},   # = gcn_trn: the same training
 }
 
+# what every ablation scores: Tables 2-5 read the Test1 predictions and the test2 / test2_mid
+# interventions, not the dense set, the frame-level windows or the placebos (about a third of
+# the scoring cost on the benchmark catalog); `catalog_scoring=True` keeps the catalog's params
+ABLATION_SCORE_PARAMS = {"windows": "test2", "frame_stride": 0, "placebo": False}
+
 TABLE2_ROWS = (("1. I3D + LSTM", "i3d_lstm"), ("2. I3D + LSTM + Multi-head", "i3d_lstm_multihead"),
                ("3. Pixel-level Attention", "pixel_attention"), ("4. Object-level Attention", "object_attention"),
                ("5. GCN", "gcn"), ("6. GCN + Multi-head", "gcn_multihead"), ("7. GCN + TRN Head", "gcn_trn"),
@@ -112,13 +117,14 @@ class AblationResult:
     score_seconds: float
 
 
-def merge_train_params(raw: Mapping, overrides: Mapping[str, Any]) -> dict:
-    """A deep copy of catalog `raw` with `overrides` merged into train.params (model_overrides merged key by key)."""
+def merge_train_params(raw: Mapping, overrides: Mapping[str, Any], stage: str = "train") -> dict:
+    """A deep copy of catalog `raw` with `overrides` merged into {stage}.params (model_overrides merged
+    key by key)."""
     raw = copy.deepcopy(dict(raw))
     stages = raw.setdefault("stages", {}) or {}
     raw["stages"] = stages
-    train = stages.setdefault("train", {}) or {}
-    stages["train"] = train
+    train = stages.setdefault(stage, {}) or {}
+    stages[stage] = train
     params = dict(train.get("params") or {})
     for key, value in overrides.items():
         if key == "model_overrides":
@@ -304,8 +310,10 @@ def tables_text(tables: Mapping[int, pd.DataFrame]) -> str:
 
 
 def run_ablations(raw: Mapping, base_dir: str, names: Sequence[str], out_dir: str, scheduler: str = "sync",
-                  echo=print) -> pd.DataFrame:
-    """Train + score + evaluate each named ablation; write ABLATION_TABLE and Tables 2-5 under out_dir."""
+                  echo=print, catalog_scoring: bool = False) -> pd.DataFrame:
+    """Train + score + evaluate each named ablation; write ABLATION_TABLE and Tables 2-5 under out_dir.
+
+    Scoring uses ABLATION_SCORE_PARAMS over the catalog's unless ``catalog_scoring``."""
     import pandas as pd
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -319,7 +327,10 @@ def run_ablations(raw: Mapping, base_dir: str, names: Sequence[str], out_dir: st
     rows = []
     for name in names:
         overrides = ABLATIONS[name]
-        project = Project.from_dict(merge_train_params(raw, overrides), base_dir=base_dir)
+        catalog = merge_train_params(raw, overrides)
+        if not catalog_scoring:
+            catalog = merge_train_params(catalog, ABLATION_SCORE_PARAMS, stage="score")
+        project = Project.from_dict(catalog, base_dir=base_dir)
         echo(f"[ablate] {name}: train params {json.dumps(overrides, sort_keys=True)}")
         report = project.run(until="evaluate", scheduler=scheduler)
         if not report.ok:

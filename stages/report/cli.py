@@ -66,7 +66,11 @@ def report_command(catalog_path: str, out_dir: str, samples: int) -> None:
               help="Ablations to run (repeatable; default all).")
 @click.option("--out", "out_dir", default="ablation", show_default=True, help="Directory for the table.")
 @click.option("--scheduler", default="sync", show_default=True, help="sync | local | tcp://host:port")
-def ablate_command(catalog_path: str, variants: tuple[str, ...], out_dir: str, scheduler: str) -> None:
+@click.option("--catalog-scoring", is_flag=True,
+              help="Score with the catalog's score params (default: test2 windows only, no placebos, no "
+                   "frame-level windows: what Tables 2-5 read).")
+def ablate_command(catalog_path: str, variants: tuple[str, ...], out_dir: str, scheduler: str,
+                   catalog_scoring: bool) -> None:
     """Train, score and evaluate the paper's ablation variants; write one table."""
     import pandas as pd
 
@@ -74,7 +78,7 @@ def ablate_command(catalog_path: str, variants: tuple[str, ...], out_dir: str, s
 
     project = Project.load(catalog_path)
     table = run_ablations(project.catalog.raw, project.catalog.base_dir, list(variants) or list(ABLATIONS), out_dir,
-                          scheduler, echo=click.echo)
+                          scheduler, echo=click.echo, catalog_scoring=catalog_scoring)
     with pd.option_context("display.max_columns", None, "display.width", 200, "display.precision", 3):
         click.echo(table.drop(columns=["train_overrides"]).to_string(index=False))
     with open(os.path.join(out_dir, TEXT_FILE), encoding="utf-8") as f:

@@ -103,3 +103,12 @@ def test_an_alias_run_fills_the_rows_of_its_twin():
     t = paper_tables({"no_augmentation": _result("no_augmentation", "gcn_trn", {}, 0.7)})
     assert list(t[2]["model"]) == ["7. GCN + TRN Head"]
     assert "Without Augmentation" in list(t[3]["model"]) and "TRN Head" in list(t[3]["model"])
+
+
+def test_ablation_scoring_params_leave_the_catalog_untouched():
+    from stages.report.ablations import ABLATION_SCORE_PARAMS
+    raw = {"stages": {"score": {"device": "cpu", "params": {"windows": "test2_dense", "frame_stride": 9}}}}
+    merged = merge_train_params(raw, ABLATION_SCORE_PARAMS, stage="score")
+    assert merged["stages"]["score"] == {"device": "cpu", "params": {"windows": "test2", "frame_stride": 0,
+                                                                     "placebo": False}}
+    assert raw["stages"]["score"]["params"] == {"windows": "test2_dense", "frame_stride": 9}
