@@ -182,3 +182,6 @@ FRAME_LEVEL_COLUMNS = (COL_VARIANT, COL_SPLIT, COL_RULE, COL_WINDOWS, COL_STOP_F
 # of each method as columns "<method>/<scenario>/macc", on split test, set test2, all frames)
 ABLATION_TABLE = "ablation"
 COL_ABLATION = "ablation"
+COL_TRAIN_OVERRIDES = "train_overrides"   # JSON of the train params the ablation sets
+COL_TRAIN_SECONDS = "train_seconds"       # the train task's wall time
+COL_SCORE_SECONDS = "score_seconds"       # the score tasks' wall times summed over clips

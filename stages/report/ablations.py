@@ -163,7 +163,8 @@ def collect(name: str, project) -> AblationResult:
 
 def ablation_row(result: AblationResult, overrides: Mapping) -> dict:
     """One row of ABLATION_TABLE: the response metrics, causation and correlation mAcc per scenario, cost."""
-    row: dict[str, Any] = {EV.COL_ABLATION: result.name, "train_overrides": json.dumps(dict(overrides), sort_keys=True),
+    row: dict[str, Any] = {EV.COL_ABLATION: result.name,
+                           EV.COL_TRAIN_OVERRIDES: json.dumps(dict(overrides), sort_keys=True),
                            EV.COL_VARIANT: result.variant}
     for col in (EV.COL_WINDOWS, EV.COL_PERPLEXITY, EV.COL_MACRO_ACCURACY, EV.COL_MICRO_ACCURACY,
                 EV.COL_RESPONSE_MAP, EV.COL_INTENTION_MAP):
@@ -177,7 +178,7 @@ def ablation_row(result: AblationResult, overrides: Mapping) -> dict:
         if droid is not None and (method, EV.SCENARIO_ALL) in droid.index:
             row[f"{method}/{EV.SCENARIO_ALL}/{EV.COL_ACC_50}"] = float(droid.loc[(method, EV.SCENARIO_ALL),
                                                                                EV.COL_ACC_50])
-    row["train_seconds"], row["score_seconds"] = result.train_seconds, result.score_seconds
+    row[EV.COL_TRAIN_SECONDS], row[EV.COL_SCORE_SECONDS] = result.train_seconds, result.score_seconds
     return row
 
 

@@ -80,7 +80,7 @@ def ablate_command(catalog_path: str, variants: tuple[str, ...], out_dir: str, s
     table = run_ablations(project.catalog.raw, project.catalog.base_dir, list(variants) or list(ABLATIONS), out_dir,
                           scheduler, echo=click.echo, catalog_scoring=catalog_scoring)
     with pd.option_context("display.max_columns", None, "display.width", 200, "display.precision", 3):
-        click.echo(table.drop(columns=["train_overrides"]).to_string(index=False))
+        click.echo(table.drop(columns=[EV.COL_TRAIN_OVERRIDES]).to_string(index=False))
     with open(os.path.join(out_dir, TEXT_FILE), encoding="utf-8") as f:
         click.echo(f.read())
     click.echo(f"table: {os.path.abspath(os.path.join(out_dir, EV.ABLATION_TABLE + '.parquet'))}")

@@ -354,7 +354,7 @@ def test_e2e_ablate_trains_and_evaluates_variants_into_one_table(synth_e2e, tmp_
     assert (table[EV.COL_WINDOWS] > 0).all()
     assert table[f"{SC.METHOD_CAUSATION}/{EV.SCENARIO_ALL}/{EV.COL_MACC}"].notna().all()
     written = pq.read_table(tmp_path / f"{EV.ABLATION_TABLE}.parquet").to_pandas()
-    assert len(written) == 2 and (written["train_seconds"] > 0).all()
+    assert len(written) == 2 and (written[EV.COL_TRAIN_SECONDS] > 0).all()
     text = (tmp_path / "paper_tables.md").read_text()
     assert "1. I3D + LSTM" in text and "7. GCN + TRN Head" in text        # Table 2 rows of the two runs
     assert {c: r.fingerprint for c, r in project.readers("graphs").items()} == graphs_before
