@@ -77,6 +77,7 @@ def _tracklet_geometry(window: WindowBatch, track_ids: np.ndarray):
     tid = window.node_object[0].cpu().numpy()      # (T, N)
     valid = window.node_valid[0].cpu().numpy()       # (T, N)
     box = window.node_box[0].cpu().numpy()           # (T, N, 4)
+    objects = _object_arrays(window)   # converted once, not once per tracklet
     boxes = np.zeros((len(track_ids), 4), np.float32)
     last = np.zeros(len(track_ids), np.int32)
     count = np.zeros(len(track_ids), np.int16)
@@ -85,7 +86,7 @@ def _tracklet_geometry(window: WindowBatch, track_ids: np.ndarray):
         t_idx, n_idx = np.nonzero((tid == k) & valid)
         j = int(np.argmax(t_idx))  # latest frame; a tracklet occupies one slot per frame
         boxes[i], last[i], count[i] = box[t_idx[j], n_idx[j]], t_idx[j], len(t_idx)
-        b = tracklet_boxes(window, int(k))
+        b = _object_boxes(tid, valid, box, objects, int(k))
         b = b[np.isfinite(b).all(axis=1)]
         area[i] = float(np.sum(np.clip(b[:, 2] - b[:, 0], 0, None) * np.clip(b[:, 3] - b[:, 1], 0, None)))
     return boxes, last, count, area, tid, valid
@@ -94,13 +95,21 @@ def _tracklet_geometry(window: WindowBatch, track_ids: np.ndarray):
 def tracklet_boxes(window: WindowBatch, track_id: int) -> np.ndarray:
     """(T, 4) float32 box of one object per frame of a B=1 window (its node box, else its first
     object box: the frames where it is tracked but not among the top-K nodes), NaN where absent."""
-    tid = window.node_object[0].cpu().numpy()
-    valid = window.node_valid[0].cpu().numpy()
-    box = window.node_box[0].cpu().numpy()
+    return _object_boxes(window.node_object[0].cpu().numpy(), window.node_valid[0].cpu().numpy(),
+                         window.node_box[0].cpu().numpy(), _object_arrays(window), track_id)
+
+
+def _object_arrays(window: WindowBatch):
+    """(object ids (T, M), object boxes (T, M, 4)) of a B=1 window as numpy, or None."""
+    if window.object_id is None:
+        return None
+    return window.object_id[0].cpu().numpy(), window.object_box[0].cpu().numpy()
+
+
+def _object_boxes(tid, valid, box, objects, track_id: int) -> np.ndarray:
     out = np.full((tid.shape[0], 4), np.nan, np.float32)
-    if window.object_id is not None:
-        oid = window.object_id[0].cpu().numpy()
-        obox = window.object_box[0].cpu().numpy()
+    if objects is not None:
+        oid, obox = objects
         o_t, o_m = np.nonzero(oid == track_id)
         out[o_t[::-1]] = obox[o_t[::-1], o_m[::-1]]   # reversed: the first box of a frame is written last
     t_idx, n_idx = np.nonzero((tid == track_id) & valid)
