@@ -25,14 +25,15 @@ Group attrs: ATTR_* below.
 Objects: the unit of an intervention.  An object is one or more tracklets (its
 fragments); removing it removes, in every frame of the window, every box of every
 fragment (OBJECT_BOX where OBJECT_ID matches, so also the frames in which it is not
-among the top-K nodes) and every valid node whose NODE_OBJECT_ID matches.  Until
-tracks carry a stitched identity (an ``object_id`` column in the tracks table),
-each tracklet is its own object: OBJECT_ID = OBJECT_TRACK_ID and NODE_OBJECT_ID =
-NODE_TRACK_ID.  risk_scores rows are per object (its id in ``track_id``).
+among the top-K nodes) and every valid node whose NODE_OBJECT_ID matches.  The
+object ids are the tracks table's ``object_id`` (offline stitching, schemas/tracks.py);
+with stitching off each tracklet is its own object (OBJECT_ID = OBJECT_TRACK_ID).
+risk_scores rows are per object (its id in ``track_id``, its fragments in the window
+in ``fragments``).
 """
 from __future__ import annotations
 
-SCHEMA_VERSION = "2"   # 2: object arrays
+SCHEMA_VERSION = "3"   # 2: object arrays; 3: object ids from stitched tracks
 
 NODE_TRACK_ID = "node_track_id"
 NODE_VALID = "node_valid"

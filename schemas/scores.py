@@ -48,7 +48,9 @@ Extras:
   candidate bool, go_placebo float32 (P(go) with the placebo removed; NaN for
   non-candidates and where none could be placed), placebo_clear bool (the
   placebo overlapped no detected object), attention_last float32, distance
-  float32 (m if depth is metric; NaN if unknown), hole_area float32.
+  float32 (m if depth is metric; NaN if unknown), hole_area float32, fragments
+  int16 (the object's tracklets, after offline stitching, that have a box in the
+  window; 1 when each tracklet is its own object).
 
 Schema metadata: SCHEMA_VERSION and the model fingerprint.
 
@@ -62,7 +64,7 @@ from __future__ import annotations
 
 import pyarrow as pa
 
-SCHEMA_VERSION = "2"
+SCHEMA_VERSION = "3"  # 3: fragments
 
 RISK_SCORES_TABLE = "risk_scores"
 PREDICTIONS_TABLE = "predictions"
@@ -98,6 +100,7 @@ COL_PLACEBO_CLEAR = "placebo_clear"
 COL_ATTENTION_LAST = "attention_last"
 COL_DISTANCE = "distance"
 COL_HOLE_AREA = "hole_area"
+COL_FRAGMENTS = "fragments"
 
 METHOD_CAUSATION = "causation"
 METHOD_CAUSATION_PLACEBO = "causation_placebo"
@@ -152,6 +155,7 @@ RISK_SCORES_FIELDS = (
     pa.field(COL_ATTENTION_LAST, pa.float32()),
     pa.field(COL_DISTANCE, pa.float32()),
     pa.field(COL_HOLE_AREA, pa.float32()),
+    pa.field(COL_FRAGMENTS, pa.int16()),
 )
 RISK_SCORES_COLUMNS = tuple(f.name for f in RISK_SCORES_FIELDS)
 

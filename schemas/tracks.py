@@ -2,7 +2,8 @@
 
 Coordinates are perception pixels (the `frames` artifact's RGB_PERCEPTION,
 attr ATTR_PERCEPTION_SIZE); ``frame`` is the sampled index within the clip
-(frames.COL_SAMPLED_IDX), so tracking runs at the sampled rate (3 fps default).
+(frames.COL_SAMPLED_IDX) at every tracking rate: with a higher rate (the
+tracks param ``track_fps``) only the model's frames are written.
 
 TRACKS_TABLE, one row per (frame, track) where a track was matched to a
 detection in that frame.  The box is the *detection's* box, not the Kalman
@@ -13,8 +14,11 @@ offline, so we can back-fill); tracks that died tentative are dropped.
   (labelspace.THING_CLASSES), class_id int8, score float32, x1,y1,x2,y2 float32,
   instance_id int64 (sim: ground-truth instance of a true positive, -1 for a
   false positive or a real detector), confirmed bool (confirmed at this frame,
-  online), age int32 (frames since the track's first detection),
-  det_index int32 (row of the detection within its frame in DETECTIONS_TABLE)
+  online), age int32 (model frames since the track's first row),
+  det_index int32 (row of the detection within its frame in DETECTIONS_TABLE),
+  object_id int64 (the object the track is a fragment of after offline stitching,
+  0..n-1 per clip in order of first appearance; the tracks of one object never
+  share a frame; with stitching off every track is its own object)
 
 DETECTIONS_TABLE, every detection the detector returned (after score threshold
 and top-K), one row each:
@@ -30,7 +34,7 @@ from __future__ import annotations
 
 import pyarrow as pa
 
-SCHEMA_VERSION = "1"
+SCHEMA_VERSION = "2"
 
 TRACKS_TABLE = "tracks"
 DETECTIONS_TABLE = "detections"
@@ -49,6 +53,7 @@ COL_INSTANCE_ID = "instance_id"
 COL_CONFIRMED = "confirmed"
 COL_AGE = "age"
 COL_DET_INDEX = "det_index"
+COL_OBJECT_ID = "object_id"
 
 NO_INSTANCE = -1  # instance_id of a false positive / real detector
 NO_TRACK = -1  # track_id of a detection not in any written track
@@ -68,6 +73,7 @@ TRACKS_SCHEMA = pa.schema(
         (COL_CONFIRMED, pa.bool_()),
         (COL_AGE, pa.int32()),
         (COL_DET_INDEX, pa.int32()),
+        (COL_OBJECT_ID, pa.int64()),
     ]
 )
 
@@ -91,7 +97,9 @@ NUM_DETECTIONS = "num_detections"
 
 ATTR_PERCEPTION_SIZE = "perception_size"  # [W, H] of the boxes' pixel frame
 ATTR_SOURCE_SIZE = "source_size"  # [W, H]: scale boxes by source/perception for source px
-ATTR_FPS = "fps"  # tracking rate = the frames' sampling rate
+ATTR_FPS = "fps"  # the frames' sampling rate (the rate of the tables' frames)
+ATTR_TRACK_FPS = "track_fps"  # the rate Deep SORT ran at (fps, or fps * m with a tracking series)
+ATTR_STITCH = "stitch"  # stitching mode (motion / off / oracle_identity)
 ATTR_BACKEND = "backend"  # detection backend (sim / torchvision)
 ATTR_EMBEDDER = "embedder"  # appearance embedder (hist / cnn)
 ATTR_NUM_FRAMES = "num_frames"  # F of the frames artifact (frames with no rows exist)

@@ -40,6 +40,8 @@ class FramesParams:
     fps: float = 3.0  # sampling rate; must equal the source's sample_fps
     perception_size: tuple[int, int] = (640, 360)  # (W, H) bounding box, aspect kept
     model_size: tuple[int, int] = (224, 224)  # (W, H) exact
+    # also write the tracking series at about this rate (a whole multiple of fps; None = none)
+    track_fps: float | None = None
 
 
 INDEX_SCHEMA = pa.schema([
@@ -56,9 +58,9 @@ class _ChunkWriter:
     decode overlap on two cores; memory stays at two chunks per array.
     """
 
-    def __init__(self, array, n: int, h: int, w: int, pool):
-        self.array, self.n, self.pool = array, n, pool
-        self.bufs = [np.zeros((FS.WINDOW_CHUNK, h, w, 3), np.uint8) for _ in range(2)]  # 2 chunks
+    def __init__(self, array, n: int, h: int, w: int, pool, chunk: int = FS.WINDOW_CHUNK):
+        self.array, self.n, self.pool, self.size = array, n, pool, chunk
+        self.bufs = [np.zeros((chunk, h, w, 3), np.uint8) for _ in range(2)]  # 2 chunks
         self.pending = [None, None]  # future writing bufs[i]
         self.chunk = 0
 
@@ -67,17 +69,17 @@ class _ChunkWriter:
         return self.bufs[self.chunk % 2]
 
     def put(self, k: int, image: np.ndarray) -> None:
-        while k >= (self.chunk + 1) * FS.WINDOW_CHUNK:
+        while k >= (self.chunk + 1) * self.size:
             self.flush()
-        self.buf[k - self.chunk * FS.WINDOW_CHUNK] = image
+        self.buf[k - self.chunk * self.size] = image
 
     def _write(self, lo: int, hi: int, buf: np.ndarray) -> None:
         self.array[lo:hi] = buf[:hi - lo]
         buf[:] = 0  # undecoded frames of the next use stay zero
 
     def flush(self) -> None:
-        lo = self.chunk * FS.WINDOW_CHUNK
-        hi = min(lo + FS.WINDOW_CHUNK, self.n)
+        lo = self.chunk * self.size
+        hi = min(lo + self.size, self.n)
         i = self.chunk % 2
         if hi > lo:
             self.pending[i] = self.pool.submit(self._write, lo, hi, self.bufs[i])
@@ -88,11 +90,33 @@ class _ChunkWriter:
             self.pending[self.chunk % 2] = None
 
     def close(self) -> None:
-        while self.chunk * FS.WINDOW_CHUNK < self.n:
+        while self.chunk * self.size < self.n:
             self.flush()
         for f in self.pending:
             if f is not None:
                 f.result()
+
+
+TRACK_INDEX_SCHEMA = pa.schema([
+    (FS.COL_TRACK_IDX, pa.int32()), (FS.COL_SOURCE_FRAME, pa.int64()), (FS.COL_TIMESTAMP_MS, pa.int64()),
+    (FS.COL_SAMPLED_IDX, pa.int32()), (FS.COL_DECODED, pa.bool_()),
+], metadata={"schema_version": FS.SCHEMA_VERSION})
+
+
+def tracking_series(wanted: np.ndarray, times: np.ndarray, step: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(F',) source frames, (F',) ms and (F',) sampled index (NOT_SAMPLED between) of the tracking
+    series: the model frames with step - 1 frames spread evenly between each consecutive pair."""
+    wanted, times = np.asarray(wanted, np.int64), np.asarray(times, np.int64)
+    if step <= 1 or len(wanted) < 2:
+        return wanted, times, np.arange(len(wanted), dtype=np.int32)
+    j = np.arange(step) / step  # (m,) fractions of the way from a to b
+    a, b = wanted[:-1, None], wanted[1:, None]
+    ta, tb = times[:-1, None], times[1:, None]
+    frames = np.r_[np.rint(a + j * (b - a)).astype(np.int64).ravel(), wanted[-1:]]
+    ms = np.r_[np.rint(ta + j * (tb - ta)).astype(np.int64).ravel(), times[-1:]]
+    sampled = np.full(len(frames), FS.NOT_SAMPLED, np.int32)
+    sampled[::step] = np.arange(len(wanted), dtype=np.int32)
+    return frames, ms, sampled
 
 
 def run(ctx: StageContext) -> dict:
@@ -108,18 +132,34 @@ def run(ctx: StageContext) -> dict:
     mw, mh = (int(x) for x in p.model_size)
     rgb_p = ctx.out.create_array(FS.RGB_PERCEPTION, (n, ph, pw, 3), "uint8", (FS.WINDOW_CHUNK, ph, pw, 3))
     rgb_m = ctx.out.create_array(FS.RGB_MODEL, (n, mh, mw, 3), "uint8", (FS.WINDOW_CHUNK, mh, mw, 3))
+    step = FS.track_step(p.fps, p.track_fps)
+    series, series_ms, series_sampled = tracking_series(wanted, times, step)
+    n_series = len(series)
     decoded = np.zeros(n, bool)
+    series_decoded = np.zeros(n_series, bool)
     stats = V.DecodeStats()
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="frames-zarr") as pool:
         out_p, out_m = _ChunkWriter(rgb_p, n, ph, pw, pool), _ChunkWriter(rgb_m, n, mh, mw, pool)
-        for k, (img_p, img_m) in V.decode_sampled(video, wanted, [(pw, ph), (mw, mh)],
+        out_t = None
+        if step > 1:
+            chunk = FS.WINDOW_CHUNK * step
+            rgb_t = ctx.out.create_array(FS.RGB_TRACK, (n_series, ph, pw, 3), "uint8", (chunk, ph, pw, 3))
+            out_t = _ChunkWriter(rgb_t, n_series, ph, pw, pool, chunk)
+        # one decode pass over the tracking series (the model frames are every step-th of it)
+        for k, (img_p, img_m) in V.decode_sampled(video, series, [(pw, ph), (mw, mh)],
                                                   start_pts=meta.get("start_pts"),
                                                   pts_step=meta.get("pts_step"), stats=stats):
-            out_p.put(k, img_p)  # (ph, pw, 3) uint8
-            out_m.put(k, img_m)  # (mh, mw, 3) uint8
-            decoded[k] = True
+            series_decoded[k] = True
+            if out_t is not None:
+                out_t.put(k, img_p)  # (ph, pw, 3) uint8
+            if k % step == 0:
+                out_p.put(k // step, img_p)  # (ph, pw, 3) uint8
+                out_m.put(k // step, img_m)  # (mh, mw, 3) uint8
+                decoded[k // step] = True
         out_p.close()
         out_m.close()
+        if out_t is not None:
+            out_t.close()
     lost = int(n - decoded.sum())
     if n and not decoded.any():
         raise VideoError(f"{video}: clip {clip.clip_id}: none of its {n} sampled frames could be decoded"
@@ -148,7 +188,14 @@ def run(ctx: StageContext) -> dict:
         FS.COL_DECODED: pa.array(decoded),
     }, schema=INDEX_SCHEMA)
     ctx.out.write_table(FS.INDEX_TABLE, index, schema=INDEX_SCHEMA)
+    if step > 1:
+        ctx.out.write_table(FS.TRACK_INDEX_TABLE, pa.table({
+            FS.COL_TRACK_IDX: pa.array(np.arange(n_series, dtype=np.int32)),
+            FS.COL_SOURCE_FRAME: pa.array(series), FS.COL_TIMESTAMP_MS: pa.array(series_ms),
+            FS.COL_SAMPLED_IDX: pa.array(series_sampled), FS.COL_DECODED: pa.array(series_decoded),
+        }, schema=TRACK_INDEX_SCHEMA), schema=TRACK_INDEX_SCHEMA)
     ctx.out.set_attrs(**{
+        FS.ATTR_TRACK_STEP: step, FS.ATTR_TRACK_FPS: float(p.fps) * step,
         FS.ATTR_SOURCE_SIZE: [sw, sh], FS.ATTR_PERCEPTION_SIZE: [pw, ph], FS.ATTR_MODEL_SIZE: [mw, mh],
         FS.ATTR_FPS: float(p.fps), FS.ATTR_LOST_FRAMES: lost, FS.ATTR_SOURCE_FPS: float(meta["source_fps"]),
         FS.ATTR_TRUNCATED_FRAMES: truncated, FS.ATTR_CORRUPT_PACKETS: int(stats.corrupt_packets),

@@ -97,6 +97,14 @@ def object_slots(frame: np.ndarray, track_id: np.ndarray, score: np.ndarray, box
     return tids, boxes
 
 
+def _objects_of(track_ids: np.ndarray, object_of_track: dict) -> np.ndarray:
+    """Object id of each track id of an array; padding (negative ids) is kept as it is."""
+    out = track_ids.copy()
+    real = track_ids >= 0
+    out[real] = [object_of_track[int(t)] for t in track_ids[real]]
+    return out
+
+
 def adjacency(pos: np.ndarray, valid: np.ndarray, mu: float) -> np.ndarray:
     """(F, N, N) uint8 spatial indicator from positions (F, N, 3) and validity (F, N).
 
@@ -139,8 +147,11 @@ def run(ctx: StageContext) -> dict:
     # Thing rows come from unproject (one per tracks row, with 3D position); the
     # tracks table is an input so that node boxes are the tracker's own boxes.
     things = un.table(U.THINGS_TABLE).to_pandas()
-    tracks = ctx.inputs["tracks"].table(T.TRACKS_TABLE, columns=[T.COL_FRAME, T.COL_TRACK_ID, *T.BOX_COLUMNS])
+    tracks = ctx.inputs["tracks"].table(T.TRACKS_TABLE, columns=[T.COL_FRAME, T.COL_TRACK_ID, T.COL_OBJECT_ID,
+                                                                 *T.BOX_COLUMNS])
     tracks = tracks.to_pandas().rename(columns={T.COL_FRAME: U.COL_FRAME, T.COL_TRACK_ID: U.COL_TRACK_ID})
+    # the object (stitched tracklets) of each track: the unit an intervention removes
+    object_of_track = dict(zip(tracks[U.COL_TRACK_ID].to_numpy(np.int64), tracks[T.COL_OBJECT_ID].to_numpy(np.int64)))
     try:
         things = things.merge(tracks, on=[U.COL_FRAME, U.COL_TRACK_ID], how="left", validate="one_to_one")
     except pd.errors.MergeError:
@@ -187,8 +198,9 @@ def run(ctx: StageContext) -> dict:
         node_pos[:, 1:] = np.where(filled[..., None], pos[rows], 0.0)  # NaN: detected, depth invalid
     thing_adj = adjacency(node_pos, node_valid, mu_t)  # (F, N, N)
     object_tid, object_box = object_slots(frame, tid, score, box, n)
-    # one tracklet = one object until tracks carry a stitched identity (schemas/graphs.py, "Objects")
-    object_id, node_object_id = object_tid, node_tid
+    object_id = _objects_of(object_tid, object_of_track)
+    node_object_id = node_tid.copy()
+    node_object_id[:, 1:] = _objects_of(node_tid[:, 1:], object_of_track)
 
     stuff_present = np.asarray(un.array(U.STUFF_PRESENT)[:], dtype=np.uint8)
     stuff_dist = np.asarray(un.array(U.STUFF_DIST)[:], dtype=np.float32)

@@ -202,6 +202,8 @@ def run(ctx: StageContext) -> dict:
     graph_arrs = {name: np.asarray(graphs.array(name)[:]) for name in GRAPH_ARRAYS}
     graph_arrs.update({name: np.asarray(arr[:]) for name, arr in
                        optional_object_arrays(graphs, f"clip {clip.clip_id}").items()})
+    fragment_arrs = ({name: np.asarray(graphs.array(name)[:]) for name in (GR.OBJECT_ID, GR.OBJECT_TRACK_ID)}
+                     if GR.OBJECT_ID in graph_arrs and graphs.exists(GR.OBJECT_TRACK_ID) else {})
     if node_tid.shape[0] < int(np.max(cols[LB.COL_WINDOW_END_IDX], initial=-1)) + 1:
         raise ValueError(f"score: clip {clip.clip_id}: graphs has {node_tid.shape[0]} frames but a window "
                          f"ends at sampled idx {int(np.max(cols[LB.COL_WINDOW_END_IDX]))}")
@@ -233,8 +235,9 @@ def run(ctx: StageContext) -> dict:
                                           placebo=params.placebo, seed=window_seed(clip.clip_id, end_frame))
             end_idx = int(cols[LB.COL_WINDOW_END_IDX][i])
             classes, distance = _node_facts(end_idx, T, scores, node_tid, node_class, node_pos)
+            fragments = fragments_in_window(fragment_arrs, end_idx, T, scores.track_ids)
             _append_risk(risk_rows, cols, i, scores, classes, distance, scale, end_idx, T, fingerprint, version,
-                         clip.clip_id, extra)
+                         clip.clip_id, extra, fragments)
             n_scored += 1
 
     ctx.out.write_table(SC.RISK_SCORES_TABLE, pa.table(risk_rows, schema=SC.risk_scores_schema(fingerprint)))
@@ -302,11 +305,25 @@ def method_scores(clip_id: str, end_frame: int, scores: WindowScores, boxes_sour
     }
 
 
+def fragments_in_window(graph_arrs: dict, end_idx: int, T: int, object_ids: np.ndarray) -> np.ndarray:
+    """(N,) int16 tracklets of each object with a box in the T frames ending at end_idx.
+
+    graph_arrs: OBJECT_ID and OBJECT_TRACK_ID (F, M) of the clip, or {} (each tracklet its own object)."""
+    if GR.OBJECT_ID not in graph_arrs:
+        return np.ones(len(object_ids), np.int16)
+    lo = end_idx - T + 1
+    oid = graph_arrs[GR.OBJECT_ID][max(lo, 0):end_idx + 1].ravel()
+    tid = graph_arrs[GR.OBJECT_TRACK_ID][max(lo, 0):end_idx + 1].ravel()
+    return np.array([max(1, len(np.unique(tid[oid == o]))) for o in np.asarray(object_ids)], np.int16)
+
+
 def _append_risk(rows, cols, i, scores: WindowScores, classes, distance, scale, end_idx, T, fingerprint,
-                 version, clip_id, extra: ExtraMethods | None = None) -> None:
+                 version, clip_id, extra: ExtraMethods | None = None, fragments: np.ndarray | None = None) -> None:
     n = len(scores.track_ids)
     if n == 0:
         return
+    if fragments is None:
+        fragments = np.ones(n, np.int16)
     boxes = scores.box_model * scale                                       # (n, 4) source px
     gt = np.array([cols[c][i] for c in LB.RISK_BOX], np.float64)          # (4,) source px, NaN if none
     gt_iou = box_iou(boxes, gt[None])[:, 0] if np.all(np.isfinite(gt)) else np.full(n, np.nan)
@@ -328,7 +345,7 @@ def _append_risk(rows, cols, i, scores: WindowScores, classes, distance, scale, 
         SC.COL_LAST_FRAME_IDX: end_idx - T + 1 + scores.last_frame.astype(np.int64),
         SC.COL_GT_IOU: gt_iou, SC.COL_CANDIDATE: scores.candidate, SC.COL_GO_PLACEBO: scores.go_placebo,
         SC.COL_PLACEBO_CLEAR: scores.placebo_clear, SC.COL_ATTENTION_LAST: scores.attention_last,
-        SC.COL_DISTANCE: distance, SC.COL_HOLE_AREA: scores.hole_area,
+        SC.COL_DISTANCE: distance, SC.COL_HOLE_AREA: scores.hole_area, SC.COL_FRAGMENTS: fragments,
     }
     box_frames = end_idx - T + 1 + scores.last_frame.astype(np.int64)
     for method, value in method_scores(clip_id, end_frame, scores, boxes, distance, extra, box_frames).items():

@@ -9,6 +9,17 @@ perception px, passed through a seeded detector model:
       p = p_max * clip((visible - min_visible) / (1 - min_visible), 0, 1)
             / (1 + (depth / range_half_m)^2),
     zero below ``min_height_px``: misses grow with occlusion and distance;
+  - misses persist over time (``miss_correlation_s``): object i is detected at
+    time t when Phi(z_i(t)) < p, where z_i is a stationary Gaussian process of
+    unit variance with correlation exp(-|dt| / miss_correlation_s), one per
+    (clip, instance), built from 64 random Fourier features (frequencies drawn
+    from the Cauchy spectrum of that kernel, so z_i is approximately Gaussian
+    and Phi(z_i) approximately uniform).  The per-frame hit rate is still p;
+    only the timing of the misses changes: a missed object tends to stay
+    missed for a while, as behind an occluder, instead of flickering
+    independently per frame, which would flatter tracking at a higher rate.
+    ``miss_correlation_s = 0`` gives the independent per-frame misses of
+    before (each frame's own uniform draw);
   - the detected box is jittered: center by N(0, s*w), N(0, s*h) and log size
     by N(0, s) with s = jitter + jitter_per_m * depth;
   - false positives arrive as Poisson(fp_rate) per frame with random boxes;
@@ -89,6 +100,7 @@ class SimDetectorParams:
     jitter: float = 0.03  # relative box noise std at 0 m
     jitter_per_m: float = 0.001  # added per metre of depth (0.07 at 40 m)
     fp_rate: float = 0.3  # false positives per frame (Poisson mean)
+    miss_correlation_s: float = 1.0  # correlation time of an object's misses; 0 = independent per frame
     fp_classes: tuple[str, ...] = ("car", "person", "truck")
     tp_beta: tuple[float, float] = (6.0, 1.5)  # raw score distribution of true detections
     fp_beta: tuple[float, float] = (1.5, 4.0)  # ... and of false ones
@@ -96,6 +108,9 @@ class SimDetectorParams:
 
 # Typical box aspect w/h of a false positive by class (a car seen from behind, a standing person).
 _FP_ASPECT = {"car": 1.4, "person": 0.4, "bicycle": 0.7, "motorcycle": 0.7, "bus": 1.1, "train": 1.5, "truck": 1.2}
+
+
+_MISS_FEATURES = 64  # random Fourier features per instance's miss process
 
 
 def _beta_pdf(x: np.ndarray, a: float, b: float) -> np.ndarray:
@@ -121,9 +136,12 @@ class SimDetector:
         params: SimDetectorParams = SimDetectorParams(),
         score_threshold: float = 0.5,
         top_k: int = 50,
+        source_fps: float = 30.0,
     ) -> None:
         self.truth = truth
         self.clip_id = clip_id
+        self.source_fps = float(source_fps)
+        self._miss_processes: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.scale = np.array(
             [perception_size[0] / source_size[0], perception_size[1] / source_size[1]] * 2, dtype=float
         )  # (4,) source px -> perception px
@@ -151,7 +169,10 @@ class SimDetector:
         classes = [str(c) for c in gt["class"]] if n else []
         known = np.array([c in THING_INDEX for c in classes], dtype=bool)
         p_det = self.detection_probability(vis, depth, boxes[:, 3] - boxes[:, 1]) * known  # (n,)
-        hit = rng.random(n) < p_det
+        draw = rng.random(n)  # drawn in every mode so the rest of the frame's noise is mode-independent
+        if p.miss_correlation_s > 0 and n:
+            draw = self._miss_uniforms(gt["instance_id"].to_numpy(np.int64), source_frame / self.source_fps)
+        hit = draw < p_det
 
         # jitter the detected boxes: noise relative to box size, growing with depth
         s = p.jitter + p.jitter_per_m * depth
@@ -188,6 +209,27 @@ class SimDetector:
         inst = np.r_[tp_inst, np.full(n_fp, -1, np.int64)]
         ok = (all_boxes[:, 2] - all_boxes[:, 0] >= 1) & (all_boxes[:, 3] - all_boxes[:, 1] >= 1)
         return select(all_boxes[ok], scores[ok], cls[ok], inst[ok], self.score_threshold, self.top_k)
+
+    def _miss_uniforms(self, instance_ids: np.ndarray, t_s: float) -> np.ndarray:
+        """(n,) Phi(z_i(t)) in (0, 1) of each instance's miss process at time t_s (see module doc)."""
+        from scipy.special import ndtr
+
+        z = np.empty(len(instance_ids))
+        for j, iid in enumerate(instance_ids):
+            omega, phase = self._miss_process(int(iid))
+            z[j] = np.sqrt(2.0 / len(omega)) * np.cos(omega * t_s + phase).sum()
+        return ndtr(z)
+
+    def _miss_process(self, instance_id: int) -> tuple[np.ndarray, np.ndarray]:
+        """Frequencies (rad/s) and phases of one instance's random Fourier features, seeded per instance."""
+        cached = self._miss_processes.get(instance_id)
+        if cached is None:
+            rng = np.random.default_rng([self.params.seed, clip_seed(self.clip_id), 1, instance_id & 0xFFFFFFFF])
+            # exp(-|dt|/tau) has a Cauchy spectral density of scale 1/tau
+            omega = rng.standard_cauchy(_MISS_FEATURES) / self.params.miss_correlation_s
+            cached = (omega, rng.uniform(0, 2 * np.pi, _MISS_FEATURES))
+            self._miss_processes[instance_id] = cached
+        return cached
 
     def detection_probability(self, visible: np.ndarray, depth: np.ndarray, height_px: np.ndarray) -> np.ndarray:
         p = self.params

@@ -47,6 +47,27 @@ def test_frames_content_chunks_and_index(hdd_clips, tmp_path):
     assert attrs[FS.ATTR_LOST_FRAMES] == 0 and attrs[FS.ATTR_FPS] == 3.0
 
 
+def test_tracking_series_holds_the_model_frames_and_evenly_spread_frames_between(hdd_clips, tmp_path):
+    clip = [c for c in hdd_clips if c.session == SESSION_A][1]
+    summary, reader, _ = run_stage(FR.STAGE, clip, FR.FramesParams(track_fps=10), tmp_path / "out")
+    want = clip.meta["sampled_source_frames"]
+    n = len(want)
+    assert [read_number(x) for x in reader.array(FS.RGB_PERCEPTION)[:]] == want  # model frames unchanged
+    track = reader.array(FS.RGB_TRACK)
+    assert track.shape == (3 * (n - 1) + 1, 360, 640, 3)  # 10 fps / 3 fps -> 3 tracking frames per model frame
+    got = [read_number(x) for x in track[:]]
+    assert got[::3] == want
+    for k in range(n - 1):  # 30 fps source, model frames 10 apart: a, a + 3, a + 7, b
+        assert got[3 * k: 3 * k + 4] == [want[k], want[k] + 3, want[k] + 7, want[k + 1]]
+    index = reader.table(FS.TRACK_INDEX_TABLE).to_pydict()
+    assert index[FS.COL_SOURCE_FRAME] == got and all(index[FS.COL_DECODED])
+    assert index[FS.COL_SAMPLED_IDX][::3] == list(range(n)) and set(index[FS.COL_SAMPLED_IDX][1::3]) == {-1}
+    assert reader.attrs()[FS.ATTR_TRACK_STEP] == 3 and reader.attrs()[FS.ATTR_TRACK_FPS] == 9.0
+    # without track_fps there is no series
+    _, plain, _ = run_stage(FR.STAGE, clip, FR.FramesParams(), tmp_path / "plain")
+    assert not plain.exists(FS.RGB_TRACK) and plain.attrs()[FS.ATTR_TRACK_STEP] == 1
+
+
 def test_aspect_is_kept_when_it_differs(tmp_path):
     folder = tmp_path / "vids"
     folder.mkdir()

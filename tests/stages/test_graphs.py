@@ -42,8 +42,11 @@ def run_graphs(store, inputs, clip_id, **params):
     return store.reader("graphs", clip_id, "fp-graphs"), summary
 
 
-def build(tmp_path, kind=D.KIND_METRIC):
-    """25 detections in frame 0 (> K), none in frame 1, two in frame 2 (one without valid depth)."""
+def build(tmp_path, kind=D.KIND_METRIC, object_of=None):
+    """25 detections in frame 0 (> K), none in frame 1, two in frame 2 (one without valid depth).
+
+    object_of: {track id: object id} for the tracks table's object_id column (default: its own)."""
+    object_of = object_of or {}
     rng = np.random.default_rng(0)
     rows = []
     for i in range(25):
@@ -70,7 +73,7 @@ def build(tmp_path, kind=D.KIND_METRIC):
         tab = {c: [] for c in T.TRACKS_SCHEMA.names}
         for r in rows:
             vals = [r["frame"], r["track_id"], r["cls"], THING_CLASSES.index(r["cls"]), r["score"], *r["box"], -1,
-                    True, 0, 0]
+                    True, 0, 0, object_of.get(r["track_id"], r["track_id"])]
             for c, v in zip(T.TRACKS_SCHEMA.names, vals):
                 tab[c].append(v)
         w.write_table(T.TRACKS_TABLE, pa.table(tab, schema=T.TRACKS_SCHEMA), schema=T.TRACKS_SCHEMA)
@@ -439,6 +442,20 @@ def test_object_arrays_hold_every_tracked_box_also_beyond_top_k(tmp_path):
     # frame 1: nothing; frame 2: tracks 3 and 30 then padding
     assert (otid[1] == G.EMPTY_TRACK_ID).all()
     assert otid[2, :2].tolist() == [3, 30] and (otid[2, 2:] == G.EMPTY_TRACK_ID).all()
-    # one tracklet = one object until fragments are stitched
+    # no stitching in these tracks: one tracklet = one object
     np.testing.assert_array_equal(oid, otid)
     np.testing.assert_array_equal(np.asarray(g.array(G.NODE_OBJECT_ID)[:]), np.asarray(g.array(G.NODE_TRACK_ID)[:]))
+
+
+def test_object_ids_come_from_the_stitched_tracks(tmp_path):
+    """Tracks 30 and 7 are fragments of object 100: both map to it in the object and node arrays."""
+    store, inputs, rows, *_ = build(tmp_path, object_of={30: 100, 7: 100})
+    g, _ = run_graphs(store, inputs, "clip_stitched")
+    oid = np.asarray(g.array(G.OBJECT_ID)[:])
+    otid = np.asarray(g.array(G.OBJECT_TRACK_ID)[:])
+    expected = np.where(np.isin(otid, [30, 7]), 100, otid)
+    np.testing.assert_array_equal(oid, expected)
+    node_tid = np.asarray(g.array(G.NODE_TRACK_ID)[:])
+    node_oid = np.asarray(g.array(G.NODE_OBJECT_ID)[:])
+    np.testing.assert_array_equal(node_oid, np.where(np.isin(node_tid, [30, 7]), 100, node_tid))
+    assert node_oid[0, 0] == G.EGO_TRACK_ID and (oid[1] == G.EMPTY_TRACK_ID).all()

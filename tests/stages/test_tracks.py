@@ -111,6 +111,29 @@ def test_frames_then_tracks_through_project(project_dir):
 
 
 @pytest.mark.slow
+def test_tracking_at_a_higher_rate_through_project(project_dir):
+    torch.set_num_threads(1)
+    cat = catalog(project_dir, track_fps=10)
+    cat["store"] = str(project_dir / "store_rate")
+    project = Project.from_dict(cat, base_dir=project_dir)
+    report = project.run(only=("frames", "tracks"), scheduler="sync")
+    assert not report.ok  # the frames artifact has no tracking series yet: a clear error
+    (failure,) = [f for f in report.failures if f.get("stage") == "tracks"]
+    assert "track_fps" in str(failure) and "frames param" in str(failure)
+    cat["stages"]["frames"]["params"]["track_fps"] = 10
+    project = Project.from_dict(cat, base_dir=project_dir)
+    report = project.run(only=("frames", "tracks"), scheduler="sync")
+    assert report.ok, report.failures
+    (clip,) = project.clips()
+    reader = project.reader("tracks", clip.clip_id)
+    attrs = reader.attrs()
+    assert attrs[TS.ATTR_NUM_FRAMES] == 9 and attrs[TS.ATTR_TRACK_FPS] == 9.0
+    d, t = reader.table(TS.DETECTIONS_TABLE).to_pandas(), reader.table(TS.TRACKS_TABLE).to_pandas()
+    assert d[TS.COL_FRAME].between(0, 8).all() and t[TS.COL_FRAME].between(0, 8).all()
+    np.testing.assert_array_equal(reader.array(TS.NUM_DETECTIONS)[:], np.bincount(d[TS.COL_FRAME], minlength=9))
+
+
+@pytest.mark.slow
 def test_sim_backend_on_a_video_clip_fails_clearly(project_dir):
     project = Project.from_dict(catalog(project_dir, backend="sim"), base_dir=project_dir)
     report = project.run(only=("frames", "tracks"), scheduler="sync")

@@ -31,6 +31,18 @@ lives at that rate and detection at 30 fps would cost 10x.  One step is then
     0.9 (IoU >= 0.1) raised SynthHDD MOTA from 0.28 to 0.43 on the harder
     session, identity switches unchanged.  Class gating keeps it safe.
   - process noise: see kalman.KalmanParams.
+
+Other rates (`tracks` param ``track_fps``, see stages/tracks.py) take their
+defaults from :func:`rate_defaults`, which keeps the durations, not the step
+counts:
+  rate     max_age  n_init  max_iou_distance  std_weight_position  velocity
+  3 fps      6        2         0.9               0.2                0.1
+  9 fps     18        3         0.7               0.097              0.024
+  30 fps    60        3         0.7               0.05 (1/20)        0.00625 (1/160)
+max_age is 2 s of steps at every rate; n_init and max_iou_distance return to
+Deep SORT's values from 9 fps on (a box moves a third as far per step as at 3
+fps); the process noise weights are interpolated log-linearly in the rate
+between the 3 fps values above and Deep SORT's 30 fps ones (clamped outside).
 """
 from __future__ import annotations
 
@@ -57,6 +69,28 @@ class TrackerParams:
     def __post_init__(self) -> None:
         if self.max_age < 1 or self.n_init < 1 or self.nn_budget < 1:
             raise ValueError(f"tracker: max_age, n_init and nn_budget must be >= 1, got {self}")
+
+
+_RATE_LOW, _RATE_HIGH = 3.0, 30.0  # the two rates whose Kalman weights are known (module doc)
+_KALMAN_LOW = (0.2, 0.1)  # std_weight_position, std_weight_velocity picked at 3 fps
+_KALMAN_HIGH = (1.0 / 20, 1.0 / 160)  # Deep SORT's at 30 fps
+MAX_AGE_S = 2.0  # coasting time before a confirmed track is deleted, at every rate
+
+
+def rate_defaults(fps: float) -> dict:
+    """Tracker defaults for a tracking rate in frames per second (table in the module doc)."""
+    if not fps > 0:
+        raise ValueError(f"tracker: tracking rate must be > 0 fps, got {fps}")
+    u = float(np.clip(np.log(fps / _RATE_LOW) / np.log(_RATE_HIGH / _RATE_LOW), 0.0, 1.0))
+    wp, wv = (lo * (hi / lo) ** u for lo, hi in zip(_KALMAN_LOW, _KALMAN_HIGH))
+    slow = fps < 9.0 - 1e-9
+    return {
+        "max_age": max(1, int(round(MAX_AGE_S * fps))),
+        "n_init": 2 if slow else 3,
+        "max_iou_distance": 0.9 if slow else 0.7,
+        "std_weight_position": float(wp),
+        "std_weight_velocity": float(wv),
+    }
 
 
 @dataclass
