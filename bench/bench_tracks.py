@@ -1,8 +1,32 @@
-"""Throughput of the `tracks` stage core (detect + embed + Deep SORT), frames per second.
+"""The `tracks` stage: identity quality per tracking setting, and throughput.
 
-    .venv/bin/python bench/bench_tracks.py [--frames-sim 300] [--frames-tv 4] [--threads 2]
+    .venv/bin/python bench/bench_tracks.py identity [--catalog data_catalog.yaml] [--sessions N]
+    .venv/bin/python bench/bench_tracks.py throughput [--frames-sim 300] [--frames-tv 4] [--threads 2]
 
-`sim`: the sim detector over SynthHDD ground truth when ``stages.synth`` can
+`identity` (the default): on the catalog's SynthHDD sessions (the demo's by
+default; their `labels` must exist: `pipeline run --until labels`), every
+setting of tracking rate (the sampled 3 fps, or 9 fps = track_fps 10 with
+m = 3 tracking frames per model frame), sim misses (independent per frame, or
+correlated over 1 s: the default) and stitching (off, motion, and the
+oracle_identity upper bound) runs the real `track_clip` on frames rendered
+from the session's ground truth (SessionTruth.image; the pipeline reads the
+same renders through H.264, so appearance differs slightly), at the model's
+frames:
+  - MOTA, IDF1, HOTA (TrackEval, mean over sessions) and ID switches (sum) of
+    the objects against the true instances, where ground truth = the objects
+    the sim detector can see at all (detection probability > 0.3);
+  - false merges: stitched objects (two or more tracklets) whose tracklets'
+    majority true instances differ, as a share of stitched objects;
+  - over every Stop window with a known risk object (all splits: the dense
+    set's definition without the split filter, for enough events): the share
+    where the risk object is exactly one object, the share where it is one
+    Deep SORT tracklet, and the mean share of the window's 20 frames in which
+    it is tracked (frames before it is visible included);
+  - seconds per model frame of detect + embed + track + stitch.
+Test2 Causation mAcc needs a trained model per setting: bench_seeds on a
+catalog with the setting's `frames` / `tracks` params.
+
+`throughput`: `sim`: the sim detector over SynthHDD ground truth when ``stages.synth`` can
 generate a session, otherwise over a procedural truth of 12 moving objects
 (said in the output), at 640x360, hist embedder.  `torchvision`: a randomly
 initialised ``maskrcnn_resnet50_fpn`` (resnet50 FPN, weights saved to a temp
@@ -86,6 +110,137 @@ def truth_size(truth):
     return (cam["width"], cam["height"]) if isinstance(cam, dict) else (W, H)
 
 
+# ------------------------------------------------------------------ identity ---
+
+SETTINGS = [  # (label, track_fps, miss correlation s, stitch mode)
+    (f"{rate} {misses} {stitch}", fps, corr, stitch)
+    for rate, fps in (("3fps", None), ("9fps", 10.0))
+    for misses, corr in (("indep", 0.0), ("corr1s", 1.0))
+    for stitch in ("off", "motion", "oracle_identity")
+]
+
+
+def _session_inputs(clip, labels_reader, max_step: int):
+    """Truth, model frames, the tracking series of max_step and its rendered images, Stop windows."""
+    from schemas import labels as LB
+    from stages.frames import tracking_series
+    from stages.synth.truth import SessionTruth
+
+    truth = SessionTruth.load(clip.meta["ground_truth_dir"])
+    model = np.asarray(clip.meta["sampled_source_frames"], np.int64)
+    times = np.asarray(clip.meta["sampled_timestamps_ms"], np.int64)
+    series, _, _ = tracking_series(model, times, max_step)
+    images = {int(f): truth.image(int(f), (W, H)) for f in np.unique(series)}
+    win = labels_reader.table(LB.WINDOWS_TABLE).to_pandas()
+    stops = win[(win[LB.COL_RESPONSE] == LB.RESPONSE_STOP) & (win[LB.COL_RISK_TRACK_ID] >= 0)]
+    return truth, model, times, images, stops[[LB.COL_WINDOW_END_IDX, LB.COL_RISK_TRACK_ID]].to_numpy(np.int64)
+
+
+def _run_setting(clip, truth, model, times, images, fps, corr, stitch):
+    from schemas import frames as FS
+    from stages.frames import tracking_series
+    from stages.tracks import Stitching, TracksParams
+
+    p = TracksParams(track_fps=fps, sim_miss_correlation_s=corr, stitch=stitch)
+    step = FS.track_step(3.0, fps)
+    series, _, _ = tracking_series(model, times, step)
+    rate = 3.0 * step
+    source_size = tuple(int(x) for x in clip.meta["source_size"])
+    detector = det.SimDetector(truth, clip.clip_id, source_size, (W, H), p.sim(), p.score_threshold, p.top_k,
+                               source_fps=float(clip.meta["source_fps"]))
+    embedder = build_embedder(p.embedder_params())
+    stack = np.stack([images[int(f)] for f in series])
+    t0 = time.perf_counter()
+    _, tracks = track_clip(detector, embedder, stack, series, p.tracker(rate), 4, step,
+                           Stitching(stitch, p.stitching(rate)))
+    return tracks.to_pandas(), time.perf_counter() - t0, detector
+
+
+def _identity_metrics(tracks, truth, model, detector, stops, clip):
+    from schemas import tracks as TS
+    from stages.perception.deepsort.metrics import tracking_metrics
+
+    scale = np.array([W / clip.meta["source_size"][0], H / clip.meta["source_size"][1]] * 2)
+    gt_ids, gt_boxes, tr_ids, tr_boxes = [], [], [], []
+    by_frame = dict(tuple(tracks.groupby(TS.COL_FRAME)))
+    for k, f in enumerate(model):
+        gt = truth.boxes(int(f))
+        boxes = gt[["x1", "y1", "x2", "y2"]].to_numpy(float).reshape(-1, 4) * scale
+        p = detector.detection_probability(gt["visible_fraction"].to_numpy(float),
+                                           np.maximum(gt["depth_m"].to_numpy(float), 0), boxes[:, 3] - boxes[:, 1])
+        keep = p > 0.3
+        gt_ids.append(gt["instance_id"].to_numpy(np.int64)[keep])
+        gt_boxes.append(boxes[keep])
+        rows = by_frame.get(k)
+        tr_ids.append(np.zeros(0, np.int64) if rows is None else rows[TS.COL_OBJECT_ID].to_numpy())
+        tr_boxes.append(np.zeros((0, 4)) if rows is None else rows[list(TS.BOX_COLUMNS)].to_numpy(float))
+    metrics = tracking_metrics(gt_ids, gt_boxes, tr_ids, tr_boxes)
+
+    from stages.perception.deepsort.stitching import majority_instance
+
+    majority = tracks.groupby(TS.COL_TRACK_ID)[TS.COL_INSTANCE_ID].agg(lambda s: majority_instance(s.to_numpy()))
+    frag = tracks.groupby(TS.COL_OBJECT_ID)[TS.COL_TRACK_ID].unique()
+    stitched = [ts_ for ts_ in frag if len(ts_) > 1]
+    false = sum(len({majority[t] for t in ts_} - {-1}) > 1 for ts_ in stitched)
+
+    one_object = one_track = 0
+    shares = []
+    for end, risk in stops:
+        rows = tracks[(tracks[TS.COL_FRAME] > end - 20) & (tracks[TS.COL_FRAME] <= end)
+                      & (tracks[TS.COL_INSTANCE_ID] == risk)]
+        one_object += rows[TS.COL_OBJECT_ID].nunique() == 1
+        one_track += rows[TS.COL_TRACK_ID].nunique() == 1
+        shares.append(rows[TS.COL_FRAME].nunique() / 20)
+    return metrics, len(stitched), false, one_object, one_track, shares
+
+
+def identity(args):
+    from pipeline.api import Project
+
+    project = Project.load(args.catalog)
+    clips = [c for c in project.clips() if c.meta.get("ground_truth_dir")][: args.sessions or None]
+    print(f"{len(clips)} SynthHDD clips of {args.catalog}; settings: rate, sim misses, stitching")
+    agg = {label: {"mota": [], "idf1": [], "hota": [], "idsw": 0, "stitched": 0, "false": 0, "objects": 0,
+                   "tracks": 0, "one_obj": 0, "one_trk": 0, "shares": [], "seconds": 0.0, "frames": 0, "stops": 0}
+           for label, *_ in SETTINGS}
+    t_render = time.perf_counter()
+    for clip in clips:
+        truth, model, times, images, stops = _session_inputs(clip, project.reader("labels", clip.clip_id), 3)
+        for label, fps, corr, stitch in SETTINGS:
+            tracks, seconds, detector = _run_setting(clip, truth, model, times, images, fps, corr, stitch)
+            m, n_st, n_false, one_obj, one_trk, shares = _identity_metrics(tracks, truth, model, detector, stops,
+                                                                           clip)
+            a = agg[label]
+            a["mota"].append(m["MOTA"]), a["idf1"].append(m["IDF1"]), a["hota"].append(m["HOTA"])
+            a["idsw"] += m["IDSW"]
+            a["stitched"] += n_st
+            a["false"] += n_false
+            a["objects"] += tracks["object_id"].nunique()
+            a["tracks"] += tracks["track_id"].nunique()
+            a["one_obj"] += one_obj
+            a["one_trk"] += one_trk
+            a["shares"] += shares
+            a["seconds"] += seconds
+            a["frames"] += len(model)
+            a["stops"] += len(stops)
+    print(f"(wall {time.perf_counter() - t_render:.0f} s incl. rendering)")
+    print(f"{'setting':30s} {'MOTA':>6s} {'IDF1':>6s} {'HOTA':>6s} {'IDSW':>5s} {'tracks':>6s} {'objects':>7s} "
+          f"{'stitched':>8s} {'false%':>6s} {'risk=1obj':>9s} {'risk=1trk':>9s} {'tracked':>7s} {'ms/frame':>8s}")
+    for label, *_ in SETTINGS:
+        a = agg[label]
+        false = 100 * a["false"] / a["stitched"] if a["stitched"] else 0.0
+        print(f"{label:30s} {np.mean(a['mota']):6.3f} {np.mean(a['idf1']):6.3f} {np.mean(a['hota']):6.3f} "
+              f"{a['idsw']:5d} {a['tracks']:6d} {a['objects']:7d} {a['stitched']:8d} {false:6.1f} "
+              f"{a['one_obj'] / max(a['stops'], 1):9.3f} {a['one_trk'] / max(a['stops'], 1):9.3f} "
+              f"{np.mean(a['shares']):7.3f} {1000 * a['seconds'] / max(a['frames'], 1):8.1f}")
+    print(f"{agg[SETTINGS[0][0]]['stops']} Stop windows with a risk object; {agg[SETTINGS[0][0]]['frames']} model "
+          "frames; ms/frame = detect + embed + track + stitch per model frame (9 fps tracks 3 frames per model "
+          "frame)")
+
+
+# ---------------------------------------------------------------- throughput ---
+
+
 def bench(name, detector, images, source_frames, embedder="hist", **emb):
     e = build_embedder(EmbedderParams(kind=embedder, **emb))
     t0 = time.perf_counter()
@@ -98,10 +253,15 @@ def bench(name, detector, images, source_frames, embedder="hist", **emb):
 
 def main():
     ap = argparse.ArgumentParser()
+    ap.add_argument("mode", nargs="?", choices=("identity", "throughput"), default="identity")
+    ap.add_argument("--catalog", default="data_catalog.yaml")
+    ap.add_argument("--sessions", type=int, default=0, help="first N SynthHDD clips (0 = all)")
     ap.add_argument("--frames-sim", type=int, default=300)
     ap.add_argument("--frames-tv", type=int, default=4)
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
+    if args.mode == "identity":
+        return identity(args)
     import torch
 
     torch.set_num_threads(args.threads)

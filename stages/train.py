@@ -69,6 +69,10 @@ class TrainParams:
     val_batch_size: int = execution_knob(16, "batch")
     max_val_windows: int | None = None         # evenly spaced subset for a quick validation
     i3d_weights: str | None = content_path()   # local pytorch-i3d rgb_imagenet.pt (paper: ImageNet-inflated I3D)
+    # start from the weights of a saved model (a train artifact's model file, same model config);
+    # with stage1_iters = stage2_iters = 0 that model is used as it is, e.g. to score a fixed model
+    # on new perception
+    init_checkpoint: str | None = content_path()
 
     def resolved(self) -> tuple[int, int, int]:
         preset = PRESETS.get(self.config, PRESETS["paper"])
@@ -94,6 +98,20 @@ def _check_params(p: TrainParams) -> None:
                          f"checkpoint_every={p.checkpoint_every})")
     if not 0.0 <= p.augment_prob <= 1.0:
         raise ValueError(f"train.params.augment_prob={p.augment_prob}: must be in [0, 1]")
+
+
+def _load_initial_weights(model, config, path: str) -> None:
+    """Copy a saved model's weights into `model`; its config must be the one being trained."""
+    from stages.driver_model.checkpoint import load_checkpoint
+
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"train.params.init_checkpoint: {path} does not exist")
+    saved, saved_config, _ = load_checkpoint(path)
+    if saved_config.to_dict() != config.to_dict():
+        diff = sorted(k for k, v in config.to_dict().items() if saved_config.to_dict().get(k) != v)
+        raise ValueError(f"train.params.init_checkpoint: {path} holds a model of another config "
+                         f"(differs in {diff[:6]}); set train.params config / model_overrides to match it")
+    model.load_state_dict(saved.state_dict())
 
 
 def _collect(ctx: StageContext, split: str):
@@ -197,6 +215,8 @@ def run(ctx: StageContext) -> dict:
     if p.i3d_weights:
         from stages.driver_model.i3d import load_pytorch_i3d
         load_pytorch_i3d(model.backbone, p.i3d_weights)  # clear I3DWeightsError on a mismatched file
+    if p.init_checkpoint:
+        _load_initial_weights(model, config, p.init_checkpoint)
     settings = LoopSettings(
         stage1_iters=s1, stage1_lr=p.stage1_lr, stage2_iters=s2, stage2_lr=p.stage2_lr, batch_size=bs,
         seed=p.seed, augment=p.augment, augment_prob=p.augment_prob,

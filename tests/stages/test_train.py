@@ -317,3 +317,22 @@ def test_trn_decoder_gradient_comes_from_future_labels(tmp_path):
     grad = model.head.dec_classifier.weight.grad
     assert grad is not None and grad.abs().sum() > 0
     assert model.head.sta_classifier.weight.grad is None     # the response classifier is not involved
+
+
+def test_init_checkpoint_with_no_steps_keeps_the_saved_model(tmp_path, reference_run):
+    _, out_ref = reference_run
+    saved = str(out_ref / TS.CHECKPOINT_FILE)
+    summary, out = _run_script(tmp_path, "init", tmp_path / "scratch_init",
+                               {"init_checkpoint": saved, "stage1_iters": 0, "stage2_iters": 0, "seed": 11})
+    ref, copied = load_file(saved), load_file(str(out / TS.CHECKPOINT_FILE))
+    assert ref.keys() == copied.keys()
+    for name in ref:  # a different init seed, but the weights are the saved model's
+        assert torch.equal(ref[name], copied[name]), name
+    # a model of another config is refused by name
+    script = tmp_path / "run_train.py"
+    args = [sys.executable, str(script), str(tmp_path / "art_bad"), str(tmp_path / "scratch_bad"),
+            str(tmp_path / "out_bad"), json.dumps({"init_checkpoint": saved, "model_overrides": {"top_k": 4,
+                                                   "d_model": 24}})]
+    proc = subprocess.run(args, cwd=REPO, env={**os.environ, "PYTHONPATH": REPO, "OMP_NUM_THREADS": "1"},
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0 and "init_checkpoint" in proc.stderr and "another config" in proc.stderr

@@ -149,16 +149,20 @@ def _chains(successor: np.ndarray, starts: list[int]) -> np.ndarray:
     return obj
 
 
+def majority_instance(instance_ids: np.ndarray) -> int:
+    """The most frequent true instance (>= 0) of a fragment's detections (ties: smaller id), -1 if none."""
+    ids = np.asarray(instance_ids, np.int64)
+    values, counts = np.unique(ids[ids >= 0], return_counts=True)
+    return int(values[np.argmax(counts)]) if len(values) else -1
+
+
 def stitch_by_identity(instance_ids: list[np.ndarray], starts: list[int]) -> np.ndarray:
     """Oracle: (n,) object index grouping fragments by the majority true instance of their detections.
 
-    Fragments whose detections are mostly false positives (instance < 0) stay alone.
+    The majority is taken over true detections (instance >= 0; ties to the smaller id); a fragment
+    of false positives only stays alone.
     """
-    majority = []
-    for ids in instance_ids:
-        ids = np.asarray(ids, np.int64)
-        values, counts = np.unique(ids, return_counts=True)
-        majority.append(int(values[np.argmax(counts)]) if len(values) else -1)
+    majority = [majority_instance(ids) for ids in instance_ids]
     order = sorted(range(len(starts)), key=lambda i: (starts[i], i))
     obj = np.full(len(starts), -1, np.int64)
     by_instance: dict[int, int] = {}
