@@ -23,8 +23,18 @@ frames:
     Deep SORT tracklet, and the mean share of the window's 20 frames in which
     it is tracked (frames before it is visible included);
   - seconds per model frame of detect + embed + track + stitch.
-Test2 Causation mAcc needs a trained model per setting: bench_seeds on a
-catalog with the setting's `frames` / `tracks` params.
+
+`causation`: Test2 with one fixed model and the rest of the pipeline
+unchanged.  The catalog's own pipeline runs to `train` (the demo's model);
+then, per setting, the catalog with that setting's `frames` / `tracks` params
+and ``train: {init_checkpoint: <that model>, 0 steps}`` runs to `evaluate`
+(tracks, unproject, graphs, score, evaluate are recomputed; the model is the
+same file), and the test sessions' Test2 rows are printed: mAcc of Causation,
+Correlation, nearest and largest_box with 95 % event-bootstrap intervals, the
+paired Causation - nearest / largest_box differences, and mean fragments per
+scored object.  Paired across settings: the same model and the same events.
+
+    .venv/bin/python bench/bench_tracks.py causation [--catalog data_catalog.yaml] [--scheduler sync]
 
 `throughput`: `sim`: the sim detector over SynthHDD ground truth when ``stages.synth`` can
 generate a session, otherwise over a procedural truth of 12 moving objects
@@ -238,6 +248,77 @@ def identity(args):
           "frame)")
 
 
+# ----------------------------------------------------------------- causation ---
+
+CAUSATION_SETTINGS = [  # (label, track_fps, miss correlation s, stitch mode)
+    ("before: 3fps indep off", None, 0.0, "off"),
+    ("3fps indep oracle", None, 0.0, "oracle_identity"),
+    ("3fps corr1s off", None, 1.0, "off"),
+    ("3fps corr1s motion", None, 1.0, "motion"),
+    ("3fps corr1s oracle", None, 1.0, "oracle_identity"),
+    ("9fps corr1s off", 10.0, 1.0, "off"),
+    ("9fps corr1s motion", 10.0, 1.0, "motion"),
+    ("9fps corr1s oracle", 10.0, 1.0, "oracle_identity"),
+]
+
+
+def setting_catalog(raw, checkpoint: str, fps, corr: float, stitch: str) -> dict:
+    """The catalog with one tracking setting and the fixed model (0 training steps from `checkpoint`)."""
+    from stages.report.ablations import merge_train_params
+
+    raw = merge_train_params(raw, {"init_checkpoint": checkpoint, "stage1_iters": 0, "stage2_iters": 0})
+    raw = merge_train_params(raw, {"track_fps": fps}, stage="frames")
+    return merge_train_params(raw, {"track_fps": fps, "sim_miss_correlation_s": corr, "stitch": stitch},
+                              stage="tracks")
+
+
+def causation(args):
+    import json
+
+    import pandas as pd
+
+    from pipeline.api import Project
+    from schemas import scores as SC
+    from schemas import train as TR
+
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from bench_seeds import seed_row
+
+    base = Project.load(args.catalog)
+    t0 = time.perf_counter()
+    report = base.run(until="train", scheduler=args.scheduler)
+    if not report.ok:
+        raise SystemExit(f"base pipeline failed: {report.failures[:3]}")
+    checkpoint = base.reader("train").local_path(TR.CHECKPOINT_FILE)
+    print(f"fixed model: {checkpoint} ({time.perf_counter() - t0:.0f} s to train or find it)", flush=True)
+    rows = []
+    for label, fps, corr, stitch in CAUSATION_SETTINGS:
+        project = Project.from_dict(setting_catalog(base.catalog.raw, checkpoint, fps, corr, stitch),
+                                    base_dir=base.catalog.base_dir)
+        t0 = time.perf_counter()
+        report = project.run(until="evaluate", scheduler=args.scheduler)
+        if not report.ok:
+            raise SystemExit(f"{label}: pipeline failed: {report.failures[:3]}")
+        row = seed_row(project, 0, time.perf_counter() - t0)
+        risk = pd.concat([r.table(SC.RISK_SCORES_TABLE, columns=[SC.COL_METHOD, SC.COL_TEST2, SC.COL_FRAGMENTS])
+                          .to_pandas() for r in project.readers("score").values()])
+        risk = risk[(risk[SC.COL_METHOD] == SC.METHOD_CAUSATION) & risk[SC.COL_TEST2]]
+        row = {"setting": label, "fragments_mean": float(risk[SC.COL_FRAGMENTS].mean()), **row}
+        rows.append(row)
+        keep = ("setting", "wall_s", "test2_frames", "macc_causation", "macc_causation_lo", "macc_causation_hi",
+                "macc_correlation", "macc_nearest", "macc_largest_box", "causation_minus_nearest",
+                "causation_minus_nearest_lo", "causation_minus_nearest_hi", "causation_minus_largest_box",
+                "causation_minus_largest_box_lo", "causation_minus_largest_box_hi", "placebo_mean_delta",
+                "fragments_mean")
+        print(json.dumps({k: round(row[k], 3) if isinstance(row[k], float) else row[k] for k in keep}), flush=True)
+    table = pd.DataFrame(rows).set_index("setting")
+    cols = ["test2_frames", "macc_causation", "macc_causation_lo", "macc_causation_hi", "macc_correlation",
+            "macc_nearest", "macc_largest_box", "causation_minus_nearest", "causation_minus_largest_box",
+            "placebo_mean_delta", "fragments_mean"]
+    with pd.option_context("display.width", 250, "display.precision", 3, "display.max_columns", None):
+        print(table[cols])
+
+
 # ---------------------------------------------------------------- throughput ---
 
 
@@ -253,7 +334,8 @@ def bench(name, detector, images, source_frames, embedder="hist", **emb):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("mode", nargs="?", choices=("identity", "throughput"), default="identity")
+    ap.add_argument("mode", nargs="?", choices=("identity", "causation", "throughput"), default="identity")
+    ap.add_argument("--scheduler", default="sync", help="causation: sync | local | tcp://host:port")
     ap.add_argument("--catalog", default="data_catalog.yaml")
     ap.add_argument("--sessions", type=int, default=0, help="first N SynthHDD clips (0 = all)")
     ap.add_argument("--frames-sim", type=int, default=300)
@@ -262,6 +344,8 @@ def main():
     args = ap.parse_args()
     if args.mode == "identity":
         return identity(args)
+    if args.mode == "causation":
+        return causation(args)
     import torch
 
     torch.set_num_threads(args.threads)

@@ -69,7 +69,7 @@ def tracks_table(rows):
     cols = {c: [] for c in T.TRACKS_SCHEMA.names}
     for frame, tid, cls, score, box in rows:
         vals = dict(zip(T.TRACKS_SCHEMA.names, [frame, tid, cls, THING_INDEX[cls], score,
-                                                 *box, -1, True, 0, 0]))
+                                                 *box, -1, True, 0, 0, tid]))
         for c in cols:
             cols[c].append(vals[c])
     return pa.table(cols, schema=T.TRACKS_SCHEMA)

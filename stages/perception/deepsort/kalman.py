@@ -5,9 +5,10 @@ velocities per tracking step.  Measurement (4,): x, y, a, h.  As in Wojke et
 al., every noise standard deviation except the aspect's is proportional to the
 box height, so a near (tall) box may move more pixels than a far one.
 
-One step = one *sampled* frame.  Deep SORT's weights (1/20 position, 1/160
-velocity) were tuned at 25-30 fps; at the pipeline's 3 fps a step is ten video
-frames, so the process noise per step is larger (see `KalmanParams`).  The
+One step = one tracking frame (the sampled 3 fps by default; see
+tracker.rate_defaults for other rates).  Deep SORT's weights (1/20 position,
+1/160 velocity) were tuned at 25-30 fps; at 3 fps a step is ten video frames,
+so the process noise per step is larger (see `KalmanParams`).  The
 measurement noise describes the detector's box error, which does not depend on
 the frame rate, and keeps the original weight.
 """

@@ -15,10 +15,11 @@ Additions to Wojke et al., both switchable: ``class_aware`` forbids matching a
 detection to a track of another Thing class; ``n_init = 1`` confirms on
 creation (the original needs a second hit whatever n_init says).
 
-Tracking rate.  The pipeline tracks at the *sampled* rate (frames stage, 3
-fps by default) because every downstream consumer (graphs, interventions)
-lives at that rate and detection at 30 fps would cost 10x.  One step is then
-10 video frames, so the 30 fps defaults are retuned (TrackerParams):
+Tracking rate.  By default the pipeline tracks at the *sampled* rate (frames
+stage, 3 fps) because every downstream consumer (graphs, interventions) lives
+at that rate and detection at 30 fps would cost 10x (the `tracks` param
+``track_fps`` tracks at a higher rate and keeps the sampled frames).  One step
+is then 10 video frames, so the 30 fps defaults are retuned (TrackerParams):
   - max_age 30 steps would be 10 s of coasting on a constant-velocity guess
     through ego-motion; 6 steps = 2 s, about Deep SORT's intended 1 s plus
     room for an occlusion behind a passing car.
