@@ -20,9 +20,9 @@ sources:
     val_fraction: 0.027         # round(224 * 0.027) = 6 val sessions; 18 train
 
 stages:
-  frames:       {params: {fps: 3, perception_size: [320, 180], model_size: [224, 224]}}
+  frames:       {params: {fps: 3, perception_size: [320, 180], model_size: [224, 224], track_fps: 10}}   # + a 9 fps tracking series
   labels:       {params: {label_offset: 0}}
-  tracks:       {backend: sim, device: cpu}
+  tracks:       {backend: sim, device: cpu, params: {track_fps: 10}}   # Deep SORT at 9 fps, then stitching (README "Tracking")
   segmentation: {backend: sim}
   depth:        {backend: sim, device: cpu}
   unproject:    {params: {position: auto}}

@@ -16,9 +16,9 @@ sources:
   # hdd:  {kind: hdd, root: ${HDD_ROOT}}
 
 stages:
-  frames:       {params: {fps: 3, perception_size: [640, 360], model_size: [224, 224]}}
+  frames:       {params: {fps: 3, perception_size: [640, 360], model_size: [224, 224], track_fps: 10}}   # + a 9 fps tracking series
   labels:       {params: {label_offset: 0}}
-  tracks:       {backend: sim, device: cpu}
+  tracks:       {backend: sim, device: cpu, params: {track_fps: 10}}   # Deep SORT at 9 fps, then stitching (README "Tracking")
   segmentation: {backend: sim}
   depth:        {backend: sim, device: cpu}
   unproject:    {params: {position: auto}}

@@ -267,7 +267,9 @@ def setting_catalog(raw, checkpoint: str, fps, corr: float, stitch: str) -> dict
     from stages.report.ablations import merge_train_params
 
     raw = merge_train_params(raw, {"init_checkpoint": checkpoint, "stage1_iters": 0, "stage2_iters": 0})
-    raw = merge_train_params(raw, {"track_fps": fps}, stage="frames")
+    # every setting keeps the 9 fps tracking series in `frames` (3 fps tracking ignores it), so frames,
+    # segmentation and depth are shared by all settings
+    raw = merge_train_params(raw, {"track_fps": 10.0}, stage="frames")
     return merge_train_params(raw, {"track_fps": fps, "sim_miss_correlation_s": corr, "stitch": stitch},
                               stage="tracks")
 
