@@ -385,3 +385,13 @@ def test_driver_attention_reads_the_users_maps(tmp_path, model):
     np.save(sal / "201706061647_000000.npy", maps[:5])
     with pytest.raises(SaliencyError, match="one map per sampled frame"):
         run_stage(tmp_path / "short", model, saliency_dir=str(sal))
+
+
+def test_fragments_count_the_tracklets_of_each_object_inside_the_window():
+    # frames 0..5, M = 2 slots; object 7 = tracklets 1 (frames 0-1) and 4 (frames 4-5), object 9 = tracklet 2
+    oid = np.array([[7, -1], [7, 9], [9, -1], [-1, -1], [7, 9], [7, -1]])
+    tid = np.array([[1, -1], [1, 2], [2, -1], [-1, -1], [4, 2], [4, -1]])
+    arrs = {GR.OBJECT_ID: oid, GR.OBJECT_TRACK_ID: tid}
+    assert S.fragments_in_window(arrs, 5, 6, np.array([7, 9])).tolist() == [2, 1]
+    assert S.fragments_in_window(arrs, 5, 3, np.array([7, 9])).tolist() == [1, 1]  # frames 3-5: tracklet 4 only
+    assert S.fragments_in_window({}, 5, 6, np.array([7, 9])).tolist() == [1, 1]  # no object arrays
