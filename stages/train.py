@@ -28,7 +28,7 @@ from __future__ import annotations
 import dataclasses
 import os
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Literal, Mapping
 
 import numpy as np
 import pyarrow as pa
@@ -55,8 +55,11 @@ class TrainParams:
     stage2_iters: int | None = None            # paper 20 000
     stage2_lr: float = 2e-4                    # paper
     batch_size: int | None = None              # paper 32
-    augment: bool = True                       # intervention augmentation (paper Algorithm 1)
+    # intervention augmentation: true / "paper" = paper Algorithm 1; "placebo" = Algorithm 1 plus
+    # placebo holes in Stop and Go windows (stages/training/augment.py); false = none
+    augment: bool | Literal["paper", "placebo"] = True
     augment_prob: float = 1.0                  # Algorithm 1 removes one from *every* eligible Go window
+    placebo_prob: float = 0.25                 # augment: placebo, chance of a placebo hole in any window
     intention_loss_weight: float = 1.0         # stage 2, variants with joint intention
     future_loss_weight: float = 1.0            # stage 2, TRN head: decoder vs labels of frames t+1..t+dec
     response_weighting: str = "none"           # "none" | "balanced" (see module doc)
@@ -96,8 +99,11 @@ def _check_params(p: TrainParams) -> None:
         raise ValueError(f"train.params: iterations must be >= 0, batch_size and checkpoint_every >= 1 "
                          f"(got stage1_iters={s1}, stage2_iters={s2}, batch_size={bs}, "
                          f"checkpoint_every={p.checkpoint_every})")
-    if not 0.0 <= p.augment_prob <= 1.0:
-        raise ValueError(f"train.params.augment_prob={p.augment_prob}: must be in [0, 1]")
+    if not 0.0 <= p.augment_prob <= 1.0 or not 0.0 <= p.placebo_prob <= 1.0:
+        raise ValueError(f"train.params.augment_prob={p.augment_prob}, placebo_prob={p.placebo_prob}: "
+                         "must be in [0, 1]")
+    from stages.training.augment import augment_mode
+    augment_mode(p.augment)  # a clear error for an unknown mode
 
 
 def _load_initial_weights(model, config, path: str) -> None:
@@ -185,6 +191,7 @@ def run(ctx: StageContext) -> dict:
     from stages.driver_model.checkpoint import save_checkpoint
     from stages.driver_model.model import build_model
     from stages.driver_model.windows import WindowDataset
+    from stages.training.augment import augment_mode
     from stages.training.loop import LoopSettings, predict, response_counts, run_training
 
     p: TrainParams = ctx.params
@@ -219,7 +226,8 @@ def run(ctx: StageContext) -> dict:
         _load_initial_weights(model, config, p.init_checkpoint)
     settings = LoopSettings(
         stage1_iters=s1, stage1_lr=p.stage1_lr, stage2_iters=s2, stage2_lr=p.stage2_lr, batch_size=bs,
-        seed=p.seed, augment=p.augment, augment_prob=p.augment_prob,
+        seed=p.seed, augment=augment_mode(p.augment) is not None, augment_prob=p.augment_prob,
+        placebo=augment_mode(p.augment) == "placebo", placebo_prob=p.placebo_prob,
         intention_loss_weight=p.intention_loss_weight, future_loss_weight=p.future_loss_weight,
         response_class_weights=class_weights,
         num_workers=p.num_workers, checkpoint_every=p.checkpoint_every, amp=p.amp,

@@ -86,7 +86,7 @@ def _tracklet_geometry(window: WindowBatch, track_ids: np.ndarray):
         t_idx, n_idx = np.nonzero((tid == k) & valid)
         j = int(np.argmax(t_idx))  # latest frame; a tracklet occupies one slot per frame
         boxes[i], last[i], count[i] = box[t_idx[j], n_idx[j]], t_idx[j], len(t_idx)
-        b = _object_boxes(tid, valid, box, objects, int(k))
+        b = object_boxes(tid, valid, box, objects, int(k))
         b = b[np.isfinite(b).all(axis=1)]
         area[i] = float(np.sum(np.clip(b[:, 2] - b[:, 0], 0, None) * np.clip(b[:, 3] - b[:, 1], 0, None)))
     return boxes, last, count, area, tid, valid
@@ -95,7 +95,7 @@ def _tracklet_geometry(window: WindowBatch, track_ids: np.ndarray):
 def tracklet_boxes(window: WindowBatch, track_id: int) -> np.ndarray:
     """(T, 4) float32 box of one object per frame of a B=1 window (its node box, else its first
     object box: the frames where it is tracked but not among the top-K nodes), NaN where absent."""
-    return _object_boxes(window.node_object[0].cpu().numpy(), window.node_valid[0].cpu().numpy(),
+    return object_boxes(window.node_object[0].cpu().numpy(), window.node_valid[0].cpu().numpy(),
                          window.node_box[0].cpu().numpy(), _object_arrays(window), track_id)
 
 
@@ -106,7 +106,9 @@ def _object_arrays(window: WindowBatch):
     return window.object_id[0].cpu().numpy(), window.object_box[0].cpu().numpy()
 
 
-def _object_boxes(tid, valid, box, objects, track_id: int) -> np.ndarray:
+def object_boxes(tid, valid, box, objects, track_id: int) -> np.ndarray:
+    """(T, 4) boxes of one object from (T, N) node objects, validity, (T, N, 4) node boxes and
+    (object ids (T, M), object boxes (T, M, 4)) or None; NaN where absent."""
     out = np.full((tid.shape[0], 4), np.nan, np.float32)
     if objects is not None:
         oid, obox = objects

@@ -7,7 +7,8 @@ the intention loss for the variants whose head reads the intention
 (`ModelConfig.joint_intention`), with intervention augmentation: every Go
 window with more than one tracklet loses one tracklet chosen at random
 (paper Algorithm 1), through `intervention.remove_tracklet`, the same
-function scoring uses.  With the TRN head the decoder is supervised as in TRN:
+function scoring uses; `augment: placebo` adds holes where there is no object,
+in Stop windows too (augment.py), so that a hole alone predicts nothing.  With the TRN head the decoder is supervised as in TRN:
 the forecast of step t, j is scored against the response label of frame t + j
 (`future_cross_entropy`, weight `future_loss_weight`; labels past the clip's
 end or before its first window are masked).
@@ -66,6 +67,8 @@ class LoopSettings:
     seed: int = 0
     augment: bool = True
     augment_prob: float = 1.0
+    placebo: bool = False             # also placebo holes (augment.py), Stop windows included
+    placebo_prob: float = 0.25
     intention_loss_weight: float = 1.0
     future_loss_weight: float = 1.0   # TRN decoder forecasts vs the labels of frames t+1..t+dec
     response_class_weights: tuple[float, float] | None = None  # (go, stop); None = plain CE
@@ -243,14 +246,22 @@ def run_training(model, config, dataset: WindowDataset, settings: LoopSettings, 
             for batch in loader:
                 step += 1  # 1-based step that this batch completes
                 torch.manual_seed(torch_seed(settings.seed, stage, step))
-                n_aug = 0
+                n_aug = n_holes = 0
                 if stage == 2 and settings.augment:
-                    track_ids = choose_interventions(batch, step_rng(settings.seed, stage, step),
-                                                     settings.augment_prob)
+                    rng = step_rng(settings.seed, stage, step)
+                    track_ids = choose_interventions(batch, rng, settings.augment_prob)
+                    holes = None
+                    if settings.placebo:  # chosen on the batch before any removal (augment.py)
+                        from stages.training.augment import choose_placebo_holes
+                        holes, n_holes = choose_placebo_holes(batch, rng, settings.augment_prob,
+                                                              settings.placebo_prob)
                     n_aug = int((track_ids >= 0).sum())
                     if n_aug:
                         from stages.driver_model.intervention import remove_tracklet
                         batch = remove_tracklet(batch, track_ids)
+                    if n_holes:
+                        from stages.driver_model.intervention import remove_boxes
+                        batch = remove_boxes(batch, holes)
                 batch = batch.to(device, non_blocking=True)
                 optimizer.zero_grad(set_to_none=True)
                 future_loss = torch.tensor(float("nan"))
@@ -295,6 +306,7 @@ def run_training(model, config, dataset: WindowDataset, settings: LoopSettings, 
                 rows[TS.COL_WINDOWS_PER_S].append(batch.batch_size / max(now - t0, 1e-9))
                 rows[TS.COL_AUGMENTED].append(n_aug)
                 rows[TS.COL_BATCH_SIZE].append(batch.batch_size)
+                rows[TS.COL_PLACEBO_HOLES].append(n_holes)
                 t0 = now
                 if progress:
                     progress(1)

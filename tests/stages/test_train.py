@@ -336,3 +336,14 @@ def test_init_checkpoint_with_no_steps_keeps_the_saved_model(tmp_path, reference
     proc = subprocess.run(args, cwd=REPO, env={**os.environ, "PYTHONPATH": REPO, "OMP_NUM_THREADS": "1"},
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode != 0 and "init_checkpoint" in proc.stderr and "another config" in proc.stderr
+
+
+def test_placebo_augmentation_cuts_holes_in_training_and_paper_mode_none(tmp_path, reference_run):
+    _, out_ref = reference_run
+    ref_log = pq.read_table(out_ref / f"{TS.TRAIN_LOG_TABLE}.parquet").to_pandas()
+    assert (ref_log[TS.COL_PLACEBO_HOLES] == 0).all()  # augment: true = paper Algorithm 1 exactly
+    _, out = _run_script(tmp_path, "placebo", tmp_path / "scratch_placebo", {"augment": "placebo"})
+    log = pq.read_table(out / f"{TS.TRAIN_LOG_TABLE}.parquet").to_pandas()
+    stage2 = log[log[TS.COL_STAGE] == 2]
+    assert stage2[TS.COL_PLACEBO_HOLES].sum() > 0 and (log[log[TS.COL_STAGE] == 1][TS.COL_PLACEBO_HOLES] == 0).all()
+    assert stage2[TS.COL_AUGMENTED].tolist() == ref_log[ref_log[TS.COL_STAGE] == 2][TS.COL_AUGMENTED].tolist()

@@ -1,0 +1,113 @@
+"""Placebo holes of `train.params.augment: placebo` (stages/training/augment.py)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from schemas import labels as LS
+from schemas.graphs import EGO_TRACK_ID, EMPTY_TRACK_ID
+from stages.driver_model.batch import WindowBatch
+from stages.driver_model.intervention import remove_boxes
+from stages.training.augment import augment_mode, choose_placebo_holes
+from stages.training.loop import choose_interventions
+
+T, N, M, SIZE = 6, 4, 4, 112
+
+
+def batch_of(responses, seed=0):
+    """Rows with 3 objects each (ids 10, 11, 12; object 12 beyond the top-K nodes in frames 3-5),
+    moving boxes of different sizes, object 11 absent in frame 0."""
+    rng = np.random.default_rng(seed)
+    B = len(responses)
+    node_box = np.zeros((B, T, N, 4), np.float32)
+    node_tid = np.full((B, T, N), EMPTY_TRACK_ID, np.int64)
+    node_valid = np.zeros((B, T, N), bool)
+    object_id = np.full((B, T, M), -1, np.int64)
+    object_box = np.zeros((B, T, M, 4), np.float32)
+    node_tid[:, :, 0], node_valid[:, :, 0] = EGO_TRACK_ID, True
+    node_box[:, :, 0] = (0, 0, SIZE, SIZE)
+    for b in range(B):
+        sizes = rng.uniform(6, 24, (3, 2))
+        x0 = rng.uniform(0, 40, 3)
+        for j, k in enumerate((10, 11, 12)):
+            for t in range(T):
+                if k == 11 and t == 0:
+                    continue
+                x = x0[j] + 2 * t + 30 * j
+                box = (x, 40 + 10 * j, x + sizes[j, 0], 40 + 10 * j + sizes[j, 1])
+                object_id[b, t, j], object_box[b, t, j] = k, box
+                if not (k == 12 and t >= 3):
+                    node_tid[b, t, j + 1], node_valid[b, t, j + 1], node_box[b, t, j + 1] = k, True, box
+    return WindowBatch(
+        frames=torch.full((B, T, SIZE, SIZE, 3), 128, dtype=torch.uint8), mask=torch.ones(B, T, SIZE, SIZE),
+        node_box=torch.from_numpy(node_box), node_valid=torch.from_numpy(node_valid),
+        node_track_id=torch.from_numpy(node_tid), thing_adj=torch.zeros(B, T, N, N),
+        stuff_mask=torch.zeros(B, T, 8, 28, 28), stuff_adj=torch.zeros(B, T, 8),
+        intention=torch.zeros(B, dtype=torch.int64), response=torch.tensor(responses, dtype=torch.int64),
+        node_object_id=torch.from_numpy(node_tid.copy()), object_id=torch.from_numpy(object_id),
+        object_box=torch.from_numpy(object_box))
+
+
+def _iou_area(a, b):
+    ix = min(a[2], b[2]) - max(a[0], b[0])
+    iy = min(a[3], b[3]) - max(a[1], b[1])
+    return max(ix, 0) * max(iy, 0)
+
+
+def test_stop_windows_get_holes_that_never_touch_an_object_and_copy_an_objects_size():
+    stop, go = LS.RESPONSE_STOP, LS.RESPONSE_GO
+    batch = batch_of([stop] * 12 + [go] * 12)
+    holes, made = choose_placebo_holes(batch, np.random.default_rng(0), stop_prob=1.0, any_prob=0.0)
+    holes = holes.numpy()
+    has = np.isfinite(holes).all(-1).any(-1)  # (B,)
+    assert has[:12].all() and not has[12:].any() and made == 12  # Stop only when any_prob = 0
+    obj, obox = batch.object_id.numpy(), batch.object_box.numpy()
+    for b in np.flatnonzero(has):
+        present = np.isfinite(holes[b]).all(-1)
+        templates = []
+        for k in (10, 11, 12):
+            frames_k = (obj[b] == k).any(-1)
+            if not np.array_equal(frames_k, present):
+                continue
+            boxes_k = np.stack([obox[b, t][obj[b, t] == k][0] for t in np.flatnonzero(frames_k)])
+            wh = boxes_k[:, 2:] - boxes_k[:, :2]
+            if np.allclose(wh, holes[b, present, 2:] - holes[b, present, :2], atol=1e-4):
+                templates.append(k)
+        assert templates, f"row {b}: the hole is no object's size and duration"
+        for t in np.flatnonzero(present):  # never over any tracked box, node or not
+            for m in np.flatnonzero(obj[b, t] >= 0):
+                assert _iou_area(holes[b, t], obox[b, t, m]) == 0.0, (b, t, m)
+            assert holes[b, t, 0] >= 0 and holes[b, t, 2] <= SIZE and holes[b, t, 1] >= 0 and holes[b, t, 3] <= SIZE
+    cut = remove_boxes(batch, torch.from_numpy(holes))
+    assert (cut.mask[has].sum() < batch.mask[has].sum()) and torch.equal(cut.node_valid, batch.node_valid)
+
+
+def test_any_window_gets_a_hole_with_placebo_prob_and_the_draw_is_reproducible():
+    batch = batch_of([LS.RESPONSE_GO, LS.RESPONSE_STOP] * 100, seed=1)
+    holes, made = choose_placebo_holes(batch, np.random.default_rng(3), stop_prob=0.0, any_prob=0.25)
+    has = np.isfinite(holes.numpy()).all(-1).any(-1)
+    assert 0.15 < has[0::2].mean() < 0.35 and 0.15 < has[1::2].mean() < 0.35, (has[0::2].mean(), has[1::2].mean())
+    again, _ = choose_placebo_holes(batch, np.random.default_rng(3), stop_prob=0.0, any_prob=0.25)
+    assert torch.equal(torch.nan_to_num(holes, -1.0), torch.nan_to_num(again, -1.0)) and made == has.sum()
+
+
+def test_with_both_modes_eligible_windows_get_one_hole_whatever_their_label():
+    batch = batch_of([LS.RESPONSE_GO, LS.RESPONSE_STOP] * 20, seed=2)
+    removed = choose_interventions(batch, np.random.default_rng(0), 1.0)
+    holes, _ = choose_placebo_holes(batch, np.random.default_rng(1), stop_prob=1.0, any_prob=0.0)
+    placebo = np.isfinite(holes.numpy()).all(-1).any(-1)
+    go = batch.response.numpy() == LS.RESPONSE_GO
+    assert (removed.numpy()[go] >= 0).all() and (removed.numpy()[~go] < 0).all()
+    assert placebo[~go].all() and not placebo[go].any()
+
+
+@pytest.mark.parametrize("value,mode", [(True, "paper"), ("paper", "paper"), ("placebo", "placebo"),
+                                        (False, None), ("none", None)])
+def test_augment_modes(value, mode):
+    assert augment_mode(value) == mode
+
+
+def test_unknown_augment_mode_is_a_clear_error():
+    with pytest.raises(ValueError, match="augment='sometimes'"):
+        augment_mode("sometimes")
