@@ -274,6 +274,40 @@ def setting_catalog(raw, checkpoint: str, fps, corr: float, stitch: str) -> dict
                               stage="tracks")
 
 
+def set_row(evaluation, set_name: str) -> dict:
+    """Test-session Test2 numbers of one set (labels' test2 / test2_mid / test2_dense), all frames."""
+    from schemas import evaluation as EV
+    from schemas import scores as SC
+
+    droid = evaluation.table(EV.DROID_TABLE).to_pandas()
+    droid = droid[(droid[EV.COL_SPLIT] == EV.SPLIT_TEST) & (droid[EV.COL_SET] == set_name)
+                  & (droid[EV.COL_SUBSET] == EV.SUBSET_ALL) & (droid[EV.COL_SCENARIO] == EV.SCENARIO_ALL)]
+    droid = droid.set_index(EV.COL_METHOD)
+    paired = evaluation.table(EV.PAIRED_TABLE).to_pandas()
+    paired = paired[(paired[EV.COL_SPLIT] == EV.SPLIT_TEST) & (paired[EV.COL_SET] == set_name)
+                    & (paired[EV.COL_SUBSET] == EV.SUBSET_ALL) & (paired[EV.COL_SCENARIO] == EV.SCENARIO_ALL)
+                    & (paired[EV.COL_METHOD] == SC.METHOD_CAUSATION)].set_index(EV.COL_BASELINE)
+    row = {"frames": int(droid[EV.COL_WINDOWS].max()) if len(droid) else 0}
+    for method in (SC.METHOD_CAUSATION, SC.METHOD_CORRELATION, SC.METHOD_NEAREST, SC.METHOD_LARGEST_BOX):
+        for suffix in ("", EV.LO, EV.HI):
+            row[f"macc_{method}{suffix}"] = float(droid[EV.COL_MACC + suffix].get(method, np.nan))
+    for other in (SC.METHOD_NEAREST, SC.METHOD_LARGEST_BOX):
+        for suffix in ("", EV.LO, EV.HI):
+            row[f"causation_minus_{other}{suffix}"] = float(paired["diff_macc" + suffix].get(other, np.nan))
+    return row
+
+
+def print_set_rows(rows: list[tuple[str, dict]], set_name: str) -> None:
+    print(f"--- {set_name}, test sessions: mAcc [95 % event-bootstrap interval]; paired differences")
+    for label, r in rows:
+        f = lambda m: f"{r[f'macc_{m}']:.3f} [{r[f'macc_{m}_lo']:.3f}, {r[f'macc_{m}_hi']:.3f}]"  # noqa: E731
+        d = lambda m: (f"{r[f'causation_minus_{m}']:+.3f} [{r[f'causation_minus_{m}_lo']:+.3f}, "  # noqa: E731
+                       f"{r[f'causation_minus_{m}_hi']:+.3f}]")
+        print(f"{label:26s} n={r['frames']:4d} causation {f('causation')} correlation {r['macc_correlation']:.3f} "
+              f"nearest {r['macc_nearest']:.3f} largest_box {r['macc_largest_box']:.3f} | "
+              f"c-nearest {d('nearest')} c-largest {d('largest_box')}", flush=True)
+
+
 def causation(args):
     import json
 
@@ -293,10 +327,11 @@ def causation(args):
         raise SystemExit(f"base pipeline failed: {report.failures[:3]}")
     checkpoint = base.reader("train").local_path(TR.CHECKPOINT_FILE)
     print(f"fixed model: {checkpoint} ({time.perf_counter() - t0:.0f} s to train or find it)", flush=True)
-    rows = []
+    rows, projects = [], []
     for label, fps, corr, stitch in CAUSATION_SETTINGS:
         project = Project.from_dict(setting_catalog(base.catalog.raw, checkpoint, fps, corr, stitch),
                                     base_dir=base.catalog.base_dir)
+        projects.append(project)
         t0 = time.perf_counter()
         report = project.run(until="evaluate", scheduler=args.scheduler)
         if not report.ok:
@@ -319,6 +354,9 @@ def causation(args):
             "placebo_mean_delta", "fragments_mean"]
     with pd.option_context("display.width", 250, "display.precision", 3, "display.max_columns", None):
         print(table[cols])
+    for set_name in ("test2", "test2_dense"):
+        print_set_rows([(r["setting"], set_row(p.reader("evaluate"), set_name)) for r, p in zip(rows, projects)],
+                       set_name)
 
 
 # ---------------------------------------------------------------- throughput ---
