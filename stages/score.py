@@ -138,13 +138,15 @@ def _box_scale(ctx: StageContext) -> np.ndarray:
     return np.array([sw / mw, sh / mh, sw / mw, sh / mh], np.float32)
 
 
-def _node_facts(end_idx: int, T: int, scores: WindowScores, node_tid: np.ndarray, node_class: np.ndarray,
+def _node_facts(end_idx: int, T: int, scores: WindowScores, node_object: np.ndarray, node_class: np.ndarray,
                 node_pos: np.ndarray) -> tuple[list[str], np.ndarray]:
-    """Class name and 3D distance to ego (NaN if unknown) of each tracklet at its box's frame."""
+    """Class name and 3D distance to ego (NaN if unknown) of each object at its box's frame.
+
+    node_object (F, K+1): the object id of each node (NODE_OBJECT_ID; scores are per object)."""
     classes, dist = [], np.full(len(scores.track_ids), np.nan, np.float32)
-    for i, (tid, t) in enumerate(zip(scores.track_ids, scores.last_frame)):
+    for i, (oid, t) in enumerate(zip(scores.track_ids, scores.last_frame)):
         f = end_idx - T + 1 + int(t)
-        slot = np.flatnonzero(node_tid[f] == tid)
+        slot = np.flatnonzero(node_object[f] == oid)
         c = int(node_class[f, slot[0]]) if len(slot) else -1
         classes.append(THING_CLASSES[c] if 0 <= c < len(THING_CLASSES) else "unknown")
         if len(slot):
@@ -193,7 +195,9 @@ def run(ctx: StageContext) -> dict:
     predict = np.ones(n_windows, bool) if params.predict_all else selected
 
     scale = _box_scale(ctx)
-    node_tid = np.asarray(graphs.array(GR.NODE_TRACK_ID)[:])    # (F, K+1)
+    # scores are per object: node facts are looked up by object id (track id in older graphs)
+    node_tid = np.asarray(graphs.array(GR.NODE_OBJECT_ID if graphs.exists(GR.NODE_OBJECT_ID)
+                                       else GR.NODE_TRACK_ID)[:])    # (F, K+1)
     node_class = np.asarray(graphs.array(GR.NODE_CLASS)[:])     # (F, K+1)
     node_pos = np.asarray(graphs.array(GR.NODE_POS)[:])         # (F, K+1, 3)
     # the clip's model-size frames and graph arrays, read once: consecutive windows share 19 of

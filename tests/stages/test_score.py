@@ -17,6 +17,7 @@ from schemas import labels as LB
 from schemas import scores as SC
 from schemas import train as TR
 from schemas.graphs import EGO_TRACK_ID, EMPTY_TRACK_ID
+from schemas.labelspace import THING_CLASSES
 from stages import score as S
 from stages.driver_model.batch import WindowBatch
 from stages.driver_model.checkpoint import save_checkpoint
@@ -183,7 +184,22 @@ N_FRAMES = 16
 TRACKS = {7: range(N_FRAMES), 8: range(0, 11), 9: range(12, N_FRAMES)}
 
 
-def write_clip(root, model_and_cfg, with_labels=True):
+def object_arrays(g: dict, object_of: dict[int, int]) -> dict:
+    """The graphs' object arrays for nodes = every tracked box, tracklets mapped to objects."""
+    tid, valid, box = g[GR.NODE_TRACK_ID], g[GR.NODE_VALID] != 0, g[GR.NODE_BOX]
+    mapped = np.vectorize(lambda t: object_of.get(int(t), int(t)))(tid).astype(np.int64)
+    m = int((valid[:, 1:]).sum(1).max())
+    otid = np.full((len(tid), m), EMPTY_TRACK_ID, np.int64)
+    obox = np.zeros((len(tid), m, 4), np.float32)
+    for f in range(len(tid)):
+        slots = np.flatnonzero(valid[f, 1:]) + 1
+        otid[f, :len(slots)], obox[f, :len(slots)] = tid[f, slots], box[f, slots]
+    oid = np.where(otid >= 0, np.vectorize(lambda t: object_of.get(int(t), int(t)))(otid), otid).astype(np.int64)
+    return {GR.NODE_OBJECT_ID: np.where(tid >= 0, mapped, tid), GR.OBJECT_ID: oid, GR.OBJECT_TRACK_ID: otid,
+            GR.OBJECT_BOX: obox}
+
+
+def write_clip(root, model_and_cfg, with_labels=True, object_of=None):
     m, cfg = model_and_cfg
     cid = "201706061647_000000"
     frames = DirArtifact(os.path.join(root, "frames"), "frames", cid)
@@ -201,6 +217,8 @@ def write_clip(root, model_and_cfg, with_labels=True):
         FR.COL_SOURCE_FRAME: 10 * np.arange(N_FRAMES, dtype=np.int64),
         FR.COL_TIMESTAMP_MS: 333 * np.arange(N_FRAMES, dtype=np.int64)}))
     g = clip_graphs(N_FRAMES, TRACKS)
+    if object_of is not None:
+        g.update(object_arrays(g, object_of))
     for name, arr in g.items():
         graphs.write_array(name, arr)
     graphs.set_attrs(**{GR.ATTR_MODEL_SIZE: [SIZE, SIZE], GR.ATTR_TOP_K: K})
@@ -226,8 +244,8 @@ def write_clip(root, model_and_cfg, with_labels=True):
     return clip, inputs, g
 
 
-def run_stage(tmp_path, model_and_cfg, with_labels=True, **params):
-    clip, inputs, g = write_clip(str(tmp_path / "in"), model_and_cfg, with_labels)
+def run_stage(tmp_path, model_and_cfg, with_labels=True, object_of=None, **params):
+    clip, inputs, g = write_clip(str(tmp_path / "in"), model_and_cfg, with_labels, object_of)
     out = DirArtifact(str(tmp_path / "out"), "score", clip.clip_id, schema_version=S.STAGE.schema_version)
     ctx = StageContext(stage="score", fingerprint="fp-score", params=S.ScoreParams(**params), backend=None,
                        device="cpu", inputs=inputs, out=out, scratch=str(tmp_path / "scratch"), clip=clip,
@@ -395,3 +413,18 @@ def test_fragments_count_the_tracklets_of_each_object_inside_the_window():
     assert S.fragments_in_window(arrs, 5, 6, np.array([7, 9])).tolist() == [2, 1]
     assert S.fragments_in_window(arrs, 5, 3, np.array([7, 9])).tolist() == [1, 1]  # frames 3-5: tracklet 4 only
     assert S.fragments_in_window({}, 5, 6, np.array([7, 9])).tolist() == [1, 1]  # no object arrays
+
+
+def test_a_stitched_object_is_scored_once_with_its_nodes_class_distance_and_fragments(tmp_path, model):
+    # tracklets 8 (frames 0-10) and 9 (frames 12-15) are one object, 100
+    _, out, _, g = run_stage(tmp_path, model, chunk_size=3, object_of={8: 100, 9: 100})
+    df = out.table(SC.RISK_SCORES_TABLE).to_pandas()
+    w150 = df[(df[SC.COL_WINDOW_END_FRAME] == 150) & (df[SC.COL_METHOD] == SC.METHOD_NEAREST)]
+    w150 = w150.set_index(SC.COL_TRACK_ID)
+    assert sorted(w150.index) == [7, 100]
+    assert w150.loc[100, SC.COL_FRAGMENTS] == 2 and w150.loc[7, SC.COL_FRAGMENTS] == 1
+    # its box, class and distance come from its last node there: tracklet 9 at frame 15
+    assert w150.loc[100, SC.COL_LAST_FRAME_IDX] == 15 and w150.loc[100, SC.COL_CLASS] == THING_CLASSES[9 % 2]
+    assert w150.loc[100, SC.COL_DISTANCE] == pytest.approx(9 * np.sqrt(5), rel=1e-6)
+    assert w150.loc[100, SC.COL_RISK_SCORE] == pytest.approx(-9 * np.sqrt(5), rel=1e-6)
+    assert w150.loc[100, SC.COL_FRAMES_PRESENT] == 3 + 4  # frames 8-10 as tracklet 8, 12-15 as tracklet 9
