@@ -206,6 +206,7 @@ def _identity_metrics(tracks, truth, model, detector, stops, clip):
 
 def identity(args):
     from pipeline.api import Project
+    from schemas import tracks as TS
 
     project = Project.load(args.catalog)
     clips = [c for c in project.clips() if c.meta.get("ground_truth_dir")][: args.sessions or None]
@@ -225,8 +226,8 @@ def identity(args):
             a["idsw"] += m["IDSW"]
             a["stitched"] += n_st
             a["false"] += n_false
-            a["objects"] += tracks["object_id"].nunique()
-            a["tracks"] += tracks["track_id"].nunique()
+            a["objects"] += tracks[TS.COL_OBJECT_ID].nunique()
+            a["tracks"] += tracks[TS.COL_TRACK_ID].nunique()
             a["one_obj"] += one_obj
             a["one_trk"] += one_trk
             a["shares"] += shares
