@@ -206,7 +206,8 @@ def run(ctx: StageContext) -> dict:
     graph_arrs = {name: np.asarray(graphs.array(name)[:]) for name in GRAPH_ARRAYS}
     graph_arrs.update({name: np.asarray(arr[:]) for name, arr in
                        optional_object_arrays(graphs, f"clip {clip.clip_id}").items()})
-    fragment_arrs = ({name: np.asarray(graphs.array(name)[:]) for name in (GR.OBJECT_ID, GR.OBJECT_TRACK_ID)}
+    fragment_arrs = ({GR.OBJECT_ID: graph_arrs[GR.OBJECT_ID],
+                      GR.OBJECT_TRACK_ID: np.asarray(graphs.array(GR.OBJECT_TRACK_ID)[:])}
                      if GR.OBJECT_ID in graph_arrs and graphs.exists(GR.OBJECT_TRACK_ID) else {})
     if node_tid.shape[0] < int(np.max(cols[LB.COL_WINDOW_END_IDX], initial=-1)) + 1:
         raise ValueError(f"score: clip {clip.clip_id}: graphs has {node_tid.shape[0]} frames but a window "
