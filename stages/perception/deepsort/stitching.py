@@ -90,8 +90,9 @@ def _normalise(v: np.ndarray) -> np.ndarray:
     return v / n if n > 0 else v
 
 
-def link_errors(a: Fragment, b: Fragment, params: StitchParams) -> tuple[float, float, float] | None:
-    """(center error in heights, |log scale| error, appearance distance) of linking a -> b, None if gated."""
+def link_cost(a: Fragment, b: Fragment, params: StitchParams) -> float | None:
+    """Cost of linking a -> b: the center, log-scale and appearance errors, each divided by its gate,
+    summed; None where a gate forbids the link."""
     gap = b.start - a.end
     if gap <= 0 or gap > params.max_gap_s * params.fps + 1e-9 or a.class_id != b.class_id:
         return None
@@ -106,7 +107,8 @@ def link_errors(a: Fragment, b: Fragment, params: StitchParams) -> tuple[float, 
     gate = params.max_center_error + params.center_error_per_s * gap / params.fps
     if center > gate or scale > params.max_log_scale or appearance > params.max_appearance_distance:
         return None
-    return float(center), float(scale), appearance
+    return float(center / gate + scale / params.max_log_scale
+                 + appearance / max(params.max_appearance_distance, 1e-9))
 
 
 def stitch(fragments: list[Fragment], params: StitchParams = StitchParams()) -> np.ndarray:
@@ -119,14 +121,9 @@ def stitch(fragments: list[Fragment], params: StitchParams = StitchParams()) -> 
         cost = np.full((n, n), _GATED)
         for i, a in enumerate(fragments):
             for j, b in enumerate(fragments):
-                if i == j:
-                    continue
-                errors = link_errors(a, b, params)
-                if errors is None:
-                    continue
-                gate = params.max_center_error + params.center_error_per_s * (b.start - a.end) / params.fps
-                cost[i, j] = (errors[0] / gate + errors[1] / params.max_log_scale
-                              + errors[2] / max(params.max_appearance_distance, 1e-9))
+                c = link_cost(a, b, params) if i != j else None
+                if c is not None:
+                    cost[i, j] = c
         rows, cols = linear_sum_assignment(cost)
         for i, j in zip(rows, cols):
             if cost[i, j] < _GATED:
