@@ -148,7 +148,8 @@ def run(ctx: StageContext) -> dict:
         # one decode pass over the tracking series (the model frames are every step-th of it)
         for k, (img_p, img_m) in V.decode_sampled(video, series, [(pw, ph), (mw, mh)],
                                                   start_pts=meta.get("start_pts"),
-                                                  pts_step=meta.get("pts_step"), stats=stats):
+                                                  pts_step=meta.get("pts_step"), stats=stats,
+                                                  every_size=series_sampled != FS.NOT_SAMPLED):
             series_decoded[k] = True
             if out_t is not None:
                 out_t.put(k, img_p)  # (ph, pw, 3) uint8

@@ -101,7 +101,10 @@ def _objects_of(track_ids: np.ndarray, object_of_track: dict) -> np.ndarray:
     """Object id of each track id of an array; padding (negative ids) is kept as it is."""
     out = track_ids.copy()
     real = track_ids >= 0
-    out[real] = [object_of_track[int(t)] for t in track_ids[real]]
+    if real.any():
+        keys = np.array(sorted(object_of_track), np.int64)
+        values = np.array([object_of_track[k] for k in keys], np.int64)
+        out[real] = values[np.searchsorted(keys, track_ids[real])]
     return out
 
 

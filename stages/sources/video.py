@@ -258,8 +258,12 @@ class DecodeStats:
 
 def decode_sampled(path: str, wanted: Sequence[int], sizes: Sequence[tuple[int, int]],
                    start_pts: int | None = None, pts_step: int | None = None,
-                   stats: DecodeStats | None = None) -> Iterator[tuple[int, list[np.ndarray]]]:
+                   stats: DecodeStats | None = None,
+                   every_size: Sequence[bool] | None = None) -> Iterator[tuple[int, list[np.ndarray]]]:
     """Yield (k, [rgb (H, W, 3) uint8 per size]) for each wanted[k] that decodes.
+
+    `every_size` (per wanted frame, optional): where False only the first size is converted
+    and the others are None (a tracking series needs the model size at model frames only).
 
     `wanted` is a non-decreasing list of source frames (repeats allowed);
     `sizes` are (W, H).  `start_pts` is the PTS of source frame wanted[0]
@@ -325,8 +329,12 @@ def decode_sampled(path: str, wanted: Sequence[int], sizes: Sequence[tuple[int, 
                 break
             if int(wanted[k]) == index:
                 # AREA: the best swscale filter for downscaling, and the fastest here
+                end = k
+                while end < n_wanted and int(wanted[end]) == index:
+                    end += 1  # wanted[k:end] repeat this frame
+                full = every_size is None or any(bool(every_size[j]) for j in range(k, end))
                 images = [frame.to_ndarray(width=w, height=h, format="rgb24", interpolation="AREA")
-                          for (w, h) in sizes]
+                          if full or i == 0 else None for i, (w, h) in enumerate(sizes)]
                 while k < n_wanted and int(wanted[k]) == index:
                     yield k, images
                     k += 1

@@ -183,7 +183,8 @@ def _hits(params, frames, n_objects=40):
     # detection probability of these boxes is p_max * 1 / (1 + (10/60)^2) ~ 0.70 with p_max 0.72
     hits = np.zeros((len(frames), n_objects), bool)
     for k, f in enumerate(frames):
-        hits[k, det.detect_frame(int(f)).instance_ids[det.detect_frame(int(f)).instance_ids >= 0]] = True
+        ids = det.detect_frame(int(f)).instance_ids
+        hits[k, ids[ids >= 0]] = True
     return hits
 
 

@@ -166,3 +166,17 @@ def test_corrupt_packets_are_skipped_and_counted(tmp_path):
     assert stats.corrupt_packets > 0
     assert len(idx) // 2 < len(got) < len(idx)  # most frames survive, some are lost
     assert all(got[k] == idx[k] for k in got if k < len(idx) // 4)  # frames before the damage intact
+
+
+def test_every_size_false_converts_only_the_first_size(tmp_path):
+    path = tmp_path / "v.mp4"
+    write_video(path, 30, fps=30)
+    pr = V.probe(str(path))
+    wanted = [0, 3, 3, 7, 10]  # frame 3 is wanted twice, once with every size
+    every = [True, False, True, False, True]
+    got = list(V.decode_sampled(str(path), wanted, [(320, 180), (64, 64)], pr.frame_pts(0), pr.pts_step,
+                                every_size=every))
+    assert [k for k, _ in got] == list(range(5))
+    assert [read_number(a) for _, (a, _) in got] == wanted
+    assert [b is not None for _, (_, b) in got] == [True, True, True, False, True]  # a repeat shares images
+    assert got[0][1][1].shape == (64, 64, 3)

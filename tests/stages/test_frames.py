@@ -53,6 +53,7 @@ def test_tracking_series_holds_the_model_frames_and_evenly_spread_frames_between
     want = clip.meta["sampled_source_frames"]
     n = len(want)
     assert [read_number(x) for x in reader.array(FS.RGB_PERCEPTION)[:]] == want  # model frames unchanged
+    assert [read_number(x) for x in reader.array(FS.RGB_MODEL)[:]] == want  # model size converted there only
     track = reader.array(FS.RGB_TRACK)
     assert track.shape == (3 * (n - 1) + 1, 360, 640, 3)  # 10 fps / 3 fps -> 3 tracking frames per model frame
     got = [read_number(x) for x in track[:]]
