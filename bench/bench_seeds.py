@@ -11,6 +11,7 @@ standard deviation and minimum over seeds.
 
     .venv/bin/python bench/bench_seeds.py                          # the demo catalog, seeds 0 1 2
     .venv/bin/python bench/bench_seeds.py --catalog bench_catalog.yaml --seeds 0 1 --scheduler local
+    .venv/bin/python bench/bench_seeds.py --seeds 0 1 --train-params '{"config": "mobile"}' --label mobile
 
 On the tiny config the spread is large (see README "Demo results"): quote
 held-out numbers with their seed spread, not one run.
@@ -83,17 +84,20 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--scheduler", default="sync", help="sync | local | tcp://host:port")
     ap.add_argument("--tables", action="store_true", help="also print the paper's tables of every seed")
+    ap.add_argument("--train-params", default="{}", help="JSON train params merged over the catalog's")
+    ap.add_argument("--label", default="", help="a name printed with every row (the setting measured)")
     args = ap.parse_args()
+    train_params = json.loads(args.train_params)
     base = Project.load(args.catalog)
     rows = []
     for seed in args.seeds:
-        project = Project.from_dict(merge_train_params(base.catalog.raw, {"seed": seed}),
+        project = Project.from_dict(merge_train_params(base.catalog.raw, {**train_params, "seed": seed}),
                                     base_dir=base.catalog.base_dir)
         t0 = time.perf_counter()
         report = project.run(until="evaluate", scheduler=args.scheduler)
         if not report.ok:
             raise SystemExit(f"seed {seed}: pipeline failed: {report.failures[:3]}")
-        rows.append(seed_row(project, seed, time.perf_counter() - t0))
+        rows.append({"setting": args.label, **seed_row(project, seed, time.perf_counter() - t0)})
         print(json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in rows[-1].items()}), flush=True)
         if args.tables:
             from stages.results import summary_text
@@ -101,7 +105,8 @@ def main() -> None:
             print(f"===== training seed {seed}: test sessions =====\n{summary_text(project)}", flush=True)
     table = pd.DataFrame(rows).set_index("seed")
     with pd.option_context("display.width", 200, "display.precision", 3, "display.max_columns", None):
-        print(table.drop(columns=["wall_s"]).agg(["mean", "std", "min"]).T)
+        print(f"setting {args.label!r}, train params {train_params}: mean / std / min over seeds {args.seeds}")
+        print(table.drop(columns=["wall_s", "setting"]).agg(["mean", "std", "min"]).T)
 
 
 if __name__ == "__main__":

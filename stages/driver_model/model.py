@@ -5,7 +5,9 @@ forward(batch: WindowBatch) -> ModelOutput, reading top-down:
 1. frames (B,T,224,224,3) uint8 -> (B,3,T,S,S) in [-1,1] (pytorch-i3d's input range),
    resized to `input_size` (area) if smaller; the mask is resized conservatively (a pixel
    stays valid only if every source pixel was), boxes are scaled by the same factor.
-2. I3D with the mask -> Mixed_3c (B,C3,T',S/8,S/8) + mask, Mixed_5c + mask.
+2. I3D with the mask -> Mixed_3c (B,C3,T',S/8,S/8) + mask, Mixed_5c + mask.  The per-frame
+   MobileNetV2 backbone (`backbone: mobilenet_v2`) returns the same keys: "mixed_3c" is the
+   layer the graphs read (its `roi_block`), "mixed_5c" its top layer, one step per frame.
 3. Intention representation = masked mean of a 1x1x1 conv on Mixed_5c -> (B, I);
    intention head Linear -> 12 classes.  This is all that stage 1 trains
    (`forward_backbone_intention`, `backbone_parameters`).
@@ -60,6 +62,17 @@ class ModelOutput:
         return torch.softmax(self.response_logits.float(), dim=-1)[:, 0]
 
 
+def build_backbone(config: ModelConfig) -> nn.Module:
+    """The config's backbone; both return the same feature dict (i3d.py, mobilenet.py)."""
+    if config.backbone == "mobilenet_v2":
+        from .mobilenet import MobileNetV2Backbone
+        return MobileNetV2Backbone(config.border, config.roi_block, config.freeze_backbone)
+    backbone = I3DBackbone(config.width, config.temporal_stride_before_mixed3c, config.border, config.bn_momentum)
+    if config.freeze_backbone:
+        backbone.requires_grad_(False)
+    return backbone
+
+
 def check_batch(batch: WindowBatch, config: ModelConfig) -> None:
     b, t, h, w, c = batch.frames.shape
     expect = {
@@ -91,7 +104,7 @@ class DriverModel(nn.Module):
         super().__init__()
         self.config = config
         cfg = config
-        self.backbone = I3DBackbone(cfg.width, cfg.temporal_stride_before_mixed3c, cfg.border, cfg.bn_momentum)
+        self.backbone = build_backbone(cfg)
         c3, c5, d = self.backbone.channels_3c, self.backbone.channels_5c, cfg.d_model
         self.intention_conv = nn.Conv3d(c5, cfg.intention_dim, kernel_size=1)
         self.intention_fc = nn.Linear(cfg.intention_dim, cfg.num_intentions)

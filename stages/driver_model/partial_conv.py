@@ -173,3 +173,65 @@ def masked_max_pool3d(x: torch.Tensor, mask: Optional[torch.Tensor], kernel_size
         return out, None
     new_mask = F.max_pool3d(F.pad(mask.to(x.dtype), pads) if any(pads) else mask.to(x.dtype), k, s)
     return out, new_mask
+
+
+class PartialConv2d(nn.Module):
+    """`nn.Conv2d` (symmetric int padding, `groups`) plus a one-channel mask:
+    forward(x (N,C,H,W), mask (N,1,H,W) or None) -> (out, new_mask).
+
+    The same formula and `border` modes as PartialConv3d; the ratio does not depend on
+    `groups` (the mask has one channel shared by every group), so depthwise convs work
+    unchanged.  mask None = all ones, the plain-conv fast path (except border "zeros").
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int, stride: int = 1,
+                 padding: int = 0, groups: int = 1, bias: bool = True, border: str = "ones") -> None:
+        super().__init__()
+        if border not in BORDERS:
+            raise ValueError(f"PartialConv2d border must be one of {BORDERS}, got {border!r}")
+        self.in_channels, self.out_channels, self.groups = in_channels, out_channels, groups
+        self.kernel_size, self.stride, self.padding, self.border = int(kernel_size), int(stride), int(padding), border
+        self.weight = nn.Parameter(torch.empty(out_channels, in_channels // groups, self.kernel_size, self.kernel_size))
+        self.bias = nn.Parameter(torch.empty(out_channels)) if bias else None
+        self.register_buffer("_ones", torch.ones(1, 1, self.kernel_size, self.kernel_size), persistent=False)
+        self.k_area = float(self.kernel_size ** 2)
+        nn.init.kaiming_uniform_(self.weight, a=math.sqrt(5))
+        if self.bias is not None:
+            bound = 1 / math.sqrt(self.weight[0].numel())
+            nn.init.uniform_(self.bias, -bound, bound)
+
+    def extra_repr(self) -> str:
+        return (f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, stride={self.stride}, "
+                f"padding={self.padding}, groups={self.groups}, bias={self.bias is not None}, border={self.border!r}")
+
+    def _conv(self, x: torch.Tensor, bias: Optional[torch.Tensor]) -> torch.Tensor:
+        return F.conv2d(x, self.weight, bias, self.stride, self.padding, 1, self.groups)
+
+    def forward(self, x: torch.Tensor, mask: Optional[torch.Tensor]
+                ) -> tuple[torch.Tensor, Optional[torch.Tensor]]:
+        if x.dim() != 4:
+            raise ValueError(f"PartialConv2d expects x (N,C,H,W), got {tuple(x.shape)}")
+        if mask is None and self.border == "zeros":
+            mask = x.new_ones(x.shape[0], 1, *x.shape[2:])
+        if mask is None:
+            return self._conv(x, self.bias), None
+        if mask.dim() != 4 or mask.shape[1] != 1 or mask.shape[0] != x.shape[0] or mask.shape[2:] != x.shape[2:]:
+            raise ValueError(f"PartialConv2d expects x (N,C,H,W) and mask (N,1,H,W), "
+                             f"got {tuple(x.shape)} and {tuple(mask.shape)}")
+        p = self.padding
+        with torch.no_grad(), torch.autocast(x.device.type, enabled=False):   # see PartialConv3d
+            m32 = mask.float()
+            if p and self.border == "replicate":
+                mp = F.pad(m32, (p, p, p, p), mode="replicate")
+            elif p:
+                mp = F.pad(m32, (p, p, p, p), value=1.0 if self.border == "ones" else 0.0)
+            else:
+                mp = m32
+            raw = F.conv2d(mp, self._ones.float(), stride=self.stride)
+            new_mask = raw.clamp(0, 1)
+            ratio = self.k_area / (raw + 1e-8) * new_mask
+        out = self._conv(x * mask.to(x.dtype), None) * ratio.to(x.dtype)
+        new_mask = new_mask.to(out.dtype)
+        if self.bias is not None:
+            out = (out + self.bias.view(1, -1, 1, 1).to(out.dtype)) * new_mask
+        return out, new_mask

@@ -31,6 +31,8 @@ for stage in P.stages():
     stage.params()  # the defaults are constructible
     assert code_digests([stage.run.__module__, *stage.code], ("stages", "schemas"))
 P.sources(); P.commands()
+from stages.train import TrainParams
+assert TrainParams(config="mobile").content_paths(None)   # the wheel's MobileNetV2, located torch-free
 """
     assert _heavy_after(code) == []
 

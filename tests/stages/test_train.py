@@ -285,6 +285,26 @@ def test_i3d_weights_param_is_loaded_and_a_mismatched_file_is_a_clear_error(tmp_
     assert "I3DWeightsError" in err and str(bad) in err
 
 
+def test_mobile_config_trains_on_the_frozen_wheel_mobilenet_and_fingerprints_it(tmp_path):
+    from stages.driver_model.pretrained_files import wheel_weights_path
+    mobile = {"config": "mobile", "model_overrides": {"top_k": 4, "input_size": 96}}
+    summary, out = _run_script(tmp_path, "mobile", tmp_path / "scratch_mobile", extra=mobile)
+    saved = load_file(str(out / TS.CHECKPOINT_FILE))
+    imagenet = torch.load(wheel_weights_path(), weights_only=True)
+    backbone = {k[len("backbone."):]: v for k, v in saved.items() if k.startswith("backbone.")}
+    assert len(backbone) == len(imagenet)
+    assert all(torch.equal(v, imagenet[k]) for k, v in backbone.items())      # frozen: still ImageNet
+    assert T.TrainParams(**mobile).content_paths(None) == {"mobilenet_weights@wheel": str(wheel_weights_path())}
+    assert T.TrainParams(**mobile, pretrained=False).content_paths(None) == {}
+    assert T.TrainParams().content_paths(None) == {}                          # I3D: nothing to hash
+    bad = tmp_path / "mobilenet.pt"
+    torch.save({"features.0.0.weight": torch.zeros(1)}, bad)
+    proc = _run_script(tmp_path, "mobile_bad", tmp_path / "scratch_bad", extra={**mobile, "mobilenet_weights": str(bad)},
+                       wait=False)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode != 0 and "MobileNetWeightsError" in err and str(bad) in err
+
+
 def test_trn_decoder_is_supervised_by_the_next_frames_labels():
     """future_cross_entropy = CE over the known (t, j) targets only, and its gradient reaches the
     decoder's classifier (unsupervised before: the response loss alone trains it only through
