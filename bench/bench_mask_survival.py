@@ -16,7 +16,12 @@ padding and border, not on the weights or the channel count, so the backbone
 here is a width-0.05 I3D with random weights: the masks equal those of the
 full-width model of the same input size, stride and border.
 
+`--backbone mobilenet_v2` measures the per-frame MobileNetV2 (stages/driver_model/mobilenet.py)
+instead, after features blocks 0, 3, 6 (stride 8) and 13 (stride 16, what the `mobile` config's
+graphs read), at 160 / 224 / 320 px.
+
     .venv/bin/python bench/bench_mask_survival.py [--catalog data_catalog.yaml] [--windows 40]
+    .venv/bin/python bench/bench_mask_survival.py --backbone mobilenet_v2
 """
 from __future__ import annotations
 
@@ -34,6 +39,7 @@ from pipeline.api import Project  # noqa: E402
 from schemas import labels as LS  # noqa: E402
 from stages.driver_model.i3d import I3DBackbone  # noqa: E402
 from stages.driver_model.intervention import remove_tracklet  # noqa: E402
+from stages.driver_model.mobilenet import MobileNetV2Backbone, block_strides  # noqa: E402
 from stages.driver_model.partial_conv import BORDERS, masked_max_pool3d  # noqa: E402
 from stages.driver_model.windows import load_window  # noqa: E402
 
@@ -108,6 +114,46 @@ def survival(window, object_id: int, backbone: I3DBackbone, size: int, stride: i
     return shares, width
 
 
+MOBILENET_SIZES = (160, 224, 320)
+MOBILENET_BLOCKS = (0, 3, 6, 13)
+
+
+def mobilenet_survival(window, object_id: int, backbone: MobileNetV2Backbone, size: int):
+    """{block: (T,) share of the object's cells still a hole per frame}, its width in model px."""
+    removed = remove_tracklet(window, torch.tensor([object_id]))
+    m = mask_at_input(removed, size)[0].transpose(0, 1)                 # (T, 1, S, S): frames are independent
+    x = torch.zeros(m.shape[0], 3, size, size)
+    shares, width = {}, np.nan
+    with torch.no_grad():
+        for i, layer in enumerate(backbone.features[:max(MOBILENET_BLOCKS) + 1]):
+            x, m = layer(x, m)
+            if i in MOBILENET_BLOCKS:
+                shares[i], w = _shares(window, object_id, m[:, 0], size, 1, block_strides()[i])
+                width = w * 8.0
+    return shares, width
+
+
+def main_mobilenet(windows) -> None:
+    strides = block_strides()
+    for size in MOBILENET_SIZES:
+        for border in BORDERS:
+            backbone = MobileNetV2Backbone(border=border).eval()
+            rows, widths = {b: [] for b in MOBILENET_BLOCKS}, []
+            for window, cands in windows:
+                for k in cands:
+                    s, wdt = mobilenet_survival(window, k, backbone, size)
+                    for b in MOBILENET_BLOCKS:
+                        rows[b].append(s[b])
+                    widths.append(wdt)
+            print(f"MobileNetV2 {size} px border={border}: median candidate width {np.nanmedian(widths):.1f} model px")
+            for b in MOBILENET_BLOCKS:
+                a = np.array(rows[b])
+                last = a[:, -1]
+                print(f"  features.{b:<2d} (stride {strides[b]:2d}) hole share {np.nanmean(a):.3f}, at the label frame "
+                      f"> 50 %: {np.mean(last[np.isfinite(last)] > 0.5):.3f}, any cell still a hole: "
+                      f"{np.mean(last[np.isfinite(last)] > 0):.3f}", flush=True)
+
+
 def _shares(window, object_id: int, m3: torch.Tensor, size: int, stride: int, spatial: int):
     t3, g = m3.shape[0], m3.shape[1]
     scale = size / window.frames.shape[3] / spatial  # model px -> cells of that layer
@@ -137,12 +183,15 @@ def main() -> None:
     ap.add_argument("--catalog", default="data_catalog.yaml")
     ap.add_argument("--split", default=LS.SPLIT_VAL, help="the sessions measured (validation: defaults are picked here)")
     ap.add_argument("--windows", type=int, default=40, help="test2_dense windows, evenly spaced (0 = all)")
+    ap.add_argument("--backbone", default="i3d", choices=("i3d", "mobilenet_v2"))
     args = ap.parse_args()
     torch.manual_seed(0)
     torch.set_num_threads(1)
     windows = candidate_windows(Project.load(args.catalog), args.split, args.windows)
     n_cand = sum(len(c) for _, c in windows)
     print(f"{len(windows)} {args.split} test2_dense windows, {n_cand} candidate objects")
+    if args.backbone == "mobilenet_v2":
+        return main_mobilenet(windows)
     for label, size, stride in CONFIGS:
         for border in BORDERS:
             backbone = I3DBackbone(width=0.05, temporal_stride=stride, border=border).eval()

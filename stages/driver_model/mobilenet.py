@@ -20,13 +20,16 @@ mask is the block output's (the valid region only grows).
 
 Outputs for frames (B, 3, T, S, S) in [-1, 1] (the driver model's input range; converted
 to ImageNet normalisation here): the RoI layer (`roi_block`'s output, default block 13,
-96 channels at stride 16) and the top layer (features.18, 1280 channels at stride 32),
-each as (B, C, T, h, w) with its mask (B, 1, T, h, w) — the same dict keys as the I3D
+96 channels at stride 16) as (B, C, T, h, w) with its mask (B, 1, T, h, w), and the top
+layer (features.18, 1280 channels at stride 32) pooled per frame (see the class note) —
+the same dict keys as the I3D
 backbone ("mixed_3c" = the layer the graphs read, "mixed_5c" = the top layer), so the
 heads do not care which backbone ran.
 """
 from __future__ import annotations
 
+import hashlib
+from collections import OrderedDict
 from pathlib import Path
 from typing import Mapping, Optional, Union
 
@@ -123,12 +126,23 @@ class InvertedResidual(nn.Module):
 class MobileNetV2Backbone(nn.Module):
     """forward(x (B,3,T,S,S) in [-1,1], mask (B,1,T,S,S)) -> the I3D backbone's dict:
     mixed_3c = the `roi_block` output (B,C,T,S/r,S/r), mask_3c; mixed_5c = the top layer
-    (B,1280,T,S/32,S/32), mask_5c.  Frames run independently (2D).
+    pooled per frame (B,1280,T,1,1) with mask_5c (B,1,T,1,1) = the share of its cells
+    that are valid.  Frames run independently (2D).
+
+    Why pooled: everything that reads the top layer takes a masked mean of a linear map of
+    it (the intention's 1x1 conv, I3D + LSTM's per-step mean), and with a fractional mask
+    the masked mean of per-frame means is exactly the masked mean over all cells.  It makes
+    a frame's cached output small.
 
     `frozen`: no gradients into the backbone and BatchNorm always in eval mode (ImageNet
     statistics), whatever `.train()` says — the configuration for a pretrained backbone
-    on a few thousand training windows.
+    on a few thousand training windows.  A frozen backbone keeps the outputs of frames
+    without a hole in an in-memory LRU keyed by the frame's content (`cache_bytes`): a
+    window shares 19 of its 20 frames with the next, and an intervention batch repeats the
+    clean window's frames, so most frames are computed once per process.
     """
+
+    cache_bytes: int = 512 * 2 ** 20
 
     def __init__(self, border: str = "ones", roi_block: int = 13, frozen: bool = False) -> None:
         super().__init__()
@@ -144,15 +158,27 @@ class MobileNetV2Backbone(nn.Module):
         self.roi_stride = block_strides()[roi_block]
         self.register_buffer("_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        self._cache: OrderedDict[bytes, tuple[torch.Tensor, torch.Tensor]] = OrderedDict()
+        self._cache_used = 0
+        self.cache_hits = self.cache_misses = 0
         if frozen:
             self.requires_grad_(False)
 
     def train(self, mode: bool = True) -> "MobileNetV2Backbone":
         return super().train(mode and not self.frozen)
 
+    def clear_cache(self) -> None:
+        self._cache.clear()
+        self._cache_used = 0
+
+    def _load_from_state_dict(self, *args, **kwargs):   # new weights: cached outputs are stale
+        self.clear_cache()
+        return super()._load_from_state_dict(*args, **kwargs)
+
     def forward_frames(self, x: torch.Tensor, mask: Optional[torch.Tensor]
                        ) -> tuple[torch.Tensor, Optional[torch.Tensor], torch.Tensor, Optional[torch.Tensor]]:
-        """Frames (N,3,S,S) ImageNet-normalised, mask (N,1,S,S) or None -> roi, roi mask, top, top mask."""
+        """Frames (N,3,S,S) ImageNet-normalised, mask (N,1,S,S) or None -> roi, roi mask, top, top mask
+        (all spatial)."""
         roi = roi_mask = None
         m = mask
         for i, layer in enumerate(self.features):
@@ -165,18 +191,86 @@ class MobileNetV2Backbone(nn.Module):
         b, _, t, h, w = x.shape
         frames = x.permute(0, 2, 1, 3, 4).reshape(b * t, 3, h, w)
         frames = ((frames + 1.0) * 0.5 - self._mean.to(frames.dtype)) / self._std.to(frames.dtype)
-        fast = allow_fast and self.border != "zeros" and bool(mask.min() >= 1)
-        m = None if fast else mask.permute(0, 2, 1, 3, 4).reshape(b * t, 1, h, w).to(frames.dtype)
-        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen):
-            roi, roi_mask, top, top_mask = self.forward_frames(frames, m)
+        masks = mask.permute(0, 2, 1, 3, 4).reshape(b * t, 1, h, w).to(frames.dtype)
+        grad = torch.is_grad_enabled() and not self.frozen
+        with torch.set_grad_enabled(grad):
+            roi, roi_mask, top, top_weight = self._per_frame(frames.contiguous(), masks, allow_fast,
+                                                             cache=self.frozen or not grad)
 
-        def video(f: Optional[torch.Tensor], like: torch.Tensor) -> torch.Tensor:   # (BT,C,h,w) -> (B,C,T,h,w)
-            if f is None:
-                f = like.new_ones(like.shape[0], 1, *like.shape[2:])
-            return f.reshape(b, t, f.shape[1], *f.shape[2:]).permute(0, 2, 1, 3, 4).contiguous()
+        def video(f: torch.Tensor) -> torch.Tensor:                    # (BT,C,h,w) -> (B,C,T,h,w)
+            return f.reshape(b, t, *f.shape[1:]).permute(0, 2, 1, 3, 4).contiguous()
 
-        return {"mixed_3c": video(roi, roi), "mask_3c": video(roi_mask, roi),
-                "mixed_5c": video(top, top), "mask_5c": video(top_mask, top)}
+        return {"mixed_3c": video(roi), "mask_3c": video(roi_mask),
+                "mixed_5c": video(top), "mask_5c": video(top_weight)}
+
+    @staticmethod
+    def _pooled(top: torch.Tensor, top_mask: Optional[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N,C,h,w) -> masked mean (N,C,1,1) and the valid share (N,1,1,1)."""
+        if top_mask is None:
+            return top.mean(dim=(2, 3), keepdim=True), top.new_ones(top.shape[0], 1, 1, 1)
+        area = top_mask.sum(dim=(2, 3), keepdim=True)
+        mean = (top * top_mask).sum(dim=(2, 3), keepdim=True) / area.clamp_min(1e-6)
+        return mean, area / (top.shape[2] * top.shape[3])
+
+    def _per_frame(self, frames: torch.Tensor, masks: torch.Tensor, allow_fast: bool, cache: bool):
+        """Frames are independent, so each runs on the cheapest exact path: frames without a
+        hole as a plain MobileNetV2 (each distinct frame once, and from the cache when
+        `cache`), frames with a hole through the partial convs.  Border "zeros" and
+        allow_fast=False mask every frame."""
+        n = frames.shape[0]
+        if self.border == "zeros" or not allow_fast:
+            holed = torch.ones(n, dtype=torch.bool, device=frames.device)
+        else:
+            holed = masks.amin(dim=(1, 2, 3)) < 1
+        clean_idx, holed_idx = (~holed).nonzero().flatten(), holed.nonzero().flatten()
+        parts = []
+        if len(clean_idx):
+            roi, top = self._clean_frames(frames[clean_idx], cache)
+            parts.append((roi, torch.ones_like(roi[:, :1]), top, torch.ones_like(top[:, :1])))
+        if len(holed_idx):
+            roi, roi_mask, top, top_mask = self.forward_frames(frames[holed_idx], masks[holed_idx])
+            parts.append((roi, roi_mask, *self._pooled(top, top_mask)))
+        if len(parts) == 1:
+            return parts[0]
+        order = torch.argsort(torch.cat([clean_idx, holed_idx]))        # back to frame order
+        return tuple(torch.cat([p[i] for p in parts])[order] for i in range(4))
+
+    def _clean_frames(self, rows: torch.Tensor, cache: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        """roi (N,C,h,w) and pooled top (N,C5,1,1) of hole-free frames."""
+        if not cache:
+            roi, _, top, _ = self.forward_frames(rows, None)
+            return roi, self._pooled(top, None)[0]
+        tag = f"{rows.dtype}/{rows.device}/{tuple(rows.shape[1:])}".encode()
+        keys = [hashlib.blake2b(tag + row.cpu().numpy().tobytes(), digest_size=16).digest() for row in rows]
+        missing: dict[bytes, int] = {}
+        for i, k in enumerate(keys):
+            if k not in self._cache and k not in missing:
+                missing[k] = i
+        self.cache_hits += len(keys) - len(missing)
+        self.cache_misses += len(missing)
+        fresh = {}
+        if missing:
+            roi, _, top, _ = self.forward_frames(rows[list(missing.values())], None)
+            pooled = self._pooled(top, None)[0]
+            fresh = {k: (roi[j], pooled[j]) for j, k in enumerate(missing)}
+            for k, value in fresh.items():
+                self._remember(k, value)
+        out = [fresh[k] if k in fresh else self._recall(k) for k in keys]
+        return torch.stack([o[0] for o in out]), torch.stack([o[1] for o in out])
+
+    def _recall(self, key: bytes) -> tuple[torch.Tensor, torch.Tensor]:
+        self._cache.move_to_end(key)
+        return self._cache[key]
+
+    def _remember(self, key: bytes, value: tuple[torch.Tensor, torch.Tensor]) -> None:
+        size = sum(v.numel() * v.element_size() for v in value)
+        if size > self.cache_bytes:
+            return
+        self._cache[key] = (value[0].detach().clone(), value[1].detach().clone())
+        self._cache_used += size
+        while self._cache_used > self.cache_bytes:
+            _, old = self._cache.popitem(last=False)
+            self._cache_used -= sum(v.numel() * v.element_size() for v in old)
 
 
 def expected_shapes(backbone: MobileNetV2Backbone) -> dict[str, tuple[int, ...]]:
@@ -218,4 +312,5 @@ def load_mobilenet_v2(backbone: MobileNetV2Backbone, path: Union[str, Path, None
         own = backbone.state_dict()
         for k, v in given.items():
             own[k].copy_(v.to(own[k].dtype))
+    backbone.clear_cache()
     return path

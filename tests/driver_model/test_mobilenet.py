@@ -69,7 +69,7 @@ def test_features_equal_torchvision_forward_of_the_same_weights(reference, roi_b
     imagenet = ((frames + 1) / 2 - IMAGENET_MEAN) / IMAGENET_STD
     with torch.no_grad():
         want_roi = reference.features[:roi_block + 1](imagenet)
-        want_top = reference.features(imagenet)
+        want_top = reference.features(imagenet).mean(dim=(2, 3), keepdim=True)   # pooled per frame
         for allow_fast in (True, False):                               # plain path and all-ones masked path
             out = backbone(video, torch.ones(2, 1, 3, 64, 64), allow_fast=allow_fast)
             got_roi = out["mixed_3c"].permute(0, 2, 1, 3, 4).reshape(want_roi.shape)
@@ -190,3 +190,76 @@ def test_frozen_backbone_gets_no_gradient_and_keeps_imagenet_statistics(make_bat
     assert trained and all(torch.isfinite(p.grad).all() for p in trained)
     for k, v in model.backbone.state_dict().items():
         assert torch.equal(v, before[k]), k                  # running stats did not move
+
+
+@pytest.mark.parametrize("frozen", [True, False])
+def test_split_and_shared_frames_equal_the_all_masked_forward(frozen):
+    """An intervention batch (the clean window twice, once with a hole in some frames) on the
+    fast path — clean frames plain and computed once, holed frames partial — equals running
+    every frame through the partial convs."""
+    torch.manual_seed(0)
+    backbone = MobileNetV2Backbone(roi_block=13, frozen=frozen).eval()
+    load_mobilenet_v2(backbone)
+    clean = torch.rand(1, 3, 5, 64, 64) * 2 - 1
+    x = clean.expand(3, -1, -1, -1, -1).clone()
+    mask = torch.ones(3, 1, 5, 64, 64)
+    mask[1, :, 1:4, 10:40, 20:50] = 0
+    with torch.no_grad():
+        fast = backbone(x, mask)
+        slow = backbone(x, mask, allow_fast=False)
+    for key in ("mixed_3c", "mask_3c", "mixed_5c", "mask_5c"):
+        assert fast[key].shape == slow[key].shape
+        assert torch.allclose(fast[key], slow[key], atol=1e-5), key
+    assert (fast["mixed_5c"][1] - fast["mixed_5c"][0]).abs().max() > 0.1              # the hole mattered
+    assert torch.allclose(fast["mixed_5c"][1][:, [0, 4]], fast["mixed_5c"][0][:, [0, 4]], atol=1e-5)
+
+
+def test_pooled_top_layer_gives_the_masked_mean_over_all_cells():
+    """What reads the top layer (the intention's 1x1 conv + masked mean) gets exactly the
+    masked mean over every (frame, cell) from the per-frame means and valid shares."""
+    torch.manual_seed(0)
+    backbone = MobileNetV2Backbone(border="replicate").eval()     # a fully removed frame stays removed
+    load_mobilenet_v2(backbone)
+    x = torch.rand(1, 3, 4, 128, 128) * 2 - 1
+    mask = torch.ones(1, 1, 4, 128, 128)
+    mask[:, :, 1, 0:96, 0:96] = 0                            # a hole: by stride 32 the valid region covers it
+    mask[:, :, 2] = 0                                         # a removed frame: no valid cell at all
+    conv = torch.nn.Conv3d(1280, 7, kernel_size=1)
+    with torch.no_grad():
+        out = backbone(x, mask)
+        frames = ((x[0].transpose(0, 1) + 1) / 2 - IMAGENET_MEAN) / IMAGENET_STD
+        _, _, top, top_mask = backbone.forward_frames(frames, mask[0].transpose(0, 1))     # (T,1280,4,4)
+        z = conv(top.transpose(0, 1)[None])                                               # (1,7,T,4,4)
+        m = top_mask.transpose(0, 1)[None]
+        want = (z * m).sum(dim=(2, 3, 4)) / m.sum(dim=(2, 3, 4))
+        zp, mp = conv(out["mixed_5c"]), out["mask_5c"]
+        got = (zp * mp).sum(dim=(2, 3, 4)) / mp.sum(dim=(2, 3, 4))
+    assert mp.flatten().tolist() == [1.0, 1.0, 0.0, 1.0]
+    assert torch.allclose(got, want, atol=1e-5)
+
+
+def test_frame_cache_serves_repeated_frames_and_only_those():
+    torch.manual_seed(0)
+    backbone = MobileNetV2Backbone(frozen=True).eval()
+    load_mobilenet_v2(backbone)
+    x = torch.rand(1, 3, 6, 64, 64) * 2 - 1
+    ones = torch.ones(1, 1, 6, 64, 64)
+    first = backbone(x, ones)
+    assert (backbone.cache_hits, backbone.cache_misses) == (0, 6)
+    shifted = torch.cat([x[:, :, 1:], torch.rand(1, 3, 1, 64, 64) * 2 - 1], dim=2)   # the next window
+    second = backbone(shifted, ones)
+    assert (backbone.cache_hits, backbone.cache_misses) == (5, 7)
+    assert torch.equal(second["mixed_3c"][:, :, :5], first["mixed_3c"][:, :, 1:])
+    uncached = MobileNetV2Backbone(frozen=True).eval()
+    load_mobilenet_v2(uncached)
+    uncached.cache_bytes = 0
+    with torch.no_grad():
+        want = uncached(shifted, ones)
+    assert torch.allclose(second["mixed_3c"], want["mixed_3c"], atol=1e-5)
+    assert torch.allclose(second["mixed_5c"], want["mixed_5c"], atol=1e-5)
+    assert len(uncached._cache) == 0
+    load_mobilenet_v2(backbone)                                  # new weights: nothing stale is served
+    assert len(backbone._cache) == 0
+    trainable = MobileNetV2Backbone(frozen=False).train()
+    trainable(x, ones)
+    assert trainable.cache_misses == 0 and len(trainable._cache) == 0   # gradients needed: no cache
