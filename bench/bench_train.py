@@ -1,11 +1,14 @@
-"""Training throughput (windows/s) and peak memory of the `tiny` config on CPU.
+"""Training throughput (windows/s) and peak memory of a model config (`tiny`, `mobile`) on CPU.
 
 Runs the real `train` stage function on fabricated 224x224 frames/graphs
 artifacts (content does not matter for speed) and prints, per training stage,
 the median windows/s over the steps after warm-up, plus the process's peak
 RSS.  Usage:
 
-    .venv/bin/python bench/bench_train.py [--steps 20] [--batch 8] [--threads 2] [--workers 2]
+    .venv/bin/python bench/bench_train.py [--steps 20] [--batch 8] [--threads 2] [--workers 2] [--config mobile]
+
+Fabricated clips of 60 frames: windows overlap as on real data, so `mobile`'s frame cache
+hits as it would there.
 """
 from __future__ import annotations
 
@@ -16,7 +19,6 @@ import tempfile
 import time
 
 import numpy as np
-import pyarrow.parquet as pq
 import torch
 
 from pipeline.stage import Clip, StageContext
@@ -51,7 +53,7 @@ def main() -> None:
     t0 = time.perf_counter()
     T.run(ctx)
     wall = time.perf_counter() - t0
-    log = pq.read_table(f"{root}/out/{TS.TRAIN_LOG_TABLE}.parquet").to_pandas()
+    log = out.table(TS.TRAIN_LOG_TABLE).to_pandas()
     res = {"config": args.config, "batch": args.batch, "threads": args.threads, "workers": args.workers,
            "steps_per_stage": args.steps, "wall_s": round(wall, 1)}
     for stage in (1, 2):
