@@ -84,6 +84,8 @@ def synth_params(params) -> object:
 def content_params(params) -> dict:
     """The generator params that determine the release's content (JSON-able)."""
     sp = dataclasses.asdict(synth_params(params))
+    if sp.get("recipe") == "v1":   # v1 is the world from before recipes: its releases keep their hash
+        del sp["recipe"]
     return {k: v for k, v in sp.items() if k not in _NOT_CONTENT}
 
 

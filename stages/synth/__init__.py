@@ -50,6 +50,9 @@ class SynthParams:
     vibration: float = 1.0               # scale of pitch/roll/bounce jitter (0 = rigid camera)
     noise_sigma: float = 3.0             # sensor noise (uint8 levels)
     counterfactual: bool = True
+    # "v1": the HDD-like world (pinned: same releases as before the field existed); "v2": v1 plus
+    # bystanders nearer than the cause of a stop (stages/synth/scenarios.py build_session)
+    recipe: str = "v1"
     workers: int = execution_knob(0)     # processes; 0 = min(2, cpus), 1 = in-process
 
     def __post_init__(self):
@@ -61,6 +64,8 @@ class SynthParams:
             raise ValueError(f"SynthParams.size must be (W, H), even, >= 16 px; got {self.size}")
         if not self.fps > 0 or not self.duration > 0:
             raise ValueError(f"SynthParams.fps and duration must be > 0; got {self.fps}, {self.duration}")
+        if self.recipe not in ("v1", "v2"):
+            raise ValueError(f"SynthParams.recipe must be 'v1' or 'v2', got {self.recipe!r}")
         if not 0.0 <= self.test_fraction < 1.0:
             raise ValueError(f"SynthParams.test_fraction must be in [0, 1); got {self.test_fraction}")
         if not self.val_fraction >= 0.0 or not self.test_fraction + self.val_fraction < 1.0:
@@ -112,6 +117,8 @@ def _params_json(params: SynthParams) -> dict:
     d["size"] = list(params.size)
     for name in execution_fields(SynthParams):
         d.pop(name)  # does not change the output
+    if d["recipe"] == "v1":
+        d.pop("recipe")  # v1 releases written before recipes existed stay valid
     return d
 
 

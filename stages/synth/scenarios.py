@@ -226,8 +226,22 @@ def light_offset_for(world: W.WorldSpec, approach: str, t: float, phase: float) 
     return float((target - t) % c)
 
 
-def build_session(seed: int, session_index: int, duration: float, world_seed: int) -> SessionPlan:
+RECIPES = ("v1", "v2")
+BYSTANDER_PROB = 0.85     # v2: chance that a leg whose stop has an object as its cause gets a bystander
+
+
+def build_session(seed: int, session_index: int, duration: float, world_seed: int,
+                  recipe: str = "v1") -> SessionPlan:
+    """One session's plan.  Recipe "v1" is the HDD-like world (the cause of a stop is mostly
+    the nearest object of its category); "v2" adds, on the legs whose stop has an
+    object as its cause (mid-block or at the intersection), a pedestrian standing on the sidewalk nearer to the ego than that
+    cause when the ego starts braking, who never makes the ego brake, so the nearest object
+    is often not the cause.  v2 draws from its own random stream: its
+    sessions are v1's plus these bystanders, and the ego drives exactly as in v1."""
+    if recipe not in RECIPES:
+        raise ValueError(f"SynthHDD recipe must be one of {RECIPES}, got {recipe!r}")
     b = Builder(seed, session_index, duration)
+    bystander_rng = np.random.default_rng([seed, 2]) if recipe == "v2" else None
     rng = b.rng
     path, legs = build_route(rng, session_index, PL.V_DESIRED * duration + 60.0)
     n = b.n
@@ -294,6 +308,15 @@ def build_session(seed: int, session_index: int, duration: float, world_seed: in
             _left_yield(b, path, leg, trace)
         _cross_traffic_distractors(b, leg, trace, spec)
         trace = sim_all(spec, leg.s_block)
+        if bystander_rng is not None and bystander_rng.random() < BYSTANDER_PROB:
+            if _near_bystander(b, path, leg, trace, bystander_rng) is not None:
+                after = sim_all(spec, leg.s_block)
+                if np.allclose(after.s, trace.s, atol=0.05, equal_nan=True):
+                    trace = after
+                else:          # it would make the ego brake: a bystander must never be a cause
+                    b.agents.pop()
+                    b.next_id -= 1
+                    trace = sim_all(spec, leg.s_block)
     state["trace"] = None
     final = sim_all(spec)
     lighting = ("sunny", "overcast", "dusk")[int(rng.integers(3))]
@@ -463,6 +486,40 @@ def _distractors(b: Builder, path: Path, leg: Leg, trace):
         else:
             c = base + fwd_vec(leg.heading) * along - right_vec(leg.heading) * (W.ROAD_HW - 1.0)
             _parked_at(b, c, OPPOSITE[leg.heading])
+
+
+def _near_bystander(b: Builder, path: Path, leg: Leg, trace, rng: np.random.Generator):
+    """A pedestrian standing on the right sidewalk ahead of the ego when it first brakes for an
+    object on this leg, in the camera's view and nearer to the ego than that object; None
+    when no object stops the ego here or no such spot exists."""
+    from stages.synth.events import stimulus_events   # events imports the planner, not this module
+
+    cls_of = {a.iid: a.cls for a in b.agents}
+    onsets = [e.k0 for e in stimulus_events(trace, cls_of) if e.response == "stop" and e.risk[0] >= 0
+              and leg.s_block <= trace.s[e.k0] <= leg.s_line + 2.0]
+    if not onsets:
+        return None
+    k = onsets[0]                      # Test2's frame: the event's onset
+    cause = next(a for a in b.agents if a.iid == int(trace.agent[k])) if trace.agent[k] >= 0 else None
+    if cause is None or not cause.states()["present"][k]:
+        return None
+    ego = np.array([trace.x[k], trace.y[k]])
+    d_cause = float(np.hypot(*(cause.states()["xy"][k] - ego)))
+    h = leg.heading
+    base = np.array([leg.i * W.BLOCK, leg.j * W.BLOCK])
+    along_ego = float((ego - base) @ fwd_vec(h))
+    lat = float(rng.uniform(8.6, 9.8))                        # on the sidewalk, right of the road
+    lat_gap = lat - float((ego - base) @ right_vec(h))
+    fwd_lo = 1.6 * abs(lat_gap) + 2.0                         # well inside the 80 degree view
+    fwd_hi = min(np.sqrt(max((d_cause - 2.5) ** 2 - lat_gap ** 2, 0.0)), -W.STOP_LINE - along_ego)
+    if fwd_hi <= fwd_lo:
+        return None
+    p = base + fwd_vec(h) * (along_ego + float(rng.uniform(fwd_lo, fwd_hi))) + right_vec(h) * lat
+    t_brake = k * DT
+    pth = Path.from_points(np.stack([p, p - fwd_vec(h) * 8.0]))      # then walks off along the sidewalk
+    plan = [(0.0, 0.0, 5.0), (t_brake + float(rng.uniform(6.0, 12.0)), float(rng.uniform(0.9, 1.3)), 5.0)]
+    s = AG.schedule(b.n, max(t_brake - float(rng.uniform(4.0, 8.0)), 0.0), 0.0, 0.0, plan, s_end=pth.length - 0.05)
+    return b.add("person", "bystander", pth, s, role="bystander", app=AG.make_person(rng))
 
 
 def _arm_crosswalk(leg: Leg, arm_heading: str) -> tuple[np.ndarray, np.ndarray]:

@@ -162,7 +162,7 @@ def write_session(root: str, info: SessionInfo, params) -> dict:
     width, height = params.size
     n_frames = int(math.floor(params.duration * fps + 1e-9))
     plan = SC.build_session(seed=info.seed, session_index=info.index, duration=params.duration + 1.0,
-                            world_seed=info.seed % 100000)
+                            world_seed=info.seed % 100000, recipe=params.recipe)
     rng = np.random.default_rng(info.seed + 7)
     ego, agents = frame_tables(plan, fps, n_frames, rng, math.radians(params.pitch_deg), params.vibration)
     app = appearance_table(plan)

@@ -105,3 +105,69 @@ def test_every_stop_scene_has_non_causal_objects(plans):
             near = [a for a in plan.agents if a.states()["present"][mid] and a.iid not in set(e.risk.tolist())
                     and np.hypot(*(a.states()["xy"][mid] - (ex, ey))) < 60]
             assert near, (e.response, e.cause[0])
+
+
+@pytest.fixture(scope="module")
+def v2_plans():
+    params = SynthParams(sessions=24, seed=0, duration=20.0)
+    out = []
+    for info in session_infos(params)[:12]:
+        kw = dict(seed=info.seed, session_index=info.index, duration=21.0, world_seed=info.seed % 100000)
+        out.append((SC.build_session(**kw), SC.build_session(**kw, recipe="v2")))
+    return out
+
+
+def _in_view_distances(plan, k):
+    """iid -> distance (m) of the agents ahead within +-40 degrees of the ego's heading at step k."""
+    ego = np.array([plan.trace.x[k], plan.trace.y[k]])
+    yaw = plan.trace.yaw[k]
+    out = {}
+    for a in plan.agents:
+        st = a.states()
+        if st["present"][k]:
+            d = st["xy"][k] - ego
+            fwd, left = d @ [np.cos(yaw), np.sin(yaw)], d @ [-np.sin(yaw), np.cos(yaw)]
+            if fwd > 1 and abs(np.degrees(np.arctan2(left, fwd))) < 40:
+                out[a.iid] = float(np.hypot(*d))
+    return out
+
+
+def test_v2_adds_bystanders_nearer_than_the_cause_that_never_make_the_ego_brake(v2_plans):
+    placed = nearer = stops = 0
+    nearest_is_cause = {"v1": 0, "v2": 0}
+    for v1, v2 in v2_plans:
+        assert np.array_equal(v1.trace.s, v2.trace.s) and np.array_equal(v1.trace.v, v2.trace.v)  # same drive
+        bystanders = {a.iid for a in v2.agents if a.role == "bystander"}
+        assert not {a.iid for a in v1.agents if a.role == "bystander"}
+        assert not bystanders & set(v2.trace.agent.tolist())        # never the binding constraint
+        placed += len(bystanders)
+        for e1, e2 in zip(_events(v1), _events(v2), strict=True):   # the same events, the same causes
+            assert (e1.k0, e1.k1, e1.risk.tolist()) == (e2.k0, e2.k1, e2.risk.tolist())
+            if e1.response != "stop" or e1.risk[0] < 0:
+                continue
+            seen1, seen2 = _in_view_distances(v1, e1.k0), _in_view_distances(v2, e2.k0)
+            if int(e1.risk[0]) not in seen1:
+                continue
+            stops += 1
+            near1, near2 = min(seen1, key=seen1.get), min(seen2, key=seen2.get)
+            nearest_is_cause["v1"] += near1 == e1.risk[0]
+            nearest_is_cause["v2"] += near2 == e2.risk[0]
+            if near2 in bystanders:
+                nearer += 1
+                assert seen2[near2] < seen2[int(e2.risk[0])]
+            else:
+                assert near2 == near1
+    assert stops >= 6 and placed >= 4 and nearer >= 3, (stops, placed, nearer)
+    assert nearest_is_cause["v2"] < nearest_is_cause["v1"], nearest_is_cause
+
+
+def test_recipe_is_checked_and_v1_releases_keep_their_hash():
+    from stages.sources.synth import Params, release_hash
+
+    with pytest.raises(ValueError, match="recipe"):
+        SynthParams(recipe="v3")
+    with pytest.raises(ValueError, match="recipe"):
+        SC.build_session(seed=0, session_index=0, duration=5.0, world_seed=0, recipe="v3")
+    v1, v2 = Params(sessions=4), Params(sessions=4, recipe="v2")
+    # the v1 hash is the one of releases written before the recipe field existed (data_catalog demo)
+    assert release_hash(v1) == release_hash(Params(sessions=4, recipe="v1")) != release_hash(v2)
