@@ -171,3 +171,6 @@ def test_recipe_is_checked_and_v1_releases_keep_their_hash():
     v1, v2 = Params(sessions=4), Params(sessions=4, recipe="v2")
     # the v1 hash is the one of releases written before the recipe field existed (data_catalog demo)
     assert release_hash(v1) == release_hash(Params(sessions=4, recipe="v1")) != release_hash(v2)
+    # the demo catalog's release, hashed by the code before recipes existed (commit a21beaa)
+    demo = Params(sessions=28, seed=0, size=(640, 360), fps=10, duration=20, test_fraction=0.25, val_fraction=0.1)
+    assert release_hash(demo) == "28e13c22585baee6"
