@@ -34,7 +34,7 @@ from schemas import evaluation as EV  # noqa: E402
 from schemas import labels as LS  # noqa: E402
 from schemas import scores as SC  # noqa: E402
 from stages.evaluate import load_label_tables  # noqa: E402
-from stages.report.ablations import main_rows, merge_train_params  # noqa: E402
+from stages.report.ablations import merge_train_params  # noqa: E402
 
 
 def held_out_stop_share(project: Project, split: str) -> float:
@@ -44,23 +44,25 @@ def held_out_stop_share(project: Project, split: str) -> float:
     return float(np.mean(responses == LS.RESPONSE_STOP)) if len(responses) else float("nan")
 
 
-def seed_row(project: Project, seed: int, wall_s: float) -> dict:
+def seed_row(project: Project, seed: int, wall_s: float, test2_set: str = EV.SET_DEFAULT) -> dict:
     evaluation = project.reader("evaluate")
     response = evaluation.table(EV.RESPONSE_TABLE).to_pandas()
     response = response[(response[EV.COL_SPLIT] == EV.SPLIT_TEST) & (response[EV.COL_LABEL_OFFSET] == 0)]
     by_method = response.set_index(EV.COL_METHOD)
-    _, droid = main_rows(evaluation)
+    droid = evaluation.table(EV.DROID_TABLE).to_pandas()
+    droid = droid[(droid[EV.COL_SPLIT] == EV.SPLIT_TEST) & (droid[EV.COL_SET] == test2_set)
+                  & (droid[EV.COL_SUBSET] == EV.SUBSET_ALL)]
     overall = droid[droid[EV.COL_SCENARIO] == EV.SCENARIO_ALL].set_index(EV.COL_METHOD)
     paired = evaluation.table(EV.PAIRED_TABLE).to_pandas()
-    paired = paired[(paired[EV.COL_SPLIT] == EV.SPLIT_TEST) & (paired[EV.COL_SET] == EV.SET_DEFAULT)
+    paired = paired[(paired[EV.COL_SPLIT] == EV.SPLIT_TEST) & (paired[EV.COL_SET] == test2_set)
                     & (paired[EV.COL_SUBSET] == EV.SUBSET_ALL) & (paired[EV.COL_SCENARIO] == EV.SCENARIO_ALL)
                     & (paired[EV.COL_METHOD] == SC.METHOD_CAUSATION)].set_index(EV.COL_BASELINE)
     placebo = evaluation.table(EV.PLACEBO_TABLE).to_pandas()
-    placebo = placebo[(placebo[EV.COL_SPLIT] == EV.SPLIT_TEST) & (placebo[EV.COL_SET] == EV.SET_DEFAULT)]
+    placebo = placebo[(placebo[EV.COL_SPLIT] == EV.SPLIT_TEST) & (placebo[EV.COL_SET] == test2_set)]
     stop = held_out_stop_share(project, LS.SPLIT_TEST1)
     model = by_method.loc[EV.RESPONSE_METHOD_MODEL]
     row = {
-        "seed": seed, "wall_s": round(wall_s, 1),
+        "seed": seed, "wall_s": round(wall_s, 1), "test2_set": test2_set,
         "micro_acc": model[EV.COL_MICRO_ACCURACY], "macro_acc": model[EV.COL_MACRO_ACCURACY],
         "response_map": model[EV.COL_RESPONSE_MAP], "stop_auc": model[EV.COL_STOP_AUC],
         "best_constant_acc": max(stop, 1 - stop),
@@ -86,6 +88,8 @@ def main() -> None:
     ap.add_argument("--tables", action="store_true", help="also print the paper's tables of every seed")
     ap.add_argument("--train-params", default="{}", help="JSON train params merged over the catalog's")
     ap.add_argument("--label", default="", help="a name printed with every row (the setting measured)")
+    ap.add_argument("--set", default=EV.SET_DEFAULT, help="the Test2 set of the method rows (test2, test2_mid, "
+                    "test2_dense where the catalog's score stage covers it)")
     args = ap.parse_args()
     train_params = json.loads(args.train_params)
     base = Project.load(args.catalog)
@@ -97,7 +101,7 @@ def main() -> None:
         report = project.run(until="evaluate", scheduler=args.scheduler)
         if not report.ok:
             raise SystemExit(f"seed {seed}: pipeline failed: {report.failures[:3]}")
-        rows.append({"setting": args.label, **seed_row(project, seed, time.perf_counter() - t0)})
+        rows.append({"setting": args.label, **seed_row(project, seed, time.perf_counter() - t0, args.set)})
         print(json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in rows[-1].items()}), flush=True)
         if args.tables:
             from stages.results import summary_text
@@ -106,7 +110,7 @@ def main() -> None:
     table = pd.DataFrame(rows).set_index("seed")
     with pd.option_context("display.width", 200, "display.precision", 3, "display.max_columns", None):
         print(f"setting {args.label!r}, train params {train_params}: mean / std / min over seeds {args.seeds}")
-        print(table.drop(columns=["wall_s", "setting"]).agg(["mean", "std", "min"]).T)
+        print(table.drop(columns=["wall_s", "setting", "test2_set"]).agg(["mean", "std", "min"]).T)
 
 
 if __name__ == "__main__":
