@@ -1,5 +1,5 @@
 # Default catalog: the embedded SynthHDD demo with the `sim` perception backends and the
-# `tiny` model on the CPU (what `make demo` runs). Reference: docs/CATALOG.md.
+# `mobile` model on the CPU (what `make demo` runs). Reference: docs/CATALOG.md.
 store: ./cache                  # fsspec URL; ${ENV_VARS} interpolated
 
 sources:
@@ -23,6 +23,6 @@ stages:
   depth:        {backend: sim, device: cpu}
   unproject:    {params: {position: auto}}
   graphs:       {params: {top_k: 20}}
-  train:        {device: cpu, params: {config: tiny}}
+  train:        {device: cpu, params: {config: mobile, augment: placebo}}   # frozen ImageNet MobileNetV2 (README "A pretrained backbone")
   score:        {device: cpu, params: {windows: test2_dense, frame_stride: 9}}   # all three Test2 sets + every 9th window (3 s) for the frame-level metrics
   evaluate:     {params: {}}

@@ -225,7 +225,7 @@ def test_placebo_table_means(tables):
 
 # ---------------------------------------------------------------- end to end on SynthHDD ----
 # The shared `synth_e2e` run (tests/stages/conftest.py): synth -> perception (sim backends)
-# -> graphs -> train (tiny) -> score -> evaluate; then `pipeline report` on the same store.
+# -> graphs -> train (mobile) -> score -> evaluate; then `pipeline report` on the same store.
 
 
 @pytest.mark.slow

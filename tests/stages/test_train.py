@@ -198,15 +198,18 @@ def test_execution_knobs_do_not_change_the_model(tmp_path, reference_run, knob):
 
 # ---------------------------------------------------------------------------------------
 # End to end on SynthHDD: the shared `synth_e2e` run (tests/stages/conftest.py) trains the
-# `tiny` config with its preset schedule on 18 sessions, validates on 2 val sessions and is
-# evaluated on 6 test sessions (the Test1 rows of `evaluate`).
+# `mobile` config with its preset schedule on 18 sessions, validates on 2 val sessions and is
+# evaluated on 6 test sessions (the Test1 rows of `evaluate`); `synth_e2e_seeds` trains it
+# again with a second seed on the same perception.
 # ---------------------------------------------------------------------------------------
-# What is asserted is what holds on this data: the model *ranks* Stop above Go on unseen
-# sessions (response mAP and Stop AUC above a constant predictor's 0.5 by MARGIN).  Its
-# thresholded accuracy does not beat the constant predictors robustly at this size: on this
-# split (18 train / 2 val / 6 test sessions) seed 0 gave micro 0.480 (best constant 0.541),
-# macro 0.509, mAP 0.650 -- making accuracy robust across seeds is the model issue's work.
+# What is asserted, for every seed, is what must hold for any working model: it beats every
+# constant predictor on unseen sessions (Stop AUC and response mAP above their 0.5, macro
+# accuracy above 0.5, micro accuracy above the majority share), each by MARGIN, and a hole
+# where there is no object barely moves P(go) (|mean placebo delta| <= PLACEBO_BOUND).  How
+# Causation compares with the baselines is a benchmark claim with intervals (README), not a
+# CI assertion.
 MARGIN = 0.05
+PLACEBO_BOUND = 0.05
 
 
 def _validation(run):
@@ -250,7 +253,8 @@ def test_train_on_synthhdd_through_project(synth_e2e):
     for name in (TS.METRIC_PERPLEXITY, TS.METRIC_MACRO_ACCURACY, TS.METRIC_MICRO_ACCURACY,
                  TS.METRIC_RESPONSE_MAP, TS.METRIC_INTENTION_MAP):
         assert np.isfinite(metrics[name]), name
-    s1, s2, _ = T.PRESETS["tiny"]
+    trained = synth_e2e.catalog["stages"]["train"]["params"]["config"]
+    s1, s2, _ = T.PRESETS[trained]
     log = reader.table(TS.TRAIN_LOG_TABLE).to_pandas()
     assert len(log) == s1 + s2
     assert set(log.loc[log[TS.COL_STAGE] == 2, TS.COL_LR]) == {T.TrainParams().stage2_lr}
@@ -259,21 +263,30 @@ def test_train_on_synthhdd_through_project(synth_e2e):
     stage1 = log[log[TS.COL_STAGE] == 1][TS.COL_INTENTION_LOSS].to_numpy()
     assert stage1[-15:].mean() < 0.8 * stage1[:10].mean(), stage1
     model, config, extra = load_checkpoint(reader.local_path(TS.CHECKPOINT_FILE))
-    assert config == T.model_config(T.TrainParams(config="tiny"))
+    assert config == T.model_config(T.TrainParams(config=trained))
     assert extra[TS.EXTRA_TRAIN_WINDOWS] == len(train)
 
 
 @pytest.mark.slow
-def test_tiny_ranks_stop_above_go_on_held_out_sessions(synth_e2e):
-    """The tiny config, trained on 18 SynthHDD sessions, ranks Stop windows above Go windows on
-    the 6 unseen test sessions better than any constant predictor (whose AP is the class share,
-    so its mAP is 0.5 and its AUC 0.5), each by MARGIN."""
-    row = _test1_row(synth_e2e)
+@pytest.mark.parametrize("seed", [0, 1])
+def test_model_beats_every_constant_predictor_and_ignores_placebo_holes(synth_e2e_seeds, seed):
+    from schemas import evaluation as EV
+
+    run = synth_e2e_seeds[seed]
+    row = _test1_row(run)
     summary = {k: round(float(row[k]), 3) for k in ("micro_accuracy", "macro_accuracy", "response_map",
                                                      "stop_auc")}
-    assert row["windows"] == len(_windows(synth_e2e, LS.SPLIT_TEST1)), summary
-    assert row["response_map"] >= 0.5 + MARGIN, summary
+    test = _windows(run, LS.SPLIT_TEST1)
+    stop_share = float(np.mean(test[LS.COL_RESPONSE] == LS.RESPONSE_STOP))
+    assert row["windows"] == len(test), summary
     assert row["stop_auc"] >= 0.5 + MARGIN, summary
+    assert row["response_map"] >= 0.5 + MARGIN, summary
+    assert row["macro_accuracy"] >= 0.5 + MARGIN, summary
+    assert row["micro_accuracy"] >= max(stop_share, 1 - stop_share) + MARGIN, (summary, stop_share)
+    placebo = run.project.reader("evaluate").table(EV.PLACEBO_TABLE).to_pandas()
+    placebo = placebo[(placebo[EV.COL_SPLIT] == EV.SPLIT_TEST) & (placebo[EV.COL_SET] == "test2_dense")]
+    assert len(placebo) == 1
+    assert abs(float(placebo[EV.COL_MEAN_PLACEBO_DELTA].iloc[0])) <= PLACEBO_BOUND, placebo.iloc[0].to_dict()
 
 
 def test_i3d_weights_param_is_loaded_and_a_mismatched_file_is_a_clear_error(tmp_path):
