@@ -47,7 +47,7 @@ def main() -> None:
     params = T.TrainParams(config=args.config, stage1_iters=args.steps, stage2_iters=args.steps,
                            batch_size=args.batch, num_workers=args.workers, checkpoint_every=10 ** 9,
                            max_val_windows=16)
-    out = DirArtifact(f"{root}/out")
+    out = DirArtifact(f"{root}/store/train/_all/bench")   # DirArtifact: the last 3 parts are the key
     ctx = StageContext(stage="train", fingerprint="bench", params=params, backend=None, device=args.device,
                        inputs=inputs, out=out, scratch=f"{root}/scratch", clips=tuple(clips), show_progress=False)
     t0 = time.perf_counter()

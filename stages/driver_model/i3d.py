@@ -27,6 +27,7 @@ import torch
 from torch import nn
 
 from .partial_conv import PartialConv3d, masked_max_pool3d
+from .state_dicts import mismatch
 
 # pytorch-i3d InceptionModule widths: [b0, b1a, b1b, b2a, b2b, b3b]
 MIXED_WIDTHS: dict[str, tuple[int, ...]] = {
@@ -168,20 +169,11 @@ def load_pytorch_i3d(backbone: I3DBackbone, path: Union[str, Path]) -> list[str]
     expected = expected_pytorch_i3d_shapes(backbone)
     given = {k: v for k, v in state.items() if not k.startswith("logits.")
              and not k.endswith("num_batches_tracked")}
-    missing = sorted(set(expected) - set(given))
-    unexpected = sorted(set(given) - set(expected))
-    bad_shape = sorted(f"{k}: file {tuple(given[k].shape)} vs model {expected[k]}"
-                       for k in set(expected) & set(given) if tuple(given[k].shape) != expected[k])
-    if missing or unexpected or bad_shape:
-        def head(xs: list[str]) -> str:
-            return ", ".join(xs[:5]) + (f" ... (+{len(xs) - 5})" if len(xs) > 5 else "")
-        parts = [f"{len(missing)} missing [{head(missing)}]" if missing else "",
-                 f"{len(unexpected)} unexpected [{head(unexpected)}]" if unexpected else "",
-                 f"{len(bad_shape)} mis-shaped [{head(bad_shape)}]" if bad_shape else ""]
+    problems = mismatch(expected, given)
+    if problems:
         hint = ("" if backbone.width == 1.0 else
                 f" (the backbone has width {backbone.width}; pretrained weights need width 1.0)")
-        raise I3DWeightsError(f"I3D weights file {path} does not match the pytorch-i3d layout: "
-                              + "; ".join(p for p in parts if p) + hint)
+        raise I3DWeightsError(f"I3D weights file {path} does not match the pytorch-i3d layout: " + problems + hint)
     with torch.no_grad():
         own = backbone.state_dict()
         for k, v in given.items():

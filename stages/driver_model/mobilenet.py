@@ -38,6 +38,7 @@ from torch import nn
 
 from .partial_conv import PartialConv2d
 from .pretrained_files import MobileNetWeightsError, wheel_weights_path
+from .state_dicts import mismatch
 
 # (expansion t, output channels c, repeats n, first stride s): MobileNetV2 (Sandler et al. 2018) Table 2
 BLOCK_SETTINGS = ((1, 16, 1, 1), (6, 24, 2, 2), (6, 32, 3, 2), (6, 64, 4, 2),
@@ -295,19 +296,10 @@ def load_mobilenet_v2(backbone: MobileNetV2Backbone, path: Union[str, Path, None
         raise MobileNetWeightsError(f"MobileNetV2 weights file {path} does not hold a flat name -> tensor state dict")
     given = {k: v for k, v in state.items()
              if not k.startswith("classifier.") and not k.endswith("num_batches_tracked")}
-    expected = expected_shapes(backbone)
-    missing = sorted(set(expected) - set(given))
-    unexpected = sorted(set(given) - set(expected))
-    bad_shape = sorted(f"{k}: file {tuple(given[k].shape)} vs model {expected[k]}"
-                       for k in set(expected) & set(given) if tuple(given[k].shape) != expected[k])
-    if missing or unexpected or bad_shape:
-        def head(xs: list[str]) -> str:
-            return ", ".join(xs[:5]) + (f" ... (+{len(xs) - 5})" if len(xs) > 5 else "")
-        parts = [f"{len(missing)} missing [{head(missing)}]" if missing else "",
-                 f"{len(unexpected)} unexpected [{head(unexpected)}]" if unexpected else "",
-                 f"{len(bad_shape)} mis-shaped [{head(bad_shape)}]" if bad_shape else ""]
+    problems = mismatch(expected_shapes(backbone), given)
+    if problems:
         raise MobileNetWeightsError(f"MobileNetV2 weights file {path} does not match the classic MobileNetV2 "
-                                    "layout (width 1.0): " + "; ".join(p for p in parts if p))
+                                    f"layout (width 1.0): {problems}")
     with torch.no_grad():
         own = backbone.state_dict()
         for k, v in given.items():
