@@ -132,6 +132,12 @@ class DriverModel(nn.Module):
             self.head = LSTMHead(d, cfg.lstm_hidden, cfg.num_responses,
                                  cfg.intention_dim if cfg.head == "multihead" else None, cfg.dropout)
 
+    def train(self, mode: bool = True) -> "DriverModel":
+        super().train(mode)
+        if self.config.freeze_backbone:     # a frozen backbone keeps its BatchNorm statistics
+            self.backbone.eval()
+        return self
+
     # -- parameter groups for the two training stages ---------------------------------
     def _backbone_modules(self) -> list[nn.Module]:
         return [self.backbone, self.intention_conv, self.intention_fc]

@@ -263,3 +263,9 @@ def test_frame_cache_serves_repeated_frames_and_only_those():
     trainable = MobileNetV2Backbone(frozen=False).train()
     trainable(x, ones)
     assert trainable.cache_misses == 0 and len(trainable._cache) == 0   # gradients needed: no cache
+
+
+def test_a_frozen_i3d_backbone_also_keeps_its_statistics(make_batch):
+    model = build_model(ModelConfig.tiny(freeze_backbone=True)).train()
+    assert model.training and not model.backbone.training
+    assert all(not p.requires_grad for p in model.backbone.parameters())
