@@ -21,13 +21,13 @@ Mixed_3c (B, 480w, 20/s, 28, 28); Mixed_5c (B, 1024w, ceil(20/4s), 7, 7).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Mapping, Optional, Sequence, Union
+from typing import Optional, Sequence, Union
 
 import torch
 from torch import nn
 
 from .partial_conv import PartialConv3d, masked_max_pool3d
-from .state_dicts import mismatch
+from .state_dicts import copy_into, expected_shapes, mismatch, read_tensor_dict
 
 # pytorch-i3d InceptionModule widths: [b0, b1a, b1b, b2a, b2b, b3b]
 MIXED_WIDTHS: dict[str, tuple[int, ...]] = {
@@ -137,13 +137,6 @@ class I3DBackbone(nn.Module):
         return {"mixed_3c": x3, "mask_3c": m3, "mixed_5c": x5, "mask_5c": m5}
 
 
-def expected_pytorch_i3d_shapes(backbone: I3DBackbone) -> dict[str, tuple[int, ...]]:
-    """Key -> shape the public state dict must provide for `backbone` (num_batches_tracked
-    is optional: older files were saved before BatchNorm had it)."""
-    return {k: tuple(v.shape) for k, v in backbone.state_dict().items()
-            if not k.endswith("num_batches_tracked")}
-
-
 def load_pytorch_i3d(backbone: I3DBackbone, path: Union[str, Path]) -> list[str]:
     """Copy a pytorch-i3d `rgb_imagenet.pt`-layout state dict from `path` into `backbone`.
 
@@ -153,20 +146,9 @@ def load_pytorch_i3d(backbone: I3DBackbone, path: Union[str, Path]) -> list[str]
     (the Kinetics logits).
     """
     path = Path(path)
-    if not path.is_file():
-        raise I3DWeightsError(f"I3D weights file {path} does not exist")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - any unreadable file gets the same clear message
-        raise I3DWeightsError(f"I3D weights file {path} is not a torch state dict "
-                              f"loadable with weights_only=True: {e}") from e
-    if isinstance(state, Mapping) and "state_dict" in state and isinstance(state["state_dict"], Mapping):
-        state = state["state_dict"]
-    if not isinstance(state, Mapping) or not all(isinstance(v, torch.Tensor) for v in state.values()):
-        raise I3DWeightsError(f"I3D weights file {path} does not hold a flat name -> tensor state dict")
-    state = {(k[len("module."):] if k.startswith("module.") else k): v for k, v in state.items()}
+    state = read_tensor_dict(path, I3DWeightsError, "I3D weights file")
     ignored = sorted(k for k in state if k.startswith("logits."))
-    expected = expected_pytorch_i3d_shapes(backbone)
+    expected = expected_shapes(backbone)
     given = {k: v for k, v in state.items() if not k.startswith("logits.")
              and not k.endswith("num_batches_tracked")}
     problems = mismatch(expected, given)
@@ -174,8 +156,5 @@ def load_pytorch_i3d(backbone: I3DBackbone, path: Union[str, Path]) -> list[str]
         hint = ("" if backbone.width == 1.0 else
                 f" (the backbone has width {backbone.width}; pretrained weights need width 1.0)")
         raise I3DWeightsError(f"I3D weights file {path} does not match the pytorch-i3d layout: " + problems + hint)
-    with torch.no_grad():
-        own = backbone.state_dict()
-        for k, v in given.items():
-            own[k].copy_(v.to(own[k].dtype))
+    copy_into(backbone, given)
     return ignored

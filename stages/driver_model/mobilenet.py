@@ -31,14 +31,14 @@ from __future__ import annotations
 import hashlib
 from collections import OrderedDict
 from pathlib import Path
-from typing import Mapping, Optional, Union
+from typing import Optional, Union
 
 import torch
 from torch import nn
 
 from .partial_conv import PartialConv2d
 from .pretrained_files import MobileNetWeightsError, wheel_weights_path
-from .state_dicts import mismatch
+from .state_dicts import copy_into, expected_shapes, mismatch, read_tensor_dict
 
 # (expansion t, output channels c, repeats n, first stride s): MobileNetV2 (Sandler et al. 2018) Table 2
 BLOCK_SETTINGS = ((1, 16, 1, 1), (6, 24, 2, 2), (6, 32, 3, 2), (6, 64, 4, 2),
@@ -156,7 +156,6 @@ class MobileNetV2Backbone(nn.Module):
         self.features = nn.ModuleList(layers)
         self.channels_3c = block_channels()[roi_block]
         self.channels_5c = TOP_CHANNELS
-        self.roi_stride = block_strides()[roi_block]
         self.register_buffer("_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         self._cache: OrderedDict[bytes, tuple[torch.Tensor, torch.Tensor]] = OrderedDict()
@@ -274,35 +273,19 @@ class MobileNetV2Backbone(nn.Module):
             self._cache_used -= sum(v.numel() * v.element_size() for v in old)
 
 
-def expected_shapes(backbone: MobileNetV2Backbone) -> dict[str, tuple[int, ...]]:
-    """Key -> shape a weights file must provide (num_batches_tracked optional)."""
-    return {k: tuple(v.shape) for k, v in backbone.state_dict().items() if not k.endswith("num_batches_tracked")}
-
-
 def load_mobilenet_v2(backbone: MobileNetV2Backbone, path: Union[str, Path, None] = None) -> Path:
     """Copy a classic-layout MobileNetV2 state dict (default: the wheel's ImageNet file) into
     `backbone`, checking every key and shape.  Loads with torch.load(weights_only=True);
     a `classifier.*` head is ignored.  Raises MobileNetWeightsError naming the file and its
     missing / unexpected / mis-shaped keys.  Returns the path loaded."""
     path = wheel_weights_path() if path is None else Path(path)
-    if not path.is_file():
-        raise MobileNetWeightsError(f"MobileNetV2 weights file {path} does not exist")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - any unreadable file gets the same clear message
-        raise MobileNetWeightsError(f"MobileNetV2 weights file {path} is not a torch state dict loadable "
-                                    f"with weights_only=True: {e}") from e
-    if not isinstance(state, Mapping) or not all(isinstance(v, torch.Tensor) for v in state.values()):
-        raise MobileNetWeightsError(f"MobileNetV2 weights file {path} does not hold a flat name -> tensor state dict")
+    state = read_tensor_dict(path, MobileNetWeightsError, "MobileNetV2 weights file")
     given = {k: v for k, v in state.items()
              if not k.startswith("classifier.") and not k.endswith("num_batches_tracked")}
     problems = mismatch(expected_shapes(backbone), given)
     if problems:
         raise MobileNetWeightsError(f"MobileNetV2 weights file {path} does not match the classic MobileNetV2 "
                                     f"layout (width 1.0): {problems}")
-    with torch.no_grad():
-        own = backbone.state_dict()
-        for k, v in given.items():
-            own[k].copy_(v.to(own[k].dtype))
+    copy_into(backbone, given)
     backbone.clear_cache()
     return path

@@ -157,6 +157,10 @@ def test_wrong_weights_files_name_what_is_wrong(tmp_path, wheel_state):
     assert "1 missing [features.3.conv.4.weight]" in msg
     assert "1 unexpected [extra.weight]" in msg
     assert "features.18.0.weight: file (1000, 320, 1, 1) vs model (1280, 320, 1, 1)" in msg
+    wrapped = tmp_path / "wrapped.pt"                          # {"state_dict": ...} with a DataParallel prefix
+    torch.save({"state_dict": {f"module.{k}": v for k, v in wheel_state.items()}}, wrapped)
+    assert load_mobilenet_v2(backbone, wrapped) == wrapped
+    assert torch.equal(backbone.state_dict()["features.18.0.weight"], wheel_state["features.18.0.weight"])
     (tmp_path / "junk.pt").write_bytes(b"not a torch file")
     with pytest.raises(MobileNetWeightsError, match="weights_only=True"):
         load_mobilenet_v2(backbone, tmp_path / "junk.pt")
