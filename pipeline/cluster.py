@@ -10,10 +10,10 @@ advertises one, instead of waiting forever.
 from __future__ import annotations
 
 import contextlib
-import os
 from typing import Iterator
 
 from pipeline.errors import PipelineError
+from pipeline.stage import usable_cpus
 
 LOCAL_START_ATTEMPTS = 3
 
@@ -23,7 +23,7 @@ def connect(scheduler: str, workers: int | None = None, needs_gpu: bool = False)
     from distributed import Client, LocalCluster
 
     if scheduler == "local":
-        n = workers or os.cpu_count() or 1
+        n = workers or usable_cpus()
         resources = {"GPU": 1} if _cuda_available() else None
         cluster = None
         for attempt in range(LOCAL_START_ATTEMPTS):

@@ -30,7 +30,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 from pipeline.catalog import StageConfig
 from pipeline.fingerprint import stale_code
-from pipeline.stage import ALL_CLIPS, Clip, Stage, StageContext
+from pipeline.stage import ALL_CLIPS, Clip, Stage, StageContext, usable_cpus
 from pipeline.store import Store
 
 log = logging.getLogger("pipeline.executor")
@@ -114,7 +114,7 @@ def execute_task(spec: TaskSpec, *upstream_results: Mapping) -> dict:
                 inputs=_inputs(spec, stage), out=writer, scratch=scratch, clip=spec.clip, clips=spec.clips,
                 log=logging.getLogger(f"stages.{spec.stage}"), show_progress=spec.show_progress,
                 # a Dask worker runs one task per core; a fan-in task usually runs alone, so it gets them all
-                threads=(os.cpu_count() or 1) if (spec.in_process or stage.fan_in) else 1,
+                threads=usable_cpus() if (spec.in_process or stage.fan_in) else 1,
                 code_version=spec.code_version)
             summary = stage.run(ctx) or {}
         except BaseException as exc:  # noqa: BLE001 - recorded, then the run goes on

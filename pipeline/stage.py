@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Protocol, Sequence
 
@@ -29,6 +30,15 @@ def source_facet(name: str) -> str:
 def is_source_input(name: str) -> bool:
     return name == SOURCE or name.startswith(SOURCE + ":")
 ALL_CLIPS = "_all"  # clip id under which a fan-in stage stores its one artifact
+
+
+def usable_cpus() -> int:
+    """CPUs this process may run on: its affinity set (taskset, a batch system's cpuset), which
+    ``os.cpu_count()`` ignores; the count of all CPUs where affinity is not exposed."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # macOS, Windows
+        return os.cpu_count() or 1
 
 # Results-neutral params ("execution knobs") are declared in the params dataclass and left out
 # of the fingerprint, so tuning them never rebuilds a cache.  Policy (tested per knob):
