@@ -1,14 +1,19 @@
 """The one SynthHDD end-to-end run that the train, score and evaluate tests share.
 
-synth -> frames .. graphs (sim perception backends) -> labels in this process
-(`Project.run(scheduler="sync")`), then train (the `mobile` config with its preset
-schedule) -> score -> evaluate once per training seed (E2E_SEEDS), the seeds side by side
-as `pipeline run` processes.  Built once per test session, so the expensive part of CI is
-paid once.
+synth -> frames .. graphs (sim perception backends) -> labels -> train (the `mobile`
+config on a shorter schedule than its preset) -> score -> evaluate, through
+`Project.from_dict(...).run(scheduler="sync")`, then train -> score -> evaluate again for the
+second training seed on the same perception.  Built once per test session (about 12 minutes
+on a quiet 2-core machine), so the expensive part of CI is paid once.
 
 A test that uses it waits for the whole build, which beside another job (`make test` next to
-`make demo`) can take several times as long as on a quiet machine; so those tests get
-E2E_TIMEOUT_S instead of the suite's per-test timeout, which is there to catch hangs only.
+`make demo`) took over 40 minutes; so those tests get E2E_TIMEOUT_S instead of the suite's
+per-test timeout, which is there to catch hangs only.
+
+Why the two seeds run one after the other in this process rather than side by side as two
+`pipeline run` processes pinned to one core each: tried, it was no faster (each training took
+720 s side by side; one `mobile` training alone on both cores takes about 300 s, and scoring
+slowed the same way).
 
 Why 26 sessions of 20 s rather than fewer, longer ones: held-out accuracy needs
 many different scenes to train on.  On 8 sessions of 30 s the tiny model fits
@@ -19,24 +24,22 @@ beside 2 validation and 6 test sessions.
 from __future__ import annotations
 
 import copy
-import os
-import subprocess
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
-REPO = str(Path(__file__).resolve().parents[2])
-
 E2E_SYNTH = {"kind": "synth", "sessions": 26, "seed": 0, "size": [320, 180], "fps": 10, "duration": 20,
              "test_fraction": 0.25, "val_fraction": 0.08}
-# the `mobile` preset (60 + 150 steps of 8 windows on the frozen ImageNet MobileNetV2), placebo
-# augmentation (README "A pretrained backbone"); one DataLoader worker process
-E2E_TRAIN = {"config": "mobile", "augment": "placebo", "num_workers": 1}
+# the demo's `mobile` + placebo (README "A pretrained backbone") on 40 + 90 steps of 8 windows
+# instead of its 60 + 150, to keep the suite under 20 minutes; one DataLoader worker process
+E2E_TRAIN = {"config": "mobile", "augment": "placebo", "num_workers": 1, "stage1_iters": 40, "stage2_iters": 90}
 # learned properties are asserted for every one of these training seeds (synth_e2e is the first)
 E2E_SEEDS = (0, 1)
-E2E_TIMEOUT_S = 5400   # CI's own limit: a loaded machine may be slow, only a hang should fail
+# the later seeds score only what their tests read (Test1 predictions, the dense placebo): no
+# every-9th windows, which only the frame-level table of the first seed needs
+E2E_LATER_SEED_SCORE = {"frame_stride": 0}
+E2E_TIMEOUT_S = 5400   # CI's own limit: a loaded machine is slow, and only a hang should fail
 E2E_FIXTURES = ("synth_e2e", "synth_e2e_seeds")
 
 
@@ -71,64 +74,47 @@ class E2ERun:
         return copy.deepcopy(self.catalog)
 
 
-def _seed_catalog(raw: dict, seed: int) -> dict:
-    from stages.report.ablations import merge_train_params
-    return copy.deepcopy(raw) if seed == E2E_SEEDS[0] else merge_train_params(raw, {"seed": seed})
-
-
-def _cpu_shares(n: int) -> list[set[int]] | None:
-    """Disjoint CPU sets, one per concurrent run (None: the OS exposes no affinity, or too few CPUs)."""
-    if not hasattr(os, "sched_setaffinity"):
-        return None
-    cpus = sorted(os.sched_getaffinity(0))
-    if len(cpus) < n:
-        return None
-    return [set(cpus[i::n]) for i in range(n)]
-
-
-def _run_cli(catalog: Path, log: Path, cpus: set[int] | None) -> subprocess.Popen:
-    """`pipeline run --until evaluate` on the catalog in its own process, pinned to `cpus` before
-    anything else loads: its tasks size their torch threads by that set (pipeline.stage.usable_cpus)."""
-    pin = f"os.sched_setaffinity(0, {sorted(cpus)!r}); " if cpus else ""
-    code = f"import os, sys; {pin}from pipeline.cli import main; sys.exit(main())"
-    args = [sys.executable, "-c", code, "run", "--catalog", str(catalog), "--until", "evaluate", "--scheduler", "sync"]
-    with open(log, "w") as out:
-        return subprocess.Popen(args, cwd=REPO, env={**os.environ, "PYTHONPATH": REPO}, stdout=out,
-                                stderr=subprocess.STDOUT)
-
-
 @pytest.fixture(scope="session")
-def synth_e2e_seeds(tmp_path_factory) -> dict[int, E2ERun]:
-    """The e2e project trained, scored and evaluated once per E2E_SEEDS on one set of perception
-    caches.  Perception runs here; then the seeds' train -> score -> evaluate run at the same time,
-    one `pipeline run` process per seed on its own share of the CPUs (one thread each on 2 cores:
-    training scales poorly past one thread, so two runs side by side take about as long as one)."""
+def synth_e2e(tmp_path_factory) -> E2ERun:
+    import torch
     import yaml
 
     from pipeline.api import Project
 
-    root = tmp_path_factory.mktemp("droid_e2e")
-    raws = {seed: _seed_catalog(e2e_catalog(root), seed) for seed in E2E_SEEDS}
-    project = Project.from_dict(raws[E2E_SEEDS[0]], base_dir=str(root))
-    for until in ("graphs", "labels"):
-        report = project.run(until=until, scheduler="sync")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        root = tmp_path_factory.mktemp("droid_e2e")
+        raw = e2e_catalog(root)
+        (root / "catalog.yaml").write_text(yaml.safe_dump(raw))
+        project = Project.from_dict(raw, base_dir=str(root))
+        report = project.run(until="evaluate", scheduler="sync")
         assert report.ok, report.failures
-    shares = _cpu_shares(len(E2E_SEEDS))
-    procs = {}
-    for i, seed in enumerate(E2E_SEEDS):
-        catalog = root / ("catalog.yaml" if seed == E2E_SEEDS[0] else f"catalog_seed{seed}.yaml")
-        catalog.write_text(yaml.safe_dump(raws[seed]))
-        procs[seed] = (_run_cli(catalog, root / f"run_seed{seed}.log", shares[i] if shares else None),
-                       root / f"run_seed{seed}.log")
-        if shares is None:  # no CPU sets to share out: one run after the other
-            procs[seed][0].wait()
-    for seed, (proc, log) in procs.items():
-        assert proc.wait() == 0, f"seed {seed}: pipeline run failed:\n{log.read_text()[-4000:]}"
-    return {seed: E2ERun(Project.from_dict(raw, base_dir=str(root)), root, copy.deepcopy(raw))
-            for seed, raw in raws.items()}
+    finally:
+        torch.set_num_threads(threads)
+    return E2ERun(project, root, copy.deepcopy(raw))
 
 
 @pytest.fixture(scope="session")
-def synth_e2e(synth_e2e_seeds) -> E2ERun:
-    """The e2e run of the first training seed."""
-    return synth_e2e_seeds[E2E_SEEDS[0]]
+def synth_e2e_seeds(synth_e2e) -> dict[int, E2ERun]:
+    """The e2e project trained once per E2E_SEEDS on the same perception caches (only train,
+    score and evaluate run again); seed 0 is `synth_e2e` itself."""
+    import torch
+
+    from pipeline.api import Project
+    from stages.report.ablations import merge_train_params
+
+    runs = {E2E_SEEDS[0]: synth_e2e}
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        for seed in E2E_SEEDS[1:]:
+            raw = merge_train_params(merge_train_params(synth_e2e.catalog, {"seed": seed}),
+                                     E2E_LATER_SEED_SCORE, stage="score")
+            project = Project.from_dict(raw, base_dir=str(synth_e2e.root))
+            report = project.run(until="evaluate", scheduler="sync")
+            assert report.ok, report.failures
+            runs[seed] = E2ERun(project, synth_e2e.root, copy.deepcopy(raw))
+    finally:
+        torch.set_num_threads(threads)
+    return runs

@@ -346,7 +346,7 @@ def test_e2e_ablate_trains_and_evaluates_variants_into_one_table(synth_e2e, tmp_
     graphs_before = {c: r.fingerprint for c, r in project.readers("graphs").items()}
     catalog = synth_e2e.catalog_copy()
     # a short schedule: this checks the plumbing, not what the variants learn
-    catalog["stages"]["train"]["params"].update(stage1_iters=5, stage2_iters=15, max_val_windows=32)
+    catalog["stages"]["train"]["params"].update(stage1_iters=3, stage2_iters=6, max_val_windows=32)
     table = run_ablations(catalog, str(root), ["i3d_lstm", "no_augmentation"], str(tmp_path),
                           echo=lambda *_: None)
     assert list(table[EV.COL_ABLATION]) == ["i3d_lstm", "no_augmentation"]

@@ -253,8 +253,9 @@ def test_train_on_synthhdd_through_project(synth_e2e):
     for name in (TS.METRIC_PERPLEXITY, TS.METRIC_MACRO_ACCURACY, TS.METRIC_MICRO_ACCURACY,
                  TS.METRIC_RESPONSE_MAP, TS.METRIC_INTENTION_MAP):
         assert np.isfinite(metrics[name]), name
-    trained = synth_e2e.catalog["stages"]["train"]["params"]["config"]
-    s1, s2, _ = T.PRESETS[trained]
+    params = synth_e2e.catalog["stages"]["train"]["params"]
+    trained = params["config"]
+    s1, s2, _ = T.TrainParams(**params).resolved()
     log = reader.table(TS.TRAIN_LOG_TABLE).to_pandas()
     assert len(log) == s1 + s2
     assert set(log.loc[log[TS.COL_STAGE] == 2, TS.COL_LR]) == {T.TrainParams().stage2_lr}
