@@ -36,9 +36,10 @@ E2E_SYNTH = {"kind": "synth", "sessions": 26, "seed": 0, "size": [320, 180], "fp
 E2E_TRAIN = {"config": "mobile", "augment": "placebo", "num_workers": 1, "stage1_iters": 40, "stage2_iters": 90}
 # learned properties are asserted for every one of these training seeds (synth_e2e is the first)
 E2E_SEEDS = (0, 1)
-# the later seeds score only what their tests read (Test1 predictions, the dense placebo): no
-# every-9th windows, which only the frame-level table of the first seed needs
-E2E_LATER_SEED_SCORE = {"frame_stride": 0}
+# the later seeds score only what their tests read: Test1 predictions (every window, one forward
+# each) and the one-frame-per-event sets' interventions with their placebos; the dense set and the
+# every-9th windows (the protocol and frame-level tables) are the first seed's
+E2E_LATER_SEED_SCORE = {"windows": "test2", "frame_stride": 0}
 E2E_TIMEOUT_S = 5400   # CI's own limit: a loaded machine is slow, and only a hang should fail
 E2E_FIXTURES = ("synth_e2e", "synth_e2e_seeds")
 

@@ -205,7 +205,8 @@ def test_execution_knobs_do_not_change_the_model(tmp_path, reference_run, knob):
 # What is asserted, for every seed, is what must hold for any working model: it beats every
 # constant predictor on unseen sessions (Stop AUC and response mAP above their 0.5, macro
 # accuracy above 0.5, micro accuracy above the majority share), each by MARGIN, and a hole
-# where there is no object barely moves P(go) (|mean placebo delta| <= PLACEBO_BOUND).  How
+# where there is no object barely moves P(go) (|mean placebo delta| <= PLACEBO_BOUND on every
+# Test2 set scored).  How
 # Causation compares with the baselines is a benchmark claim with intervals (README), not a
 # CI assertion.
 MARGIN = 0.05
@@ -284,10 +285,12 @@ def test_model_beats_every_constant_predictor_and_ignores_placebo_holes(synth_e2
     assert row["response_map"] >= 0.5 + MARGIN, summary
     assert row["macro_accuracy"] >= 0.5 + MARGIN, summary
     assert row["micro_accuracy"] >= max(stop_share, 1 - stop_share) + MARGIN, (summary, stop_share)
+    # every Test2 set the run scored (the first seed: all three; later seeds: test2 and test2_mid)
     placebo = run.project.reader("evaluate").table(EV.PLACEBO_TABLE).to_pandas()
-    placebo = placebo[(placebo[EV.COL_SPLIT] == EV.SPLIT_TEST) & (placebo[EV.COL_SET] == "test2_dense")]
-    assert len(placebo) == 1
-    assert abs(float(placebo[EV.COL_MEAN_PLACEBO_DELTA].iloc[0])) <= PLACEBO_BOUND, placebo.iloc[0].to_dict()
+    placebo = placebo[(placebo[EV.COL_SPLIT] == EV.SPLIT_TEST) & (placebo[EV.COL_PLACEBOS] > 0)]
+    assert EV.SET_DEFAULT in set(placebo[EV.COL_SET]), placebo
+    for _, row in placebo.iterrows():
+        assert abs(float(row[EV.COL_MEAN_PLACEBO_DELTA])) <= PLACEBO_BOUND, row.to_dict()
 
 
 def test_i3d_weights_param_is_loaded_and_a_mismatched_file_is_a_clear_error(tmp_path):
