@@ -1,11 +1,12 @@
-"""Tasks size their thread pools by the CPUs the process may use, not by the machine."""
+"""usable_cpus(), which in-process and fan-in tasks size their threads by: the CPUs the process may
+use, not the machine's."""
 from __future__ import annotations
 
 import os
 import subprocess
 import sys
 
-import pytest
+from pipeline.stage import usable_cpus
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -17,8 +18,10 @@ def _pinned(cpus: set[int]) -> int:
     return int(out.stdout.strip())
 
 
-@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="this OS exposes no CPU affinity")
 def test_usable_cpus_is_the_affinity_set_a_batch_system_or_taskset_gives():
+    if not hasattr(os, "sched_setaffinity"):   # macOS, Windows: no affinity set, all CPUs
+        assert usable_cpus() == (os.cpu_count() or 1)
+        return
     cpus = sorted(os.sched_getaffinity(0))
     assert _pinned({cpus[0]}) == 1
     if len(cpus) >= 2:

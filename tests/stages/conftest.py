@@ -3,7 +3,7 @@
 synth -> frames .. graphs (sim perception backends) -> labels -> train (the `mobile`
 config on a shorter schedule than its preset) -> score -> evaluate, through
 `Project.from_dict(...).run(scheduler="sync")`, then train -> score -> evaluate again for the
-second training seed on the same perception.  Built once per test session (about 12 minutes
+second training seed on the same perception.  Built once per test session (about 13 minutes
 on a quiet 2-core machine), so the expensive part of CI is paid once.
 
 A test that uses it waits for the whole build, which beside another job (`make test` next to
