@@ -56,10 +56,12 @@ class TrainParams:
     stage2_lr: float = 2e-4                    # paper
     batch_size: int | None = None              # paper 32
     # intervention augmentation: true / "paper" = paper Algorithm 1; "placebo" = Algorithm 1 plus
-    # placebo holes in Stop and Go windows (stages/training/augment.py); false = none
-    augment: bool | Literal["paper", "placebo"] = True
+    # placebo holes in Stop and Go windows; "category" = placebo plus category-aware removals in Stop
+    # windows, from their cause labels (stages/training/augment.py); false = none
+    augment: bool | Literal["paper", "placebo", "category"] = True
     augment_prob: float = 1.0                  # Algorithm 1 removes one from *every* eligible Go window
-    placebo_prob: float = 0.25                 # augment: placebo, chance of a placebo hole in any window
+    placebo_prob: float = 0.25                 # augment: placebo / category, chance of a placebo hole in any window
+    category_prob: float = 0.5                 # augment: category, chance of a removal in an eligible Stop window
     intention_loss_weight: float = 1.0         # stage 2, variants with joint intention
     future_loss_weight: float = 1.0            # stage 2, TRN head: decoder vs labels of frames t+1..t+dec
     response_weighting: str = "none"           # "none" | "balanced" (see module doc)
@@ -114,9 +116,9 @@ def _check_params(p: TrainParams) -> None:
         raise ValueError(f"train.params: iterations must be >= 0, batch_size and checkpoint_every >= 1 "
                          f"(got stage1_iters={s1}, stage2_iters={s2}, batch_size={bs}, "
                          f"checkpoint_every={p.checkpoint_every})")
-    if not 0.0 <= p.augment_prob <= 1.0 or not 0.0 <= p.placebo_prob <= 1.0:
-        raise ValueError(f"train.params.augment_prob={p.augment_prob}, placebo_prob={p.placebo_prob}: "
-                         "must be in [0, 1]")
+    if not all(0.0 <= v <= 1.0 for v in (p.augment_prob, p.placebo_prob, p.category_prob)):
+        raise ValueError(f"train.params.augment_prob={p.augment_prob}, placebo_prob={p.placebo_prob}, "
+                         f"category_prob={p.category_prob}: must be in [0, 1]")
     from stages.training.augment import augment_mode
     augment_mode(p.augment)  # a clear error for an unknown mode
 
@@ -245,7 +247,8 @@ def run(ctx: StageContext) -> dict:
     settings = LoopSettings(
         stage1_iters=s1, stage1_lr=p.stage1_lr, stage2_iters=s2, stage2_lr=p.stage2_lr, batch_size=bs,
         seed=p.seed, augment=augment_mode(p.augment) is not None, augment_prob=p.augment_prob,
-        placebo=augment_mode(p.augment) == "placebo", placebo_prob=p.placebo_prob,
+        placebo=augment_mode(p.augment) in ("placebo", "category"), placebo_prob=p.placebo_prob,
+        category=augment_mode(p.augment) == "category", category_prob=p.category_prob,
         intention_loss_weight=p.intention_loss_weight, future_loss_weight=p.future_loss_weight,
         response_class_weights=class_weights,
         num_workers=p.num_workers, checkpoint_every=p.checkpoint_every, amp=p.amp,

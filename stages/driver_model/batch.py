@@ -43,6 +43,8 @@ class WindowBatch:
     object_id: Optional[torch.Tensor] = None        # (B, T, M) int64 object of each box; -1 = empty slot
     object_box: Optional[torch.Tensor] = None       # (B, T, M, 4) float32 xyxy model px
     future_response: Optional[torch.Tensor] = None  # (B, T, D) int64 labels of frames t+1..t+D; -1 unknown
+    node_class: Optional[torch.Tensor] = None       # (B, T, N) int64 labelspace.THING_CLASSES index; -1 ego/empty
+    cause: Optional[torch.Tensor] = None            # (B,) int64 hdd_layout.CAUSE_CLASSES index of the label; -1 unknown
 
     @property
     def batch_size(self) -> int:

@@ -27,6 +27,7 @@ from torch.utils.data import Dataset
 
 from schemas import frames as FS
 from schemas import graphs as GS
+from schemas import hdd_layout as HL
 from schemas import labels as LS
 from stages.driver_model.batch import WindowBatch
 
@@ -34,6 +35,8 @@ GRAPH_ARRAYS = (GS.NODE_TRACK_ID, GS.NODE_VALID, GS.NODE_BOX, GS.THING_ADJ, GS.S
 # the objects an intervention removes (schemas/graphs.py, "Objects"); every graphs artifact
 # written by the graphs stage has them, hand-built arrays may leave them out
 OBJECT_ARRAYS = (GS.NODE_OBJECT_ID, GS.OBJECT_ID, GS.OBJECT_BOX)
+# read where present: what category-aware augmentation needs (stages/training/augment.py)
+OPTIONAL_ARRAYS = (GS.NODE_CLASS,)
 
 
 class WindowError(ValueError):
@@ -48,16 +51,19 @@ class WindowRef:
     end_idx: int
     intention: int = -1  # -1 = unlabelled
     response: int = -1
+    cause: int = -1      # index into hdd_layout.CAUSE_CLASSES; -1 = unlabelled or unknown
 
 
 def window_refs(labels_reader, split: str | None = None) -> list[WindowRef]:
     """Rows of one clip's windows table (optionally only `split`) as WindowRefs."""
     cols = [LS.COL_CLIP_ID, LS.COL_WINDOW_END_IDX, LS.COL_INTENTION, LS.COL_RESPONSE, LS.COL_SPLIT]
-    table = labels_reader.table(LS.WINDOWS_TABLE, columns=cols).to_pydict()
+    table = labels_reader.table(LS.WINDOWS_TABLE).to_pydict()   # a few hundred rows per clip
+    causes = table.get(LS.COL_CAUSE) or [None] * len(table[LS.COL_CLIP_ID])   # absent: no cause labels
+    cause_index = {name: i for i, name in enumerate(HL.CAUSE_CLASSES)}
     refs = []
-    for clip_id, end, intent, resp, sp in zip(*(table[c] for c in cols)):
+    for clip_id, end, intent, resp, sp, cause in zip(*(table[c] for c in cols), causes):
         if split is None or sp == split:
-            refs.append(WindowRef(str(clip_id), int(end), int(intent), int(resp)))
+            refs.append(WindowRef(str(clip_id), int(end), int(intent), int(resp), cause_index.get(cause, -1)))
     return refs
 
 
@@ -87,10 +93,11 @@ def future_labels(frame_response: np.ndarray, end_idx: int, T: int, steps: int) 
 
 def assemble_window(frames_arr, graph_arrs: Mapping[str, Any], end_idx: int, T: int = LS.WINDOW_LENGTH,
                     labels: tuple[int, int] | None = None, where: str = "window",
-                    future: np.ndarray | None = None) -> WindowBatch:
+                    future: np.ndarray | None = None, cause: int | None = None) -> WindowBatch:
     """Build a B=1 WindowBatch from opened arrays (zarr or numpy); see module doc.
 
-    ``future`` (T, D) = `future_labels` of the window, for TRN decoder supervision."""
+    ``future`` (T, D) = `future_labels` of the window, for TRN decoder supervision; ``cause`` its
+    cause label (an index into hdd_layout.CAUSE_CLASSES), for category-aware augmentation."""
     n_frames = frames_arr.shape[0]
     for name, arr in graph_arrs.items():
         if arr.shape[0] != n_frames:
@@ -112,6 +119,10 @@ def assemble_window(frames_arr, graph_arrs: Mapping[str, Any], end_idx: int, T: 
         )
     if future is not None:
         objects["future_response"] = torch.from_numpy(np.asarray(future, np.int64))[None]   # (1, T, D)
+    if GS.NODE_CLASS in g:
+        objects["node_class"] = torch.from_numpy(g[GS.NODE_CLASS].astype(np.int64))[None]           # (1, T, N)
+    if cause is not None:
+        objects["cause"] = torch.tensor([cause], dtype=torch.int64)
     return WindowBatch(**objects,
         frames=torch.from_numpy(np.ascontiguousarray(rgb))[None],                        # (1, T, H, W, 3) uint8
         mask=torch.ones(1, T_, H, W, dtype=torch.float32),                                # (1, T, H, W) 1 = keep
@@ -134,6 +145,7 @@ def _open_arrays(frames_reader, graphs_reader, where: str):
     except (KeyError, FileNotFoundError) as exc:
         raise WindowError(f"{where}: cached artifact lacks an array needed for windows: {exc}") from exc
     graph_arrs.update(optional_object_arrays(graphs_reader, where))
+    graph_arrs.update({name: graphs_reader.array(name) for name in OPTIONAL_ARRAYS if graphs_reader.exists(name)})
     return frames_arr, graph_arrs
 
 
@@ -208,7 +220,7 @@ class WindowDataset(Dataset):
                 responses = np.concatenate([responses, np.full(n_frames - len(responses), -1, np.int64)])
             future = future_labels(responses[:n_frames], ref.end_idx, self.T, self.future_steps)
         return assemble_window(frames_arr, graph_arrs, ref.end_idx, self.T, (ref.intention, ref.response), where,
-                               future)
+                               future, ref.cause)
 
     def __getstate__(self):
         state = dict(self.__dict__)

@@ -19,18 +19,41 @@ object it removes, so holes have the size and duration distribution of real
 removals), translated to a place where they overlap no tracked box in any
 frame.  A window where no clear place exists gets no hole.  Only the mask and
 the pixels are cut; no node changes (there is no object to drop).
+
+Category-aware counterfactuals (`augment: category`, beyond the paper)
+----------------------------------------------------------------------
+Placebo holes balance holes, not removals: Algorithm 1 still drops a real object
+(its pixels *and* its node) only from Go windows, so "one object fewer means Go"
+stays learnable.  The category mode adds real removals to Stop windows whose
+outcome the labels already tell, using only the cause label every Stop of HDD
+carries (its category, not its object; schemas/hdd_layout.py CAUSE_THING_CLASSES):
+
+* with probability ``category_prob`` an eligible Stop window gets one of
+  - **remove the cause's category**: every object whose class can be the cause
+    (all vehicles for congestion, crossing or parked vehicle; all persons for a
+    crossing pedestrian) is removed and the label becomes Go — nothing of the
+    cause's kind is left to stop for;
+  - **remove another object**: one object of a class that cannot be the cause
+    (any object when the cause is a sign or a red light) is removed and the
+    label stays Stop;
+  drawn 50 / 50 where both exist.  The TRN decoder's future labels of a row
+  whose label changed are masked (unknown), not guessed.
+* An object's class is the class of its valid nodes in the window; objects that
+  are never a node in the window have no class here and are left in place.
 """
 from __future__ import annotations
 
 import numpy as np
 import torch
 
+from schemas import hdd_layout as HL
 from schemas import labels as LS
+from schemas import labelspace as LSP
 from stages.driver_model.batch import WindowBatch
 from stages.scoring.droid import object_boxes
 from stages.scoring.placebo import placebo_boxes
 
-AUGMENT_MODES = ("paper", "placebo")
+AUGMENT_MODES = ("paper", "placebo", "category")
 
 
 def augment_mode(value) -> str | None:
@@ -39,9 +62,9 @@ def augment_mode(value) -> str | None:
         return "paper"
     if value is False or value in (None, "none"):
         return None
-    if value == "placebo":
-        return "placebo"
-    raise ValueError(f"train.params.augment={value!r}: expected true, false, 'paper' or 'placebo'")
+    if value in ("placebo", "category"):
+        return value
+    raise ValueError(f"train.params.augment={value!r}: expected true, false, 'paper', 'placebo' or 'category'")
 
 
 def choose_placebo_holes(batch: WindowBatch, rng: np.random.Generator, stop_prob: float,
@@ -80,3 +103,65 @@ def choose_placebo_holes(batch: WindowBatch, rng: np.random.Generator, stop_prob
         holes[b] = placebo.boxes
         made += 1
     return torch.from_numpy(holes), made
+
+
+def _cause_classes() -> dict[int, set[int]]:
+    """CAUSE_CLASSES index -> the THING_CLASSES indices that can be that cause (empty: no object can)."""
+    return {HL.CAUSE_CLASSES.index(cause): {LSP.THING_INDEX[c] for c in classes}
+            for cause, classes in HL.CAUSE_THING_CLASSES.items()}
+
+
+def choose_category_interventions(batch: WindowBatch, rng: np.random.Generator,
+                                  prob: float) -> tuple[list[list[int]], torch.Tensor]:
+    """Per row, the objects to remove (a list, empty = none) and the row's new response (B,).
+
+    See the module note.  Needs ``batch.node_class`` and ``batch.cause``; rows whose cause is
+    unknown or not in CAUSE_THING_CLASSES are left alone.  Draw order is fixed per row (one
+    uniform, then the branch, then the object) so the choice is a function of the rng alone.
+    """
+    if batch.node_class is None or batch.cause is None:
+        raise ValueError("augment: category needs the windows' node classes and cause labels "
+                         "(a graphs artifact with node_class and a windows table with a cause column)")
+    B = batch.batch_size
+    response = batch.response.clone()
+    removals: list[list[int]] = [[] for _ in range(B)]
+    can_cause = _cause_classes()
+    node_object = batch.node_object.detach().cpu().numpy()
+    node_valid = batch.node_valid.detach().cpu().numpy()
+    node_class = batch.node_class.detach().cpu().numpy()
+    for b in range(B):
+        cause = int(batch.cause[b])
+        if int(batch.response[b]) != LS.RESPONSE_STOP or cause not in can_cause:
+            continue
+        if rng.random() >= prob:
+            continue
+        valid = node_valid[b] & (node_object[b] >= 0)
+        objects, first = np.unique(node_object[b][valid], return_index=True)
+        classes = node_class[b][valid][first]
+        causal_kind = np.isin(classes, sorted(can_cause[cause]))
+        of_cause, others = objects[causal_kind], objects[~causal_kind]
+        if len(of_cause) and (not len(others) or rng.random() < 0.5):
+            removals[b] = [int(k) for k in of_cause]
+            response[b] = LS.RESPONSE_GO
+        elif len(others):
+            removals[b] = [int(others[int(rng.integers(len(others)))])]
+    return removals, response
+
+
+def apply_category_interventions(batch: WindowBatch, removals: list[list[int]],
+                                 response: torch.Tensor) -> WindowBatch:
+    """Remove each row's objects (stages/driver_model/intervention.py) and set its response;
+    the future labels of a row whose response changed become unknown (-1)."""
+    from dataclasses import replace
+
+    from stages.driver_model.intervention import remove_tracklet
+
+    for j in range(max((len(r) for r in removals), default=0)):
+        ids = torch.tensor([r[j] if j < len(r) else -1 for r in removals], dtype=torch.int64)
+        batch = remove_tracklet(batch, ids)
+    future = batch.future_response
+    changed = response != batch.response
+    if future is not None and bool(changed.any()):
+        future = future.clone()
+        future[changed] = -1
+    return replace(batch, response=response, future_response=future)

@@ -23,7 +23,7 @@ from pipeline.store import Store
 from schemas import frames as FS
 from schemas import graphs as GS
 from schemas import labels as LS
-from schemas.labelspace import STUFF_CLASSES
+from schemas.labelspace import STUFF_CLASSES, THING_INDEX
 
 
 class DirArtifact:
@@ -133,7 +133,8 @@ def fabricate_clip(root: str, clip_id: str, n_frames: int = 40, size: int = 224,
     Returns (frames, graphs, labels) DirArtifacts.  Content:
       RGB_MODEL[f] = f % 256 everywhere; node slot j of frame f: track id
       1000*f + j for j >= 1 (ego slot 0 = EGO_TRACK_ID), the last slot empty on
-      odd frames; boxes derived from j; labels alternate by window.
+      odd frames, class car on odd slots and person on even ones; boxes derived from j;
+      labels alternate by window (Stop causes cycle congestion, crossing pedestrian, sign).
     """
     rng = np.random.default_rng(seed)
     n = top_k + 1
@@ -164,6 +165,9 @@ def fabricate_clip(root: str, clip_id: str, n_frames: int = 40, size: int = 224,
     graphs.write_array(GS.NODE_TRACK_ID, track)
     graphs.write_array(GS.NODE_VALID, valid)
     graphs.write_array(GS.NODE_BOX, box)
+    node_class = np.where(slot % 2 == 1, THING_INDEX["car"], THING_INDEX["person"]).astype(np.int8)
+    node_class = np.where(valid.astype(bool) & (slot > 0), node_class, -1).astype(np.int8)
+    graphs.write_array(GS.NODE_CLASS, node_class)
     graphs.write_array(GS.NODE_POS, np.broadcast_to(np.arange(n, dtype=np.float32)[None, :, None],
                                                     (n_frames, n, 3)).copy())
     graphs.write_array(GS.THING_ADJ, adj)
@@ -179,6 +183,8 @@ def fabricate_clip(root: str, clip_id: str, n_frames: int = 40, size: int = 224,
         LS.COL_INTENTION: (ends % 12).astype(np.int8),
         LS.COL_RESPONSE: (ends % 2).astype(np.int8),
         LS.COL_SPLIT: [split] * len(ends),
+        # Stop windows cycle through an object cause of each kind and a sign; Go has none
+        LS.COL_CAUSE: [("congestion", "crossing pedestrian", "sign")[(e // 2) % 3] if e % 2 else "none" for e in ends],
     })
     labels.write_table(LS.WINDOWS_TABLE, windows)
     return frames, graphs, labels

@@ -69,6 +69,8 @@ class LoopSettings:
     augment_prob: float = 1.0
     placebo: bool = False             # also placebo holes (augment.py), Stop windows included
     placebo_prob: float = 0.25
+    category: bool = False            # also category-aware removals in Stop windows (augment.py)
+    category_prob: float = 0.5
     intention_loss_weight: float = 1.0
     future_loss_weight: float = 1.0   # TRN decoder forecasts vs the labels of frames t+1..t+dec
     response_class_weights: tuple[float, float] | None = None  # (go, stop); None = plain CE
@@ -255,10 +257,18 @@ def run_training(model, config, dataset: WindowDataset, settings: LoopSettings, 
                         from stages.training.augment import choose_placebo_holes
                         holes, n_holes = choose_placebo_holes(batch, rng, settings.augment_prob,
                                                               settings.placebo_prob)
+                    removals = None
+                    if settings.category:  # also chosen on the untouched batch
+                        from stages.training.augment import choose_category_interventions
+                        removals, new_response = choose_category_interventions(batch, rng, settings.category_prob)
                     n_aug = int((track_ids >= 0).sum())
                     if n_aug:
                         from stages.driver_model.intervention import remove_tracklet
                         batch = remove_tracklet(batch, track_ids)
+                    if removals is not None and any(removals):
+                        from stages.training.augment import apply_category_interventions
+                        batch = apply_category_interventions(batch, removals, new_response)
+                        n_aug += sum(1 for r in removals if r)
                     if n_holes:
                         from stages.driver_model.intervention import remove_boxes
                         batch = remove_boxes(batch, holes)

@@ -1,15 +1,21 @@
-"""Placebo holes of `train.params.augment: placebo` (stages/training/augment.py)."""
+"""Placebo holes of `train.params.augment: placebo` and the category-aware removals of
+`augment: category` (stages/training/augment.py)."""
 from __future__ import annotations
+
+from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
 
+from schemas import hdd_layout as HL
 from schemas import labels as LS
+from schemas.labelspace import THING_INDEX
 from schemas.graphs import EGO_TRACK_ID, EMPTY_TRACK_ID
 from stages.driver_model.batch import WindowBatch
 from stages.driver_model.intervention import remove_boxes
-from stages.training.augment import augment_mode, choose_placebo_holes
+from stages.training.augment import (apply_category_interventions, augment_mode, choose_category_interventions,
+                                     choose_placebo_holes)
 from stages.training.loop import choose_interventions
 
 T, N, M, SIZE = 6, 4, 4, 112
@@ -103,7 +109,7 @@ def test_with_both_modes_eligible_windows_get_one_hole_whatever_their_label():
 
 
 @pytest.mark.parametrize("value,mode", [(True, "paper"), ("paper", "paper"), ("placebo", "placebo"),
-                                        (False, None), ("none", None)])
+                                        ("category", "category"), (False, None), ("none", None)])
 def test_augment_modes(value, mode):
     assert augment_mode(value) == mode
 
@@ -111,3 +117,64 @@ def test_augment_modes(value, mode):
 def test_unknown_augment_mode_is_a_clear_error():
     with pytest.raises(ValueError, match="augment='sometimes'"):
         augment_mode("sometimes")
+
+
+# objects of batch_of: 10 a car, 11 a bus (vehicles), 12 a person
+CLASS_OF = {10: THING_INDEX["car"], 11: THING_INDEX["bus"], 12: THING_INDEX["person"]}
+
+
+def category_batch(rows):
+    """rows: (response, cause name) per row, on batch_of's three objects."""
+    batch = batch_of([r for r, _ in rows], seed=4)
+    node_class = torch.full(batch.node_valid.shape, -1, dtype=torch.int64)
+    for k, c in CLASS_OF.items():
+        node_class[batch.node_track_id == k] = c
+    cause = torch.tensor([HL.CAUSE_CLASSES.index(c) if c else -1 for _, c in rows], dtype=torch.int64)
+    future = torch.stack([torch.full((T, 3), int(r)) for r, _ in rows])
+    return replace(batch, node_class=node_class, cause=cause, future_response=future)
+
+
+def test_category_removals_flip_only_when_every_object_of_the_causes_kind_goes():
+    stop, go = LS.RESPONSE_STOP, LS.RESPONSE_GO
+    rows = ([(stop, "congestion")] * 40 + [(stop, "crossing pedestrian")] * 40 + [(stop, "sign")] * 20
+            + [(go, "none")] * 20 + [(stop, None)] * 10)
+    batch = category_batch(rows)
+    removals, response = choose_category_interventions(batch, np.random.default_rng(0), prob=1.0)
+    for b, ((label, cause), removed, new) in enumerate(zip(rows, removals, response.tolist())):
+        if label == go or cause is None:
+            assert removed == [] and new == label, (b, removed)      # Go and unknown causes: untouched
+        elif cause == "sign":
+            assert len(removed) == 1 and new == stop, (b, removed)   # no object is the cause: stays Stop
+        elif new == go:                                               # every object of the cause's kind
+            assert sorted(removed) == ([10, 11] if cause == "congestion" else [12]), (b, removed)
+        else:                                                         # one object of another kind
+            assert removed == ([12] if cause == "congestion" else [removed[0]]) and new == stop, (b, removed)
+            assert cause == "congestion" or removed[0] in (10, 11), (b, removed)
+    flipped = (response[:80] == go).numpy()
+    assert 0.3 < flipped[:40].mean() < 0.7 and 0.3 < flipped[40:80].mean() < 0.7   # both branches drawn
+    again, _ = choose_category_interventions(batch, np.random.default_rng(0), prob=1.0)
+    assert again == removals
+
+
+def test_category_prob_zero_leaves_the_batch_and_applying_removes_and_masks_future_labels():
+    stop, go = LS.RESPONSE_STOP, LS.RESPONSE_GO
+    batch = category_batch([(stop, "congestion"), (stop, "crossing pedestrian"), (stop, "sign")])
+    removals, response = choose_category_interventions(batch, np.random.default_rng(0), prob=0.0)
+    assert removals == [[], [], []] and torch.equal(response, batch.response)
+    removals = [[10, 11], [10], []]
+    response = torch.tensor([go, stop, stop])
+    out = apply_category_interventions(batch, removals, response)
+    assert out.response.tolist() == [go, stop, stop]
+    kept = out.node_valid & (out.node_object >= 0)
+    assert set(out.node_object[0][kept[0]].tolist()) == {12}          # both vehicles' nodes dropped
+    assert set(out.node_object[1][kept[1]].tolist()) == {11, 12}
+    assert torch.equal(out.node_valid[2], batch.node_valid[2]) and torch.equal(out.frames[2], batch.frames[2])
+    for t, m in (batch.object_id[0] == 11).nonzero().tolist():        # also beyond the nodes: pixels cut
+        x1, y1, x2, y2 = batch.object_box[0, t, m].round().int().tolist()
+        assert out.mask[0, t, y1 + 1:y2 - 1, x1 + 1:x2 - 1].sum() == 0
+    assert (out.future_response[0] == -1).all() and torch.equal(out.future_response[1:], batch.future_response[1:])
+
+
+def test_category_mode_needs_classes_and_causes():
+    with pytest.raises(ValueError, match="node classes and cause labels"):
+        choose_category_interventions(batch_of([LS.RESPONSE_STOP]), np.random.default_rng(0), 1.0)

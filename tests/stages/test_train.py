@@ -14,11 +14,12 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from schemas import graphs as GS
 from schemas import labels as LS
 from schemas import train as TS
 from stages import train as T
 from stages.driver_model.windows import collate, load_window
-from stages.training.fixtures import fabricate_clip
+from stages.training.fixtures import DirArtifact, fabricate_clip
 from stages.training.loop import choose_interventions, masked_cross_entropy
 from stages.training.schedule import StepBatchSampler
 
@@ -384,3 +385,30 @@ def test_placebo_augmentation_cuts_holes_in_training_and_paper_mode_none(tmp_pat
     stage2 = log[log[TS.COL_STAGE] == 2]
     assert stage2[TS.COL_PLACEBO_HOLES].sum() > 0 and (log[log[TS.COL_STAGE] == 1][TS.COL_PLACEBO_HOLES] == 0).all()
     assert stage2[TS.COL_AUGMENTED].tolist() == ref_log[ref_log[TS.COL_STAGE] == 2][TS.COL_AUGMENTED].tolist()
+
+
+def test_windows_carry_cause_labels_and_node_classes(tmp_path):
+    from stages.driver_model.windows import WindowDataset, window_refs
+    from schemas import hdd_layout as HL
+    _, graphs, labels = fabricate_clip(str(tmp_path), "201706061640_000000", n_frames=26, size=112, top_k=4)
+    refs = window_refs(labels)
+    table = labels.table(LS.WINDOWS_TABLE).to_pandas()
+    assert [HL.CAUSE_CLASSES[r.cause] for r in refs] == table[LS.COL_CAUSE].tolist()
+    frames = DirArtifact(str(tmp_path / "frames" / "201706061640_000000"), "frames", "201706061640_000000")
+    batch = collate([WindowDataset({"201706061640_000000": (frames, graphs)}, refs)[i] for i in range(3)])
+    assert batch.cause.tolist() == [r.cause for r in refs[:3]]
+    stored = np.asarray(graphs.array(GS.NODE_CLASS))
+    assert torch.equal(batch.node_class[0], torch.from_numpy(stored[refs[0].end_idx - 19:refs[0].end_idx + 1]).long())
+
+
+def test_category_augmentation_removes_objects_from_stop_windows_in_training(tmp_path, reference_run):
+    _, out_ref = reference_run
+    ref_log = pq.read_table(out_ref / f"{TS.TRAIN_LOG_TABLE}.parquet").to_pandas()
+    _, out = _run_script(tmp_path, "category", tmp_path / "scratch_category",
+                         {"augment": "category", "category_prob": 1.0, "stage2_iters": 6})
+    log = pq.read_table(out / f"{TS.TRAIN_LOG_TABLE}.parquet").to_pandas()
+    stage2, ref2 = log[log[TS.COL_STAGE] == 2], ref_log[ref_log[TS.COL_STAGE] == 2]
+    # Algorithm 1 touches the Go rows only (the fabricated windows alternate Go / Stop); with
+    # category_prob 1 every Stop row is touched too (each has objects of a removable kind)
+    assert (ref2[TS.COL_AUGMENTED] < 2).any() and (stage2[TS.COL_AUGMENTED] == 2).all(), stage2[TS.COL_AUGMENTED]
+    assert stage2[TS.COL_PLACEBO_HOLES].sum() > 0
