@@ -77,18 +77,6 @@ CAUSE_CLASSES = (
     "crossing pedestrian",
 )
 TEST2_CAUSES = ("congestion", "crossing pedestrian", "crossing vehicle", "parked vehicle")
-# The Thing classes (labelspace.THING_CLASSES) an object must have to be the cause of a Stop with
-# this cause label; () = the cause is not an object (sign, red light), so no object is.  Crossing
-# vehicle covers cyclists (stages/synth/events.py).  Used by `train.params.augment: category`.
-_VEHICLES = ("car", "bicycle", "motorcycle", "bus", "train", "truck")
-CAUSE_THING_CLASSES = {
-    "congestion": _VEHICLES,
-    "crossing vehicle": _VEHICLES,
-    "parked vehicle": _VEHICLES,
-    "crossing pedestrian": ("person",),
-    "sign": (),
-    "red light": (),
-}
 
 # Default event-id tables (the catalog may override them).  Raw HDD event ids:
 # goal layer 0-15, cause layer 16-31, stimulus-driven layer 85-94 (public loaders).

@@ -26,7 +26,7 @@ Placebo holes balance holes, not removals: Algorithm 1 still drops a real object
 (its pixels *and* its node) only from Go windows, so "one object fewer means Go"
 stays learnable.  The category mode adds real removals to Stop windows whose
 outcome the labels already tell, using only the cause label every Stop of HDD
-carries (its category, not its object; schemas/hdd_layout.py CAUSE_THING_CLASSES):
+carries (its category, not its object; CAUSE_THING_CLASSES below):
 
 * with probability ``category_prob`` an eligible Stop window gets one of
   - **remove the cause's category**: every object whose class can be the cause
@@ -54,6 +54,21 @@ from stages.scoring.droid import object_boxes
 from stages.scoring.placebo import placebo_boxes
 
 AUGMENT_MODES = ("paper", "placebo", "category")
+
+# The Thing classes (labelspace.THING_CLASSES) an object must have to be the cause of a Stop
+# with this cause label (hdd_layout.CAUSE_CLASSES); () = the cause is not an object (sign, red
+# light), so no object is.  Crossing vehicle covers cyclists (stages/synth/events.py).  Kept
+# here, not in schemas/: only this augmentation reads it, and every stage that imports
+# hdd_layout would go stale with it.
+_VEHICLES = ("car", "bicycle", "motorcycle", "bus", "train", "truck")
+CAUSE_THING_CLASSES = {
+    "congestion": _VEHICLES,
+    "crossing vehicle": _VEHICLES,
+    "parked vehicle": _VEHICLES,
+    "crossing pedestrian": ("person",),
+    "sign": (),
+    "red light": (),
+}
 
 
 def augment_mode(value) -> str | None:
@@ -108,7 +123,7 @@ def choose_placebo_holes(batch: WindowBatch, rng: np.random.Generator, stop_prob
 def _cause_classes() -> dict[int, set[int]]:
     """CAUSE_CLASSES index -> the THING_CLASSES indices that can be that cause (empty: no object can)."""
     return {HL.CAUSE_CLASSES.index(cause): {LSP.THING_INDEX[c] for c in classes}
-            for cause, classes in HL.CAUSE_THING_CLASSES.items()}
+            for cause, classes in CAUSE_THING_CLASSES.items()}
 
 
 def choose_category_interventions(batch: WindowBatch, rng: np.random.Generator,
