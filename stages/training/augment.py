@@ -28,16 +28,18 @@ stays learnable.  The category mode adds real removals to Stop windows whose
 outcome the labels already tell, using only the cause label every Stop of HDD
 carries (its category, not its object; CAUSE_THING_CLASSES below):
 
-* with probability ``category_prob`` an eligible Stop window gets one of
-  - **remove the cause's category**: every object whose class can be the cause
-    (all vehicles for congestion, crossing or parked vehicle; all persons for a
+* with probability ``category_prob`` an eligible Stop window loses every object
+  of one kind (vehicles or persons):
+  - **the cause's kind**: every object whose class can be the cause (all
+    vehicles for congestion, crossing or parked vehicle; all persons for a
     crossing pedestrian) is removed and the label becomes Go — nothing of the
     cause's kind is left to stop for;
-  - **remove another object**: one object of a class that cannot be the cause
-    (any object when the cause is a sign or a red light) is removed and the
-    label stays Stop;
-  drawn 50 / 50 where both exist.  The TRN decoder's future labels of a row
-  whose label changed are masked (unknown), not guessed.
+  - **another kind**: every object of a kind that cannot be the cause (either
+    kind when the cause is a sign or a red light) is removed and the label
+    stays Stop;
+  drawn 50 / 50 where both exist.  Both branches remove whole kinds, so the
+  number of holes says nothing about the label.  The TRN decoder's future
+  labels of a row whose label changed are masked (unknown), not guessed.
 * An object's class is the class of its valid nodes in the window; objects that
   are never a node in the window have no class here and are left in place.
 """
@@ -120,10 +122,17 @@ def choose_placebo_holes(batch: WindowBatch, rng: np.random.Generator, stop_prob
     return torch.from_numpy(holes), made
 
 
-def _cause_classes() -> dict[int, set[int]]:
-    """CAUSE_CLASSES index -> the THING_CLASSES indices that can be that cause (empty: no object can)."""
-    return {HL.CAUSE_CLASSES.index(cause): {LSP.THING_INDEX[c] for c in classes}
-            for cause, classes in CAUSE_THING_CLASSES.items()}
+def _kinds() -> tuple[list[set[int]], dict[int, int | None]]:
+    """The kinds of object (sets of THING_CLASSES indices) and, per CAUSE_CLASSES index, the
+    kind that can be that cause (None: no object can)."""
+    kinds: list[set[int]] = []
+    cause_kind: dict[int, int | None] = {}
+    for cause, classes in CAUSE_THING_CLASSES.items():
+        idx = {LSP.THING_INDEX[c] for c in classes}
+        if idx and idx not in kinds:
+            kinds.append(idx)
+        cause_kind[HL.CAUSE_CLASSES.index(cause)] = kinds.index(idx) if idx else None
+    return kinds, cause_kind
 
 
 def choose_category_interventions(batch: WindowBatch, rng: np.random.Generator,
@@ -140,26 +149,27 @@ def choose_category_interventions(batch: WindowBatch, rng: np.random.Generator,
     B = batch.batch_size
     response = batch.response.clone()
     removals: list[list[int]] = [[] for _ in range(B)]
-    can_cause = _cause_classes()
+    kinds, cause_kind = _kinds()
     node_object = batch.node_object.detach().cpu().numpy()
     node_valid = batch.node_valid.detach().cpu().numpy()
     node_class = batch.node_class.detach().cpu().numpy()
     for b in range(B):
         cause = int(batch.cause[b])
-        if int(batch.response[b]) != LS.RESPONSE_STOP or cause not in can_cause:
+        if int(batch.response[b]) != LS.RESPONSE_STOP or cause not in cause_kind:
             continue
         if rng.random() >= prob:
             continue
         valid = node_valid[b] & (node_object[b] >= 0)
         objects, first = np.unique(node_object[b][valid], return_index=True)
         classes = node_class[b][valid][first]
-        causal_kind = np.isin(classes, sorted(can_cause[cause]))
-        of_cause, others = objects[causal_kind], objects[~causal_kind]
-        if len(of_cause) and (not len(others) or rng.random() < 0.5):
-            removals[b] = [int(k) for k in of_cause]
+        of_kind = [objects[np.isin(classes, sorted(kind))] for kind in kinds]
+        causal = cause_kind[cause]
+        others = [i for i in range(len(kinds)) if i != causal and len(of_kind[i])]
+        if causal is not None and len(of_kind[causal]) and (not others or rng.random() < 0.5):
+            removals[b] = [int(k) for k in of_kind[causal]]
             response[b] = LS.RESPONSE_GO
-        elif len(others):
-            removals[b] = [int(others[int(rng.integers(len(others)))])]
+        elif others:
+            removals[b] = [int(k) for k in of_kind[others[int(rng.integers(len(others)))]]]
     return removals, response
 
 

@@ -134,7 +134,7 @@ def category_batch(rows):
     return replace(batch, node_class=node_class, cause=cause, future_response=future)
 
 
-def test_category_removals_flip_only_when_every_object_of_the_causes_kind_goes():
+def test_category_removals_take_a_whole_kind_and_flip_only_for_the_causes_kind():
     stop, go = LS.RESPONSE_STOP, LS.RESPONSE_GO
     rows = ([(stop, "congestion")] * 40 + [(stop, "crossing pedestrian")] * 40 + [(stop, "sign")] * 20
             + [(go, "none")] * 20 + [(stop, None)] * 10)
@@ -143,15 +143,16 @@ def test_category_removals_flip_only_when_every_object_of_the_causes_kind_goes()
     for b, ((label, cause), removed, new) in enumerate(zip(rows, removals, response.tolist())):
         if label == go or cause is None:
             assert removed == [] and new == label, (b, removed)      # Go and unknown causes: untouched
-        elif cause == "sign":
-            assert len(removed) == 1 and new == stop, (b, removed)   # no object is the cause: stays Stop
+        elif cause == "sign":                                         # no object is the cause: a whole
+            assert sorted(removed) in ([10, 11], [12]) and new == stop, (b, removed)   # kind, stays Stop
         elif new == go:                                               # every object of the cause's kind
             assert sorted(removed) == ([10, 11] if cause == "congestion" else [12]), (b, removed)
-        else:                                                         # one object of another kind
-            assert removed == ([12] if cause == "congestion" else [removed[0]]) and new == stop, (b, removed)
-            assert cause == "congestion" or removed[0] in (10, 11), (b, removed)
+        else:                                                         # every object of the other kind
+            assert sorted(removed) == ([12] if cause == "congestion" else [10, 11]) and new == stop, (b, removed)
     flipped = (response[:80] == go).numpy()
     assert 0.3 < flipped[:40].mean() < 0.7 and 0.3 < flipped[40:80].mean() < 0.7   # both branches drawn
+    sign_kinds = {tuple(sorted(r)) for r in removals[80:100]}
+    assert sign_kinds == {(10, 11), (12,)}                            # either kind for a sign
     again, _ = choose_category_interventions(batch, np.random.default_rng(0), prob=1.0)
     assert again == removals
 
