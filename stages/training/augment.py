@@ -45,6 +45,8 @@ carries (its category, not its object; CAUSE_THING_CLASSES below):
 """
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import torch
 
@@ -52,6 +54,7 @@ from schemas import hdd_layout as HL
 from schemas import labels as LS
 from schemas import labelspace as LSP
 from stages.driver_model.batch import WindowBatch
+from stages.driver_model.intervention import remove_tracklet
 from stages.scoring.droid import object_boxes
 from stages.scoring.placebo import placebo_boxes
 
@@ -177,10 +180,6 @@ def apply_category_interventions(batch: WindowBatch, removals: list[list[int]],
                                  response: torch.Tensor) -> WindowBatch:
     """Remove each row's objects (stages/driver_model/intervention.py) and set its response;
     the future labels of a row whose response changed become unknown (-1)."""
-    from dataclasses import replace
-
-    from stages.driver_model.intervention import remove_tracklet
-
     for j in range(max((len(r) for r in removals), default=0)):
         ids = torch.tensor([r[j] if j < len(r) else -1 for r in removals], dtype=torch.int64)
         batch = remove_tracklet(batch, ids)
