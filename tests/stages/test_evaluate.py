@@ -347,6 +347,9 @@ def test_e2e_ablate_trains_and_evaluates_variants_into_one_table(synth_e2e, tmp_
     catalog = synth_e2e.catalog_copy()
     # a short schedule: this checks the plumbing, not what the variants learn
     catalog["stages"]["train"]["params"].update(stage1_iters=3, stage2_iters=6, max_val_windows=32)
+    # and only the one-frame-per-event sets are scored (conftest.E2E_LATER_SEED_SCORE): the dense
+    # set and the strided windows are ten times the interventions and no other table
+    catalog["stages"]["score"]["params"].update(windows="test2", frame_stride=0)
     table = run_ablations(catalog, str(root), ["i3d_lstm", "no_augmentation"], str(tmp_path),
                           echo=lambda *_: None)
     assert list(table[EV.COL_ABLATION]) == ["i3d_lstm", "no_augmentation"]
