@@ -144,7 +144,7 @@ def choose_category_interventions(batch: WindowBatch, rng: np.random.Generator,
 
     See the module note.  Needs ``batch.node_class`` and ``batch.cause``; rows whose cause is
     unknown or not in CAUSE_THING_CLASSES are left alone.  Draw order is fixed per row (one
-    uniform, then the branch, then the object) so the choice is a function of the rng alone.
+    uniform, then the branch, then which other kind) so the choice is a function of the rng alone.
     """
     if batch.node_class is None or batch.cause is None:
         raise ValueError("augment: category needs the windows' node classes and cause labels "
