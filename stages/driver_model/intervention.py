@@ -37,14 +37,18 @@ def box_pixels(box: torch.Tensor, height: int, width: int) -> tuple[int, int, in
 
 
 def remove_tracklet(batch: WindowBatch, track_ids: torch.Tensor) -> WindowBatch:
-    """For each row b with track_ids[b] >= 0, remove that object (see module note).
+    """For each row b, remove the object track_ids[b] (see module note), or every object of
+    the row track_ids[b, :] at once (one copy of the batch however many are removed).
 
-    track_ids: (B,) int64 object ids (= track ids until fragments are stitched); a negative
-    id leaves the row untouched.
+    track_ids: (B,) or (B, J) int64 object ids (= track ids until fragments are stitched); a
+    negative id removes nothing.
     """
-    track_ids = torch.as_tensor(track_ids, dtype=torch.int64).reshape(-1)
-    if track_ids.shape[0] != batch.batch_size:
-        raise ValueError(f"remove_tracklet: {track_ids.shape[0]} track ids for a batch of {batch.batch_size}")
+    track_ids = torch.as_tensor(track_ids, dtype=torch.int64)
+    if track_ids.ndim == 1:
+        track_ids = track_ids[:, None]
+    if track_ids.ndim != 2 or track_ids.shape[0] != batch.batch_size:
+        raise ValueError(f"remove_tracklet: track ids of shape {tuple(track_ids.shape)} for a batch of "
+                         f"{batch.batch_size} (expected ({batch.batch_size},) or ({batch.batch_size}, J))")
     frames, mask = batch.frames.clone(), batch.mask.clone()
     valid, tid = batch.node_valid.clone(), batch.node_track_id.clone()
     node_object_id = None if batch.node_object_id is None else batch.node_object_id.clone()
@@ -54,7 +58,7 @@ def remove_tracklet(batch: WindowBatch, track_ids: torch.Tensor) -> WindowBatch:
     node_valid = batch.node_valid.detach().cpu()
     object_id = None if batch.object_id is None else batch.object_id.detach().cpu()
     object_box = None if batch.object_box is None else batch.object_box.detach().cpu()
-    for b, k in enumerate(track_ids.tolist()):
+    for b, k in ((b, k) for b, row in enumerate(track_ids.tolist()) for k in row):
         if k < 0:
             continue
         hits = ((node_object[b] == k) & node_valid[b]).nonzero().tolist()     # [(t, n), ...]

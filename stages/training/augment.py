@@ -180,8 +180,9 @@ def apply_category_interventions(batch: WindowBatch, removals: list[list[int]],
                                  response: torch.Tensor) -> WindowBatch:
     """Remove each row's objects (stages/driver_model/intervention.py) and set its response;
     the future labels of a row whose response changed become unknown (-1)."""
-    for j in range(max((len(r) for r in removals), default=0)):
-        ids = torch.tensor([r[j] if j < len(r) else -1 for r in removals], dtype=torch.int64)
+    width = max((len(r) for r in removals), default=0)
+    if width:
+        ids = torch.tensor([r + [-1] * (width - len(r)) for r in removals], dtype=torch.int64)
         batch = remove_tracklet(batch, ids)
     future = batch.future_response
     changed = response != batch.response

@@ -1,6 +1,7 @@
 """remove_tracklet / intervention_batch: exactly one node per frame, exactly its pixels."""
 from __future__ import annotations
 
+import pytest
 import torch
 
 from schemas.graphs import EMPTY_TRACK_ID
@@ -121,3 +122,18 @@ def test_cat_pads_object_slots_between_clips(make_batch):
     assert both.object_id.shape == (2, 2, 3) and both.object_box.shape == (2, 2, 3, 4)
     assert both.object_id[0].tolist() == [[7, -1, -1], [7, -1, -1]] and (both.object_box[0, :, 1:] == 0).all()
     assert torch.equal(both.select([1]).object_id, b.object_id)
+
+
+def test_remove_several_objects_per_row_at_once_equals_one_after_another(make_batch):
+    batch = make_batch(b=2, t=5, k=6, size=48, n_tracks=4, seed=3)
+    present = sorted({int(v) for v in batch.node_track_id[batch.node_valid] if v >= 0})
+    assert len(present) >= 3
+    a, b, c = present[:3]
+    both = remove_tracklet(batch, torch.tensor([[a, b], [c, -1]]))
+    stepwise = remove_tracklet(remove_tracklet(batch, torch.tensor([a, c])), torch.tensor([b, -1]))
+    for field in ("frames", "mask", "node_valid", "node_track_id"):
+        assert torch.equal(getattr(both, field), getattr(stepwise, field)), field
+    assert not ((both.node_track_id[0] == a) | (both.node_track_id[0] == b)).any()
+    assert torch.equal(both.node_valid[1] & (both.node_track_id[1] == a), batch.node_valid[1] & (batch.node_track_id[1] == a))
+    with pytest.raises(ValueError, match="expected \\(2,\\) or \\(2, J\\)"):
+        remove_tracklet(batch, torch.tensor([a, b, c]))
