@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
 import numpy as np
+import pyarrow as pa
 import torch
 from torch.utils.data import Dataset
 
@@ -57,8 +58,11 @@ class WindowRef:
 def window_refs(labels_reader, split: str | None = None) -> list[WindowRef]:
     """Rows of one clip's windows table (optionally only `split`) as WindowRefs."""
     cols = [LS.COL_CLIP_ID, LS.COL_WINDOW_END_IDX, LS.COL_INTENTION, LS.COL_RESPONSE, LS.COL_SPLIT]
-    table = labels_reader.table(LS.WINDOWS_TABLE).to_pydict()   # a few hundred rows per clip
-    causes = table.get(LS.COL_CAUSE) or [None] * len(table[LS.COL_CLIP_ID])   # absent: no cause labels
+    try:
+        table = labels_reader.table(LS.WINDOWS_TABLE, columns=cols + [LS.COL_CAUSE]).to_pydict()
+    except (KeyError, pa.ArrowInvalid):   # a windows table from before cause labels: read without
+        table = labels_reader.table(LS.WINDOWS_TABLE, columns=cols).to_pydict()
+    causes = table.get(LS.COL_CAUSE) or [None] * len(table[LS.COL_CLIP_ID])
     cause_index = {name: i for i, name in enumerate(HL.CAUSE_CLASSES)}
     refs = []
     for clip_id, end, intent, resp, sp, cause in zip(*(table[c] for c in cols), causes):

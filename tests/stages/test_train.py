@@ -399,6 +399,13 @@ def test_windows_carry_cause_labels_and_node_classes(tmp_path):
     assert batch.cause.tolist() == [r.cause for r in refs[:3]]
     stored = np.asarray(graphs.array(GS.NODE_CLASS))
     assert torch.equal(batch.node_class[0], torch.from_numpy(stored[refs[0].end_idx - 19:refs[0].end_idx + 1]).long())
+    # a windows table written before cause labels existed still reads: no cause (-1) on any row
+    old_dir = tmp_path / "labels_without_cause" / "201706061640_000000"
+    old_dir.mkdir(parents=True)
+    pq.write_table(labels.table(LS.WINDOWS_TABLE).drop_columns([LS.COL_CAUSE]), old_dir / f"{LS.WINDOWS_TABLE}.parquet")
+    old = window_refs(DirArtifact(str(old_dir), "labels", "201706061640_000000"))
+    assert [(r.end_idx, r.response) for r in old] == [(r.end_idx, r.response) for r in refs]
+    assert {r.cause for r in old} == {-1} and {r.cause for r in refs} != {-1}
 
 
 def test_category_augmentation_removes_objects_from_stop_windows_in_training(tmp_path, reference_run):
@@ -409,6 +416,11 @@ def test_category_augmentation_removes_objects_from_stop_windows_in_training(tmp
     log = pq.read_table(out / f"{TS.TRAIN_LOG_TABLE}.parquet").to_pandas()
     stage2, ref2 = log[log[TS.COL_STAGE] == 2], ref_log[ref_log[TS.COL_STAGE] == 2]
     # Algorithm 1 touches the Go rows only (the fabricated windows alternate Go / Stop); with
-    # category_prob 1 every Stop row is touched too (each has objects of a removable kind)
-    assert (ref2[TS.COL_AUGMENTED] < 2).any() and (stage2[TS.COL_AUGMENTED] == 2).all(), stage2[TS.COL_AUGMENTED]
+    # category_prob 1 every Stop row is touched too (each has objects of a removable kind).
+    # The batches of a step are the same in both runs (the order is a function of seed and step).
+    both = stage2.merge(ref2, on=TS.COL_STEP, suffixes=("", "_paper"))
+    assert len(both) == len(ref2) >= 4
+    assert (both[TS.COL_AUGMENTED] == both[TS.COL_BATCH_SIZE]).all(), both[TS.COL_AUGMENTED]
+    extra = both[TS.COL_AUGMENTED] - both[f"{TS.COL_AUGMENTED}_paper"]
+    assert (extra >= 0).all() and (extra > 0).any(), extra.tolist()   # some batches hold Stop rows
     assert stage2[TS.COL_PLACEBO_HOLES].sum() > 0
