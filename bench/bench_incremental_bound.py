@@ -129,7 +129,8 @@ def bound_for_config(name: str, samples) -> dict:
         dirty += counter.dirty
     return {"config": name, "samples": len(samples), "full_gmacs": full / max(len(samples), 1) / 1e9,
             "dirty_gmacs": dirty / max(len(samples), 1) / 1e9, "bound": full / max(dirty, 1.0),
-            "bound_vs_holed_frames": (holed_full / max(dirty, 1.0)) if holed_full else float("nan"),
+            # per-frame backbones only: a 3D backbone has no frame it can skip
+            "bound_vs_holed_frames": (holed_full / max(dirty, 1.0)) if holed_full else None,
             "per_layer": counter.per_layer, "wall_s": time.perf_counter() - t0}
 
 
@@ -150,8 +151,9 @@ def main() -> None:
     print(f"{'config':8s} {'full GMACs':>11s} {'dirty GMACs':>12s} {'bound':>7s} {'vs holed frames':>16s}")
     for name in args.configs:
         r = bound_for_config(name, samples)
+        vs_holed = "—" if r["bound_vs_holed_frames"] is None else f"{r['bound_vs_holed_frames']:.2f}x"
         print(f"{r['config']:8s} {r['full_gmacs']:11.3f} {r['dirty_gmacs']:12.3f} {r['bound']:6.2f}x "
-              f"{r['bound_vs_holed_frames']:15.2f}x   (backbone MACs per removal, mean; {r['wall_s']:.0f} s)",
+              f"{vs_holed:>16s}   (backbone MACs per removal, mean; {r['wall_s']:.0f} s)",
               flush=True)
         if args.per_layer:
             for layer, (f_macs, d_macs) in r["per_layer"].items():
