@@ -62,6 +62,7 @@ class TrainParams:
     augment_prob: float = 1.0                  # Algorithm 1 removes one from *every* eligible Go window
     placebo_prob: float = 0.25                 # augment: placebo / category, chance of a placebo hole in any window
     category_prob: float = 0.5                 # augment: category, chance of a removal in an eligible Stop window
+    category_decoys: bool = False              # augment: category, keep the cause's kind beside decoys of it
     intention_loss_weight: float = 1.0         # stage 2, variants with joint intention
     future_loss_weight: float = 1.0            # stage 2, TRN head: decoder vs labels of frames t+1..t+dec
     response_weighting: str = "none"           # "none" | "balanced" (see module doc)
@@ -249,6 +250,7 @@ def run(ctx: StageContext) -> dict:
         seed=p.seed, augment=augment_mode(p.augment) is not None, augment_prob=p.augment_prob,
         placebo=augment_mode(p.augment) in ("placebo", "category"), placebo_prob=p.placebo_prob,
         category=augment_mode(p.augment) == "category", category_prob=p.category_prob,
+        category_decoys=p.category_decoys,
         intention_loss_weight=p.intention_loss_weight, future_loss_weight=p.future_loss_weight,
         response_class_weights=class_weights,
         num_workers=p.num_workers, checkpoint_every=p.checkpoint_every, amp=p.amp,

@@ -82,17 +82,21 @@ def remove_tracklet(batch: WindowBatch, track_ids: torch.Tensor) -> WindowBatch:
 
 
 def remove_boxes(batch: WindowBatch, boxes: torch.Tensor) -> WindowBatch:
-    """Zero the mask and pixels inside ``boxes`` (B, T, 4) xyxy model px (NaN = nothing in that
-    frame), rasterised like a tracklet's box; nodes are left alone.  The placebo control of
-    DROID scoring: a hole of an object's size where there is no object."""
+    """Zero the mask and pixels inside ``boxes`` (B, T, 4), or several per frame (B, T, J, 4),
+    xyxy model px (NaN = nothing there), rasterised like a tracklet's box; nodes are left
+    alone.  The placebo control of DROID scoring: a hole of an object's size where there is
+    no object."""
     boxes = torch.as_tensor(boxes, dtype=torch.float32).detach().cpu()
-    if boxes.shape[:2] != batch.mask.shape[:2] or boxes.shape[-1] != 4:
-        raise ValueError(f"remove_boxes: boxes {tuple(boxes.shape)} for a batch of masks {tuple(batch.mask.shape)}")
+    if boxes.ndim == 3:
+        boxes = boxes[:, :, None]
+    if boxes.ndim != 4 or boxes.shape[:2] != batch.mask.shape[:2] or boxes.shape[-1] != 4:
+        raise ValueError(f"remove_boxes: boxes {tuple(boxes.shape)} for a batch of masks {tuple(batch.mask.shape)}"
+                         " (expected (B, T, 4) or (B, T, J, 4))")
     frames, mask = batch.frames.clone(), batch.mask.clone()
     h, w = frames.shape[2:4]
     present = torch.isfinite(boxes).all(dim=-1)
-    for b, t in present.nonzero().tolist():
-        x1, y1, x2, y2 = box_pixels(boxes[b, t], h, w)
+    for b, t, j in present.nonzero().tolist():
+        x1, y1, x2, y2 = box_pixels(boxes[b, t, j], h, w)
         mask[b, t, y1:y2, x1:x2] = 0
         frames[b, t, y1:y2, x1:x2] = 0
     return replace(batch, frames=frames, mask=mask)

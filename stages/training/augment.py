@@ -42,6 +42,17 @@ carries (its category, not its object; CAUSE_THING_CLASSES below):
   labels of a row whose label changed are masked (unknown), not guessed.
 * An object's class is the class of its valid nodes in the window; objects that
   are never a node in the window have no class here and are left in place.
+
+Decoys (``category_decoys``).  The cause's kind is often the big objects ahead (all
+vehicles for a congestion), so its removal leaves large holes on the road, and the other
+kind's removal small ones: hole size still tells Go from Stop (the +0.12 placebo effect
+mid-event in README "Benchmark results").  With decoys, where the cause's kind is present
+the draw is 50 / 50 between removing it (label Go) and keeping it while cutting a decoy of
+each of its objects (label stays Stop, and another kind is removed where one exists): a
+decoy is the scoring placebo of that object (its boxes translated, same image row first,
+to where they overlap no tracked box nor an earlier decoy).  Both branches then cut the
+same number of holes of the same sizes at the same distances ahead; only whether the
+objects are still there tells the label.  A decoy with no clear place is left out.
 """
 from __future__ import annotations
 
@@ -138,9 +149,10 @@ def _kinds() -> tuple[list[set[int]], dict[int, int | None]]:
     return kinds, cause_kind
 
 
-def choose_category_interventions(batch: WindowBatch, rng: np.random.Generator,
-                                  prob: float) -> tuple[list[list[int]], torch.Tensor]:
-    """Per row, the objects to remove (a list, empty = none) and the row's new response (B,).
+def choose_category_interventions(batch: WindowBatch, rng: np.random.Generator, prob: float,
+                                  decoys: bool = False) -> tuple[list[list[int]], torch.Tensor, list[list[int]]]:
+    """Per row, the objects to remove (a list, empty = none), the row's new response (B,) and,
+    with ``decoys``, the objects to cut a decoy of (kept in place; empty lists without).
 
     See the module note.  Needs ``batch.node_class`` and ``batch.cause``; rows whose cause is
     unknown or not in CAUSE_THING_CLASSES are left alone.  Draw order is fixed per row (one
@@ -152,6 +164,7 @@ def choose_category_interventions(batch: WindowBatch, rng: np.random.Generator,
     B = batch.batch_size
     response = batch.response.clone()
     removals: list[list[int]] = [[] for _ in range(B)]
+    decoy_of: list[list[int]] = [[] for _ in range(B)]
     kinds, cause_kind = _kinds()
     node_object = batch.node_object.detach().cpu().numpy()
     node_valid = batch.node_valid.detach().cpu().numpy()
@@ -168,12 +181,58 @@ def choose_category_interventions(batch: WindowBatch, rng: np.random.Generator,
         of_kind = [objects[np.isin(classes, sorted(kind))] for kind in kinds]
         causal = cause_kind[cause]
         others = [i for i in range(len(kinds)) if i != causal and len(of_kind[i])]
-        if causal is not None and len(of_kind[causal]) and (not others or rng.random() < 0.5):
+        has_causal = causal is not None and len(of_kind[causal]) > 0
+        if decoys and has_causal:
+            if rng.random() < 0.5:
+                removals[b], response[b] = [int(k) for k in of_kind[causal]], LS.RESPONSE_GO
+                continue
+            decoy_of[b] = [int(k) for k in of_kind[causal]]
+            if others:
+                removals[b] = [int(k) for k in of_kind[others[int(rng.integers(len(others)))]]]
+        elif has_causal and (not others or rng.random() < 0.5):
             removals[b] = [int(k) for k in of_kind[causal]]
             response[b] = LS.RESPONSE_GO
         elif others:
             removals[b] = [int(k) for k in of_kind[others[int(rng.integers(len(others)))]]]
-    return removals, response
+    return removals, response, decoy_of
+
+
+def decoy_holes(batch: WindowBatch, decoy_of: list[list[int]], rng: np.random.Generator
+                ) -> tuple[torch.Tensor, int]:
+    """(B, T, J, 4) float32 decoy boxes (model px, NaN = none; J = the most decoys of a row, 0
+    without any) and the number cut: each a placebo of one object (module note), placed in
+    ``decoy_of`` order where it overlaps no tracked box and no earlier decoy of its row."""
+    B, T = batch.node_valid.shape[:2]
+    width = max((len(d) for d in decoy_of), default=0)
+    holes = np.full((B, T, width, 4), np.nan, np.float32)
+    if not width:
+        return torch.from_numpy(holes), 0
+    h, w = batch.frames.shape[2:4]
+    node_object = batch.node_object.detach().cpu().numpy()
+    node_valid = batch.node_valid.detach().cpu().numpy()
+    node_box = batch.node_box.detach().cpu().numpy()
+    object_id = None if batch.object_id is None else batch.object_id.detach().cpu().numpy()
+    object_box = None if batch.object_box is None else batch.object_box.detach().cpu().numpy()
+    made = 0
+    for b, ids in enumerate(decoy_of):
+        if not ids:
+            continue
+        valid = node_valid[b] & (node_object[b] >= 0)
+        arrays = None if object_id is None else (object_id[b], object_box[b])
+        others, ok = node_box[b], valid
+        if object_id is not None:
+            others = np.concatenate([others, object_box[b]], axis=1)
+            ok = np.concatenate([ok, object_id[b] >= 0], axis=1)
+        for j, k in enumerate(ids):
+            placebo = placebo_boxes(object_boxes(node_object[b], node_valid[b], node_box[b], arrays, k),
+                                    others, ok, w, h, rng)
+            if placebo is None or not placebo.clear:
+                continue
+            holes[b, :, j] = placebo.boxes
+            others = np.concatenate([others, np.nan_to_num(placebo.boxes)[:, None]], axis=1)
+            ok = np.concatenate([ok, np.isfinite(placebo.boxes).all(-1)[:, None]], axis=1)
+            made += 1
+    return torch.from_numpy(holes), made
 
 
 def apply_category_interventions(batch: WindowBatch, removals: list[list[int]],

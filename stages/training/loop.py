@@ -71,6 +71,7 @@ class LoopSettings:
     placebo_prob: float = 0.25
     category: bool = False            # also category-aware removals in Stop windows (augment.py)
     category_prob: float = 0.5
+    category_decoys: bool = False     # the cause's kind kept beside decoys of it (augment.py)
     intention_loss_weight: float = 1.0
     future_loss_weight: float = 1.0   # TRN decoder forecasts vs the labels of frames t+1..t+dec
     response_class_weights: tuple[float, float] | None = None  # (go, stop); None = plain CE
@@ -248,7 +249,7 @@ def run_training(model, config, dataset: WindowDataset, settings: LoopSettings, 
             for batch in loader:
                 step += 1  # 1-based step that this batch completes
                 torch.manual_seed(torch_seed(settings.seed, stage, step))
-                n_aug = n_holes = 0
+                n_aug = n_holes = n_decoys = 0
                 if stage == 2 and settings.augment:
                     rng = step_rng(settings.seed, stage, step)
                     track_ids = choose_interventions(batch, rng, settings.augment_prob)
@@ -259,8 +260,15 @@ def run_training(model, config, dataset: WindowDataset, settings: LoopSettings, 
                                                               settings.placebo_prob)
                     removals = None
                     if settings.category:  # also chosen on the untouched batch
-                        from stages.training.augment import choose_category_interventions
-                        removals, new_response = choose_category_interventions(batch, rng, settings.category_prob)
+                        from stages.training.augment import choose_category_interventions, decoy_holes
+                        removals, new_response, decoy_of = choose_category_interventions(
+                            batch, rng, settings.category_prob, decoys=settings.category_decoys)
+                        if any(decoy_of):
+                            decoys, n_decoys = decoy_holes(batch, decoy_of, rng)
+                            placebo = torch.full(decoys.shape[:2] + (1, 4), float("nan")) if holes is None \
+                                else holes[:, :, None]
+                            holes = torch.cat([placebo, decoys], dim=2)          # (B, T, 1 + J, 4)
+                            n_holes = int(torch.isfinite(holes).all(-1).any(-1).any(-1).sum())
                     n_aug = int((track_ids >= 0).sum())
                     if n_aug:
                         from stages.driver_model.intervention import remove_tracklet
@@ -317,6 +325,7 @@ def run_training(model, config, dataset: WindowDataset, settings: LoopSettings, 
                 rows[TS.COL_AUGMENTED].append(n_aug)
                 rows[TS.COL_BATCH_SIZE].append(batch.batch_size)
                 rows[TS.COL_PLACEBO_HOLES].append(n_holes)
+                rows[TS.COL_DECOY_HOLES].append(n_decoys)
                 t0 = now
                 if progress:
                     progress(1)

@@ -15,7 +15,7 @@ from schemas.graphs import EGO_TRACK_ID, EMPTY_TRACK_ID
 from stages.driver_model.batch import WindowBatch
 from stages.driver_model.intervention import remove_boxes
 from stages.training.augment import (apply_category_interventions, augment_mode, choose_category_interventions,
-                                     choose_placebo_holes)
+                                     choose_placebo_holes, decoy_holes)
 from stages.training.loop import choose_interventions
 
 T, N, M, SIZE = 6, 4, 4, 112
@@ -139,7 +139,8 @@ def test_category_removals_take_a_whole_kind_and_flip_only_for_the_causes_kind()
     rows = ([(stop, "congestion")] * 40 + [(stop, "crossing pedestrian")] * 40 + [(stop, "sign")] * 20
             + [(go, "none")] * 20 + [(stop, None)] * 10)
     batch = category_batch(rows)
-    removals, response = choose_category_interventions(batch, np.random.default_rng(0), prob=1.0)
+    removals, response, decoy_of = choose_category_interventions(batch, np.random.default_rng(0), prob=1.0)
+    assert decoy_of == [[]] * len(rows)                               # no decoys unless asked for
     for b, ((label, cause), removed, new) in enumerate(zip(rows, removals, response.tolist())):
         if label == go or cause is None:
             assert removed == [] and new == label, (b, removed)      # Go and unknown causes: untouched
@@ -153,15 +154,16 @@ def test_category_removals_take_a_whole_kind_and_flip_only_for_the_causes_kind()
     assert 0.3 < flipped[:40].mean() < 0.7 and 0.3 < flipped[40:80].mean() < 0.7   # both branches drawn
     sign_kinds = {tuple(sorted(r)) for r in removals[80:100]}
     assert sign_kinds == {(10, 11), (12,)}                            # either kind for a sign
-    again, _ = choose_category_interventions(batch, np.random.default_rng(0), prob=1.0)
+    again, _, _ = choose_category_interventions(batch, np.random.default_rng(0), prob=1.0)
     assert again == removals
 
 
 def test_category_prob_zero_leaves_the_batch_and_applying_removes_and_masks_future_labels():
     stop, go = LS.RESPONSE_STOP, LS.RESPONSE_GO
     batch = category_batch([(stop, "congestion"), (stop, "crossing pedestrian"), (stop, "sign")])
-    removals, response = choose_category_interventions(batch, np.random.default_rng(0), prob=0.0)
-    assert removals == [[], [], []] and torch.equal(response, batch.response)
+    removals, response, decoy_of = choose_category_interventions(batch, np.random.default_rng(0), prob=0.0,
+                                                                 decoys=True)
+    assert removals == [[], [], []] and decoy_of == [[], [], []] and torch.equal(response, batch.response)
     removals = [[10, 11], [10], []]
     response = torch.tensor([go, stop, stop])
     out = apply_category_interventions(batch, removals, response)
@@ -179,3 +181,57 @@ def test_category_prob_zero_leaves_the_batch_and_applying_removes_and_masks_futu
 def test_category_mode_needs_classes_and_causes():
     with pytest.raises(ValueError, match="node classes and cause labels"):
         choose_category_interventions(batch_of([LS.RESPONSE_STOP]), np.random.default_rng(0), 1.0)
+
+
+def test_with_decoys_the_causes_kind_is_either_removed_for_go_or_kept_beside_decoys_for_stop():
+    stop, go = LS.RESPONSE_STOP, LS.RESPONSE_GO
+    rows = [(stop, "congestion")] * 40 + [(stop, "crossing pedestrian")] * 40 + [(stop, "sign")] * 10 + [(go, "none")] * 10
+    batch = category_batch(rows)
+    removals, response, decoy_of = choose_category_interventions(batch, np.random.default_rng(1), prob=1.0, decoys=True)
+    vehicles, persons = [10, 11], [12]
+    for b, ((label, cause), removed, new, decoyed) in enumerate(zip(rows, removals, response.tolist(), decoy_of)):
+        causal, other = (vehicles, persons) if cause == "congestion" else (persons, vehicles)
+        if label == go:
+            assert (removed, decoyed, new) == ([], [], go), b
+        elif cause == "sign":                                         # no object can be the cause: as before
+            assert decoyed == [] and sorted(removed) in (vehicles, persons) and new == stop, b
+        elif new == go:                                               # the cause's kind removed, no decoys
+            assert sorted(removed) == causal and decoyed == [], b
+        else:                                                         # kept, decoys of it, the other kind removed
+            assert sorted(decoyed) == causal and sorted(removed) == other and new == stop, b
+    kept = np.array([bool(d) for d in decoy_of[:80]])
+    assert 0.3 < kept[:40].mean() < 0.7 and 0.3 < kept[40:].mean() < 0.7   # both branches for both causes
+
+
+def test_decoys_copy_each_objects_boxes_to_clear_places_that_do_not_overlap_each_other():
+    stop = LS.RESPONSE_STOP
+    batch = category_batch([(stop, "congestion")] * 16)
+    decoy_of = [[10, 11]] * 8 + [[]] * 8
+    holes, made = decoy_holes(batch, decoy_of, np.random.default_rng(0))
+    holes = holes.numpy()
+    assert holes.shape == (16, T, 2, 4) and not np.isfinite(holes[8:]).any()
+    obj, obox = batch.object_id.numpy(), batch.object_box.numpy()
+    placed = np.isfinite(holes).all(-1).any(1)                         # (B, J) decoy cut
+    assert made == placed.sum() >= 12                                   # most find a place in 112 px frames
+    for b in range(8):
+        for j, k in enumerate(decoy_of[b]):
+            if not placed[b, j]:
+                continue
+            frames_k = (obj[b] == k).any(-1)
+            assert np.array_equal(np.isfinite(holes[b, :, j]).all(-1), frames_k), (b, k)   # same frames
+            for t in np.flatnonzero(frames_k):
+                own = obox[b, t][obj[b, t] == k][0]
+                assert np.allclose(holes[b, t, j, 2:] - holes[b, t, j, :2], own[2:] - own[:2], atol=1e-4)
+                for m in np.flatnonzero(obj[b, t] >= 0):              # never over a tracked box
+                    assert _iou_area(holes[b, t, j], obox[b, t, m]) == 0.0, (b, t, j, m)
+        if placed[b].all():                                             # nor over the row's other decoy
+            for t in np.flatnonzero(np.isfinite(holes[b, :, 0]).all(-1) & np.isfinite(holes[b, :, 1]).all(-1)):
+                assert _iou_area(holes[b, t, 0], holes[b, t, 1]) == 0.0, (b, t)
+    again, _ = decoy_holes(batch, decoy_of, np.random.default_rng(0))
+    assert np.array_equal(np.nan_to_num(again.numpy(), nan=-1.0), np.nan_to_num(holes, nan=-1.0))
+    cut = remove_boxes(batch, torch.from_numpy(holes))                  # several holes per frame at once
+    for b, j in zip(*np.nonzero(placed)):
+        t = int(np.flatnonzero(np.isfinite(holes[b, :, j]).all(-1))[0])
+        x1, y1, x2, y2 = np.ceil(holes[b, t, j]).astype(int).tolist()
+        assert cut.mask[b, t, y1:y2 - 1, x1:x2 - 1].sum() == 0
+    assert torch.equal(cut.node_valid, batch.node_valid)

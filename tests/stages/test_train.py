@@ -424,3 +424,15 @@ def test_category_augmentation_removes_objects_from_stop_windows_in_training(tmp
     extra = both[TS.COL_AUGMENTED] - both[f"{TS.COL_AUGMENTED}_paper"]
     assert (extra >= 0).all() and (extra > 0).any(), extra.tolist()   # some batches hold Stop rows
     assert stage2[TS.COL_PLACEBO_HOLES].sum() > 0
+
+
+def test_category_decoys_are_cut_in_training_and_logged(tmp_path):
+    _, out = _run_script(tmp_path, "decoys", tmp_path / "scratch_decoys",
+                         {"augment": "category", "category_prob": 1.0, "category_decoys": True,
+                          "stage1_iters": 0, "stage2_iters": 4})
+    log = pq.read_table(out / f"{TS.TRAIN_LOG_TABLE}.parquet").to_pandas()
+    stage2 = log[log[TS.COL_STAGE] == 2]
+    # the fabricated Stop windows all have objects of their cause's kind: about half keep them
+    # beside decoys, so some batch cuts decoys, and a batch's decoy rows count as holed rows
+    assert stage2[TS.COL_DECOY_HOLES].sum() > 0, stage2[TS.COL_DECOY_HOLES].tolist()
+    assert (stage2.loc[stage2[TS.COL_DECOY_HOLES] > 0, TS.COL_PLACEBO_HOLES] > 0).all()
