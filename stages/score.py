@@ -353,8 +353,9 @@ def _append_risk(rows, cols, i, scores: WindowScores, classes, distance, scale, 
         SC.COL_DISTANCE: distance, SC.COL_HOLE_AREA: scores.hole_area, SC.COL_FRAGMENTS: fragments,
     }
     box_frames = end_idx - T + 1 + scores.last_frame.astype(np.int64)
+    tie_seed = window_seed(clip_id, end_frame)
     for method, value in method_scores(clip_id, end_frame, scores, boxes, distance, extra, box_frames).items():
-        rank = ranks(value, scores.track_ids, scores.candidate)
+        rank = ranks(value, scores.track_ids, scores.candidate, tie_seed)
         for k in range(n):
             for c, v in per_window.items():
                 rows[c].append(v)

@@ -55,15 +55,32 @@ def box_area(boxes: np.ndarray) -> np.ndarray:
     return (np.clip(b[:, 2] - b[:, 0], 0, None) * np.clip(b[:, 3] - b[:, 1], 0, None)).astype(np.float32)
 
 
-def ranks(scores: np.ndarray, track_ids: np.ndarray, candidate: np.ndarray | None = None) -> np.ndarray:
-    """1-based rank by descending score, ties broken by ascending track id -> ``(n,)`` int32.
+def tie_keys(track_ids: np.ndarray, seed: int) -> np.ndarray:
+    """(n,) uniform keys, one per track id, a function of the seed and the set of ids only (not
+    their order); a stream apart from `random_scores`' for the same window seed."""
+    ids = np.asarray(track_ids)
+    keys = np.empty(len(ids), np.float64)
+    keys[np.argsort(ids, kind="stable")] = np.random.default_rng([seed, 1]).random(len(ids))
+    return keys
+
+
+def ranks(scores: np.ndarray, track_ids: np.ndarray, candidate: np.ndarray | None = None,
+          tie_seed: int | None = None) -> np.ndarray:
+    """1-based rank by descending score -> ``(n,)`` int32.
 
     With ``candidate`` (n,) bool, every candidate ranks before every other tracklet, so
-    rank 1 is a candidate whenever the window has one.  NaN scores rank last.
+    rank 1 is a candidate whenever the window has one.  NaN scores rank last.  Ties are
+    broken by a draw seeded with ``tie_seed`` (the window's seed when scoring), else by
+    ascending track id.  Why a draw: a score with many exact ties (the ego attention is 0
+    for every node without a spatial edge to the ego) would otherwise pick the lowest id,
+    and ids are not neutral: trackers number objects in order of appearance, and on the
+    v2 benchmark the lowest-id candidate is the cause in 56 % of multi-candidate Test2
+    frames against 37 % by chance.
     """
     s = np.nan_to_num(np.asarray(scores, dtype=np.float64), nan=-np.inf)
     cand = np.ones(len(s), bool) if candidate is None else np.asarray(candidate, bool)
-    order = np.lexsort((np.asarray(track_ids), -s, ~cand))
+    ties = np.asarray(track_ids) if tie_seed is None else tie_keys(track_ids, tie_seed)
+    order = np.lexsort((ties, -s, ~cand))
     rank = np.empty(len(order), dtype=np.int32)
     rank[order] = np.arange(1, len(order) + 1, dtype=np.int32)
     return rank

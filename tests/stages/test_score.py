@@ -171,6 +171,24 @@ def test_ranks_descending_with_track_id_tie_break():
     np.testing.assert_array_equal(ranks(np.array([0.2, 0.9, 0.2, 0.5]), np.array([8, 3, 5, 1])), [4, 1, 3, 2])
 
 
+def test_seeded_ties_pick_each_tied_id_equally_often_and_keep_the_score_order():
+    tids = np.array([4, 9, 17])
+    tied = np.zeros(3)
+    firsts = [int(tids[np.argmin(ranks(tied, tids, tie_seed=window_seed("c", f)))]) for f in range(3000)]
+    counts = np.bincount(np.searchsorted(tids, firsts), minlength=3)
+    assert counts.min() > 900, counts                 # ~1000 each: not the lowest id every time
+    seed = window_seed("c", 7)
+    np.testing.assert_array_equal(ranks(tied, tids, tie_seed=seed), ranks(tied, tids, tie_seed=seed))
+    # the draw belongs to the ids, not to where they sit in the list
+    perm = np.array([2, 0, 1])
+    assert {int(t): int(r) for t, r in zip(tids, ranks(tied, tids, tie_seed=seed))} == \
+        {int(t): int(r) for t, r in zip(tids[perm], ranks(tied, tids[perm], tie_seed=seed))}
+    # scores still decide where they differ, candidates still come first
+    scores, cand = np.array([0.2, 0.9, 0.2, 0.5]), np.array([True, False, True, False])
+    r = ranks(scores, np.array([8, 3, 5, 1]), cand, tie_seed=seed)
+    assert sorted(r[cand].tolist()) == [1, 2] and r.tolist()[1] == 3 and r.tolist()[3] == 4
+
+
 def test_ranks_put_candidates_first_and_nan_last():
     scores, tids = np.array([0.2, 0.9, 0.2, 0.5]), np.array([8, 3, 5, 1])
     # candidates 8 and 5 tie at 0.2 -> 5 first; then the others by score
@@ -277,7 +295,8 @@ def test_score_stage_writes_risk_scores(tmp_path, model):
         assert sorted(grp[SC.COL_RANK]) == list(range(1, len(grp) + 1))
         cand = grp[grp[SC.COL_CANDIDATE]]
         assert (grp[~grp[SC.COL_CANDIDATE]][SC.COL_RANK] > len(cand)).all()  # candidates rank first
-        assert cand.loc[cand[SC.COL_RISK_SCORE].idxmax(), SC.COL_RANK] == 1
+        top = cand[cand[SC.COL_RANK] == 1][SC.COL_RISK_SCORE].fillna(-np.inf)
+        assert len(top) == 1 and top.iloc[0] == cand[SC.COL_RISK_SCORE].fillna(-np.inf).max()   # ties: any of them
     by = df[df[SC.COL_WINDOW_END_FRAME] == 150].set_index([SC.COL_METHOD, SC.COL_TRACK_ID])[SC.COL_RISK_SCORE]
     assert by[(SC.METHOD_NEAREST, 7)] == pytest.approx(-7 * np.sqrt(5), rel=1e-6)
     box7 = w150.loc[7, list(SC.BOX)].to_numpy(float)
