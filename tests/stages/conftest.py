@@ -36,9 +36,11 @@ E2E_SYNTH = {"kind": "synth", "sessions": 26, "seed": 0, "size": [320, 180], "fp
 E2E_TRAIN = {"config": "mobile", "augment": "placebo", "num_workers": 1, "stage1_iters": 40, "stage2_iters": 90}
 # learned properties are asserted for every one of these training seeds (synth_e2e is the first)
 E2E_SEEDS = (0, 1)
-# the later seeds score only what their tests read: Test1 predictions (every window, one forward
-# each) and the one-frame-per-event sets' interventions with their placebos; the dense set and the
-# every-9th windows (the protocol and frame-level tables) are the first seed's
+# every seed scores what its tests read: Test1 predictions (every window, one forward each) and
+# the one-frame-per-event sets' interventions with their placebos; the first seed also every
+# 18th window, for the frame-level table.  The dense set (about ten times the interventions)
+# feeds no e2e assertion, so no seed scores it here (the demo does: data_catalog.yaml).
+E2E_FIRST_SEED_SCORE = {"chunk_size": 8, "windows": "test2", "frame_stride": 18}
 E2E_LATER_SEED_SCORE = {"windows": "test2", "frame_stride": 0}
 E2E_TIMEOUT_S = 5400   # CI's own limit: a loaded machine is slow, and only a hang should fail
 E2E_FIXTURES = ("synth_e2e", "synth_e2e_seeds")
@@ -59,7 +61,7 @@ def e2e_catalog(root: Path) -> dict:
             "tracks": {"backend": "sim"}, "segmentation": {"backend": "sim"}, "depth": {"backend": "sim"},
             "unproject": {"params": {"position": "center"}}, "graphs": {},
             "train": {"device": "cpu", "params": dict(E2E_TRAIN)},
-            "score": {"params": {"chunk_size": 8, "windows": "test2_dense", "frame_stride": 9}},
+            "score": {"params": dict(E2E_FIRST_SEED_SCORE)},
             "evaluate": {"params": {"samples": 3}},
         },
     }
