@@ -98,6 +98,33 @@ def augment_mode(value) -> str | None:
     raise ValueError(f"train.params.augment={value!r}: expected true, false, 'paper', 'placebo' or 'category'")
 
 
+class _RowBoxes:
+    """A batch's node and object boxes as numpy, per row: what a placebo or decoy is placed by."""
+
+    def __init__(self, batch: WindowBatch) -> None:
+        self.node_object = batch.node_object.detach().cpu().numpy()  # (B, T, N)
+        self.node_valid = batch.node_valid.detach().cpu().numpy()
+        self.node_box = batch.node_box.detach().cpu().numpy()
+        self.object_id = None if batch.object_id is None else batch.object_id.detach().cpu().numpy()
+        self.object_box = None if batch.object_box is None else batch.object_box.detach().cpu().numpy()
+
+    def thing_nodes(self, b: int) -> np.ndarray:
+        """(T, N) bool: valid Thing nodes of row b (not the ego)."""
+        return self.node_valid[b] & (self.node_object[b] >= 0)
+
+    def own(self, b: int, k: int) -> np.ndarray:
+        """(T, 4) boxes of object k in row b, NaN where absent."""
+        arrays = None if self.object_id is None else (self.object_id[b], self.object_box[b])
+        return object_boxes(self.node_object[b], self.node_valid[b], self.node_box[b], arrays, k)
+
+    def tracked(self, b: int) -> tuple[np.ndarray, np.ndarray]:
+        """Every tracked box of row b, also those outside the top-K nodes: (T, M, 4), (T, M) valid."""
+        if self.object_id is None:
+            return self.node_box[b], self.thing_nodes(b)
+        return (np.concatenate([self.node_box[b], self.object_box[b]], axis=1),
+                np.concatenate([self.thing_nodes(b), self.object_id[b] >= 0], axis=1))
+
+
 def choose_placebo_holes(batch: WindowBatch, rng: np.random.Generator, stop_prob: float,
                          any_prob: float) -> tuple[torch.Tensor, int]:
     """(B, T, 4) float32 hole boxes (model px, NaN = none) and the number of rows with a hole.
@@ -108,27 +135,17 @@ def choose_placebo_holes(batch: WindowBatch, rng: np.random.Generator, stop_prob
     B, T = batch.node_valid.shape[:2]
     holes = np.full((B, T, 4), np.nan, np.float32)
     h, w = batch.frames.shape[2:4]
-    node_object = batch.node_object.detach().cpu().numpy()  # (B, T, N)
-    node_valid = batch.node_valid.detach().cpu().numpy()
-    node_box = batch.node_box.detach().cpu().numpy()
-    object_id = None if batch.object_id is None else batch.object_id.detach().cpu().numpy()
-    object_box = None if batch.object_box is None else batch.object_box.detach().cpu().numpy()
+    rows = _RowBoxes(batch)
     made = 0
     for b in range(B):
-        valid = node_valid[b] & (node_object[b] >= 0)  # Thing nodes, not the ego
-        objects = np.unique(node_object[b][valid])
+        objects = np.unique(rows.node_object[b][rows.thing_nodes(b)])
         u_stop, u_any = rng.random(), rng.random()
         is_stop = int(batch.response[b]) == LS.RESPONSE_STOP
         if not ((is_stop and len(objects) > 1 and u_stop < stop_prob) or (len(objects) and u_any < any_prob)):
             continue
         k = int(objects[int(rng.integers(len(objects)))])
-        arrays = None if object_id is None else (object_id[b], object_box[b])
-        own = object_boxes(node_object[b], node_valid[b], node_box[b], arrays, k)
-        others, ok = node_box[b], valid
-        if object_id is not None:  # every tracked box, also those outside the top-K nodes
-            others = np.concatenate([others, object_box[b]], axis=1)
-            ok = np.concatenate([ok, object_id[b] >= 0], axis=1)
-        placebo = placebo_boxes(own, others, ok, w, h, rng)
+        others, ok = rows.tracked(b)
+        placebo = placebo_boxes(rows.own(b, k), others, ok, w, h, rng)
         if placebo is None or not placebo.clear:
             continue  # never cut over an object
         holes[b] = placebo.boxes
@@ -208,24 +225,14 @@ def decoy_holes(batch: WindowBatch, decoy_of: list[list[int]], rng: np.random.Ge
     if not width:
         return torch.from_numpy(holes), 0
     h, w = batch.frames.shape[2:4]
-    node_object = batch.node_object.detach().cpu().numpy()
-    node_valid = batch.node_valid.detach().cpu().numpy()
-    node_box = batch.node_box.detach().cpu().numpy()
-    object_id = None if batch.object_id is None else batch.object_id.detach().cpu().numpy()
-    object_box = None if batch.object_box is None else batch.object_box.detach().cpu().numpy()
+    rows = _RowBoxes(batch)
     made = 0
     for b, ids in enumerate(decoy_of):
         if not ids:
             continue
-        valid = node_valid[b] & (node_object[b] >= 0)
-        arrays = None if object_id is None else (object_id[b], object_box[b])
-        others, ok = node_box[b], valid
-        if object_id is not None:
-            others = np.concatenate([others, object_box[b]], axis=1)
-            ok = np.concatenate([ok, object_id[b] >= 0], axis=1)
+        others, ok = rows.tracked(b)
         for j, k in enumerate(ids):
-            placebo = placebo_boxes(object_boxes(node_object[b], node_valid[b], node_box[b], arrays, k),
-                                    others, ok, w, h, rng)
+            placebo = placebo_boxes(rows.own(b, k), others, ok, w, h, rng)
             if placebo is None or not placebo.clear:
                 continue
             holes[b, :, j] = placebo.boxes
