@@ -58,25 +58,26 @@ def remove_tracklet(batch: WindowBatch, track_ids: torch.Tensor) -> WindowBatch:
     node_valid = batch.node_valid.detach().cpu()
     object_id = None if batch.object_id is None else batch.object_id.detach().cpu()
     object_box = None if batch.object_box is None else batch.object_box.detach().cpu()
-    for b, k in ((b, k) for b, row in enumerate(track_ids.tolist()) for k in row):
-        if k < 0:
-            continue
-        hits = ((node_object[b] == k) & node_valid[b]).nonzero().tolist()     # [(t, n), ...]
-        cuts = [boxes[b, t, n] for t, n in hits]
-        for t, n in hits:
-            valid[b, t, n] = False
-            tid[b, t, n] = EMPTY_TRACK_ID
-            if node_object_id is not None:
-                node_object_id[b, t, n] = EMPTY_TRACK_ID
-        cut_frames = [t for t, _ in hits]
-        if object_id is not None:
-            for t, m in (object_id[b] == k).nonzero().tolist():
-                cuts.append(object_box[b, t, m])
-                cut_frames.append(t)
-        for t, box in zip(cut_frames, cuts):
-            x1, y1, x2, y2 = box_pixels(box, h, w)
-            mask[b, t, y1:y2, x1:x2] = 0
-            frames[b, t, y1:y2, x1:x2] = 0
+    for b, row in enumerate(track_ids.tolist()):
+        for k in row:
+            if k < 0:
+                continue
+            hits = ((node_object[b] == k) & node_valid[b]).nonzero().tolist()     # [(t, n), ...]
+            cuts = [boxes[b, t, n] for t, n in hits]
+            for t, n in hits:
+                valid[b, t, n] = False
+                tid[b, t, n] = EMPTY_TRACK_ID
+                if node_object_id is not None:
+                    node_object_id[b, t, n] = EMPTY_TRACK_ID
+            cut_frames = [t for t, _ in hits]
+            if object_id is not None:
+                for t, m in (object_id[b] == k).nonzero().tolist():
+                    cuts.append(object_box[b, t, m])
+                    cut_frames.append(t)
+            for t, box in zip(cut_frames, cuts):
+                x1, y1, x2, y2 = box_pixels(box, h, w)
+                mask[b, t, y1:y2, x1:x2] = 0
+                frames[b, t, y1:y2, x1:x2] = 0
     return replace(batch, frames=frames, mask=mask, node_valid=valid, node_track_id=tid,
                    node_object_id=node_object_id)
 
