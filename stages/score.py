@@ -355,7 +355,7 @@ def _append_risk(rows, cols, i, scores: WindowScores, classes, distance, scale, 
     box_frames = end_idx - T + 1 + scores.last_frame.astype(np.int64)
     tie_seed = window_seed(clip_id, end_frame)
     for method, value in method_scores(clip_id, end_frame, scores, boxes, distance, extra, box_frames).items():
-        rank = ranks(value, scores.track_ids, scores.candidate, tie_seed)
+        rank = ranks(value, scores.track_ids, scores.candidate, tie_seed=tie_seed)
         for k in range(n):
             for c, v in per_window.items():
                 rows[c].append(v)

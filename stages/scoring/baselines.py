@@ -64,14 +64,14 @@ def tie_keys(track_ids: np.ndarray, seed: int) -> np.ndarray:
     return keys
 
 
-def ranks(scores: np.ndarray, track_ids: np.ndarray, candidate: np.ndarray | None = None,
-          tie_seed: int | None = None) -> np.ndarray:
+def ranks(scores: np.ndarray, track_ids: np.ndarray, candidate: np.ndarray | None = None, *,
+          tie_seed: int) -> np.ndarray:
     """1-based rank by descending score -> ``(n,)`` int32.
 
     With ``candidate`` (n,) bool, every candidate ranks before every other tracklet, so
     rank 1 is a candidate whenever the window has one.  NaN scores rank last.  Ties are
-    broken by a draw seeded with ``tie_seed`` (the window's seed when scoring), else by
-    ascending track id.  Why a draw: a score with many exact ties (the ego attention is 0
+    broken by a draw seeded with ``tie_seed`` (the window's seed when scoring); it is required
+    so that no caller falls back to an id order.  Why a draw: a score with many exact ties (the ego attention is 0
     for every node without a spatial edge to the ego) would otherwise pick the lowest id,
     and ids are not neutral: trackers number objects in order of appearance, and on the
     v2 benchmark the lowest-id candidate is the cause in 56 % of multi-candidate Test2
@@ -79,8 +79,7 @@ def ranks(scores: np.ndarray, track_ids: np.ndarray, candidate: np.ndarray | Non
     """
     s = np.nan_to_num(np.asarray(scores, dtype=np.float64), nan=-np.inf)
     cand = np.ones(len(s), bool) if candidate is None else np.asarray(candidate, bool)
-    ties = np.asarray(track_ids) if tie_seed is None else tie_keys(track_ids, tie_seed)
-    order = np.lexsort((ties, -s, ~cand))
+    order = np.lexsort((tie_keys(track_ids, tie_seed), -s, ~cand))
     rank = np.empty(len(order), dtype=np.int32)
     rank[order] = np.arange(1, len(order) + 1, dtype=np.int32)
     return rank

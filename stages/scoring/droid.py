@@ -119,14 +119,38 @@ def object_boxes(tid, valid, box, objects, track_id: int) -> np.ndarray:
     return out
 
 
+class RowBoxes:
+    """A batch's node and object boxes as numpy, per row: what placebo holes and decoys (training)
+    and candidate placebos (scoring) are placed by."""
+
+    def __init__(self, batch: WindowBatch) -> None:
+        self.node_object = batch.node_object.detach().cpu().numpy()  # (B, T, N)
+        self.node_valid = batch.node_valid.detach().cpu().numpy()
+        self.node_box = batch.node_box.detach().cpu().numpy()
+        self.object_id = None if batch.object_id is None else batch.object_id.detach().cpu().numpy()
+        self.object_box = None if batch.object_box is None else batch.object_box.detach().cpu().numpy()
+
+    def thing_nodes(self, b: int) -> np.ndarray:
+        """(T, N) bool: valid Thing nodes of row b (not the ego)."""
+        return self.node_valid[b] & (self.node_object[b] >= 0)
+
+    def own(self, b: int, k: int) -> np.ndarray:
+        """(T, 4) boxes of object k in row b, NaN where absent."""
+        arrays = None if self.object_id is None else (self.object_id[b], self.object_box[b])
+        return object_boxes(self.node_object[b], self.node_valid[b], self.node_box[b], arrays, k)
+
+    def tracked(self, b: int) -> tuple[np.ndarray, np.ndarray]:
+        """Every tracked box of row b, also those outside the top-K nodes: (T, M, 4), (T, M) valid."""
+        if self.object_id is None:
+            return self.node_box[b], self.thing_nodes(b)
+        return (np.concatenate([self.node_box[b], self.object_box[b]], axis=1),
+                np.concatenate([self.thing_nodes(b), self.object_id[b] >= 0], axis=1))
+
+
 def candidate_placebos(window: WindowBatch, track_ids: np.ndarray, candidate: np.ndarray, seed: int):
     """Placebo (T, 4) boxes for each candidate (None where none can be placed); see placebo.py."""
-    tid = window.node_object[0].cpu().numpy()
-    valid = window.node_valid[0].cpu().numpy() & (tid >= 0)  # Thing nodes, not the ego
-    box = window.node_box[0].cpu().numpy()
-    if window.object_id is not None:   # every tracked box, also those outside the top-K nodes
-        box = np.concatenate([box, window.object_box[0].cpu().numpy()], axis=1)
-        valid = np.concatenate([valid, window.object_id[0].cpu().numpy() >= 0], axis=1)
+    rows = RowBoxes(window)
+    box, valid = rows.tracked(0)   # every tracked box, also those outside the top-K nodes
     h, w = window.frames.shape[2:4]
     out = []
     for k, is_cand in zip(track_ids, candidate):
@@ -134,7 +158,7 @@ def candidate_placebos(window: WindowBatch, track_ids: np.ndarray, candidate: np
             out.append(None)
             continue
         rng = np.random.default_rng([seed & 0xFFFFFFFF, int(k) & 0xFFFFFFFF])
-        out.append(placebo_boxes(tracklet_boxes(window, int(k)), box, valid, w, h, rng))
+        out.append(placebo_boxes(rows.own(0, int(k)), box, valid, w, h, rng))
     return out
 
 

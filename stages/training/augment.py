@@ -66,7 +66,7 @@ from schemas import labels as LS
 from schemas import labelspace as LSP
 from stages.driver_model.batch import WindowBatch
 from stages.driver_model.intervention import remove_tracklet
-from stages.scoring.droid import object_boxes
+from stages.scoring.droid import RowBoxes
 from stages.scoring.placebo import placebo_boxes
 
 AUGMENT_MODES = ("paper", "placebo", "category")
@@ -98,33 +98,6 @@ def augment_mode(value) -> str | None:
     raise ValueError(f"train.params.augment={value!r}: expected true, false, 'paper', 'placebo' or 'category'")
 
 
-class _RowBoxes:
-    """A batch's node and object boxes as numpy, per row: what a placebo or decoy is placed by."""
-
-    def __init__(self, batch: WindowBatch) -> None:
-        self.node_object = batch.node_object.detach().cpu().numpy()  # (B, T, N)
-        self.node_valid = batch.node_valid.detach().cpu().numpy()
-        self.node_box = batch.node_box.detach().cpu().numpy()
-        self.object_id = None if batch.object_id is None else batch.object_id.detach().cpu().numpy()
-        self.object_box = None if batch.object_box is None else batch.object_box.detach().cpu().numpy()
-
-    def thing_nodes(self, b: int) -> np.ndarray:
-        """(T, N) bool: valid Thing nodes of row b (not the ego)."""
-        return self.node_valid[b] & (self.node_object[b] >= 0)
-
-    def own(self, b: int, k: int) -> np.ndarray:
-        """(T, 4) boxes of object k in row b, NaN where absent."""
-        arrays = None if self.object_id is None else (self.object_id[b], self.object_box[b])
-        return object_boxes(self.node_object[b], self.node_valid[b], self.node_box[b], arrays, k)
-
-    def tracked(self, b: int) -> tuple[np.ndarray, np.ndarray]:
-        """Every tracked box of row b, also those outside the top-K nodes: (T, M, 4), (T, M) valid."""
-        if self.object_id is None:
-            return self.node_box[b], self.thing_nodes(b)
-        return (np.concatenate([self.node_box[b], self.object_box[b]], axis=1),
-                np.concatenate([self.thing_nodes(b), self.object_id[b] >= 0], axis=1))
-
-
 def choose_placebo_holes(batch: WindowBatch, rng: np.random.Generator, stop_prob: float,
                          any_prob: float) -> tuple[torch.Tensor, int]:
     """(B, T, 4) float32 hole boxes (model px, NaN = none) and the number of rows with a hole.
@@ -135,7 +108,7 @@ def choose_placebo_holes(batch: WindowBatch, rng: np.random.Generator, stop_prob
     B, T = batch.node_valid.shape[:2]
     holes = np.full((B, T, 4), np.nan, np.float32)
     h, w = batch.frames.shape[2:4]
-    rows = _RowBoxes(batch)
+    rows = RowBoxes(batch)
     made = 0
     for b in range(B):
         objects = np.unique(rows.node_object[b][rows.thing_nodes(b)])
@@ -225,7 +198,7 @@ def decoy_holes(batch: WindowBatch, decoy_of: list[list[int]], rng: np.random.Ge
     if not width:
         return torch.from_numpy(holes), 0
     h, w = batch.frames.shape[2:4]
-    rows = _RowBoxes(batch)
+    rows = RowBoxes(batch)
     made = 0
     for b, ids in enumerate(decoy_of):
         if not ids:

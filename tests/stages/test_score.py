@@ -167,8 +167,11 @@ def test_random_baseline_is_stable_and_uniform():
     assert picks.min() > 900  # ~1000 each when uniform
 
 
-def test_ranks_descending_with_track_id_tie_break():
-    np.testing.assert_array_equal(ranks(np.array([0.2, 0.9, 0.2, 0.5]), np.array([8, 3, 5, 1])), [4, 1, 3, 2])
+def test_ranks_descending_and_the_tie_seed_is_required():
+    r = ranks(np.array([0.2, 0.9, 0.2, 0.5]), np.array([8, 3, 5, 1]), tie_seed=3)
+    assert r[1] == 1 and r[3] == 2 and sorted(r[[0, 2]].tolist()) == [3, 4]
+    with pytest.raises(TypeError):   # no silent fallback to ascending track id
+        ranks(np.array([0.2, 0.2]), np.array([1, 2]))
 
 
 def test_seeded_ties_pick_each_tied_id_equally_often_and_keep_the_score_order():
@@ -191,9 +194,10 @@ def test_seeded_ties_pick_each_tied_id_equally_often_and_keep_the_score_order():
 
 def test_ranks_put_candidates_first_and_nan_last():
     scores, tids = np.array([0.2, 0.9, 0.2, 0.5]), np.array([8, 3, 5, 1])
-    # candidates 8 and 5 tie at 0.2 -> 5 first; then the others by score
-    np.testing.assert_array_equal(ranks(scores, tids, np.array([True, False, True, False])), [2, 3, 1, 4])
-    np.testing.assert_array_equal(ranks(np.array([np.nan, 0.1]), np.array([1, 2])), [2, 1])
+    # candidates 8 and 5 (tied at 0.2) take ranks 1 and 2; then the others by score
+    r = ranks(scores, tids, np.array([True, False, True, False]), tie_seed=11)
+    assert sorted(r[[0, 2]].tolist()) == [1, 2] and r[1] == 3 and r[3] == 4
+    np.testing.assert_array_equal(ranks(np.array([np.nan, 0.1]), np.array([1, 2]), tie_seed=11), [2, 1])
 
 
 # ---------------------------------------------------------------- the stage on real files ----
