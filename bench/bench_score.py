@@ -1,15 +1,19 @@
-"""Scoring latency per window vs number of tracklets: batched 1+N vs the one-at-a-time loop.
+"""Scoring latency per window vs number of tracklets: the one-at-a-time loop, batched 1+N,
+and the incremental path (I3D backbones only), side by side in one run.
 
 Prints one row per (config, tracklets, mode): median seconds per window over
-`--reps` repetitions (after one warm-up), speed-up over the loop, and the peak
-resident memory above the pre-call level (sampled every 5 ms from
-/proc/self/statm, so it includes the 1+N input copies and the activations).
+`--reps` repetitions (after one warm-up), speed-up over the loop and over the batched
+path (chunk 8), and the peak resident memory above the pre-call level (sampled every 5 ms
+from /proc/self/statm, so it includes the 1+N input copies and the activations; for the
+incremental path also the clean pass's kept activations).
 
-Both paths produce the same numbers (tests/stages/test_score.py); this only
-times them.  Windows are T=20 frames at 224x224 with the tracklets present in
-every frame (the worst case for the interventions).
+All paths produce the same numbers (tests/stages/test_score.py,
+tests/driver_model/test_incremental.py); this only times them.  Windows are T=20 frames
+at 224x224 with the tracklets present in every frame (the worst case for the
+interventions), each a 30 px box that does not move (the incremental path's best case:
+its dirty box is the object's box over the window, see stages/driver_model/incremental.py).
 
-    .venv/bin/python bench/bench_score.py                       # tiny + paper, CPU
+    .venv/bin/python bench/bench_score.py                       # tiny + mobile + paper, CPU
     .venv/bin/python bench/bench_score.py --configs tiny --chunks 1 4 8 21 --threads 2
     .venv/bin/python bench/bench_score.py --device cuda --configs paper
 """
@@ -31,7 +35,8 @@ from schemas.graphs import EGO_TRACK_ID, EMPTY_TRACK_ID  # noqa: E402
 from stages.driver_model.batch import WindowBatch  # noqa: E402
 from stages.driver_model.config import ModelConfig  # noqa: E402
 from stages.driver_model.model import build_model  # noqa: E402
-from stages.scoring.droid import score_window_batched, score_window_sequential  # noqa: E402
+from stages.scoring.droid import (score_window_batched, score_window_incremental,  # noqa: E402
+                                  score_window_sequential, supports_incremental)
 
 PAGE = os.sysconf("SC_PAGE_SIZE")
 
@@ -101,9 +106,10 @@ def timed(fn, reps: int, device: str):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--configs", nargs="+", default=["tiny", "paper"])
+    ap.add_argument("--configs", nargs="+", default=["tiny", "mobile", "paper"])
     ap.add_argument("--tracklets", nargs="+", type=int, default=[1, 5, 10, 20])
-    ap.add_argument("--chunks", nargs="+", type=int, default=[4, 8, 21])
+    ap.add_argument("--chunks", nargs="+", type=int, default=[8], help="batched chunk sizes (the "
+                    "first is the one the incremental path is compared with and uses)")
     ap.add_argument("--reps", type=int, default=3, help="repetitions for tiny")
     ap.add_argument("--paper-reps", type=int, default=1)
     ap.add_argument("--device", default="cpu")
@@ -111,26 +117,38 @@ def main(argv=None):
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     print(f"device={args.device} threads={torch.get_num_threads()} torch={torch.__version__}")
-    print(f"{'config':6} {'N':>3} {'mode':10} {'s/window':>9} {'s/interv':>9} {'speedup':>8} {'peak MiB':>9}")
+    print(f"{'config':6} {'N':>3} {'mode':11} {'s/window':>9} {'s/interv':>9} {'vs loop':>8} {'vs batch':>8} "
+          f"{'peak MiB':>9}")
     for name in args.configs:
         cfg = ModelConfig.named(name)
         torch.manual_seed(0)
         model = build_model(cfg).eval().to(args.device)
-        reps = args.reps if name == "tiny" else args.paper_reps
+        reps = args.reps if name != "paper" else args.paper_reps
+        incremental = supports_incremental(model)
+        chunk = args.chunks[0]
         # one warm-up per config and batch shape (allocator, cudnn autotune), not per measurement
         warm = make_window(cfg, max(args.tracklets))
         score_window_batched(model, warm, max(args.chunks), args.device)
         score_window_sequential(model, make_window(cfg, 1), args.device)
+        if incremental:
+            score_window_incremental(model, make_window(cfg, 1), chunk, args.device)
         for n in args.tracklets:
             window = make_window(cfg, n)
             loop_s, loop_mem = timed(lambda: score_window_sequential(model, window, args.device), reps, args.device)
             rows = [("loop", loop_s, loop_mem)]
-            for chunk in args.chunks:
-                s, mem = timed(lambda: score_window_batched(model, window, chunk, args.device), reps, args.device)
-                rows.append((f"batch{chunk}", s, mem))
+            for c in args.chunks:
+                s, mem = timed(lambda: score_window_batched(model, window, c, args.device), reps, args.device)
+                rows.append((f"batch{c}", s, mem))
+            batch_s = rows[1][1]
+            if incremental:
+                s, mem = timed(lambda: score_window_incremental(model, window, chunk, args.device), reps, args.device)
+                rows.append(("incremental", s, mem))
             for mode, s, mem in rows:
-                print(f"{name:6} {n:>3} {mode:10} {s:9.3f} {s / (n + 1):9.3f} {loop_s / s:8.2f} "
+                print(f"{name:6} {n:>3} {mode:11} {s:9.3f} {s / (n + 1):9.3f} {loop_s / s:8.2f} {batch_s / s:8.2f} "
                       f"{mem / 2**20:9.0f}", flush=True)
+            if not incremental and n == args.tracklets[0]:
+                print(f"{name:6}     incremental: n/a ({type(model.backbone).__name__}: the per-frame backbone "
+                      f"recomputes only the frames a removal touches, on every path)", flush=True)
 
 
 if __name__ == "__main__":

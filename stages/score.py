@@ -31,6 +31,15 @@ size, so a box is scaled by source/model per axis (the model frame is the whole
 source frame resized, aspect not kept).  The box of a tracklet is the one at
 the last frame of the window where it is a valid node.
 
+How the 1 + N + C rows are computed (param `intervention_path`, results equal within the
+project's tolerance, so it is not part of the fingerprint): ``batched`` runs every row
+through the whole model; ``incremental`` (stages/driver_model/incremental.py) runs the
+backbone once clean and, per row, only where the removal can reach; ``loop`` is the
+one-forward-per-removal reference; ``auto`` (default) picks ``incremental`` for an I3D
+backbone on CPU and ``batched`` otherwise (the per-frame MobileNetV2 already recomputes
+only the frames a removal touches; on a GPU the batched path keeps the device busy).
+The path used is written to the score info and the stage's result.
+
 Memory: the clip's model-size frames (about 150 KB a frame at 224 px) and graph
 arrays are held in memory, read once; the 1 + N rows of a window go through the
 model `chunk_size` rows at a time; the baseline predictions of all windows go
@@ -60,12 +69,14 @@ if TYPE_CHECKING:  # torch is imported where a task runs, never to declare the s
     from stages.scoring.droid import WindowScores
 
 WINDOW_MODES = ("test2", "test2_dense", "predicted_stop", "all")
+INTERVENTION_PATHS = ("auto", "incremental", "batched", "loop")
 
 
 @dataclass(frozen=True)
 class ScoreParams:
     windows: str = "test2"              # see module docstring
     chunk_size: int = execution_knob(DEFAULT_CHUNK_SIZE, "batch")  # rows per forward (interventions, predictions)
+    intervention_path: str = execution_knob("auto", "batch")       # see module docstring
     predict_all: bool = True           # baseline prediction for every window (Test1 metrics)
     frame_stride: int = 0               # > 0: also every k-th window (frame-level metrics); see module doc
     placebo: bool = True                # placebo removal per candidate (causation_placebo)
@@ -78,6 +89,9 @@ class ScoreParams:
             raise ValueError(f"score: windows must be one of {WINDOW_MODES}, got {self.windows!r}")
         if self.chunk_size < 1:
             raise ValueError(f"score: chunk_size must be >= 1, got {self.chunk_size}")
+        if self.intervention_path not in INTERVENTION_PATHS:
+            raise ValueError(f"score: intervention_path must be one of {INTERVENTION_PATHS}, "
+                             f"got {self.intervention_path!r}")
         if self.frame_stride < 0:
             raise ValueError(f"score: frame_stride must be >= 0, got {self.frame_stride}")
         if self.saliency_reduce not in ("mean", "mass"):
@@ -171,7 +185,7 @@ def _predict(model, windows: list[WindowBatch], device) -> list[tuple]:
 def run(ctx: StageContext) -> dict:
     from stages.driver_model.checkpoint import load_checkpoint
     from stages.driver_model.windows import GRAPH_ARRAYS, assemble_window, optional_object_arrays
-    from stages.scoring.droid import score_window_batched
+    from stages.scoring.droid import intervention_scorer
 
     params: ScoreParams = ctx.params
     clip = ctx.clip
@@ -181,6 +195,7 @@ def run(ctx: StageContext) -> dict:
     fingerprint = train.fingerprint
     version = ctx.code_version or "unknown"  # computed once per run by the orchestration
     T = config.frames
+    path, score_window = intervention_scorer(model, params.intervention_path, ctx.device)
 
     cols, labelled = _windows_rows(ctx, T)
     n_windows = len(cols[LB.COL_WINDOW_END_IDX])
@@ -236,8 +251,8 @@ def run(ctx: StageContext) -> dict:
             if not selected[i] or (mode == "predicted_stop" and go_baseline >= 0.5 and not strided[i]):
                 continue
             end_frame = int(cols[LB.COL_WINDOW_END_FRAME][i])
-            scores = score_window_batched(model, window, params.chunk_size, ctx.device, baseline=base,
-                                          placebo=params.placebo, seed=window_seed(clip.clip_id, end_frame))
+            scores = score_window(model, window, params.chunk_size, ctx.device, baseline=base,
+                                  placebo=params.placebo, seed=window_seed(clip.clip_id, end_frame))
             end_idx = int(cols[LB.COL_WINDOW_END_IDX][i])
             classes, distance = _node_facts(end_idx, T, scores, node_tid, node_class, node_pos)
             fragments = fragments_in_window(fragment_arrs, end_idx, T, scores.track_ids)
@@ -251,8 +266,10 @@ def run(ctx: StageContext) -> dict:
     ctx.out.write_json(SC.SCORE_INFO, {"model_fingerprint": fingerprint, "code_version": version,
                                        "windows_mode": mode, "frame_stride": params.frame_stride,
                                        "labelled": labelled, "variant": config.variant,
+                                       "intervention_path": path,
                                        "model_config": config.to_dict()})
-    return {"windows": int(len(todo)), "scored": n_scored, "risk_rows": len(risk_rows[SC.COL_TRACK_ID])}
+    return {"windows": int(len(todo)), "scored": n_scored, "risk_rows": len(risk_rows[SC.COL_TRACK_ID]),
+            "intervention_path": path}
 
 
 def _append_prediction(rows, cols, i, p, intention, fingerprint) -> None:

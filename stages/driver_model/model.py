@@ -256,9 +256,17 @@ class DriverModel(nn.Module):
         return torch.where(valid, values, torch.zeros_like(values))
 
     def forward(self, batch: WindowBatch) -> ModelOutput:
-        cfg = self.config
         x, m, box_scale = self._inputs(batch)
-        feats = self.backbone(x, m)
+        return self.forward_features(batch, self.backbone(x, m), box_scale)
+
+    def backbone_inputs(self, batch: WindowBatch) -> tuple[torch.Tensor, torch.Tensor, float]:
+        """-> x (B,3,T,S,S) in [-1,1], mask (B,1,T,S,S), box scale: what the backbone is fed."""
+        return self._inputs(batch)
+
+    def forward_features(self, batch: WindowBatch, feats: dict[str, torch.Tensor], box_scale: float) -> ModelOutput:
+        """Everything after the backbone, from its feature dict (the incremental intervention
+        path of stages/scoring/droid.py computes the features itself)."""
+        cfg = self.config
         intention = self._intention(feats)                                    # (B, I)
         intention_logits = self.intention_fc(self.drop(intention))
         b, t, n = batch.node_valid.shape

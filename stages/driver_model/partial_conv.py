@@ -106,10 +106,29 @@ class PartialConv3d(nn.Module):
                 f"border={self.border!r}")
 
     def _pads(self, x: torch.Tensor) -> tuple[int, ...]:
+        return self.pads_for(x.shape[2:])
+
+    def pads_for(self, size: Sequence[int]) -> tuple[int, ...]:
+        """F.pad tuple (w_lo, w_hi, h_lo, h_hi, t_lo, t_hi) this layer applies to a (T, H, W) input."""
         if self.padding == "same":
-            return same_pads(x.shape[2:], self.kernel_size, self.stride)
+            return same_pads(size, self.kernel_size, self.stride)
         pt, ph, pw = self.padding  # type: ignore[misc]
         return (pw, pw, ph, ph, pt, pt)
+
+    def forward_padded(self, xp: torch.Tensor, mp: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """`forward`'s formula on a piece of input already padded the way `forward` pads it
+        (x with zeros, the mask by `border`), with no further padding: what the incremental
+        intervention (incremental.py) runs on the crop a removal can change."""
+        with torch.no_grad(), torch.autocast(xp.device.type, enabled=False):
+            raw = F.conv3d(mp.float(), self._ones.float(), stride=self.stride)
+            new_mask = raw.clamp(0, 1)
+            ratio = self.k_volume / (raw + 1e-8) * new_mask
+        out = F.conv3d(xp * mp.to(xp.dtype), self.weight, None, stride=self.stride)
+        out = out * ratio.to(out.dtype)
+        new_mask = new_mask.to(out.dtype)
+        if self.bias is not None:
+            out = (out + self.bias.view(1, -1, 1, 1, 1).to(out.dtype)) * new_mask
+        return out, new_mask
 
     def forward(self, x: torch.Tensor, mask: Optional[torch.Tensor]
                 ) -> tuple[torch.Tensor, Optional[torch.Tensor]]:

@@ -203,7 +203,10 @@ def window_candidates(window: WindowBatch, track_ids: np.ndarray) -> np.ndarray:
 
 def forward_outputs(model, batch: WindowBatch, device):
     """-> (P(go, stop) (B, 2), intention (B, C), ego attention (B, T', N), read-out (B, T, N) or None)."""
-    out = model(batch.to(device))
+    return _numpy_outputs(model(batch.to(device)))
+
+
+def _numpy_outputs(out):
     probs = torch.softmax(out.response_logits.float(), dim=-1)          # (B, 2)
     intention = torch.softmax(out.intention_logits.float(), dim=-1)      # (B, C_int)
     readout = None if out.readout is None else out.readout.float().cpu().numpy()
@@ -222,6 +225,30 @@ def score_baseline(model, window: WindowBatch, device="cpu"):
     return output_row(forward_outputs(model, window, device), 0)
 
 
+def _intervention_rows(window: WindowBatch, placebo: bool, seed: int):
+    """-> (the 1 + N + P rows, track ids (N,), placebos (N,) or None each, rows with a placebo)."""
+    batch, track_ids = intervention_batch(window)
+    track_ids_np = track_ids[1:].cpu().numpy().astype(np.int64)
+    candidate = window_candidates(window, track_ids_np)
+    placebos = candidate_placebos(window, track_ids_np, candidate, seed) if placebo else [None] * len(track_ids_np)
+    with_placebo = [i for i, pl in enumerate(placebos) if pl is not None]
+    if with_placebo:
+        boxes = torch.from_numpy(np.stack([placebos[i].boxes for i in with_placebo]))
+        batch = WindowBatch.cat([batch, remove_boxes(window.repeat(len(with_placebo)), boxes)])
+    return batch, track_ids_np, placebos, with_placebo
+
+
+def _scores_from_rows(window, track_ids_np, placebos, with_placebo, go_parts, row0, first) -> WindowScores:
+    go_rows = np.concatenate(go_parts) if go_parts else np.zeros(0, np.float32)
+    go_all = np.concatenate([[row0[0][0]], go_rows]) if first else go_rows  # (1 + N + P,)
+    n = len(track_ids_np)
+    go_placebo = np.full(n, np.nan, np.float32)
+    go_placebo[with_placebo] = go_all[1 + n:]
+    clear = np.array([pl is not None and pl.clear for pl in placebos], bool)
+    return _finish(window, track_ids_np, go_all[:1 + n], row0[0][1], row0[1], row0[2], go_placebo, clear,
+                   row0[3])
+
+
 @torch.inference_mode()
 def score_window_batched(model, window: WindowBatch, chunk_size: int = DEFAULT_CHUNK_SIZE,
                          device="cpu", baseline=None, placebo: bool = True, seed: int = 0) -> WindowScores:
@@ -233,14 +260,7 @@ def score_window_batched(model, window: WindowBatch, chunk_size: int = DEFAULT_C
     """
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
-    batch, track_ids = intervention_batch(window)
-    track_ids_np = track_ids[1:].cpu().numpy().astype(np.int64)
-    candidate = window_candidates(window, track_ids_np)
-    placebos = candidate_placebos(window, track_ids_np, candidate, seed) if placebo else [None] * len(track_ids_np)
-    with_placebo = [i for i, pl in enumerate(placebos) if pl is not None]
-    if with_placebo:
-        boxes = torch.from_numpy(np.stack([placebos[i].boxes for i in with_placebo]))
-        batch = WindowBatch.cat([batch, remove_boxes(window.repeat(len(with_placebo)), boxes)])
+    batch, track_ids_np, placebos, with_placebo = _intervention_rows(window, placebo, seed)
     first = 1 if baseline is not None else 0
     go_parts, row0 = [], baseline
     for start in range(first, batch.batch_size, chunk_size):
@@ -248,14 +268,64 @@ def score_window_batched(model, window: WindowBatch, chunk_size: int = DEFAULT_C
         if row0 is None:
             row0 = output_row(outputs, 0)
         go_parts.append(outputs[0][:, 0])
-    go_rows = np.concatenate(go_parts) if go_parts else np.zeros(0, np.float32)
-    go_all = np.concatenate([[row0[0][0]], go_rows]) if first else go_rows  # (1 + N + P,)
-    n = len(track_ids_np)
-    go_placebo = np.full(n, np.nan, np.float32)
-    go_placebo[with_placebo] = go_all[1 + n:]
-    clear = np.array([pl is not None and pl.clear for pl in placebos], bool)
-    return _finish(window, track_ids_np, go_all[:1 + n], row0[0][1], row0[1], row0[2], go_placebo, clear,
-                   row0[3])
+    return _scores_from_rows(window, track_ids_np, placebos, with_placebo, go_parts, row0, first)
+
+
+def supports_incremental(model) -> bool:
+    """Whether `score_window_incremental` can run this model (an I3D backbone in eval mode)."""
+    from stages.driver_model.i3d import I3DBackbone
+    return isinstance(getattr(model, "backbone", None), I3DBackbone) and not model.training
+
+
+@torch.inference_mode()
+def score_window_incremental(model, window: WindowBatch, chunk_size: int = DEFAULT_CHUNK_SIZE,
+                             device="cpu", baseline=None, placebo: bool = True, seed: int = 0,
+                             full_above: float = 0.5) -> WindowScores:
+    """`score_window_batched`'s result with the backbone recomputed only where each removal
+    reaches (stages/driver_model/incremental.py): one clean pass, then per row the layers'
+    dirty boxes; the graphs and heads run in full, ``chunk_size`` rows at a time."""
+    from stages.driver_model.incremental import CleanTrace
+
+    if chunk_size < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    if not supports_incremental(model):
+        raise ValueError("score_window_incremental needs a driver model with an I3D backbone in eval mode; "
+                         f"got backbone {type(getattr(model, 'backbone', None)).__name__}"
+                         f"{' in training mode' if model.training else ''}")
+    batch, track_ids_np, placebos, with_placebo = _intervention_rows(window, placebo, seed)
+    batch = batch.to(device)
+    x, m, box_scale = model.backbone_inputs(batch)
+    trace = CleanTrace(model.backbone, x[:1])
+    first = 1 if baseline is not None else 0
+    go_parts, row0 = [], baseline
+    for start in range(first, batch.batch_size, chunk_size):
+        rows = range(start, min(start + chunk_size, batch.batch_size))
+        parts = [trace.features if i == 0 else trace.removal(x[i:i + 1], m[i:i + 1], full_above) for i in rows]
+        feats = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+        outputs = _numpy_outputs(model.forward_features(batch.select(slice(rows.start, rows.stop)), feats, box_scale))
+        if row0 is None:
+            row0 = output_row(outputs, 0)
+        go_parts.append(outputs[0][:, 0])
+    return _scores_from_rows(window, track_ids_np, placebos, with_placebo, go_parts, row0, first)
+
+
+def intervention_scorer(model, path: str, device) -> tuple[str, object]:
+    """-> (the path used, a function with `score_window_batched`'s signature) for a score
+    stage's `intervention_path` ("auto" | "incremental" | "batched" | "loop"; see stages/score.py)."""
+    if path == "auto":
+        path = "incremental" if supports_incremental(model) and torch.device(device).type == "cpu" else "batched"
+    if path == "incremental":
+        if not supports_incremental(model):
+            raise ValueError(f"score: intervention_path 'incremental' needs an I3D backbone; this model has "
+                             f"{type(model.backbone).__name__} (use 'auto' or 'batched')")
+        return path, score_window_incremental
+    if path == "batched":
+        return path, score_window_batched
+    if path == "loop":
+        def loop(model, window, chunk_size, device, baseline=None, placebo=True, seed=0):
+            return score_window_sequential(model, window, device, placebo=placebo, seed=seed)
+        return path, loop
+    raise ValueError(f"score: unknown intervention_path {path!r}")
 
 
 @torch.inference_mode()

@@ -329,6 +329,24 @@ def test_score_stage_writes_risk_scores(tmp_path, model):
     assert out.json(SC.SCORE_INFO)["variant"] == "droid"
 
 
+def test_every_intervention_path_writes_the_same_risk_scores_and_says_which_ran(tmp_path, model):
+    tables, used = {}, {}
+    for path in ("auto", "incremental", "batched", "loop"):
+        summary, out, _, _ = run_stage(tmp_path / path, model, chunk_size=3, intervention_path=path)
+        used[path] = (summary["intervention_path"], out.json(SC.SCORE_INFO)["intervention_path"])
+        tables[path] = out.table(SC.RISK_SCORES_TABLE).to_pandas().sort_values(
+            [SC.COL_WINDOW_END_FRAME, SC.COL_METHOD, SC.COL_TRACK_ID]).reset_index(drop=True)
+    # a tiny I3D model on CPU: auto takes the incremental path
+    assert used == {"auto": ("incremental",) * 2, "incremental": ("incremental",) * 2,
+                    "batched": ("batched",) * 2, "loop": ("loop",) * 2}
+    ref = tables["batched"]
+    for path in ("incremental", "loop"):
+        for col in (SC.COL_GO_BASELINE, SC.COL_GO_REMOVED, SC.COL_GO_PLACEBO):
+            np.testing.assert_allclose(tables[path][col], ref[col], rtol=0, atol=1e-5, err_msg=f"{path} {col}")
+    with pytest.raises(ValueError, match="intervention_path"):
+        S.ScoreParams(intervention_path="fastest")
+
+
 def test_risk_scores_read_back_in_duckdb_and_polars(tmp_path, model):
     _, out, _, _ = run_stage(tmp_path, model, chunk_size=8)
     path = os.path.join(out.path, f"{SC.RISK_SCORES_TABLE}.parquet")
