@@ -36,7 +36,7 @@ import torch
 import torch.nn.functional as F
 
 from .i3d import I3DBackbone, InceptionBlock, Unit3D
-from .partial_conv import masked_max_pool3d, same_pads
+from .partial_conv import masked_max_pool3d, max_pool3d, same_pads
 
 Range = tuple[int, int]
 Box = tuple[Range, Range, Range]          # (t, h, w), half-open, in one layer's coordinates
@@ -151,23 +151,7 @@ def _pool(kernel, stride, clean_in: torch.Tensor, clean_out: torch.Tensor, dirty
         out_box = _widen(_out_box(dirty.box, kernel, stride, pads, size), size, full_above)
     # masked_max_pool3d pads features and mask with zeros
     xp, mp = _gather(clean_in, dirty, out_box, kernel, stride, pads, "zeros")
-    return Dirty(_max_pool(xp, kernel, stride), _max_pool(mp, kernel, stride), out_box)
-
-
-def _max_pool(x: torch.Tensor, kernel, stride) -> torch.Tensor:
-    """F.max_pool3d(x, kernel, stride) (no padding) as one strided maximum per axis and tap:
-    the same values (max is exact), without the CPU kernel's index bookkeeping, which cost
-    40 % of a tiny removal's time."""
-    for dim, k, s in zip((2, 3, 4), kernel, stride):
-        n_out = (x.shape[dim] - k) // s + 1
-        taps = [x.narrow(dim, j, (n_out - 1) * s + 1) for j in range(k)]
-        if s > 1:
-            taps = [t[(slice(None),) * dim + (slice(None, None, s),)] for t in taps]
-        out = taps[0]
-        for t in taps[1:]:
-            out = torch.maximum(out, t)
-        x = out
-    return x
+    return Dirty(max_pool3d(xp, kernel, stride), max_pool3d(mp, kernel, stride), out_box)
 
 
 class CleanTrace:
@@ -197,7 +181,7 @@ class CleanTrace:
             self.acts[key] = h
             if m is not None:
                 m = h.new_ones(1, 1, *h.shape[2:])
-        self.features = self._features(self.acts, None)
+        self.features = self._features()
 
     def _block(self, block: InceptionBlock, x: torch.Tensor, m, key: str) -> torch.Tensor:
         a1, m1 = block.b1a(x, m)
@@ -213,40 +197,63 @@ class CleanTrace:
             self.acts[f"{key}.{name}"] = y
         return out
 
-    def _features(self, acts: dict[str, torch.Tensor], dirty_at: dict[str, Dirty] | None) -> dict[str, torch.Tensor]:
+    def _features(self) -> dict[str, torch.Tensor]:
         feats = {}
         for i, op in enumerate(I3D_LAYOUT):
-            if op[0] != "tap":
-                continue
-            key = f"{i - 1}"
-            x = acts[key]
-            mask = x.new_ones(1, 1, *x.shape[2:])
-            d = None if dirty_at is None else dirty_at.get(key)
-            if d is not None and not d.empty:
-                x = x.clone()
-                sl = (slice(None), slice(None)) + tuple(slice(lo, hi) for lo, hi in d.box)
-                x[sl] = d.x
-                mask[sl] = d.mask
-            feats[op[1]], feats[TAP_MASKS[op[1]]] = x, mask
+            if op[0] == "tap":
+                x = self.acts[f"{i - 1}"]
+                feats[op[1]], feats[TAP_MASKS[op[1]]] = x, x.new_ones(1, 1, *x.shape[2:])
         return feats
 
     def removal(self, x: torch.Tensor, mask: torch.Tensor, full_above: float = 0.5) -> dict[str, torch.Tensor]:
-        """The backbone's features for this window with a removal: x (1, 3, T, S, S), mask
+        """The backbone's features for this window with one removal: x (1, 3, T, S, S), mask
         (1, 1, T, S, S) — equal to ``backbone(x, mask)`` within float tolerance."""
-        if x.shape != self.x.shape or mask.shape != (1, 1) + tuple(self.x.shape[2:]):
+        return self.removals(x, mask, full_above)
+
+    def removals(self, x: torch.Tensor, mask: torch.Tensor, full_above: float = 0.5) -> dict[str, torch.Tensor]:
+        """Features of R removals of this window, x (R, 3, T, S, S), mask (R, 1, T, S, S): each
+        row incrementally while its dirty box is smaller than the map; from the layer where a
+        row's box covers the whole map, the rows that got there run the rest of the backbone
+        together as one batch through the modules themselves (full computation anyway, and one
+        batched call per layer costs far less than one per row)."""
+        if x.shape[1:] != self.x.shape[1:] or mask.shape != (x.shape[0], 1) + tuple(self.x.shape[2:]):
             raise ValueError(f"removal input {tuple(x.shape)} / mask {tuple(mask.shape)} does not fit the "
                              f"clean window {tuple(self.x.shape)}")
+        rows = [self._until_full(x[r:r + 1], mask[r:r + 1], full_above) for r in range(x.shape[0])]
+        feats: list[dict[str, torch.Tensor]] = [row[0] for row in rows]
+        by_start: dict[int, list[int]] = {}
+        for r, (_, start, _, _) in enumerate(rows):
+            if start < len(I3D_LAYOUT):
+                by_start.setdefault(start, []).append(r)
+        for start, members in by_start.items():
+            h = torch.cat([rows[r][2] for r in members])
+            m = torch.cat([rows[r][3] for r in members])
+            for op in I3D_LAYOUT[start:]:
+                if op[0] == "tap":
+                    for j, r in enumerate(members):
+                        feats[r][op[1]], feats[r][TAP_MASKS[op[1]]] = h[j:j + 1], m[j:j + 1]
+                elif op[0] == "pool":
+                    h, m = masked_max_pool3d(h, m, op[1], op[2])
+                else:
+                    h, m = getattr(self.backbone, op[1])(h, m)
+        return {key: torch.cat([f[key] for f in feats]) for key in self.features}
+
+    def _until_full(self, x: torch.Tensor, mask: torch.Tensor, full_above: float):
+        """One removal, op by op, while its dirty box is smaller than the map -> (the features
+        reached so far, index of the next op, the full activation and mask after the last op
+        run: what the batched rest starts from)."""
         changed = (mask[0, 0] < 1) | (x[0] != self.x[0]).any(dim=0)      # (T, S, S)
         if not bool(changed.any()):
-            return dict(self.features)
+            return dict(self.features), len(I3D_LAYOUT), None, None
         box = tuple((int(idx.min()), int(idx.max()) + 1) for idx in torch.nonzero(changed, as_tuple=True))
         sl = (slice(None), slice(None)) + tuple(slice(lo, hi) for lo, hi in box)
         dirty = Dirty(x[sl], mask[sl].to(x.dtype), box)  # type: ignore[arg-type]
-        dirty_at: dict[str, Dirty] = {}
+        feats: dict[str, torch.Tensor] = {}
         bb = self.backbone
         for i, op in enumerate(I3D_LAYOUT):
             key = f"{i}"
             if op[0] == "tap":
+                feats[op[1]], feats[TAP_MASKS[op[1]]] = self._pasted(f"{i - 1}", dirty)
                 continue
             clean_in, clean_out = self.inputs[key], self.acts[key]
             if op[0] == "unit":
@@ -255,8 +262,20 @@ class CleanTrace:
                 dirty = _pool(op[1], op[2], clean_in, clean_out, dirty, None, full_above)
             else:
                 dirty = self._block_removal(getattr(bb, op[1]), key, clean_in, dirty, full_above)
-            dirty_at[key] = dirty
-        return self._features(self.acts, dirty_at)
+            if all(lo == 0 and hi == n for (lo, hi), n in zip(dirty.box, clean_out.shape[2:])):
+                return feats, i + 1, dirty.x, dirty.mask
+        return feats, len(I3D_LAYOUT), None, None
+
+    def _pasted(self, key: str, dirty: Dirty) -> tuple[torch.Tensor, torch.Tensor]:
+        """(activation, mask) of op `key` with the dirty box pasted over the clean pass."""
+        x = self.acts[key]
+        mask = x.new_ones(1, 1, *x.shape[2:])
+        if not dirty.empty:
+            x = x.clone()
+            sl = (slice(None), slice(None)) + tuple(slice(lo, hi) for lo, hi in dirty.box)
+            x[sl] = dirty.x
+            mask[sl] = dirty.mask
+        return x, mask
 
     def _block_removal(self, block: InceptionBlock, key: str, clean_in: torch.Tensor, dirty: Dirty,
                        full_above: float) -> Dirty:

@@ -187,11 +187,31 @@ def masked_max_pool3d(x: torch.Tensor, mask: Optional[torch.Tensor], kernel_size
     """
     k, s = _triple(kernel_size, "kernel_size"), _triple(stride, "stride")
     pads = same_pads(x.shape[2:], k, s)
-    out = F.max_pool3d(F.pad(x, pads) if any(pads) else x, k, s)
+    out = max_pool3d(F.pad(x, pads) if any(pads) else x, k, s)
     if mask is None:
         return out, None
-    new_mask = F.max_pool3d(F.pad(mask.to(x.dtype), pads) if any(pads) else mask.to(x.dtype), k, s)
+    new_mask = max_pool3d(F.pad(mask.to(x.dtype), pads) if any(pads) else mask.to(x.dtype), k, s)
     return out, new_mask
+
+
+def max_pool3d(x: torch.Tensor, kernel: Sequence[int], stride: Sequence[int]) -> torch.Tensor:
+    """F.max_pool3d(x, kernel, stride) without padding.  Where no gradient is needed it runs as
+    one strided maximum per axis and tap: the same values (a maximum is exact), several times
+    faster on CPU than the 3D kernel, whose index bookkeeping was the largest single cost of
+    a scoring forward.  With a gradient, F.max_pool3d: `torch.maximum` splits the gradient of
+    tied inputs (common after ReLU), the pooling kernel gives it to one."""
+    if torch.is_grad_enabled() and x.requires_grad:
+        return F.max_pool3d(x, kernel, stride)
+    for dim, k, s in zip((2, 3, 4), kernel, stride):
+        n_out = (x.shape[dim] - k) // s + 1
+        taps = [x.narrow(dim, j, (n_out - 1) * s + 1) for j in range(k)]
+        if s > 1:
+            taps = [t[(slice(None),) * dim + (slice(None, None, s),)] for t in taps]
+        out = taps[0]
+        for t in taps[1:]:
+            out = torch.maximum(out, t)
+        x = out
+    return x
 
 
 class PartialConv2d(nn.Module):

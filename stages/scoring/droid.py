@@ -300,7 +300,10 @@ def score_window_incremental(model, window: WindowBatch, chunk_size: int = DEFAU
     go_parts, row0 = [], baseline
     for start in range(first, batch.batch_size, chunk_size):
         rows = range(start, min(start + chunk_size, batch.batch_size))
-        parts = [trace.features if i == 0 else trace.removal(x[i:i + 1], m[i:i + 1], full_above) for i in rows]
+        parts = [trace.features] if rows.start == 0 else []
+        lo = max(rows.start, 1)
+        if lo < rows.stop:
+            parts.append(trace.removals(x[lo:rows.stop], m[lo:rows.stop], full_above))
         feats = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
         outputs = _numpy_outputs(model.forward_features(batch.select(slice(rows.start, rows.stop)), feats, box_scale))
         if row0 is None:

@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from stages.driver_model.partial_conv import PartialConv3d, masked_max_pool3d, same_pads
+from stages.driver_model.partial_conv import PartialConv3d, masked_max_pool3d, max_pool3d, same_pads
 
 
 def paired(cin, cout, k, stride, padding, bias=True, border="ones", seed=0):
@@ -183,6 +183,25 @@ def test_masked_max_pool_pools_the_mask():
     y, ym = masked_max_pool3d(x * m, m, (1, 3, 3), (1, 2, 2))
     assert y.shape == (1, 2, 4, 4, 4) and ym.shape == (1, 1, 4, 4, 4)
     assert ym[..., 0, 0].eq(1).all() and ym.sum() == 4
+
+
+@pytest.mark.parametrize("kernel,stride", [((3, 3, 3), (1, 1, 1)), ((1, 3, 3), (1, 2, 2)), ((3, 3, 3), (2, 2, 2)),
+                                           ((2, 2, 2), (2, 2, 2))])
+def test_max_pool_without_gradient_gives_the_pooling_kernels_values(kernel, stride):
+    g = torch.Generator().manual_seed(3)
+    x = torch.relu(torch.randn(2, 5, 7, 9, 11, generator=g))      # many tied zeros, like after ReLU
+    x[0, 1, 2, 3, 4] = float("nan")
+    with torch.no_grad():
+        got = max_pool3d(x, kernel, stride)
+    want = F.max_pool3d(x, kernel, stride)
+    assert got.shape == want.shape
+    torch.testing.assert_close(got, want, rtol=0, atol=0, equal_nan=True)
+    # with a gradient the pooling kernel runs: all of a window's gradient goes to one input
+    xg = x.nan_to_num(0.0).requires_grad_(True)
+    max_pool3d(xg, kernel, stride).sum().backward()
+    ref = xg.detach().clone().requires_grad_(True)
+    F.max_pool3d(ref, kernel, stride).sum().backward()
+    torch.testing.assert_close(xg.grad, ref.grad, rtol=0, atol=0)
 
 
 def test_bad_arguments_are_clear():
