@@ -19,6 +19,12 @@ every conv and masked pool, with the network's own strides, paddings and branch 
 conv's output mask.  Geometry does not depend on channel widths, so `paper` runs the
 propagation at width 1/8 and the MACs use the width-1.0 layer shapes (same module names).
 
+For the I3D configs the multiply-adds that the incremental path (stages/driver_model/
+incremental.py) actually runs on the same removals are printed too: it recomputes a box per
+layer (the object's boxes over the whole window, dilated), not the exact dirty cells, and
+finishes the backbone in full from the layer where the box covers the map.  Its ratio
+against the bound is the share of the bound the path can reach before any overhead.
+
 For `mobile` (per frame) a second ratio is printed: against the frames that contain a
 hole, which is what the current batched path already computes (frames without one come
 from the clean-frame cache).  The heads after the backbone (RoIAlign, graphs, LSTM / TRN)
@@ -134,6 +140,53 @@ def bound_for_config(name: str, samples) -> dict:
             "per_layer": counter.per_layer, "wall_s": time.perf_counter() - t0}
 
 
+def incremental_macs(name: str, samples) -> tuple[float, float]:
+    """(full, incremental path) backbone MACs per removal, mean, for an I3D config."""
+    from stages.driver_model.incremental import CleanTrace
+
+    real = build_model(ModelConfig.named(name))
+    overrides = {"width": real.config.width / 8} if real.config.width >= 0.5 else {}
+    model = build_model(ModelConfig.named(name, **overrides)).eval()
+    macs = {n: conv_macs_per_cell(m) for n, m in real.backbone.named_modules() if isinstance(m, CONVS)}
+    names = {id(m): n for n, m in model.backbone.named_modules() if isinstance(m, CONVS)}
+    counted = {"full": 0.0, "run": 0.0}
+
+    def count_call(module, inputs, output):          # a whole layer (clean pass, batched rest)
+        counted["run"] += float(output[0][:, 0].numel()) * macs[names[id(module)]]
+        counted["full"] += float(output[0][0, 0].numel()) * macs[names[id(module)]]
+
+    plain = PartialConv3d.forward_padded
+
+    def count_padded(module, xp, mp):                # a layer's box
+        out = plain(module, xp, mp)
+        counted["run"] += float(out[0][:, 0].numel()) * macs[names[id(module)]]
+        return out
+
+    hooks = [m.register_forward_hook(count_call) for m in model.backbone.modules() if isinstance(m, PartialConv3d)]
+    PartialConv3d.forward_padded = count_padded
+    s = model.config.input_size
+    full = run = 0.0
+    try:
+        with torch.no_grad():
+            for _, dirty_mask in samples:
+                m = dirty_mask
+                if m.shape[-1] != s:
+                    m = (F.interpolate(m, size=(s, s), mode="area") > 0).to(torch.float32)
+                x = torch.zeros(1, 3, m.shape[1], s, s)
+                trace = CleanTrace(model.backbone, x)
+                full += counted["full"]
+                counted["full"] = counted["run"] = 0.0
+                trace.removals(x, 1.0 - m[:, None])
+                run += counted["run"]
+                counted["full"] = counted["run"] = 0.0
+    finally:
+        PartialConv3d.forward_padded = plain
+        for h in hooks:
+            h.remove()
+    n = max(len(samples), 1)
+    return full / n, run / n
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--catalog", default="data_catalog.yaml")
@@ -148,12 +201,18 @@ def main() -> None:
     area = np.array([float(d.mean()) for _, d in samples])
     print(f"{args.catalog}: {len(samples)} removals (candidates of {args.max_windows} or fewer test {args.set} "
           f"windows); removed share of the window's pixels: median {np.median(area):.4f}, max {area.max():.4f}")
-    print(f"{'config':8s} {'full GMACs':>11s} {'dirty GMACs':>12s} {'bound':>7s} {'vs holed frames':>16s}")
+    print(f"{'config':8s} {'full GMACs':>11s} {'dirty GMACs':>12s} {'bound':>7s} {'vs holed frames':>16s} "
+          f"{'incremental GMACs':>18s} {'incremental':>11s} {'of bound':>8s}")
     for name in args.configs:
         r = bound_for_config(name, samples)
         vs_holed = "—" if r["bound_vs_holed_frames"] is None else f"{r['bound_vs_holed_frames']:.2f}x"
+        inc = "—".rjust(18) + "—".rjust(12) + "—".rjust(9)
+        if ModelConfig.named(name).backbone == "i3d":
+            inc_full, inc_run = incremental_macs(name, samples)
+            speedup = inc_full / max(inc_run, 1.0)
+            inc = f"{inc_run / 1e9:18.3f} {speedup:10.2f}x {speedup / r['bound']:8.0%}"
         print(f"{r['config']:8s} {r['full_gmacs']:11.3f} {r['dirty_gmacs']:12.3f} {r['bound']:6.2f}x "
-              f"{vs_holed:>16s}   (backbone MACs per removal, mean; {r['wall_s']:.0f} s)",
+              f"{vs_holed:>16s} {inc}   (backbone MACs per removal, mean; {r['wall_s']:.0f} s)",
               flush=True)
         if args.per_layer:
             for layer, (f_macs, d_macs) in r["per_layer"].items():

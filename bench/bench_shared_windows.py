@@ -1,0 +1,182 @@
+"""Overlapping windows: what the no-intervention pass over every window of a clip can share.
+
+Consecutive windows share 19 of their 20 frames.
+
+1. Measured, `mobile` (the per-frame MobileNetV2): the no-intervention pass over every
+   window of a clip, in chunks of 8 windows like the score stage's predictions, with the
+   backbone's clean-frame cache (each distinct frame computed once per process: exact,
+   the frames are independent) against independent windows (the cache off, every window
+   computes its 20 frames).  Prints seconds per window and the ratio.
+2. Analysed, the I3D configs (`tiny`, `paper`): which backbone layers of a window equal the
+   same layer computed once over the whole clip.  A layer's step j of a window is shareable
+   when its temporal receptive field lies inside the window (SAME padding at the window's
+   edges makes the edge steps differ from the clip's) and, with a temporal stride, windows
+   whose starts differ by a multiple of the layer's frame jump J fall on the same grid, so
+   sharing needs J clip-level grids.  Prints per layer the frames per step (J), the
+   receptive field in frames, the shareable steps of a 20-frame window, and the share of
+   the backbone's multiply-adds in shareable steps (the most a shared-activation pass could
+   save, before the J-fold grid cost).
+
+    .venv/bin/python bench/bench_shared_windows.py --frames 80 --threads 2
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from schemas.graphs import EGO_TRACK_ID, EMPTY_TRACK_ID  # noqa: E402
+from stages.driver_model.batch import WindowBatch  # noqa: E402
+from stages.driver_model.config import ModelConfig  # noqa: E402
+from stages.driver_model.i3d import Unit3D  # noqa: E402
+from stages.driver_model.incremental import I3D_LAYOUT  # noqa: E402
+from stages.driver_model.model import build_model  # noqa: E402
+from stages.driver_model.partial_conv import same_pads  # noqa: E402
+
+
+def clip_windows(cfg: ModelConfig, n_frames: int, size: int = 224, n_tracks: int = 6, seed: int = 0):
+    """Every window of a clip of random frames with static tracklets, as B=1 WindowBatches."""
+    rng = np.random.default_rng(seed)
+    frames = torch.from_numpy(rng.integers(0, 256, (n_frames, size, size, 3), dtype=np.uint8))
+    t, n = cfg.frames, cfg.top_k + 1
+    box = torch.zeros(1, t, n, 4)
+    box[:, :, 0] = torch.tensor([0.0, 0.0, size, size])
+    tid = torch.full((1, t, n), EMPTY_TRACK_ID, dtype=torch.int64)
+    tid[:, :, 0] = EGO_TRACK_ID
+    valid = torch.zeros(1, t, n, dtype=torch.bool)
+    valid[:, :, 0] = True
+    for j in range(n_tracks):
+        xy = torch.from_numpy(rng.uniform(0, size - 40, 2).astype(np.float32))
+        box[0, :, 1 + j] = torch.cat([xy, xy + 30])
+        tid[0, :, 1 + j] = 100 + j
+        valid[0, :, 1 + j] = True
+    stuff = torch.from_numpy((rng.random((1, t, cfg.num_stuff, 28, 28)) < 0.3).astype(np.float32))
+    return [WindowBatch(frames=frames[end - t + 1:end + 1][None], mask=torch.ones(1, t, size, size),
+                        node_box=box, node_valid=valid, node_track_id=tid, thing_adj=torch.ones(1, t, n, n),
+                        stuff_mask=stuff, stuff_adj=torch.ones(1, t, cfg.num_stuff),
+                        intention=torch.tensor([-1]), response=torch.tensor([-1]))
+            for end in range(t - 1, n_frames)]
+
+
+@torch.inference_mode()
+def no_intervention_pass(model, windows, chunk: int) -> float:
+    t0 = time.perf_counter()
+    for start in range(0, len(windows), chunk):
+        model(WindowBatch.cat(windows[start:start + chunk]))
+    return time.perf_counter() - t0
+
+
+def measure_mobile(n_frames: int, chunk: int) -> None:
+    cfg = ModelConfig.named("mobile")
+    torch.manual_seed(0)
+    model = build_model(cfg).eval()
+    windows = clip_windows(cfg, n_frames)
+    backbone = model.backbone
+    no_intervention_pass(model, windows[:chunk], chunk)           # warm-up
+    backbone.clear_cache()
+    default_bytes = backbone.cache_bytes
+    backbone.cache_bytes = 0                                      # nothing fits: independent windows
+    independent = no_intervention_pass(model, windows, chunk)
+    backbone.cache_bytes = default_bytes
+    backbone.clear_cache()
+    backbone.cache_hits = backbone.cache_misses = 0
+    shared = no_intervention_pass(model, windows, chunk)
+    print(f"mobile: {len(windows)} windows of {cfg.frames} frames over a {n_frames}-frame clip, chunks of {chunk}")
+    print(f"  independent windows   {independent / len(windows):7.3f} s/window")
+    print(f"  shared clean frames   {shared / len(windows):7.3f} s/window   "
+          f"({backbone.cache_misses} frames computed, {backbone.cache_hits} reused)")
+    print(f"  shared vs independent {independent / shared:7.2f}x (no-intervention pass, whole model)")
+
+
+def analyse_i3d(name: str, frames: int) -> None:
+    cfg = ModelConfig.named(name, frames=frames)
+    torch.manual_seed(0)
+    backbone = build_model(cfg).eval().backbone
+    size = cfg.input_size
+    x = torch.zeros(1, 3, frames, size, size)
+    # (first frame, end frame, shareable) of every step of the current layer, window coordinates
+    steps = [(f, f + 1, True) for f in range(frames)]
+    jump = 1
+    total = shared = 0.0
+    print(f"{name}: {frames}-frame window at {size} px")
+    print(f"  {'layer':14} {'steps':>5} {'J':>3} {'field':>5} {'shareable steps':>16} {'GMACs':>7}")
+
+    def advance(kernel_t: int, stride_t: int, n_in: int):
+        pads = same_pads((n_in, 1, 1), (kernel_t, 1, 1), (stride_t, 1, 1))
+        lo = pads[4]
+        n_out = (n_in + pads[4] + pads[5] - kernel_t) // stride_t + 1
+        out = []
+        for j in range(n_out):
+            idx = range(j * stride_t - lo, j * stride_t - lo + kernel_t)
+            inside = [i for i in idx if 0 <= i < n_in]
+            ok = len(inside) == kernel_t and all(steps[i][2] for i in inside)
+            out.append((steps[inside[0]][0], steps[inside[-1]][1], ok))
+        return out
+
+    def macs(unit: Unit3D, out_shape) -> float:
+        w = unit.conv3d.weight
+        return float(np.prod(out_shape[2:])) * w.numel()
+
+    h = x
+    with torch.inference_mode():
+        for op in I3D_LAYOUT:
+            if op[0] == "tap":
+                continue
+            n_in = h.shape[2]
+            if op[0] == "unit":
+                unit = getattr(backbone, op[1])
+                k_t, s_t = unit.conv3d.kernel_size[0], unit.conv3d.stride[0]
+                h, _ = unit(h, None)
+                layer_macs = macs(unit, h.shape)
+            elif op[0] == "pool":
+                k_t, s_t = op[1][0], op[2][0]
+                from stages.driver_model.partial_conv import masked_max_pool3d
+                h, _ = masked_max_pool3d(h, None, op[1], op[2])
+                layer_macs = 0.0
+            else:
+                block = getattr(backbone, op[1])
+                k_t, s_t = 3, 1                       # the block's widest branch: 3x3x3, stride 1
+                out = block(h, None)[0]
+                layer_macs = 0.0
+                for unit in (block.b0, block.b1a, block.b2a, block.b3b):
+                    layer_macs += unit.conv3d.weight.numel() * float(np.prod(h.shape[3:])) * h.shape[2]
+                for unit in (block.b1b, block.b2b):
+                    layer_macs += unit.conv3d.weight.numel() * float(np.prod(out.shape[3:])) * out.shape[2]
+                h = out
+            steps = advance(k_t, s_t, n_in)
+            jump *= s_t
+            ok = [s[2] for s in steps]
+            field = max(e - b for b, e, _ in steps)
+            total += layer_macs
+            shared += layer_macs * sum(ok) / len(ok)
+            idx = [j for j, v in enumerate(ok) if v]
+            which = f"{sum(ok)} ({idx[0]}..{idx[-1]})" if idx else "0"
+            print(f"  {op[1] if op[0] != 'pool' else 'pool ' + 'x'.join(map(str, op[1])):14} {len(steps):>5} "
+                  f"{jump:>3} {field:>5} {which:>16} {layer_macs / 1e9:7.3f}")
+    print(f"  multiply-adds in shareable steps: {shared / total:.1%} of {total / 1e9:.2f} GMACs "
+          f"(a shared pass saves at most {total / max(total - shared, 1):.2f}x, before the J-fold grids)")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=80, help="sampled frames in the clip (mobile measurement)")
+    ap.add_argument("--chunk", type=int, default=8)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--skip-measure", action="store_true")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    print(f"threads={torch.get_num_threads()} torch={torch.__version__}")
+    if not args.skip_measure:
+        measure_mobile(args.frames, args.chunk)
+    for name in ("tiny", "paper"):
+        analyse_i3d(name, 20)
+
+
+if __name__ == "__main__":
+    main()
