@@ -88,6 +88,18 @@ def make_window(cfg: ModelConfig, n_tracks: int, size: int = 224, seed: int = 0)
         stuff_adj=torch.ones(1, t, cfg.num_stuff), intention=torch.tensor([-1]), response=torch.tensor([-1]))
 
 
+def trace_bytes(model, cfg: ModelConfig, device: str) -> int:
+    """Bytes of the activations the incremental path keeps from one window's clean pass."""
+    from stages.driver_model.incremental import CleanTrace
+
+    with torch.inference_mode():
+        x, _, _ = model.backbone_inputs(make_window(cfg, 1).to(device))
+        trace = CleanTrace(model.backbone, x)
+    seen = {t.untyped_storage().data_ptr(): t.untyped_storage().nbytes()
+            for t in list(trace.acts.values()) + list(trace.inputs.values())}
+    return sum(seen.values())
+
+
 def timed(fn, reps: int, device: str):
     times, peak = [], 0
     for _ in range(reps):
@@ -132,6 +144,8 @@ def main(argv=None):
         score_window_sequential(model, make_window(cfg, 1), args.device)
         if incremental:
             score_window_incremental(model, make_window(cfg, 1), chunk, args.device)
+            print(f"{name:6}     incremental: the clean pass keeps {trace_bytes(model, cfg, args.device) / 2**20:.0f} MiB "
+                  f"of activations per window", flush=True)
         for n in args.tracklets:
             window = make_window(cfg, n)
             loop_s, loop_mem = timed(lambda: score_window_sequential(model, window, args.device), reps, args.device)

@@ -118,7 +118,12 @@ class PartialConv3d(nn.Module):
     def forward_padded(self, xp: torch.Tensor, mp: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """`forward`'s formula on a piece of input already padded the way `forward` pads it
         (x with zeros, the mask by `border`), with no further padding: what the incremental
-        intervention (incremental.py) runs on the crop a removal can change."""
+        intervention (incremental.py) runs on the crop a removal can change.  A piece whose
+        padded mask is all ones is a plain conv (ratio k / (k + 1e-8) is exactly 1 in float32),
+        which is most pieces: a small hole is filled after a layer or two."""
+        if bool(mp.min() >= 1):
+            out = F.conv3d(xp, self.weight, self.bias, stride=self.stride)
+            return out, out.new_ones(out.shape[0], 1, *out.shape[2:])
         with torch.no_grad(), torch.autocast(xp.device.type, enabled=False):
             raw = F.conv3d(mp.float(), self._ones.float(), stride=self.stride)
             new_mask = raw.clamp(0, 1)
