@@ -3,7 +3,7 @@ and the incremental path (I3D backbones only), side by side in one run.
 
 Prints one row per (config, tracklets, mode): median seconds per window over
 `--reps` repetitions (after one warm-up), speed-up over the loop and over the batched
-path (chunk 8), and the peak resident memory above the pre-call level (sampled every 5 ms
+path (the first of `--chunks`, 8), and the peak resident memory above the pre-call level (sampled every 5 ms
 from /proc/self/statm, so it includes the 1+N input copies and the activations; for the
 incremental path also the clean pass's kept activations).
 
@@ -120,8 +120,10 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--configs", nargs="+", default=["tiny", "mobile", "paper"])
     ap.add_argument("--tracklets", nargs="+", type=int, default=[1, 5, 10, 20])
-    ap.add_argument("--chunks", nargs="+", type=int, default=[8], help="batched chunk sizes (the "
-                    "first is the one the incremental path is compared with and uses)")
+    ap.add_argument("--chunks", nargs="+", type=int, default=[8, 1], help="batched rows per forward (the "
+                    "'vs batch' column compares with the first)")
+    ap.add_argument("--incremental-chunk", type=int, default=1, help="the incremental path's rows per "
+                    "forward (1: what the score stage's intervention_path auto uses)")
     ap.add_argument("--reps", type=int, default=3, help="repetitions for tiny")
     ap.add_argument("--paper-reps", type=int, default=1)
     ap.add_argument("--device", default="cpu")
@@ -137,7 +139,7 @@ def main(argv=None):
         model = build_model(cfg).eval().to(args.device)
         reps = args.reps if name != "paper" else args.paper_reps
         incremental = supports_incremental(model)
-        chunk = args.chunks[0]
+        chunk = args.incremental_chunk
         # one warm-up per config and batch shape (allocator, cudnn autotune), not per measurement
         warm = make_window(cfg, max(args.tracklets))
         score_window_batched(model, warm, max(args.chunks), args.device)

@@ -3,10 +3,11 @@
 Consecutive windows share 19 of their 20 frames.
 
 1. Measured, `mobile` (the per-frame MobileNetV2): the no-intervention pass over every
-   window of a clip, in chunks of 8 windows like the score stage's predictions, with the
-   backbone's clean-frame cache (each distinct frame computed once per process: exact,
-   the frames are independent) against independent windows (the cache off, every window
-   computes its 20 frames).  Prints seconds per window and the ratio.
+   window of a clip, one window per forward, with the backbone's clean-frame cache (each
+   distinct frame computed once per process: exact, the frames are independent) against
+   independent windows (the cache off: every window computes its 20 frames).  Then the
+   score stage's way, chunks of 8 windows with the cache (a chunk also computes each of
+   its distinct frames once).  Prints seconds per window and the ratios.
 2. Analysed, the I3D configs (`tiny`, `paper`): which backbone layers of a window equal the
    same layer computed once over the whole clip.  A layer's step j of a window is shareable
    when its temporal receptive field lies inside the window (SAME padding at the window's
@@ -79,19 +80,22 @@ def measure_mobile(n_frames: int, chunk: int) -> None:
     windows = clip_windows(cfg, n_frames)
     backbone = model.backbone
     no_intervention_pass(model, windows[:chunk], chunk)           # warm-up
-    backbone.clear_cache()
     default_bytes = backbone.cache_bytes
-    backbone.cache_bytes = 0                                      # nothing fits: independent windows
-    independent = no_intervention_pass(model, windows, chunk)
-    backbone.cache_bytes = default_bytes
     backbone.clear_cache()
-    backbone.cache_hits = backbone.cache_misses = 0
-    shared = no_intervention_pass(model, windows, chunk)
-    print(f"mobile: {len(windows)} windows of {cfg.frames} frames over a {n_frames}-frame clip, chunks of {chunk}")
-    print(f"  independent windows   {independent / len(windows):7.3f} s/window")
-    print(f"  shared clean frames   {shared / len(windows):7.3f} s/window   "
-          f"({backbone.cache_misses} frames computed, {backbone.cache_hits} reused)")
-    print(f"  shared vs independent {independent / shared:7.2f}x (no-intervention pass, whole model)")
+    backbone.cache_bytes = 0                                      # nothing fits: independent windows
+    independent = no_intervention_pass(model, windows, 1)
+    backbone.cache_bytes = default_bytes
+    runs = {}
+    for rows in (1, chunk):
+        backbone.clear_cache()
+        backbone.cache_hits = backbone.cache_misses = 0
+        runs[rows] = (no_intervention_pass(model, windows, rows), backbone.cache_misses, backbone.cache_hits)
+    n = len(windows)
+    print(f"mobile: {n} windows of {cfg.frames} frames over a {n_frames}-frame clip")
+    print(f"  independent windows, 1 per forward     {independent / n:7.3f} s/window")
+    for rows, (secs, misses, hits) in runs.items():
+        print(f"  shared clean frames, {rows} per forward     {secs / n:7.3f} s/window  {independent / secs:6.2f}x  "
+              f"({misses} frames computed, {hits} reused)")
 
 
 def analyse_i3d(name: str, frames: int) -> None:

@@ -35,10 +35,12 @@ How the 1 + N + C rows are computed (param `intervention_path`, results equal wi
 project's tolerance, so it is not part of the fingerprint): ``batched`` runs every row
 through the whole model; ``incremental`` (stages/driver_model/incremental.py) runs the
 backbone once clean and, per row, only where the removal can reach; ``loop`` is the
-one-forward-per-removal reference; ``auto`` (default) picks ``incremental`` for an I3D
-backbone on CPU and ``batched`` otherwise (the per-frame MobileNetV2 already recomputes
-only the frames a removal touches; on a GPU the batched path keeps the device busy).
-The path used is written to the score info and the stage's result.
+one-forward-per-removal reference; ``auto`` (default) picks, on CPU, ``incremental`` for a
+full-width I3D (`paper`), ``batched`` one row per forward for the per-frame MobileNetV2
+(which already recomputes only the frames a removal touches, and is memory-bound with
+more rows), and ``batched`` with ``chunk_size`` otherwise (`tiny`, and any GPU):
+measured by bench/bench_score.py, see `intervention_scorer` in stages/scoring/droid.py.
+The path and rows per forward used are written to the score info and the stage's result.
 
 Memory: the clip's model-size frames (about 150 KB a frame at 224 px) and graph
 arrays are held in memory, read once; the 1 + N rows of a window go through the
@@ -195,7 +197,8 @@ def run(ctx: StageContext) -> dict:
     fingerprint = train.fingerprint
     version = ctx.code_version or "unknown"  # computed once per run by the orchestration
     T = config.frames
-    path, score_window = intervention_scorer(model, params.intervention_path, ctx.device)
+    path, rows_per_forward, score_window = intervention_scorer(model, params.intervention_path, ctx.device,
+                                                               params.chunk_size)
 
     cols, labelled = _windows_rows(ctx, T)
     n_windows = len(cols[LB.COL_WINDOW_END_IDX])
@@ -251,8 +254,8 @@ def run(ctx: StageContext) -> dict:
             if not selected[i] or (mode == "predicted_stop" and go_baseline >= 0.5 and not strided[i]):
                 continue
             end_frame = int(cols[LB.COL_WINDOW_END_FRAME][i])
-            scores = score_window(model, window, params.chunk_size, ctx.device, baseline=base,
-                                  placebo=params.placebo, seed=window_seed(clip.clip_id, end_frame))
+            scores = score_window(model, window, ctx.device, baseline=base, placebo=params.placebo,
+                                  seed=window_seed(clip.clip_id, end_frame))
             end_idx = int(cols[LB.COL_WINDOW_END_IDX][i])
             classes, distance = _node_facts(end_idx, T, scores, node_tid, node_class, node_pos)
             fragments = fragments_in_window(fragment_arrs, end_idx, T, scores.track_ids)
@@ -266,7 +269,7 @@ def run(ctx: StageContext) -> dict:
     ctx.out.write_json(SC.SCORE_INFO, {"model_fingerprint": fingerprint, "code_version": version,
                                        "windows_mode": mode, "frame_stride": params.frame_stride,
                                        "labelled": labelled, "variant": config.variant,
-                                       "intervention_path": path,
+                                       "intervention_path": path, "intervention_rows_per_forward": rows_per_forward,
                                        "model_config": config.to_dict()})
     return {"windows": int(len(todo)), "scored": n_scored, "risk_rows": len(risk_rows[SC.COL_TRACK_ID]),
             "intervention_path": path}

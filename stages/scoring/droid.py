@@ -312,23 +312,51 @@ def score_window_incremental(model, window: WindowBatch, chunk_size: int = DEFAU
     return _scores_from_rows(window, track_ids_np, placebos, with_placebo, go_parts, row0, first)
 
 
-def intervention_scorer(model, path: str, device) -> tuple[str, object]:
-    """-> (the path used, a function with `score_window_batched`'s signature) for a score
-    stage's `intervention_path` ("auto" | "incremental" | "batched" | "loop"; see stages/score.py)."""
+# The I3D width from which the incremental path pays on CPU: bench/bench_score.py on the 2-core
+# machine, N = 10, one row per forward: `paper` (width 1.0) 2.1x the loop and 3.0x batched
+# (chunk 8); `tiny` (width 0.25) 0.77x batched, its layers too small for the saved
+# multiply-adds to outweigh one call per layer and row.
+INCREMENTAL_MIN_WIDTH = 0.5
+
+
+def intervention_scorer(model, path: str, device, chunk_size: int):
+    """-> (the path used, rows per forward, a function with `score_window_batched`'s signature)
+    for a score stage's `intervention_path` ("auto" | "incremental" | "batched" | "loop";
+    see stages/score.py).
+
+    "auto" on CPU: the incremental path, one row per forward, for an I3D backbone of width
+    >= INCREMENTAL_MIN_WIDTH; for a MobileNetV2 backbone batched one row per forward (8 rows x
+    20 frames of partial convs at once are memory-bound: 1.9x slower than one row at a time
+    at N = 10); else batched with ``chunk_size``.  On other devices batched with ``chunk_size``.
+    """
+    from stages.driver_model.mobilenet import MobileNetV2Backbone
+
+    backbone = getattr(model, "backbone", None)
     if path == "auto":
-        path = "incremental" if supports_incremental(model) and torch.device(device).type == "cpu" else "batched"
+        on_cpu = torch.device(device).type == "cpu"
+        if on_cpu and supports_incremental(model) and backbone.width >= INCREMENTAL_MIN_WIDTH:
+            path, chunk_size = "incremental", 1
+        elif on_cpu and isinstance(backbone, MobileNetV2Backbone):
+            path, chunk_size = "batched", 1
+        else:
+            path = "batched"
     if path == "incremental":
         if not supports_incremental(model):
             raise ValueError(f"score: intervention_path 'incremental' needs an I3D backbone; this model has "
-                             f"{type(model.backbone).__name__} (use 'auto' or 'batched')")
-        return path, score_window_incremental
-    if path == "batched":
-        return path, score_window_batched
-    if path == "loop":
-        def loop(model, window, chunk_size, device, baseline=None, placebo=True, seed=0):
+                             f"{type(backbone).__name__} (use 'auto' or 'batched')")
+        fn = score_window_incremental
+    elif path == "batched":
+        fn = score_window_batched
+    elif path == "loop":
+        def fn(model, window, chunk_size, device, baseline=None, placebo=True, seed=0):
             return score_window_sequential(model, window, device, placebo=placebo, seed=seed)
-        return path, loop
-    raise ValueError(f"score: unknown intervention_path {path!r}")
+        chunk_size = 1
+    else:
+        raise ValueError(f"score: unknown intervention_path {path!r}")
+
+    def score(model, window, device, baseline=None, placebo=True, seed=0):
+        return fn(model, window, chunk_size, device, baseline=baseline, placebo=placebo, seed=seed)
+    return path, chunk_size, score
 
 
 @torch.inference_mode()

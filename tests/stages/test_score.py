@@ -336,8 +336,8 @@ def test_every_intervention_path_writes_the_same_risk_scores_and_says_which_ran(
         used[path] = (summary["intervention_path"], out.json(SC.SCORE_INFO)["intervention_path"])
         tables[path] = out.table(SC.RISK_SCORES_TABLE).to_pandas().sort_values(
             [SC.COL_WINDOW_END_FRAME, SC.COL_METHOD, SC.COL_TRACK_ID]).reset_index(drop=True)
-    # a tiny I3D model on CPU: auto takes the incremental path
-    assert used == {"auto": ("incremental",) * 2, "incremental": ("incremental",) * 2,
+    # a tiny I3D model on CPU: auto takes the batched path (see test_auto_intervention_path_...)
+    assert used == {"auto": ("batched",) * 2, "incremental": ("incremental",) * 2,
                     "batched": ("batched",) * 2, "loop": ("loop",) * 2}
     ref = tables["batched"]
     for path in ("incremental", "loop"):
@@ -345,6 +345,24 @@ def test_every_intervention_path_writes_the_same_risk_scores_and_says_which_ran(
             np.testing.assert_allclose(tables[path][col], ref[col], rtol=0, atol=1e-5, err_msg=f"{path} {col}")
     with pytest.raises(ValueError, match="intervention_path"):
         S.ScoreParams(intervention_path="fastest")
+
+
+def test_auto_intervention_path_follows_the_backbone_and_device():
+    from stages.scoring.droid import intervention_scorer
+
+    def chosen(cfg, device="cpu", chunk=8):
+        return intervention_scorer(build_model(cfg).eval(), "auto", device, chunk)[:2]
+
+    assert chosen(ModelConfig.paper(width=0.5, input_size=64, frames=8)) == ("incremental", 1)
+    assert chosen(ModelConfig.tiny(input_size=64, frames=8)) == ("batched", 8)
+    assert chosen(ModelConfig.mobile(input_size=64, frames=3)) == ("batched", 1)
+    assert chosen(ModelConfig.paper(width=0.5, input_size=64, frames=8), device="cuda") == ("batched", 8)
+    # an explicit path is kept, with the stage's chunk (the loop is one row per forward)
+    tiny = build_model(ModelConfig.tiny(input_size=64, frames=8)).eval()
+    assert intervention_scorer(tiny, "incremental", "cpu", 4)[:2] == ("incremental", 4)
+    assert intervention_scorer(tiny, "loop", "cpu", 4)[:2] == ("loop", 1)
+    with pytest.raises(ValueError, match="needs an I3D backbone"):
+        intervention_scorer(build_model(ModelConfig.mobile(input_size=64, frames=3)).eval(), "incremental", "cpu", 4)
 
 
 def test_risk_scores_read_back_in_duckdb_and_polars(tmp_path, model):
