@@ -294,18 +294,19 @@ def score_window_incremental(model, window: WindowBatch, chunk_size: int = DEFAU
                          f"{' in training mode' if model.training else ''}")
     batch, track_ids_np, placebos, with_placebo = _intervention_rows(window, placebo, seed)
     batch = batch.to(device)
-    x, m, box_scale = model.backbone_inputs(batch)
-    trace = CleanTrace(model.backbone, x[:1])
+    x0, _, box_scale = model.backbone_inputs(batch.select(slice(0, 1)))
+    trace = CleanTrace(model.backbone, x0)
     first = 1 if baseline is not None else 0
     go_parts, row0 = [], baseline
     for start in range(first, batch.batch_size, chunk_size):
-        rows = range(start, min(start + chunk_size, batch.batch_size))
-        parts = [trace.features] if rows.start == 0 else []
-        lo = max(rows.start, 1)
-        if lo < rows.stop:
-            parts.append(trace.removals(x[lo:rows.stop], m[lo:rows.stop], full_above))
+        rows = batch.select(slice(start, start + chunk_size))
+        parts = [trace.features] if start == 0 else []
+        removed = rows.select(slice(1, None)) if start == 0 else rows
+        if removed.batch_size:
+            x, m, _ = model.backbone_inputs(removed)     # per chunk: the model-size inputs of 1 + N + C rows
+            parts.append(trace.removals(x, m, full_above))   # at once would be the largest allocation
         feats = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
-        outputs = _numpy_outputs(model.forward_features(batch.select(slice(rows.start, rows.stop)), feats, box_scale))
+        outputs = _numpy_outputs(model.forward_features(rows, feats, box_scale))
         if row0 is None:
             row0 = output_row(outputs, 0)
         go_parts.append(outputs[0][:, 0])
