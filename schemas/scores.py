@@ -68,7 +68,8 @@ SCHEMA_VERSION = "3"  # 3: fragments
 
 RISK_SCORES_TABLE = "risk_scores"
 PREDICTIONS_TABLE = "predictions"
-SCORE_INFO = "score_info"  # JSON: model_fingerprint, code_version, windows_mode, labelled, variant, model_config
+SCORE_INFO = "score_info"  # JSON: model_fingerprint, code_version, windows_mode, labelled, variant, model_config,
+#                            intervention_path, intervention_rows_per_forward
 
 COL_SESSION = "session"
 COL_CLIP_ID = "clip_id"
