@@ -9,9 +9,11 @@ drift apart) builds the 1 + N rows; they go through the model in chunks of
 
 ``score_window_sequential`` is the slow reference — one forward per
 intervention through ``remove_tracklet`` — that the batched path must match to
-floating-point tolerance (tests/stages/test_score.py).  Chunk size on CPU: see
-bench/bench_score.py; the default is the one for which the batched path was
-never slower than the loop there.
+floating-point tolerance (tests/stages/test_score.py).  ``score_window_incremental``
+gives the same result for I3D backbones recomputing only what each removal reaches
+(stages/driver_model/incremental.py; tests/driver_model/test_incremental.py), and
+``intervention_scorer`` picks a path for the score stage from what bench/bench_score.py
+measured on CPU.
 
 Candidates (SPEC 7) are the tracklets that are a valid node -- matched to a
 detection -- at the window's last (label) frame; only they can be the pick.

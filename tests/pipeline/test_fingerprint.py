@@ -127,7 +127,7 @@ def test_droid_knobs_are_declared():
 
     assert F.execution_fields(TrainParams) == {"num_workers": "exact", "checkpoint_every": "exact",
                                                "val_batch_size": "batch"}
-    assert F.execution_fields(ScoreParams) == {"chunk_size": "batch"}
+    assert F.execution_fields(ScoreParams) == {"chunk_size": "batch", "intervention_path": "batch"}
 
 
 def test_the_per_stage_template_gives_the_fingerprint_of_the_full_inputs():
