@@ -26,43 +26,31 @@ import argparse
 import os
 import sys
 import time
+from dataclasses import replace
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from schemas.graphs import EGO_TRACK_ID, EMPTY_TRACK_ID  # noqa: E402
 from stages.driver_model.batch import WindowBatch  # noqa: E402
 from stages.driver_model.config import ModelConfig  # noqa: E402
 from stages.driver_model.i3d import Unit3D  # noqa: E402
 from stages.driver_model.incremental import I3D_LAYOUT  # noqa: E402
+from bench_score import make_window  # noqa: E402
 from stages.driver_model.model import build_model  # noqa: E402
 from stages.driver_model.partial_conv import same_pads  # noqa: E402
 
 
 def clip_windows(cfg: ModelConfig, n_frames: int, size: int = 224, n_tracks: int = 6, seed: int = 0):
-    """Every window of a clip of random frames with static tracklets, as B=1 WindowBatches."""
+    """Every window of a clip of random frames, as B=1 WindowBatches: bench_score's window
+    (its static tracklets) with the clip's frames in place of its own."""
     rng = np.random.default_rng(seed)
     frames = torch.from_numpy(rng.integers(0, 256, (n_frames, size, size, 3), dtype=np.uint8))
-    t, n = cfg.frames, cfg.top_k + 1
-    box = torch.zeros(1, t, n, 4)
-    box[:, :, 0] = torch.tensor([0.0, 0.0, size, size])
-    tid = torch.full((1, t, n), EMPTY_TRACK_ID, dtype=torch.int64)
-    tid[:, :, 0] = EGO_TRACK_ID
-    valid = torch.zeros(1, t, n, dtype=torch.bool)
-    valid[:, :, 0] = True
-    for j in range(n_tracks):
-        xy = torch.from_numpy(rng.uniform(0, size - 40, 2).astype(np.float32))
-        box[0, :, 1 + j] = torch.cat([xy, xy + 30])
-        tid[0, :, 1 + j] = 100 + j
-        valid[0, :, 1 + j] = True
-    stuff = torch.from_numpy((rng.random((1, t, cfg.num_stuff, 28, 28)) < 0.3).astype(np.float32))
-    return [WindowBatch(frames=frames[end - t + 1:end + 1][None], mask=torch.ones(1, t, size, size),
-                        node_box=box, node_valid=valid, node_track_id=tid, thing_adj=torch.ones(1, t, n, n),
-                        stuff_mask=stuff, stuff_adj=torch.ones(1, t, cfg.num_stuff),
-                        intention=torch.tensor([-1]), response=torch.tensor([-1]))
-            for end in range(t - 1, n_frames)]
+    template = make_window(cfg, n_tracks, size, seed)
+    t = cfg.frames
+    return [replace(template, frames=frames[end - t + 1:end + 1][None]) for end in range(t - 1, n_frames)]
 
 
 @torch.inference_mode()

@@ -82,11 +82,6 @@ def _out_box(box: Box, kernel, stride, pads, out_size) -> Box:
                  for (lo, hi), k, s, p, n in zip(box, kernel, stride, pad_lo, out_size))  # type: ignore[return-value]
 
 
-def _out_size(size, kernel, stride, pads) -> tuple[int, int, int]:
-    total = ((pads[4] + pads[5]), (pads[2] + pads[3]), (pads[0] + pads[1]))
-    return tuple((n + p - k) // s + 1 for n, p, k, s in zip(size, total, kernel, stride))  # type: ignore[return-value]
-
-
 def _widen(box: Box, size, full_above: float) -> Box:
     vol = 1
     for lo, hi in box:
