@@ -67,7 +67,6 @@ from stages.scoring import DEFAULT_CHUNK_SIZE
 from stages.scoring.baselines import box_area, random_scores, ranks, window_seed
 
 if TYPE_CHECKING:  # torch is imported where a task runs, never to declare the stage
-    from stages.driver_model.batch import WindowBatch
     from stages.scoring.droid import WindowScores
 
 WINDOW_MODES = ("test2", "test2_dense", "predicted_stop", "all")
@@ -171,20 +170,9 @@ def _node_facts(end_idx: int, T: int, scores: WindowScores, node_object: np.ndar
     return classes, dist
 
 
-def _predict(model, windows: list[WindowBatch], device) -> list[tuple]:
-    """Baseline outputs of windows stacked as one batch:
-    [(p (2,), intention (C,), ego_attn (T', N), attention read-out (T, N) or None)]."""
+def run(ctx: StageContext) -> dict:
     import torch
 
-    from stages.driver_model.batch import WindowBatch
-    from stages.scoring.droid import forward_outputs, output_row
-
-    with torch.inference_mode():
-        outputs = forward_outputs(model, WindowBatch.cat(windows), device)
-    return [output_row(outputs, i) for i in range(len(windows))]
-
-
-def run(ctx: StageContext) -> dict:
     from stages.driver_model.checkpoint import load_checkpoint
     from stages.driver_model.windows import GRAPH_ARRAYS, assemble_window, optional_object_arrays
     from stages.scoring.droid import intervention_scorer
@@ -197,8 +185,7 @@ def run(ctx: StageContext) -> dict:
     fingerprint = train.fingerprint
     version = ctx.code_version or "unknown"  # computed once per run by the orchestration
     T = config.frames
-    path, rows_per_forward, score_window = intervention_scorer(model, params.intervention_path, ctx.device,
-                                                               params.chunk_size)
+    scorer = intervention_scorer(model, params.intervention_path, ctx.device, params.chunk_size)
 
     cols, labelled = _windows_rows(ctx, T)
     n_windows = len(cols[LB.COL_WINDOW_END_IDX])
@@ -246,7 +233,8 @@ def run(ctx: StageContext) -> dict:
         idxs = todo[start:start + params.chunk_size]
         windows = [assemble_window(frames_arr, graph_arrs, int(cols[LB.COL_WINDOW_END_IDX][i]), T, None,
                                    f"clip {clip.clip_id}") for i in idxs]
-        baselines = _predict(model, windows, ctx.device)
+        with torch.inference_mode():   # baseline outputs: (p (2,), intention, ego attention, read-out or None)
+            baselines = scorer.predict(model, windows, ctx.device)
         for i, window, base in zip(idxs, windows, baselines):
             p, intention = base[0], base[1]
             _append_prediction(pred_rows, cols, i, p, intention, fingerprint)
@@ -254,7 +242,7 @@ def run(ctx: StageContext) -> dict:
             if not selected[i] or (mode == "predicted_stop" and go_baseline >= 0.5 and not strided[i]):
                 continue
             end_frame = int(cols[LB.COL_WINDOW_END_FRAME][i])
-            scores = score_window(model, window, ctx.device, baseline=base, placebo=params.placebo,
+            scores = scorer.score_window(model, window, ctx.device, baseline=base, placebo=params.placebo,
                                   seed=window_seed(clip.clip_id, end_frame))
             end_idx = int(cols[LB.COL_WINDOW_END_IDX][i])
             classes, distance = _node_facts(end_idx, T, scores, node_tid, node_class, node_pos)
@@ -269,10 +257,11 @@ def run(ctx: StageContext) -> dict:
     ctx.out.write_json(SC.SCORE_INFO, {"model_fingerprint": fingerprint, "code_version": version,
                                        "windows_mode": mode, "frame_stride": params.frame_stride,
                                        "labelled": labelled, "variant": config.variant,
-                                       "intervention_path": path, "intervention_rows_per_forward": rows_per_forward,
+                                       "intervention_path": scorer.path,
+                                       "intervention_rows_per_forward": scorer.rows_per_forward,
                                        "model_config": config.to_dict()})
     return {"windows": int(len(todo)), "scored": n_scored, "risk_rows": len(risk_rows[SC.COL_TRACK_ID]),
-            "intervention_path": path}
+            "intervention_path": scorer.path}
 
 
 def _append_prediction(rows, cols, i, p, intention, fingerprint) -> None:

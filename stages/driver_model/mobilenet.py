@@ -187,7 +187,10 @@ class MobileNetV2Backbone(nn.Module):
                 roi, roi_mask = x, m
         return roi, roi_mask, x, m
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor, allow_fast: bool = True) -> dict[str, torch.Tensor]:
+    def forward(self, x: torch.Tensor, mask: torch.Tensor, allow_fast: bool = True,
+                use_cache: bool = True) -> dict[str, torch.Tensor]:
+        """`use_cache` False: hole-free frames are computed, not looked up (for a caller that
+        keeps its own per-frame cache, stages/driver_model/frame_features.py)."""
         b, _, t, h, w = x.shape
         frames = x.permute(0, 2, 1, 3, 4).reshape(b * t, 3, h, w)
         frames = ((frames + 1.0) * 0.5 - self._mean.to(frames.dtype)) / self._std.to(frames.dtype)
@@ -195,7 +198,7 @@ class MobileNetV2Backbone(nn.Module):
         grad = torch.is_grad_enabled() and not self.frozen
         with torch.set_grad_enabled(grad):
             roi, roi_mask, top, top_weight = self._per_frame(frames.contiguous(), masks, allow_fast,
-                                                             cache=self.frozen or not grad)
+                                                             cache=use_cache and (self.frozen or not grad))
 
         def video(f: torch.Tensor) -> torch.Tensor:                    # (BT,C,h,w) -> (B,C,T,h,w)
             return f.reshape(b, t, *f.shape[1:]).permute(0, 2, 1, 3, 4).contiguous()

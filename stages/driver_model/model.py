@@ -155,17 +155,25 @@ class DriverModel(nn.Module):
         """-> x (B,3,T,S,S) in [-1,1], mask (B,1,T,S,S), box scale (model px per batch px)."""
         check_batch(batch, self.config)
         b, t, h, w, _ = batch.frames.shape
+        s = self.config.input_size
+        x, m = self.frame_inputs(batch.frames.reshape(b * t, h, w, 3), batch.mask.reshape(b * t, h, w))
+        x = x.reshape(b, t, 3, s, s).permute(0, 2, 1, 3, 4).contiguous()   # (B,3,T,S,S)
+        m = m.reshape(b, 1, t, s, s)              # (BT,1,S,S) and (B,1,T,S,S) share a layout
+        return x, m, s / w
+
+    def frame_inputs(self, frames: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Frames (F,H,W,3) uint8 and masks (F,H,W) -> x (F,3,S,S) in [-1,1], mask (F,1,S,S);
+        each frame on its own."""
+        f, h, w, _ = frames.shape
         dtype = self.intention_fc.weight.dtype
         s = self.config.input_size
-        x = batch.frames.reshape(b * t, h, w, 3).permute(0, 3, 1, 2).to(dtype)   # (BT,3,H,W) view order
-        m = batch.mask.to(dtype).reshape(b * t, 1, h, w)
+        x = frames.permute(0, 3, 1, 2).to(dtype)   # (F,3,H,W) view order
+        m = mask.to(dtype).reshape(f, 1, h, w)
         if s != h:   # resize first: the affine normalisation commutes with area averaging
             x = F.interpolate(x, size=(s, s), mode="area")
             m = F.interpolate(m, size=(s, s), mode="area")
             m = (m >= 1.0 - 1e-4).to(dtype)   # any hole pixel under a target pixel makes a hole
-        x = (x / 127.5 - 1.0).reshape(b, t, 3, s, s).permute(0, 2, 1, 3, 4).contiguous()   # (B,3,T,S,S)
-        m = m.reshape(b, 1, t, s, s)              # (BT,1,S,S) and (B,1,T,S,S) share a layout
-        return x, m, s / w
+        return x / 127.5 - 1.0, m
 
     def _intention(self, feats: dict[str, torch.Tensor]) -> torch.Tensor:
         z = self.intention_conv(feats["mixed_5c"])                            # (B,I,T5,h5,w5)
@@ -190,34 +198,45 @@ class DriverModel(nn.Module):
             raise BatchShapeError(f"Mixed_3c has {t3} steps for {t} frames at temporal "
                                   f"stride {stride}; frames must be divisible by the stride")
         step = torch.arange(t, device=x3.device) // stride            # feature step covering frame t
-        size = (cfg.input_size, cfg.input_size)
 
         def per_frame(f: torch.Tensor) -> torch.Tensor:                # (B,D,T3,h,w) -> (BT,D,h,w)
             return f[:, :, step].permute(0, 2, 1, 3, 4).reshape(b * t, f.shape[1], fh, fw)
 
         thing_map = per_frame(self.thing_proj(x3) * m3)                # holes stay 0
-        boxes = batch.node_box.to(thing_map.dtype) * box_scale        # (B,T,N,4) model px
-        n = boxes.shape[2]
-        attention = thing_map.new_zeros(b, t, n)
-        nodes = roi_max_features(thing_map, boxes.reshape(b * t, n, 4), size, cfg.roi_size)   # (BT,N,D)
-        valid = batch.node_valid.reshape(b * t, n).clone()
+        stuff_map = per_frame(self.stuff_proj(x3) * m3) if self.stuff_graph is not None else None
+        n = batch.node_box.shape[2]
+        ego, attention = self.frame_graphs(
+            thing_map, stuff_map, batch.node_box.to(thing_map.dtype).reshape(b * t, n, 4) * box_scale,
+            batch.node_valid.reshape(b * t, n), batch.thing_adj.reshape(b * t, n, n),
+            batch.stuff_mask.reshape(b * t, *batch.stuff_mask.shape[2:]), batch.stuff_adj.reshape(b * t, -1))
+        return ego.view(b, t, -1), attention.view(b, t, n)
+
+    def frame_graphs(self, thing_map: torch.Tensor, stuff_map: Optional[torch.Tensor], boxes: torch.Tensor,
+                     node_valid: torch.Tensor, thing_adj: torch.Tensor, stuff_mask: torch.Tensor,
+                     stuff_adj: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """One graph per frame, each on its own inputs: the projected maps (F,D,h,w) (holes 0;
+        `stuff_map` None without the Ego-Stuff graph), node boxes (F,N,4) in model px, node
+        validity (F,N), Thing adjacency (F,N,N), stuff masks (F,S,28,28) and adjacency (F,S)
+        -> ego (F,D), G(ego, j) (F,N) (zeros without the Ego-Thing graph)."""
+        cfg = self.config
+        size = (cfg.input_size, cfg.input_size)
+        f, n = node_valid.shape
+        nodes = roi_max_features(thing_map, boxes, size, cfg.roi_size)   # (F,N,D)
+        valid = node_valid.clone()
         valid[:, 0] = True                                            # slot 0 is the ego
         ego = torch.zeros_like(nodes[:, 0])
+        attention = thing_map.new_zeros(f, n)
         if self.thing_graph is not None:
-            adj = batch.thing_adj.reshape(b * t, n, n)
-            ego_thing, g = self.thing_graph(nodes, valid, adj)
+            ego_thing, g = self.thing_graph(nodes, valid, thing_adj)
             ego = ego + ego_thing
-            attention = g[:, 0].view(b, t, n)
+            attention = g[:, 0]
         if self.stuff_graph is not None:
-            stuff_map = per_frame(self.stuff_proj(x3) * m3)
-            smask = batch.stuff_mask.to(stuff_map.dtype)
-            smask = smask.reshape(b * t, *smask.shape[2:])            # (BT,S,28,28)
-            stuff, present = mask_align(stuff_map, smask)
+            stuff, present = mask_align(stuff_map, stuff_mask.to(stuff_map.dtype))
             edge = present
             if cfg.use_spatial:
-                edge = edge & (batch.stuff_adj.reshape(b * t, -1) > 0.5)
+                edge = edge & (stuff_adj > 0.5)
             ego = ego + self.stuff_graph(nodes[:, 0], stuff, edge)
-        return ego.view(b, t, -1), attention
+        return ego, attention
 
     def _mixed_5c_steps(self, feats: dict[str, torch.Tensor]) -> torch.Tensor:
         """(B, T5, C5): the masked spatial mean of each Mixed_5c step (I3D + LSTM's input)."""

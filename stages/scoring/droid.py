@@ -28,6 +28,7 @@ frame's detection), at model size; the score stage scales them to source px.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable, NamedTuple
 
 import numpy as np
 import torch
@@ -273,32 +274,55 @@ def score_window_batched(model, window: WindowBatch, chunk_size: int = DEFAULT_C
     return _scores_from_rows(window, track_ids_np, placebos, with_placebo, go_parts, row0, first)
 
 
-def supports_incremental(model) -> bool:
-    """Whether `score_window_incremental` can run this model (an I3D backbone in eval mode)."""
+def _has_i3d_backbone(model) -> bool:
     from stages.driver_model.i3d import I3DBackbone
     return isinstance(getattr(model, "backbone", None), I3DBackbone) and not model.training
+
+
+def supports_incremental(model) -> bool:
+    """Whether `score_window_incremental` can run this model, in eval mode: an I3D backbone
+    (dirty boxes per layer), or a per-frame backbone under a graph variant (dirty frames:
+    stages/driver_model/frame_features.py)."""
+    from stages.driver_model.frame_features import supports_frame_features
+    return _has_i3d_backbone(model) or supports_frame_features(model)
 
 
 @torch.inference_mode()
 def score_window_incremental(model, window: WindowBatch, chunk_size: int = DEFAULT_CHUNK_SIZE,
                              device="cpu", baseline=None, placebo: bool = True, seed: int = 0,
-                             full_above: float = 0.5) -> WindowScores:
-    """`score_window_batched`'s result with the backbone recomputed only where each removal
-    reaches (stages/driver_model/incremental.py): one clean pass, then per row the layers'
-    dirty boxes; the graphs and heads run in full, ``chunk_size`` rows at a time."""
+                             full_above: float = 0.5, frame_cache=None) -> WindowScores:
+    """`score_window_batched`'s result recomputing only what each removal reaches.
+
+    I3D backbones (stages/driver_model/incremental.py): one clean pass, then per row the
+    layers' dirty boxes; the graphs and heads run in full, ``chunk_size`` rows at a time.
+    A per-frame backbone (stages/driver_model/frame_features.py): backbone and graphs only
+    for the frames a row changes; ``frame_cache`` (a FrameFeatureCache of this model) carries
+    the frames over from earlier windows of the clip, else a fresh one is used."""
+    from stages.driver_model.frame_features import FrameFeatureCache, supports_frame_features
     from stages.driver_model.incremental import CleanTrace
 
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
     if not supports_incremental(model):
-        raise ValueError("score_window_incremental needs a driver model with an I3D backbone in eval mode; "
-                         f"got backbone {type(getattr(model, 'backbone', None)).__name__}"
+        raise ValueError("score_window_incremental needs a driver model in eval mode with an I3D backbone, or a "
+                         "per-frame backbone under a graph variant; got backbone "
+                         f"{type(getattr(model, 'backbone', None)).__name__}, variant "
+                         f"{getattr(getattr(model, 'config', None), 'variant', None)!r}"
                          f"{' in training mode' if model.training else ''}")
     batch, track_ids_np, placebos, with_placebo = _intervention_rows(window, placebo, seed)
+    first = 1 if baseline is not None else 0
+    if supports_frame_features(model):
+        cache = frame_cache if frame_cache is not None else FrameFeatureCache(model)
+        go_parts, row0 = [], baseline
+        for start in range(first, batch.batch_size, chunk_size):
+            outputs = _numpy_outputs(cache.outputs(batch.select(slice(start, start + chunk_size)).to(device)))
+            if row0 is None:
+                row0 = output_row(outputs, 0)
+            go_parts.append(outputs[0][:, 0])
+        return _scores_from_rows(window, track_ids_np, placebos, with_placebo, go_parts, row0, first)
     batch = batch.to(device)
     x0, _, box_scale = model.backbone_inputs(batch.select(slice(0, 1)))
     trace = CleanTrace(model.backbone, x0)
-    first = 1 if baseline is not None else 0
     go_parts, row0 = [], baseline
     for start in range(first, batch.batch_size, chunk_size):
         rows = batch.select(slice(start, start + chunk_size))
@@ -322,32 +346,54 @@ def score_window_incremental(model, window: WindowBatch, chunk_size: int = DEFAU
 INCREMENTAL_MIN_WIDTH = 0.5
 
 
-def intervention_scorer(model, path: str, device, chunk_size: int):
-    """-> (the path used, rows per forward, a function with `score_window_batched`'s signature)
-    for a score stage's `intervention_path` ("auto" | "incremental" | "batched" | "loop";
-    see stages/score.py).
+class Scorer(NamedTuple):
+    """What `intervention_scorer` picked for a score stage."""
+
+    path: str                  # "incremental" | "batched" | "loop"
+    rows_per_forward: int
+    score_window: Callable     # (model, window, device, baseline=, placebo=, seed=) -> WindowScores
+    predict: Callable          # (model, windows: list[WindowBatch], device) -> [output_row, ...]
+
+
+def intervention_scorer(model, path: str, device, chunk_size: int) -> Scorer:
+    """The scoring path for a score stage's `intervention_path` ("auto" | "incremental" |
+    "batched" | "loop"; see stages/score.py), for one clip.
 
     "auto" on CPU: the incremental path, one row per forward, for an I3D backbone of width
-    >= INCREMENTAL_MIN_WIDTH; for a MobileNetV2 backbone batched one row per forward (8 rows x
-    20 frames of partial convs at once are memory-bound: 1.9x slower than one row at a time
-    at N = 10); else batched with ``chunk_size``.  On other devices batched with ``chunk_size``.
+    >= INCREMENTAL_MIN_WIDTH; the incremental path with ``chunk_size`` rows per forward for a
+    per-frame backbone that supports it (each distinct frame computed once for the clip:
+    its predictions and interventions share one FrameFeatureCache); else batched with
+    ``chunk_size``.  On other devices batched with ``chunk_size`` (not measured there).
     """
-    from stages.driver_model.mobilenet import MobileNetV2Backbone
+    from stages.driver_model.frame_features import FrameFeatureCache, supports_frame_features
 
     backbone = getattr(model, "backbone", None)
+    per_frame = supports_frame_features(model)
     if path == "auto":
         on_cpu = torch.device(device).type == "cpu"
-        if on_cpu and supports_incremental(model) and backbone.width >= INCREMENTAL_MIN_WIDTH:
+        if on_cpu and _has_i3d_backbone(model) and backbone.width >= INCREMENTAL_MIN_WIDTH:
             path, chunk_size = "incremental", 1
-        elif on_cpu and isinstance(backbone, MobileNetV2Backbone):
-            path, chunk_size = "batched", 1
+        elif on_cpu and per_frame:
+            path = "incremental"
         else:
             path = "batched"
+    predict = _predict_batched
     if path == "incremental":
         if not supports_incremental(model):
-            raise ValueError(f"score: intervention_path 'incremental' needs an I3D backbone; this model has "
-                             f"{type(backbone).__name__} (use 'auto' or 'batched')")
+            raise ValueError(f"score: intervention_path 'incremental' needs an I3D backbone, or a per-frame one under "
+                             f"a graph variant; this model has {type(backbone).__name__} and variant "
+                             f"{model.config.variant!r} (use 'auto' or 'batched')")
         fn = score_window_incremental
+        if per_frame:
+            cache = FrameFeatureCache(model)
+
+            def fn(model, window, chunk_size, device, baseline=None, placebo=True, seed=0):
+                return score_window_incremental(model, window, chunk_size, device, baseline=baseline,
+                                                placebo=placebo, seed=seed, frame_cache=cache)
+
+            def predict(model, windows, device):
+                outputs = _numpy_outputs(cache.outputs(WindowBatch.cat(windows).to(device)))
+                return [output_row(outputs, i) for i in range(len(windows))]
     elif path == "batched":
         fn = score_window_batched
     elif path == "loop":
@@ -359,7 +405,13 @@ def intervention_scorer(model, path: str, device, chunk_size: int):
 
     def score(model, window, device, baseline=None, placebo=True, seed=0):
         return fn(model, window, chunk_size, device, baseline=baseline, placebo=placebo, seed=seed)
-    return path, chunk_size, score
+    return Scorer(path, chunk_size, score, predict)
+
+
+def _predict_batched(model, windows: list[WindowBatch], device) -> list[tuple]:
+    """The no-intervention outputs of windows stacked as one batch, one row each."""
+    outputs = forward_outputs(model, WindowBatch.cat(windows), device)
+    return [output_row(outputs, i) for i in range(len(windows))]
 
 
 @torch.inference_mode()

@@ -133,11 +133,12 @@ def test_a_given_baseline_row_is_not_recomputed_and_the_rest_still_match():
     np.testing.assert_allclose(inc.go_removed, ref.go_removed, rtol=0, atol=1e-5)
 
 
-def test_models_without_an_i3d_backbone_or_in_training_mode_are_refused():
-    cfg = ModelConfig.named("mobile", input_size=SIZE, frames=3)
+def test_models_the_incremental_path_cannot_run_are_refused():
+    # a per-frame backbone runs incremental only under a graph variant (tests/driver_model/test_frame_features.py)
+    cfg = ModelConfig.named("mobile", input_size=SIZE, frames=3, variant="pixel_attention")
     mobile = build_model(cfg).eval()
     assert not supports_incremental(mobile)
-    with pytest.raises(ValueError, match="I3D backbone"):
+    with pytest.raises(ValueError, match="I3D backbone, or a per-frame backbone under a graph variant"):
         score_window_incremental(mobile, _window(cfg, np.random.default_rng(0)))
     tiny = _model("tiny", "ones", seed=0).train()
     assert not supports_incremental(tiny)

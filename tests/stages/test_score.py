@@ -355,14 +355,48 @@ def test_auto_intervention_path_follows_the_backbone_and_device():
 
     assert chosen(ModelConfig.paper(width=0.5, input_size=64, frames=8)) == ("incremental", 1)
     assert chosen(ModelConfig.tiny(input_size=64, frames=8)) == ("batched", 8)
-    assert chosen(ModelConfig.mobile(input_size=64, frames=3)) == ("batched", 1)
+    assert chosen(ModelConfig.mobile(input_size=64, frames=3)) == ("incremental", 8)
+    assert chosen(ModelConfig.mobile(input_size=64, frames=3, variant="object_attention")) == ("batched", 8)
     assert chosen(ModelConfig.paper(width=0.5, input_size=64, frames=8), device="cuda") == ("batched", 8)
     # an explicit path is kept, with the stage's chunk (the loop is one row per forward)
     tiny = build_model(ModelConfig.tiny(input_size=64, frames=8)).eval()
     assert intervention_scorer(tiny, "incremental", "cpu", 4)[:2] == ("incremental", 4)
     assert intervention_scorer(tiny, "loop", "cpu", 4)[:2] == ("loop", 1)
-    with pytest.raises(ValueError, match="needs an I3D backbone"):
-        intervention_scorer(build_model(ModelConfig.mobile(input_size=64, frames=3)).eval(), "incremental", "cpu", 4)
+    with pytest.raises(ValueError, match="needs an I3D backbone, or a per-frame one under a graph variant"):
+        intervention_scorer(build_model(ModelConfig.mobile(input_size=64, frames=3, variant="object_attention")).eval(),
+                            "incremental", "cpu", 4)
+
+
+def test_a_per_frame_model_scores_every_window_the_same_on_every_path(tmp_path):
+    """`mobile`'s incremental path computes each distinct frame of the clip once (predictions
+    and interventions share it, stages/driver_model/frame_features.py); on every window of a
+    real clip it writes the batched path's predictions and risk scores."""
+    torch.manual_seed(4)
+    cfg = ModelConfig.mobile(frames=T, input_size=SIZE, top_k=K)
+    net = build_model(cfg).eval()
+    for mod in net.backbone.modules():   # BatchNorm statistics away from init, so a hole moves the features
+        if isinstance(mod, torch.nn.BatchNorm2d):
+            mod.running_mean.uniform_(-0.2, 0.2)
+            mod.running_var.uniform_(0.5, 1.5)
+    mobile = (net, cfg)
+    tables, preds = {}, {}
+    for path in ("auto", "batched", "loop"):
+        summary, out, _, _ = run_stage(tmp_path / path, mobile, chunk_size=3, intervention_path=path, windows="all")
+        assert summary["scored"] == N_FRAMES - T + 1
+        assert summary["intervention_path"] == ("incremental" if path == "auto" else path)
+        order = [SC.COL_WINDOW_END_FRAME, SC.COL_METHOD, SC.COL_TRACK_ID]
+        tables[path] = out.table(SC.RISK_SCORES_TABLE).to_pandas().sort_values(order).reset_index(drop=True)
+        preds[path] = out.table(SC.PREDICTIONS_TABLE).to_pandas().sort_values(SC.COL_WINDOW_END_IDX)
+    for path in ("auto", "loop"):
+        for col in (SC.COL_GO_BASELINE, SC.COL_GO_REMOVED, SC.COL_GO_PLACEBO):
+            np.testing.assert_allclose(tables[path][col], tables["batched"][col], rtol=0, atol=1e-5,
+                                       err_msg=f"{path} {col}")
+        # a risk score is at most a difference of two probabilities (causation - placebo)
+        np.testing.assert_allclose(tables[path][SC.COL_RISK_SCORE], tables["batched"][SC.COL_RISK_SCORE],
+                                   rtol=0, atol=2e-5, err_msg=f"{path} risk score")
+        np.testing.assert_allclose(preds[path][SC.COL_P_GO], preds["batched"][SC.COL_P_GO], rtol=0, atol=1e-5)
+    removed = tables["batched"][SC.COL_GO_REMOVED] - tables["batched"][SC.COL_GO_BASELINE]
+    assert removed.abs().max() > 1e-3      # the removals move P(go), so the equality has power
 
 
 def test_risk_scores_read_back_in_duckdb_and_polars(tmp_path, model):
