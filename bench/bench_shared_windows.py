@@ -2,12 +2,15 @@
 
 Consecutive windows share 19 of their 20 frames.
 
-1. Measured, `mobile` (the per-frame MobileNetV2): the no-intervention pass over every
-   window of a clip, one window per forward, with the backbone's clean-frame cache (each
-   distinct frame computed once per process: exact, the frames are independent) against
-   independent windows (the cache off: every window computes its 20 frames).  Then the
-   score stage's way, chunks of 8 windows with the cache (a chunk also computes each of
-   its distinct frames once).  Prints seconds per window and the ratios.
+1. Measured, `mobile` (the per-frame MobileNetV2), on a clip whose objects come and go:
+   the no-intervention pass over every window, against independent windows (every window
+   computes its 20 frames): with the backbone's clean-frame cache (the batched path: each
+   distinct frame's backbone once, the graphs and heads per window), and with the
+   per-frame features of the incremental path (stages/driver_model/frame_features.py: each
+   distinct frame's backbone and graphs once, only the temporal head per window).  Then
+   the interventions of `windows: all` on consecutive windows, placebos included: the
+   batched path one row per forward against the incremental path with one cache for the
+   clip (a removal changes a frame the same way in every window that holds it).
 2. Analysed, the I3D configs (`tiny`, `paper`): which backbone layers of a window equal the
    same layer computed once over the whole clip.  A layer's step j of a window is shareable
    when its temporal receptive field lies inside the window (SAME padding at the window's
@@ -36,21 +39,38 @@ import torch  # noqa: E402
 
 from stages.driver_model.batch import WindowBatch  # noqa: E402
 from stages.driver_model.config import ModelConfig  # noqa: E402
+from stages.driver_model.frame_features import FrameFeatureCache  # noqa: E402
 from stages.driver_model.i3d import Unit3D  # noqa: E402
 from stages.driver_model.incremental import I3D_LAYOUT  # noqa: E402
 from bench_score import make_window  # noqa: E402
 from stages.driver_model.model import build_model  # noqa: E402
 from stages.driver_model.partial_conv import same_pads  # noqa: E402
+from stages.scoring.droid import present_tracklets, score_window_batched, score_window_incremental  # noqa: E402
 
 
-def clip_windows(cfg: ModelConfig, n_frames: int, size: int = 224, n_tracks: int = 6, seed: int = 0):
-    """Every window of a clip of random frames, as B=1 WindowBatches: bench_score's window
-    (its static tracklets) with the clip's frames in place of its own."""
+def clip_windows(cfg: ModelConfig, n_frames: int, size: int = 224, n_tracks: int = 12, seed: int = 0):
+    """Every window of a clip of random frames, as B=1 WindowBatches.  The clip's tracklets are
+    static 30 px boxes, each a node over a random span of 3 to 20 frames (a real test2 window
+    holds an object in about 5 of its 20 frames), so windows slide over objects that come and go."""
     rng = np.random.default_rng(seed)
-    frames = torch.from_numpy(rng.integers(0, 256, (n_frames, size, size, 3), dtype=np.uint8))
-    template = make_window(cfg, n_tracks, size, seed)
+    clip = make_window(ModelConfig.named("mobile", frames=n_frames), 0, size, seed)   # ego only
+    box, tid, valid = clip.node_box.clone(), clip.node_track_id.clone(), clip.node_valid.clone()
+    n_slots = cfg.top_k
+    for j in range(n_tracks):
+        span = int(rng.integers(3, 21))
+        start = int(rng.integers(0, n_frames - span + 1))
+        free = [s for s in range(1, n_slots + 1) if not valid[0, start:start + span, s].any()]
+        if not free:
+            continue
+        xy = rng.uniform(0, size - 40, 2).astype(np.float32)
+        box[0, start:start + span, free[0]] = torch.from_numpy(np.r_[xy, xy + 30])
+        tid[0, start:start + span, free[0]] = 100 + j
+        valid[0, start:start + span, free[0]] = True
+    clip = replace(clip, node_box=box, node_track_id=tid, node_valid=valid)
     t = cfg.frames
-    return [replace(template, frames=frames[end - t + 1:end + 1][None]) for end in range(t - 1, n_frames)]
+    per_frame = ("frames", "mask", "node_box", "node_valid", "node_track_id", "thing_adj", "stuff_mask", "stuff_adj")
+    return [replace(clip, **{f: getattr(clip, f)[:, end - t + 1:end + 1] for f in per_frame})
+            for end in range(t - 1, n_frames)]
 
 
 @torch.inference_mode()
@@ -61,7 +81,14 @@ def no_intervention_pass(model, windows, chunk: int) -> float:
     return time.perf_counter() - t0
 
 
-def measure_mobile(n_frames: int, chunk: int) -> None:
+def cached_pass(cache, windows, chunk: int) -> float:
+    t0 = time.perf_counter()
+    for start in range(0, len(windows), chunk):
+        cache.outputs(WindowBatch.cat(windows[start:start + chunk]))
+    return time.perf_counter() - t0
+
+
+def measure_mobile(n_frames: int, chunk: int, score_windows: int) -> None:
     cfg = ModelConfig.named("mobile")
     torch.manual_seed(0)
     model = build_model(cfg).eval()
@@ -73,17 +100,37 @@ def measure_mobile(n_frames: int, chunk: int) -> None:
     backbone.cache_bytes = 0                                      # nothing fits: independent windows
     independent = no_intervention_pass(model, windows, 1)
     backbone.cache_bytes = default_bytes
-    runs = {}
+    n = len(windows)
+    print(f"mobile: {n} windows of {cfg.frames} frames over a {n_frames}-frame clip")
+    print(f"  no-intervention pass, independent windows, 1 per forward  {independent / n:7.3f} s/window")
     for rows in (1, chunk):
         backbone.clear_cache()
         backbone.cache_hits = backbone.cache_misses = 0
-        runs[rows] = (no_intervention_pass(model, windows, rows), backbone.cache_misses, backbone.cache_hits)
-    n = len(windows)
-    print(f"mobile: {n} windows of {cfg.frames} frames over a {n_frames}-frame clip")
-    print(f"  independent windows, 1 per forward     {independent / n:7.3f} s/window")
-    for rows, (secs, misses, hits) in runs.items():
-        print(f"  shared clean frames, {rows} per forward     {secs / n:7.3f} s/window  {independent / secs:6.2f}x  "
-              f"({misses} frames computed, {hits} reused)")
+        secs = no_intervention_pass(model, windows, rows)
+        print(f"  backbone frame cache (batched path), {rows} per forward       {secs / n:7.3f} s/window  "
+              f"{independent / secs:6.2f}x  ({backbone.cache_misses} frames computed, {backbone.cache_hits} reused)")
+    for rows in (1, chunk):
+        cache = FrameFeatureCache(model)
+        secs = cached_pass(cache, windows, rows)
+        print(f"  per-frame features (incremental path), {rows} per forward     {secs / n:7.3f} s/window  "
+              f"{independent / secs:6.2f}x  ({cache.frames_computed} frames computed, {cache.frames_reused} reused)")
+    # interventions on consecutive windows (`windows: all`), placebos included
+    scored = windows[:score_windows]
+    backbone.clear_cache()
+    t0 = time.perf_counter()
+    for window in scored:
+        score_window_batched(model, window, 1)
+    batched = time.perf_counter() - t0
+    cache = FrameFeatureCache(model)
+    t0 = time.perf_counter()
+    for window in scored:
+        score_window_incremental(model, window, chunk, frame_cache=cache)
+    shared = time.perf_counter() - t0
+    rows = sum(1 + len(present_tracklets(w)) for w in scored)
+    print(f"  interventions on {len(scored)} consecutive windows ({rows / len(scored):.1f} rows + placebos per window):")
+    print(f"    batched, 1 row per forward, backbone frame cache   {batched / len(scored):7.3f} s/window")
+    print(f"    incremental, per-frame features over the clip      {shared / len(scored):7.3f} s/window  "
+          f"{batched / shared:6.2f}x  ({cache.frames_computed} frames computed, {cache.frames_reused} reused)")
 
 
 def analyse_i3d(name: str, frames: int) -> None:
@@ -159,13 +206,14 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=80, help="sampled frames in the clip (mobile measurement)")
     ap.add_argument("--chunk", type=int, default=8)
+    ap.add_argument("--score-windows", type=int, default=12, help="consecutive windows scored with interventions")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--skip-measure", action="store_true")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     print(f"threads={torch.get_num_threads()} torch={torch.__version__}")
     if not args.skip_measure:
-        measure_mobile(args.frames, args.chunk)
+        measure_mobile(args.frames, args.chunk, args.score_windows)
     for name in ("tiny", "paper"):
         analyse_i3d(name, 20)
 

@@ -33,19 +33,26 @@ the last frame of the window where it is a valid node.
 
 How the 1 + N + C rows are computed (param `intervention_path`, results equal within the
 project's tolerance, so it is not part of the fingerprint): ``batched`` runs every row
-through the whole model; ``incremental`` (stages/driver_model/incremental.py) runs the
-backbone once clean and, per row, only where the removal can reach; ``loop`` is the
-one-forward-per-removal reference; ``auto`` (default) picks, on CPU, ``incremental`` for a
-full-width I3D (`paper`), ``batched`` one row per forward for the per-frame MobileNetV2
-(which already recomputes only the frames a removal touches, and is memory-bound with
-more rows), and ``batched`` with ``chunk_size`` otherwise (`tiny`, and any GPU):
-measured by bench/bench_score.py, see `intervention_scorer` in stages/scoring/droid.py.
-The path and rows per forward used are written to the score info and the stage's result.
+through the whole model; ``incremental`` recomputes only what a removal reaches: for an
+I3D backbone (stages/driver_model/incremental.py) the backbone once clean and, per row,
+each layer's dirty box; for the per-frame MobileNetV2 under a graph variant
+(stages/driver_model/frame_features.py) the backbone and graphs of each distinct frame once
+for the whole clip (consecutive windows share 19 of 20 frames, and a removal changes a
+frame the same way in every window that holds it), so the predictions and the
+interventions of every window share them; ``loop`` is the one-forward-per-removal
+reference; ``auto`` (default) picks, on CPU, ``incremental`` one row per forward for a
+full-width I3D (`paper`), ``incremental`` with ``chunk_size`` for the per-frame backbone,
+``batched`` one row per forward for the other MobileNetV2 variants (memory-bound with more
+rows), and ``batched`` with ``chunk_size`` otherwise (`tiny`, and any GPU): measured by
+bench/bench_score.py and bench/bench_shared_windows.py, see `intervention_scorer` in
+stages/scoring/droid.py.  The path and rows per forward used are written to the score info
+and the stage's result.
 
 Memory: the clip's model-size frames (about 150 KB a frame at 224 px) and graph
 arrays are held in memory, read once; the 1 + N rows of a window go through the
 model `chunk_size` rows at a time; the baseline predictions of all windows go
-`chunk_size` windows at a time.
+`chunk_size` windows at a time; the per-frame path keeps about 1 KB per distinct frame
+(at most 256 MiB, least recently used dropped first).
 """
 from __future__ import annotations
 

@@ -10,10 +10,12 @@ drift apart) builds the 1 + N rows; they go through the model in chunks of
 ``score_window_sequential`` is the slow reference — one forward per
 intervention through ``remove_tracklet`` — that the batched path must match to
 floating-point tolerance (tests/stages/test_score.py).  ``score_window_incremental``
-gives the same result for I3D backbones recomputing only what each removal reaches
-(stages/driver_model/incremental.py; tests/driver_model/test_incremental.py), and
-``intervention_scorer`` picks a path for the score stage from what bench/bench_score.py
-measured on CPU.
+gives the same result recomputing only what each removal reaches: per layer for I3D
+backbones (stages/driver_model/incremental.py; tests/driver_model/test_incremental.py), per
+frame for the per-frame MobileNetV2 (stages/driver_model/frame_features.py;
+tests/driver_model/test_frame_features.py), and ``intervention_scorer`` picks a path for
+the score stage from what bench/bench_score.py and bench/bench_shared_windows.py measured
+on CPU.
 
 Candidates (SPEC 7) are the tracklets that are a valid node -- matched to a
 detection -- at the window's last (label) frame; only they can be the pick.
@@ -362,10 +364,13 @@ def intervention_scorer(model, path: str, device, chunk_size: int) -> Scorer:
     "auto" on CPU: the incremental path, one row per forward, for an I3D backbone of width
     >= INCREMENTAL_MIN_WIDTH; the incremental path with ``chunk_size`` rows per forward for a
     per-frame backbone that supports it (each distinct frame computed once for the clip:
-    its predictions and interventions share one FrameFeatureCache); else batched with
+    its predictions and interventions share one FrameFeatureCache); batched one row per
+    forward for the other MobileNetV2 variants (8 rows x 20 frames of partial convs at once
+    are memory-bound: 1.9x slower than one row at a time at N = 10); else batched with
     ``chunk_size``.  On other devices batched with ``chunk_size`` (not measured there).
     """
     from stages.driver_model.frame_features import FrameFeatureCache, supports_frame_features
+    from stages.driver_model.mobilenet import MobileNetV2Backbone
 
     backbone = getattr(model, "backbone", None)
     per_frame = supports_frame_features(model)
@@ -375,6 +380,8 @@ def intervention_scorer(model, path: str, device, chunk_size: int) -> Scorer:
             path, chunk_size = "incremental", 1
         elif on_cpu and per_frame:
             path = "incremental"
+        elif on_cpu and isinstance(backbone, MobileNetV2Backbone):
+            path, chunk_size = "batched", 1     # 8 rows x 20 frames of partial convs are memory-bound
         else:
             path = "batched"
     predict = _predict_batched

@@ -356,7 +356,7 @@ def test_auto_intervention_path_follows_the_backbone_and_device():
     assert chosen(ModelConfig.paper(width=0.5, input_size=64, frames=8)) == ("incremental", 1)
     assert chosen(ModelConfig.tiny(input_size=64, frames=8)) == ("batched", 8)
     assert chosen(ModelConfig.mobile(input_size=64, frames=3)) == ("incremental", 8)
-    assert chosen(ModelConfig.mobile(input_size=64, frames=3, variant="object_attention")) == ("batched", 8)
+    assert chosen(ModelConfig.mobile(input_size=64, frames=3, variant="object_attention")) == ("batched", 1)
     assert chosen(ModelConfig.paper(width=0.5, input_size=64, frames=8), device="cuda") == ("batched", 8)
     # an explicit path is kept, with the stage's chunk (the loop is one row per forward)
     tiny = build_model(ModelConfig.tiny(input_size=64, frames=8)).eval()
