@@ -24,9 +24,9 @@ float32, so clean cells equal the full masked pass bit for bit in the formula; w
 is the summation order of a smaller convolution (tests/driver_model/test_incremental.py
 holds the results to the project's 1e-5 tolerance on probabilities).
 
-Only the I3D backbone (i3d.py) has this path.  The per-frame MobileNetV2 already recomputes
-only the frames a removal touches (its clean-frame cache); crops within a frame would add
-at most 1.7x there (the bound bench's "vs holed frames" column).
+This is the I3D backbone's path (i3d.py).  The per-frame MobileNetV2 has its own
+(frame_features.py: each distinct frame once, across the windows of a clip); crops within
+a frame would add at most 1.7x there (the bound bench's "vs holed frames" column).
 """
 from __future__ import annotations
 
@@ -82,6 +82,11 @@ def _out_box(box: Box, kernel, stride, pads, out_size) -> Box:
                  for (lo, hi), k, s, p, n in zip(box, kernel, stride, pad_lo, out_size))  # type: ignore[return-value]
 
 
+def _reach(box: Box, kernel, stride, pads, out_size, full_above: float) -> Box:
+    """The output box a dirty input box reaches, widened to the whole map above `full_above`."""
+    return _widen(_out_box(box, kernel, stride, pads, out_size), out_size, full_above)
+
+
 def _widen(box: Box, size, full_above: float) -> Box:
     vol = 1
     for lo, hi in box:
@@ -130,9 +135,8 @@ def _unit(unit: Unit3D, clean_in: torch.Tensor, clean_out: torch.Tensor, dirty: 
           out_box: Box | None, full_above: float) -> Dirty:
     conv = unit.conv3d
     pads = conv.pads_for(clean_in.shape[2:])
-    size = clean_out.shape[2:]
     if out_box is None:
-        out_box = _widen(_out_box(dirty.box, conv.kernel_size, conv.stride, pads, size), size, full_above)
+        out_box = _reach(dirty.box, conv.kernel_size, conv.stride, pads, clean_out.shape[2:], full_above)
     xp, mp = _gather(clean_in, dirty, out_box, conv.kernel_size, conv.stride, pads, conv.border)
     y, nm = conv.forward_padded(xp, mp)
     return Dirty(torch.relu(unit.bn(y)) * nm, nm, out_box)
@@ -141,12 +145,18 @@ def _unit(unit: Unit3D, clean_in: torch.Tensor, clean_out: torch.Tensor, dirty: 
 def _pool(kernel, stride, clean_in: torch.Tensor, clean_out: torch.Tensor, dirty: Dirty,
           out_box: Box | None, full_above: float) -> Dirty:
     pads = same_pads(clean_in.shape[2:], kernel, stride)
-    size = clean_out.shape[2:]
     if out_box is None:
-        out_box = _widen(_out_box(dirty.box, kernel, stride, pads, size), size, full_above)
+        out_box = _reach(dirty.box, kernel, stride, pads, clean_out.shape[2:], full_above)
     # masked_max_pool3d pads features and mask with zeros
     xp, mp = _gather(clean_in, dirty, out_box, kernel, stride, pads, "zeros")
     return Dirty(max_pool3d(xp, kernel, stride), max_pool3d(mp, kernel, stride), out_box)
+
+
+def _run_full(backbone: I3DBackbone, op: tuple, h: torch.Tensor, m) -> tuple[torch.Tensor, torch.Tensor]:
+    """One unit, pool or block op of I3D_LAYOUT on whole maps, through the backbone's modules."""
+    if op[0] == "pool":
+        return masked_max_pool3d(h, m, op[1], op[2])
+    return getattr(backbone, op[1])(h, m)
 
 
 class CleanTrace:
@@ -167,12 +177,10 @@ class CleanTrace:
             if op[0] == "tap":
                 continue
             self.inputs[key] = h
-            if op[0] == "unit":
-                h, _ = getattr(backbone, op[1])(h, m)
-            elif op[0] == "pool":
-                h, _ = masked_max_pool3d(h, m, op[1], op[2])
-            else:
+            if op[0] == "block":    # its branches' intermediates are kept too
                 h = self._block(getattr(backbone, op[1]), h, m, key)
+            else:
+                h, _ = _run_full(backbone, op, h, m)
             self.acts[key] = h
             if m is not None:
                 m = h.new_ones(1, 1, *h.shape[2:])
@@ -227,10 +235,8 @@ class CleanTrace:
                 if op[0] == "tap":
                     for j, r in enumerate(members):
                         feats[r][op[1]], feats[r][TAP_MASKS[op[1]]] = h[j:j + 1], m[j:j + 1]
-                elif op[0] == "pool":
-                    h, m = masked_max_pool3d(h, m, op[1], op[2])
                 else:
-                    h, m = getattr(self.backbone, op[1])(h, m)
+                    h, m = _run_full(self.backbone, op, h, m)
         return {key: torch.cat([f[key] for f in feats]) for key in self.features}
 
     def _until_full(self, x: torch.Tensor, mask: torch.Tensor, full_above: float):
@@ -277,8 +283,7 @@ class CleanTrace:
         acts = self.acts
         size = acts[key].shape[2:]
         # every branch over the block's output box: the 3x3x3 (stride 1, SAME) growth of the input box
-        box = _widen(_out_box(dirty.box, (3, 3, 3), (1, 1, 1), same_pads(size, (3, 3, 3), (1, 1, 1)), size),
-                     size, full_above)
+        box = _reach(dirty.box, (3, 3, 3), (1, 1, 1), same_pads(size, (3, 3, 3), (1, 1, 1)), size, full_above)
         y0 = _unit(block.b0, clean_in, acts[key + ".b0"], dirty, box, full_above)
         a1 = _unit(block.b1a, clean_in, acts[key + ".b1a"], dirty, None, full_above)
         y1 = _unit(block.b1b, acts[key + ".b1a"], acts[key + ".b1b"], a1, box, full_above)
