@@ -323,7 +323,8 @@ def score_window_incremental(model, window: WindowBatch, chunk_size: int = DEFAU
             go_parts.append(outputs[0][:, 0])
         return _scores_from_rows(window, track_ids_np, placebos, with_placebo, go_parts, row0, first)
     batch = batch.to(device)
-    x0, _, box_scale = model.backbone_inputs(batch.select(slice(0, 1)))
+    clean = batch.select(slice(0, 1))
+    x0, m0, box_scale = model.backbone_inputs(clean)
     trace = CleanTrace(model.backbone, x0)
     go_parts, row0 = [], baseline
     for start in range(first, batch.batch_size, chunk_size):
@@ -331,14 +332,29 @@ def score_window_incremental(model, window: WindowBatch, chunk_size: int = DEFAU
         parts = [trace.features] if start == 0 else []
         removed = rows.select(slice(1, None)) if start == 0 else rows
         if removed.batch_size:
-            x, m, _ = model.backbone_inputs(removed)     # per chunk: the model-size inputs of 1 + N + C rows
-            parts.append(trace.removals(x, m, full_above))   # at once would be the largest allocation
+            x, m = _removal_inputs(model, removed, clean, x0, m0)   # per chunk: the inputs of 1 + N + C rows
+            parts.append(trace.removals(x, m, full_above))          # at once would be the largest allocation
         feats = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
         outputs = _numpy_outputs(model.forward_features(rows, feats, box_scale))
         if row0 is None:
             row0 = output_row(outputs, 0)
         go_parts.append(outputs[0][:, 0])
     return _scores_from_rows(window, track_ids_np, placebos, with_placebo, go_parts, row0, first)
+
+
+def _removal_inputs(model, rows: WindowBatch, clean: WindowBatch, x0: torch.Tensor, m0: torch.Tensor):
+    """`model.backbone_inputs(rows)`'s x and mask for removal rows of the one-window batch
+    `clean` (whose inputs are x0, m0): frames are prepared independently, so only the frames
+    a row changes are resized, the rest copied from the clean window."""
+    r = rows.batch_size
+    changed = ((rows.frames != clean.frames).flatten(2).any(dim=2)
+               | (rows.mask != clean.mask).flatten(2).any(dim=2))                  # (R, T)
+    x, m = x0.expand(r, *x0.shape[1:]).clone(), m0.expand(r, *m0.shape[1:]).clone()
+    row, frame = changed.nonzero(as_tuple=True)
+    if len(row):
+        xf, mf = model.frame_inputs(rows.frames[row, frame], rows.mask[row, frame])   # (F,3,S,S), (F,1,S,S)
+        x[row, :, frame], m[row, :, frame] = xf, mf
+    return x, m
 
 
 # The I3D width from which the incremental path pays on CPU: bench/bench_score.py on the 2-core

@@ -144,3 +144,21 @@ def test_models_the_incremental_path_cannot_run_are_refused():
     assert not supports_incremental(tiny)
     with pytest.raises(ValueError, match="training mode"):
         score_window_incremental(tiny, _window(tiny.config, np.random.default_rng(0)))
+
+
+def test_removal_inputs_resize_only_the_changed_frames_and_equal_the_full_preparation():
+    from stages.scoring.droid import _removal_inputs
+
+    model = _model("tiny", "ones", seed=4)
+    cfg = model.config
+    # frames at twice the model size, so preparing them resizes (area) and thresholds the mask
+    big = ModelConfig.named("tiny", **{**CONFIGS["tiny"], "input_size": SIZE // 2})
+    small_model = build_model(big).eval()
+    for net in (model, small_model):
+        batch, _ = intervention_batch(_window(cfg, np.random.default_rng(8)))
+        with torch.inference_mode():
+            x_all, m_all, _ = net.backbone_inputs(batch)
+            x, m = _removal_inputs(net, batch.select(slice(1, None)), batch.select(slice(0, 1)), x_all[:1], m_all[:1])
+        torch.testing.assert_close(x, x_all[1:], rtol=0, atol=0)
+        torch.testing.assert_close(m, m_all[1:], rtol=0, atol=0)
+        assert (m < 1).any()      # the removals' holes are there
