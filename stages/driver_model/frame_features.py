@@ -35,7 +35,6 @@ import torch
 
 from .batch import WindowBatch
 from .model import DriverModel, ModelOutput, check_batch
-from .trn import TRNHead
 
 # the per-frame inputs the backbone and graphs read (WindowBatch fields, (B, T, ...) each)
 FRAME_INPUTS = ("frames", "mask", "node_box", "node_valid", "thing_adj", "stuff_mask", "stuff_adj")
@@ -175,18 +174,11 @@ class FrameFeatureCache:
 
     # -- per window ----------------------------------------------------------------------
     def _head(self, values: list[list[FrameValues]]) -> ModelOutput:
-        """The temporal head over each row's frames (model.forward_features, graph variants)."""
-        model = self.model
+        """The temporal and intention heads over each row's frames (model.forward_features)."""
         stack = lambda name: torch.stack([torch.stack([getattr(v, name) for v in row]) for row in values])  # noqa: E731
-        ego, attention = stack("ego"), stack("attention")                 # (B,T,D), (B,T,N)
         intention = stack("intention_sum").sum(dim=1) / stack("valid_share").sum(dim=1, keepdim=True).clamp_min(1e-6)
-        intention_logits = model.intention_fc(model.drop(intention))
-        future = None
-        if isinstance(model.head, TRNHead):
-            response, future = model.head(ego, intention)
-        else:
-            response = model.head(ego, intention)
-        return ModelOutput(response, intention_logits, attention, future)
+        model = self.model
+        return model.graph_head(stack("ego"), stack("attention"), intention, model.intention_fc(model.drop(intention)))
 
     def _recall(self, key: bytes) -> FrameValues:
         self._values.move_to_end(key)

@@ -299,6 +299,12 @@ class DriverModel(nn.Module):
         if cfg.reads_mixed_5c:
             return ModelOutput(self.head(self._mixed_5c_steps(feats), intention), intention_logits, no_attention)
         ego, attention = self._ego_features(batch, feats, box_scale)         # (B,T,D), (B,T,N)
+        return self.graph_head(ego, attention, intention, intention_logits)
+
+    def graph_head(self, ego: torch.Tensor, attention: torch.Tensor, intention: torch.Tensor,
+                   intention_logits: torch.Tensor) -> ModelOutput:
+        """A graph variant's outputs from its per-frame ego features (B,T,D), ego attention
+        (B,T,N), intention representation (B,I) and intention logits: the temporal head's."""
         future = None
         if isinstance(self.head, TRNHead):
             response, future = self.head(ego, intention)
