@@ -67,7 +67,9 @@ class FrameFeatureCache:
     """outputs(batch) = model(batch) for a model `supports_frame_features` accepts, computing
     only the frames not seen before (see the module note).  Holds at most `max_bytes` of
     per-frame values (least recently used dropped first; a frame is about 1 KB for `mobile`)
-    and runs at most `frames_per_forward` new frames through the backbone at once."""
+    and runs at most `frames_per_forward` new frames through the backbone at once.  The values
+    belong to the model's weights when first computed: use one cache per loaded model (the
+    score stage makes one per clip)."""
 
     def __init__(self, model: DriverModel, max_bytes: int = 256 * 2 ** 20, frames_per_forward: int = 20) -> None:
         if not supports_frame_features(model):
