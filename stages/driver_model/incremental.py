@@ -12,8 +12,11 @@ in.  Outside the box the removal's activation *is* the clean one, and its mask i
 Why a box per window and not per frame: one 3D convolution call per layer keeps CPU
 overhead low; a moving object's box over the window is larger than its per-frame boxes, so
 this is below the per-cell bound of bench/bench_incremental_bound.py (the bench prints
-both).  Once a box covers more than `full_above` of a layer's map it is widened to the
-whole map (a plain full computation from then on).
+both).  Several removals run together: per layer their boxes are grown to one common size
+(each still covering its own, inside the map; computing more cells than needed is exact),
+so their pieces stack and one call serves every row.  Once the boxes cover more than
+`full_above` of a layer's map they are widened to the whole map (a plain full computation
+from then on, one batch through the modules).
 
 Padding.  An input region is padded exactly as the full layer pads the full map, and only
 on the sides where the region reaches past the map's edge (x with zeros, the mask by the
@@ -56,15 +59,12 @@ TAP_MASKS = {"mixed_3c": "mask_3c", "mixed_5c": "mask_5c"}
 
 @dataclass
 class Dirty:
-    """A removal's activation at one layer: its values and mask inside `box` (elsewhere clean, mask 1)."""
+    """R removals' activations at one layer: row r's values and mask inside `boxes[r]`
+    (elsewhere clean, mask 1).  Every row's box has the same size, so the rows stack."""
 
-    x: torch.Tensor      # (1, C, *box sizes)
-    mask: torch.Tensor   # (1, 1, *box sizes)
-    box: Box
-
-    @property
-    def empty(self) -> bool:
-        return any(hi <= lo for lo, hi in self.box)
+    x: torch.Tensor      # (R, C, *box size)
+    mask: torch.Tensor   # (R, 1, *box size)
+    boxes: list[Box]
 
 
 def _out_range(lo: int, hi: int, kernel: int, stride: int, pad_lo: int, n_out: int) -> Range:
@@ -82,24 +82,43 @@ def _out_box(box: Box, kernel, stride, pads, out_size) -> Box:
                  for (lo, hi), k, s, p, n in zip(box, kernel, stride, pad_lo, out_size))  # type: ignore[return-value]
 
 
-def _reach(box: Box, kernel, stride, pads, out_size, full_above: float) -> Box:
-    """The output box a dirty input box reaches, widened to the whole map above `full_above`."""
-    return _widen(_out_box(box, kernel, stride, pads, out_size), out_size, full_above)
+def _reach(boxes: list[Box], kernel, stride, pads, out_size, full_above: float) -> list[Box]:
+    """The output boxes the rows' dirty input boxes reach, grown to one common size (computing
+    more cells than needed is exact) and widened to the whole map above `full_above`."""
+    return _common(
+        [_out_box(box, kernel, stride, pads, out_size) for box in boxes], out_size, full_above)
 
 
-def _widen(box: Box, size, full_above: float) -> Box:
-    vol = 1
-    for lo, hi in box:
-        vol *= max(hi - lo, 0)
-    if vol > full_above * size[0] * size[1] * size[2]:
-        return tuple((0, n) for n in size)  # type: ignore[return-value]
-    return box
+def _common(boxes: list[Box], size, full_above: float) -> list[Box]:
+    """Each box grown to the rows' largest extent per axis (kept inside the map, still covering
+    the box), or every box the whole map once that extent is above `full_above` of it."""
+    extent = [max(hi - lo for lo, hi in (box[a] for box in boxes)) for a in range(3)]
+    if extent[0] * extent[1] * extent[2] > full_above * size[0] * size[1] * size[2]:
+        return [tuple((0, n) for n in size)] * len(boxes)  # type: ignore[list-item]
+    out = []
+    for box in boxes:
+        grown = []
+        for (lo, _), e, n in zip(box, extent, size):
+            start = max(0, min(lo, n - e))
+            grown.append((start, start + e))
+        out.append(tuple(grown))
+    return out  # type: ignore[return-value]
 
 
-def _gather(clean: torch.Tensor, dirty: Dirty, out_box: Box, kernel, stride, pads,
+def _gather(clean: torch.Tensor, dirty: Dirty, out_boxes: list[Box], kernel, stride, pads,
             border: str) -> tuple[torch.Tensor, torch.Tensor]:
-    """The removal's input over the receptive region of `out_box`, padded like the full layer
-    pads the full map: (x (1, C, ...), mask (1, 1, ...))."""
+    """Every row's input over the receptive region of its out box, padded like the full layer
+    pads the full map, stacked: (x (R, C, ...), mask (R, 1, ...))."""
+    parts = [_gather_row(clean, dirty.x[r:r + 1], dirty.mask[r:r + 1], dirty.boxes[r], out_box, kernel, stride,
+                         pads, border) for r, out_box in enumerate(out_boxes)]
+    if len(parts) == 1:
+        return parts[0]
+    return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
+
+
+def _gather_row(clean: torch.Tensor, dirty_x: torch.Tensor, dirty_mask: torch.Tensor, dirty_box: Box,
+                out_box: Box, kernel, stride, pads, border: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """One row of `_gather`: (x (1, C, ...), mask (1, 1, ...))."""
     size = clean.shape[2:]
     pad_lo = (pads[4], pads[2], pads[0])
     region = [((o0 * s) - p, (o1 - 1) * s - p + k) for (o0, o1), k, s, p in zip(out_box, kernel, stride, pad_lo)]
@@ -109,15 +128,15 @@ def _gather(clean: torch.Tensor, dirty: Dirty, out_box: Box, kernel, stride, pad
     m = x.new_ones((1, 1) + tuple(b - a for a, b in inner))
     # paste the dirty box (its part inside the region) over the clean values
     dst, src = [], []
-    for (a, b), (d0, d1) in zip(inner, dirty.box):
+    for (a, b), (d0, d1) in zip(inner, dirty_box):
         lo, hi = max(a, d0), min(b, d1)
         if hi <= lo:
             break
         dst.append(slice(lo - a, hi - a))
         src.append(slice(lo - d0, hi - d0))
     else:
-        x[(slice(None), slice(None)) + tuple(dst)] = dirty.x[(slice(None), slice(None)) + tuple(src)]
-        m[(slice(None), slice(None)) + tuple(dst)] = dirty.mask[(slice(None), slice(None)) + tuple(src)]
+        x[(slice(None), slice(None)) + tuple(dst)] = dirty_x[(slice(None), slice(None)) + tuple(src)]
+        m[(slice(None), slice(None)) + tuple(dst)] = dirty_mask[(slice(None), slice(None)) + tuple(src)]
     # pad only where the region reaches past the map (F.pad order: w, h, t)
     extra = []
     for (a, b), n in zip(reversed(region), reversed(list(size))):
@@ -132,24 +151,24 @@ def _gather(clean: torch.Tensor, dirty: Dirty, out_box: Box, kernel, stride, pad
 
 
 def _unit(unit: Unit3D, clean_in: torch.Tensor, clean_out: torch.Tensor, dirty: Dirty,
-          out_box: Box | None, full_above: float) -> Dirty:
+          out_boxes: list[Box] | None, full_above: float) -> Dirty:
     conv = unit.conv3d
     pads = conv.pads_for(clean_in.shape[2:])
-    if out_box is None:
-        out_box = _reach(dirty.box, conv.kernel_size, conv.stride, pads, clean_out.shape[2:], full_above)
-    xp, mp = _gather(clean_in, dirty, out_box, conv.kernel_size, conv.stride, pads, conv.border)
+    if out_boxes is None:
+        out_boxes = _reach(dirty.boxes, conv.kernel_size, conv.stride, pads, clean_out.shape[2:], full_above)
+    xp, mp = _gather(clean_in, dirty, out_boxes, conv.kernel_size, conv.stride, pads, conv.border)
     y, nm = conv.forward_padded(xp, mp)
-    return Dirty(torch.relu(unit.bn(y)) * nm, nm, out_box)
+    return Dirty(torch.relu(unit.bn(y)) * nm, nm, out_boxes)
 
 
 def _pool(kernel, stride, clean_in: torch.Tensor, clean_out: torch.Tensor, dirty: Dirty,
-          out_box: Box | None, full_above: float) -> Dirty:
+          out_boxes: list[Box] | None, full_above: float) -> Dirty:
     pads = same_pads(clean_in.shape[2:], kernel, stride)
-    if out_box is None:
-        out_box = _reach(dirty.box, kernel, stride, pads, clean_out.shape[2:], full_above)
+    if out_boxes is None:
+        out_boxes = _reach(dirty.boxes, kernel, stride, pads, clean_out.shape[2:], full_above)
     # masked_max_pool3d pads features and mask with zeros
-    xp, mp = _gather(clean_in, dirty, out_box, kernel, stride, pads, "zeros")
-    return Dirty(max_pool3d(xp, kernel, stride), max_pool3d(mp, kernel, stride), out_box)
+    xp, mp = _gather(clean_in, dirty, out_boxes, kernel, stride, pads, "zeros")
+    return Dirty(max_pool3d(xp, kernel, stride), max_pool3d(mp, kernel, stride), out_boxes)
 
 
 def _run_full(backbone: I3DBackbone, op: tuple, h: torch.Tensor, m) -> tuple[torch.Tensor, torch.Tensor]:
@@ -214,41 +233,32 @@ class CleanTrace:
         return self.removals(x, mask, full_above)
 
     def removals(self, x: torch.Tensor, mask: torch.Tensor, full_above: float = 0.5) -> dict[str, torch.Tensor]:
-        """Features of R removals of this window, x (R, 3, T, S, S), mask (R, 1, T, S, S): each
-        row incrementally while its dirty box is smaller than the map; from the layer where a
-        row's box covers the whole map, the rows that got there run the rest of the backbone
-        together as one batch through the modules themselves (full computation anyway, and one
-        batched call per layer costs far less than one per row)."""
+        """Features of R removals of this window, x (R, 3, T, S, S), mask (R, 1, T, S, S).  The
+        rows that change anything run together op by op, each recomputed on its own box; per
+        layer the boxes are grown to one size, so one convolution call serves every row.  From
+        the layer where the boxes cover the map, the rows finish the backbone as one batch
+        through the modules themselves (a full computation anyway)."""
         if x.shape[1:] != self.x.shape[1:] or mask.shape != (x.shape[0], 1) + tuple(self.x.shape[2:]):
             raise ValueError(f"removal input {tuple(x.shape)} / mask {tuple(mask.shape)} does not fit the "
                              f"clean window {tuple(self.x.shape)}")
-        rows = [self._until_full(x[r:r + 1], mask[r:r + 1], full_above) for r in range(x.shape[0])]
-        feats: list[dict[str, torch.Tensor]] = [row[0] for row in rows]
-        by_start: dict[int, list[int]] = {}
-        for r, (_, start, _, _) in enumerate(rows):
-            if start < len(I3D_LAYOUT):
-                by_start.setdefault(start, []).append(r)
-        for start, members in by_start.items():
-            h = torch.cat([rows[r][2] for r in members])
-            m = torch.cat([rows[r][3] for r in members])
-            for op in I3D_LAYOUT[start:]:
-                if op[0] == "tap":
-                    for j, r in enumerate(members):
-                        feats[r][op[1]], feats[r][TAP_MASKS[op[1]]] = h[j:j + 1], m[j:j + 1]
-                else:
-                    h, m = _run_full(self.backbone, op, h, m)
-        return {key: torch.cat([f[key] for f in feats]) for key in self.features}
+        rows = x.shape[0]
+        out = {key: v.expand(rows, *v.shape[1:]).clone() for key, v in self.features.items()}
+        changed = (mask[:, 0] < 1) | (x != self.x).any(dim=1)                # (R, T, S, S)
+        moved = [r for r in range(rows) if bool(changed[r].any())]
+        if moved:
+            boxes = [tuple((int(i.min()), int(i.max()) + 1) for i in torch.nonzero(changed[r], as_tuple=True))
+                     for r in moved]
+            boxes = _common(boxes, self.x.shape[2:], full_above)
+            cut = [(slice(r, r + 1), slice(None)) + tuple(slice(lo, hi) for lo, hi in box)
+                   for r, box in zip(moved, boxes)]
+            dirty = Dirty(torch.cat([x[sl] for sl in cut]), torch.cat([mask[sl] for sl in cut]).to(x.dtype),
+                          boxes)  # type: ignore[arg-type]
+            for key, value in self._moved_features(dirty, full_above).items():
+                out[key][moved] = value
+        return out
 
-    def _until_full(self, x: torch.Tensor, mask: torch.Tensor, full_above: float):
-        """One removal, op by op, while its dirty box is smaller than the map -> (the features
-        reached so far, index of the next op, the full activation and mask after the last op
-        run: what the batched rest starts from)."""
-        changed = (mask[0, 0] < 1) | (x[0] != self.x[0]).any(dim=0)      # (T, S, S)
-        if not bool(changed.any()):
-            return dict(self.features), len(I3D_LAYOUT), None, None
-        box = tuple((int(idx.min()), int(idx.max()) + 1) for idx in torch.nonzero(changed, as_tuple=True))
-        sl = (slice(None), slice(None)) + tuple(slice(lo, hi) for lo, hi in box)
-        dirty = Dirty(x[sl], mask[sl].to(x.dtype), box)  # type: ignore[arg-type]
+    def _moved_features(self, dirty: Dirty, full_above: float) -> dict[str, torch.Tensor]:
+        """The features of the rows of `dirty` (the removals' inputs inside their boxes)."""
         feats: dict[str, torch.Tensor] = {}
         bb = self.backbone
         for i, op in enumerate(I3D_LAYOUT):
@@ -263,33 +273,41 @@ class CleanTrace:
                 dirty = _pool(op[1], op[2], clean_in, clean_out, dirty, None, full_above)
             else:
                 dirty = self._block_removal(getattr(bb, op[1]), key, clean_in, dirty, full_above)
-            if all(lo == 0 and hi == n for (lo, hi), n in zip(dirty.box, clean_out.shape[2:])):
-                return feats, i + 1, dirty.x, dirty.mask
-        return feats, len(I3D_LAYOUT), None, None
+            # one common box size: the first row's box covers the map when every row's does
+            if all(lo == 0 and hi == n for (lo, hi), n in zip(dirty.boxes[0], clean_out.shape[2:])):
+                h, m = dirty.x, dirty.mask
+                for rest in I3D_LAYOUT[i + 1:]:
+                    if rest[0] == "tap":
+                        feats[rest[1]], feats[TAP_MASKS[rest[1]]] = h, m
+                    else:
+                        h, m = _run_full(bb, rest, h, m)
+                break
+        return feats
 
     def _pasted(self, key: str, dirty: Dirty) -> tuple[torch.Tensor, torch.Tensor]:
-        """(activation, mask) of op `key` with the dirty box pasted over the clean pass."""
-        x = self.acts[key]
-        mask = x.new_ones(1, 1, *x.shape[2:])
-        if not dirty.empty:
-            x = x.clone()
-            sl = (slice(None), slice(None)) + tuple(slice(lo, hi) for lo, hi in dirty.box)
-            x[sl] = dirty.x
-            mask[sl] = dirty.mask
+        """(activation, mask) of op `key` for every row of `dirty`, its box pasted over the clean pass."""
+        clean = self.acts[key]
+        rows = dirty.x.shape[0]
+        x = clean.expand(rows, *clean.shape[1:]).clone()
+        mask = clean.new_ones(rows, 1, *clean.shape[2:])
+        for r, box in enumerate(dirty.boxes):
+            sl = (slice(r, r + 1), slice(None)) + tuple(slice(lo, hi) for lo, hi in box)
+            x[sl] = dirty.x[r:r + 1]
+            mask[sl] = dirty.mask[r:r + 1]
         return x, mask
 
     def _block_removal(self, block: InceptionBlock, key: str, clean_in: torch.Tensor, dirty: Dirty,
                        full_above: float) -> Dirty:
         acts = self.acts
         size = acts[key].shape[2:]
-        # every branch over the block's output box: the 3x3x3 (stride 1, SAME) growth of the input box
-        box = _reach(dirty.box, (3, 3, 3), (1, 1, 1), same_pads(size, (3, 3, 3), (1, 1, 1)), size, full_above)
-        y0 = _unit(block.b0, clean_in, acts[key + ".b0"], dirty, box, full_above)
+        # every branch over the block's output boxes: the 3x3x3 (stride 1, SAME) growth of the input boxes
+        boxes = _reach(dirty.boxes, (3, 3, 3), (1, 1, 1), same_pads(size, (3, 3, 3), (1, 1, 1)), size, full_above)
+        y0 = _unit(block.b0, clean_in, acts[key + ".b0"], dirty, boxes, full_above)
         a1 = _unit(block.b1a, clean_in, acts[key + ".b1a"], dirty, None, full_above)
-        y1 = _unit(block.b1b, acts[key + ".b1a"], acts[key + ".b1b"], a1, box, full_above)
+        y1 = _unit(block.b1b, acts[key + ".b1a"], acts[key + ".b1b"], a1, boxes, full_above)
         a2 = _unit(block.b2a, clean_in, acts[key + ".b2a"], dirty, None, full_above)
-        y2 = _unit(block.b2b, acts[key + ".b2a"], acts[key + ".b2b"], a2, box, full_above)
+        y2 = _unit(block.b2b, acts[key + ".b2a"], acts[key + ".b2b"], a2, boxes, full_above)
         p3 = _pool((3, 3, 3), (1, 1, 1), clean_in, acts[key + ".pool"], dirty, None, full_above)
-        y3 = _unit(block.b3b, acts[key + ".pool"], acts[key + ".b3b"], p3, box, full_above)
+        y3 = _unit(block.b3b, acts[key + ".pool"], acts[key + ".b3b"], p3, boxes, full_above)
         mask = torch.maximum(torch.maximum(y0.mask, y1.mask), torch.maximum(y2.mask, y3.mask))
-        return Dirty(torch.cat([y0.x, y1.x, y2.x, y3.x], dim=1), mask, box)
+        return Dirty(torch.cat([y0.x, y1.x, y2.x, y3.x], dim=1), mask, boxes)

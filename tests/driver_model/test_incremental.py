@@ -99,6 +99,13 @@ def test_every_removal_gives_the_full_backbone_features(name, border):
                     for key in full:
                         torch.testing.assert_close(inc[key], full[key], rtol=1e-5, atol=1e-5,
                                                    msg=lambda s, i=i, key=key, fa=full_above: f"row {i}, {key}, full_above {fa}: {s}")
+            # every removal at once (their boxes grown to one size per layer), the clean row among them
+            full = model.backbone(x, m)
+            for full_above in (0.5, 1.0):
+                together = trace.removals(x, m, full_above)
+                for key in full:
+                    torch.testing.assert_close(together[key], full[key], rtol=1e-5, atol=1e-5,
+                                               msg=lambda s, key=key, fa=full_above: f"all rows, {key}, {fa}: {s}")
 
 
 @pytest.mark.parametrize("name", sorted(CONFIGS))
