@@ -242,19 +242,23 @@ class CleanTrace:
             raise ValueError(f"removal input {tuple(x.shape)} / mask {tuple(mask.shape)} does not fit the "
                              f"clean window {tuple(self.x.shape)}")
         rows = x.shape[0]
-        out = {key: v.expand(rows, *v.shape[1:]).clone() for key, v in self.features.items()}
         changed = (mask[:, 0] < 1) | (x != self.x).any(dim=1)                # (R, T, S, S)
         moved = [r for r in range(rows) if bool(changed[r].any())]
-        if moved:
-            boxes = [tuple((int(i.min()), int(i.max()) + 1) for i in torch.nonzero(changed[r], as_tuple=True))
-                     for r in moved]
-            boxes = _common(boxes, self.x.shape[2:], full_above)
-            cut = [(slice(r, r + 1), slice(None)) + tuple(slice(lo, hi) for lo, hi in box)
-                   for r, box in zip(moved, boxes)]
-            dirty = Dirty(torch.cat([x[sl] for sl in cut]), torch.cat([mask[sl] for sl in cut]).to(x.dtype),
-                          boxes)  # type: ignore[arg-type]
-            for key, value in self._moved_features(dirty, full_above).items():
-                out[key][moved] = value
+        if not moved:
+            return {key: v.expand(rows, *v.shape[1:]) for key, v in self.features.items()}
+        boxes = [tuple((int(i.min()), int(i.max()) + 1) for i in torch.nonzero(changed[r], as_tuple=True))
+                 for r in moved]
+        boxes = _common(boxes, self.x.shape[2:], full_above)
+        cut = [(slice(r, r + 1), slice(None)) + tuple(slice(lo, hi) for lo, hi in box) for r, box in zip(moved, boxes)]
+        dirty = Dirty(torch.cat([x[sl] for sl in cut]), torch.cat([mask[sl] for sl in cut]).to(x.dtype),
+                      boxes)  # type: ignore[arg-type]
+        computed = self._moved_features(dirty, full_above)
+        if len(moved) == rows:                  # the usual case: no copy of the clean features
+            return computed
+        out = {}
+        for key, clean in self.features.items():
+            out[key] = clean.expand(rows, *clean.shape[1:]).clone()
+            out[key][moved] = computed[key]
         return out
 
     def _moved_features(self, dirty: Dirty, full_above: float) -> dict[str, torch.Tensor]:

@@ -99,6 +99,9 @@ def test_every_removal_gives_the_full_backbone_features(name, border):
                     for key in full:
                         torch.testing.assert_close(inc[key], full[key], rtol=1e-5, atol=1e-5,
                                                    msg=lambda s, i=i, key=key, fa=full_above: f"row {i}, {key}, full_above {fa}: {s}")
+            unchanged = trace.removals(x[:1], m[:1])      # a row that changes nothing is the clean pass
+            for key in full0:
+                torch.testing.assert_close(unchanged[key], full0[key], rtol=1e-5, atol=1e-5)
             # every removal at once (their boxes grown to one size per layer), the clean row among them
             full = model.backbone(x, m)
             for full_above in (0.5, 1.0):
