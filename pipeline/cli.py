@@ -14,6 +14,7 @@ import click
 from pipeline.api import Project, project_module_name
 from pipeline.errors import PipelineError
 from pipeline.executor import DONE, FAILED, REUSED, SKIPPED
+from pipeline.progress import SUMMARY_HEADER, RunProgress
 
 CATALOG = click.option("--catalog", "catalog_path", default="data_catalog.yaml", show_default=True,
                        type=click.Path(dir_okay=False), help="Data catalog (YAML).")
@@ -57,7 +58,9 @@ def table(rows: list[list], header: list[str]) -> str:
 @click.option("--workers", type=int, help="Workers of the local cluster (default: one per core).")
 @click.option("--dry-run", is_flag=True, help="Print the plan (from manifests alone) and stop.")
 @click.option("--force", multiple=True, help="Rebuild this stage even if fresh (repeatable).")
-def run(catalog_path, until, from_, only, clips, scheduler, workers, dry_run, force) -> None:
+@click.option("--log-every", type=float, default=30.0, show_default=True,
+              help="Without a terminal: print each stage's progress at most every this many seconds.")
+def run(catalog_path, until, from_, only, clips, scheduler, workers, dry_run, force, log_every) -> None:
     """Run the stale (stage, clip) tasks."""
     project = load_project(catalog_path)
     if dry_run:
@@ -69,7 +72,7 @@ def run(catalog_path, until, from_, only, clips, scheduler, workers, dry_run, fo
         if len(plan.tasks) > 20:
             click.echo(f"  ... {len(plan.tasks) - 20} more")
         return
-    bars = {}
+    progress: list[RunProgress] = []
 
     def on_start(plan, dashboard):
         if dashboard:
@@ -77,22 +80,17 @@ def run(catalog_path, until, from_, only, clips, scheduler, workers, dry_run, fo
         if not plan.tasks:
             click.echo(f"Nothing to do: all {len(plan.fresh)} artifacts of {', '.join(plan.stages)} are fresh.")
             return
-        from tqdm import tqdm
-        for i, (stage, n) in enumerate((s, n) for s, n in plan.counts().items() if n):
-            bars[stage] = tqdm(total=n, desc=f"{stage:<13}", position=i, leave=True, file=sys.stderr,
-                               disable=None, dynamic_ncols=True)
+        progress.append(RunProgress(plan.counts(), sys.stderr, every_s=log_every))
 
     def on_result(result):
-        bar = bars.get(result["stage"])
-        if bar is not None:
-            bar.update(1)
-            if result["status"] in (FAILED, SKIPPED):
-                bar.set_postfix_str("failures", refresh=True)
+        if progress:
+            progress[0].update(result)
 
     report = project.run(until, from_, only, clips, force, scheduler=scheduler, workers=workers,
                          progress=False, on_result=on_result, on_start=on_start)
-    for bar in bars.values():
-        bar.close()
+    if progress:
+        progress[0].close()
+        click.echo(table(progress[0].summary(), SUMMARY_HEADER))
     counts = {k: len(report.by_status(k)) for k in (DONE, REUSED, FAILED, SKIPPED)}
     if report.results:
         click.echo(f"Ran {counts[DONE]} task(s), reused {counts[REUSED]}, failed {counts[FAILED]}, "
