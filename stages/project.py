@@ -33,6 +33,7 @@ COMMAND_MODULES = (
     "stages.synth.cli",
     "stages.sources.cli",
     "stages.report.cli",
+    "stages.report.export",
     "stages.results",
 )
 
