@@ -174,6 +174,29 @@ def params(markdown) -> None:
     click.echo(text if markdown else text.replace("`", ""))
 
 
+@cli.command()
+@click.option("--format", "fmt", type=click.Choice(["mermaid", "dot"]), default="mermaid", show_default=True,
+              help="Mermaid (Markdown viewers draw it) or Graphviz dot.")
+@click.option("--update", "update_path", type=click.Path(dir_okay=False, exists=True),
+              help="Rewrite the generated Mermaid block of this Markdown file (the README) instead of printing.")
+def graph(fmt, update_path) -> None:
+    """The stage graph, drawn from the project's stage declarations."""
+    from pipeline import graph as G
+    stages = importlib.import_module(project_module_name()).stages()
+    if update_path is None:
+        click.echo(G.FORMATS[fmt](stages), nl=False)
+        return
+    with open(update_path, encoding="utf-8") as f:
+        text = f.read()
+    try:
+        updated = G.replace_readme_block(text, stages)
+    except ValueError as exc:
+        raise PipelineError(f"{update_path}: {exc}") from None
+    with open(update_path, "w", encoding="utf-8") as f:
+        f.write(updated)
+    click.echo(f"{update_path}: graph {'unchanged' if updated == text else 'updated'}")
+
+
 def _add_project_commands() -> None:
     module = importlib.import_module(project_module_name())
     for command in module.commands():
