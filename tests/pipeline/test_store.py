@@ -7,7 +7,6 @@ import pytest
 from pipeline.errors import PipelineError
 from pipeline.store import FAILURE, LOCK_SUFFIX, MANIFEST, Store
 
-from .test_s3 import s3  # noqa: F401  (the moto server fixture)
 
 
 @pytest.fixture

@@ -9,7 +9,6 @@ test sees exactly what a pipeline run would have committed.
 from __future__ import annotations
 
 import logging
-import os
 
 from pipeline.executor import run_stage_once
 from pipeline.fingerprint import FileIdentity
