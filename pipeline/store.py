@@ -382,10 +382,13 @@ class Store:
     def _read_lock(self, path: str) -> dict | None:
         """The lock's holder; a lock being written or unreadable counts as held (None = gone)."""
         try:
-            with self.fs.open(path, "rb") as f:
-                data = f.read()
+            # one GET: open() + read() on s3fs fails with FileExpired when the lock is replaced between
+            # its HEAD and its GET (another run took it over), which racing runs do
+            data = self.fs.cat_file(path)
         except FileNotFoundError:
             return None
+        except OSError:  # changed or unreachable while read: held, look again at the next poll
+            return {"unreadable": True, "time": time.time()}
         try:
             holder = json.loads(data.decode())
             if isinstance(holder, dict):

@@ -77,7 +77,7 @@ def _race(toy, start_run, catalog, n: int):
     results = []
     for p in procs:
         out, err = p.communicate(timeout=300)
-        assert p.returncode == 0, err[-3000:]
+        assert p.returncode == 0, out[-3000:] + err[-3000:]
         results += json.loads(out.strip().splitlines()[-1])
     return results
 
