@@ -13,6 +13,7 @@ import re
 import subprocess
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import ModuleType
 from typing import Callable, Iterable, Mapping, Sequence
 
 from pipeline.catalog import Catalog, catalog_from_dict, load_catalog
@@ -25,12 +26,24 @@ from pipeline.source import SourceEnv
 from pipeline.stage import ALL_CLIPS, Clip
 from pipeline.store import Reader, Store
 
-DEFAULT_PROJECT = "stages.project"
+# an installed package names its project module here ([project.entry-points."pipeline.projects"])
+PROJECT_ENTRY_POINTS = "pipeline.projects"
+PROJECT_ENV = "PIPELINE_PROJECT"
 
 
 def project_module_name(name: str | None = None) -> str:
-    """The project module: explicit, else $PIPELINE_PROJECT, else the DROID stages."""
-    return name or os.environ.get("PIPELINE_PROJECT") or DEFAULT_PROJECT
+    """The project module: explicit, else $PIPELINE_PROJECT, else the one installed package that
+    declares a `pipeline.projects` entry point.  None or several of them is an error saying what to set."""
+    if name or os.environ.get(PROJECT_ENV):
+        return name or os.environ[PROJECT_ENV]
+    from importlib.metadata import entry_points
+    found = sorted({ep.value for ep in entry_points(group=PROJECT_ENTRY_POINTS)})
+    if len(found) == 1:
+        return found[0]
+    if not found:
+        raise PipelineError(f"no pipeline project: set ${PROJECT_ENV} to the project's module, or install a package "
+                            f"that declares a {PROJECT_ENTRY_POINTS!r} entry point")
+    raise PipelineError(f"several pipeline projects are installed ({', '.join(found)}): set ${PROJECT_ENV} to one")
 CLIP_ID = re.compile(r"[A-Za-z0-9_.-]+")
 
 
@@ -182,7 +195,7 @@ class Project:
         nodes: dict = plan.nodes  # type: ignore[attr-defined]
         self._drop_dead_locks(plan)
         planned = {(t.stage, t.clip_id) for t in plan.tasks}
-        code_version = code_version_string()
+        code_version = code_version_string(self._module)
         scratch_root = default_scratch_root(self.store)
         specs, keys, deps, resources = [], [], {}, {}
         for node in plan.tasks:
@@ -214,7 +227,8 @@ class Project:
             report.results = run_sync(specs, deps, keys, callback)
             return report
         from pipeline.cluster import connect
-        with connect(scheduler, workers=workers, needs_gpu=bool(resources)) as client:
+        gpu_available = getattr(self._module, "gpu_available", None)
+        with connect(scheduler, workers=workers, needs_gpu=bool(resources), gpu_available=gpu_available) as client:
             report.dashboard = getattr(client, "dashboard_link", None)
             if on_start:
                 on_start(plan, report.dashboard)
@@ -279,14 +293,16 @@ class Project:
         return garbage
 
 
-def code_version_string() -> str:
+def code_version_string(project: ModuleType) -> str:
+    """The project's version: its distribution's (the module's optional DISTRIBUTION), + `git describe`
+    of the checkout the module lives in, when it is one."""
     from importlib import metadata
     try:
-        version = metadata.version("droid-pipeline")
-    except metadata.PackageNotFoundError:
+        version = metadata.version(getattr(project, "DISTRIBUTION", ""))
+    except (metadata.PackageNotFoundError, ValueError):
         version = "0"
     try:
-        root = Path(__file__).resolve().parent.parent
+        root = Path(project.__file__).resolve().parent
         described = subprocess.run(["git", "-C", str(root), "describe", "--always", "--dirty"], capture_output=True,
                                    text=True, timeout=5).stdout.strip()
     except (OSError, subprocess.SubprocessError):

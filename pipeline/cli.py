@@ -37,7 +37,7 @@ class PipelineGroup(click.Group):
 
 @click.group(cls=PipelineGroup)
 def cli() -> None:
-    """DROID pipeline: cached, fingerprinted stages from driving video to risk scores."""
+    """Cached, fingerprinted stages over clips: run what is stale, explain why, on one machine or a cluster."""
 
 
 def table(rows: list[list], header: list[str]) -> str:
@@ -198,8 +198,12 @@ def graph(fmt, update_path) -> None:
 
 
 def _add_project_commands() -> None:
-    module = importlib.import_module(project_module_name())
-    for command in module.commands():
+    try:
+        name = project_module_name()
+    except PipelineError:  # no project: the generic commands still say what to set when they load one
+        return
+    module = importlib.import_module(name)
+    for command in getattr(module, "commands", lambda: [])():
         cli.add_command(command)
 
 

@@ -2,7 +2,8 @@
 
 ``local`` (default) starts a ``LocalCluster`` with one single-threaded worker
 process per core (stages release the GIL poorly, processes scale), and gives
-each worker a ``GPU`` resource when CUDA is visible.  ``tcp://host:port`` (or
+each worker a ``GPU`` resource when the project's ``gpu_available()`` hook says
+this machine has one.  ``tcp://host:port`` (or
 any scheduler address) connects to a running cluster, e.g. one started with
 dask-jobqueue on SLURM.  Tasks that need a GPU fail fast if no worker
 advertises one, instead of waiting forever.
@@ -10,7 +11,7 @@ advertises one, instead of waiting forever.
 from __future__ import annotations
 
 import contextlib
-from typing import Iterator
+from typing import Callable, Iterator
 
 from pipeline.errors import PipelineError
 from pipeline.stage import usable_cpus
@@ -19,12 +20,13 @@ LOCAL_START_ATTEMPTS = 3
 
 
 @contextlib.contextmanager
-def connect(scheduler: str, workers: int | None = None, needs_gpu: bool = False) -> Iterator["object"]:
+def connect(scheduler: str, workers: int | None = None, needs_gpu: bool = False,
+            gpu_available: Callable[[], bool] | None = None) -> Iterator["object"]:
     from distributed import Client, LocalCluster
 
     if scheduler == "local":
         n = workers or usable_cpus()
-        resources = {"GPU": 1} if _cuda_available() else None
+        resources = {"GPU": 1} if gpu_available is not None and gpu_available() else None
         cluster = None
         for attempt in range(LOCAL_START_ATTEMPTS):
             try:  # a worker process that dies while the cluster starts fails the whole start: retry
@@ -60,10 +62,3 @@ def _check_gpu(client, needs_gpu: bool) -> None:
         raise PipelineError("the catalog puts a stage on device cuda, but no Dask worker advertises a GPU; "
                             "start GPU workers with `dask worker ... --resources GPU=1` or set device: cpu")
 
-
-def _cuda_available() -> bool:
-    try:
-        import torch
-        return bool(torch.cuda.is_available())
-    except ImportError:
-        return False

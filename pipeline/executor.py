@@ -36,7 +36,9 @@ from pipeline.store import Store
 log = logging.getLogger("pipeline.executor")
 
 DONE, REUSED, FAILED, SKIPPED = "done", "reused", "failed", "skipped"
-_LIBRARIES = ("numpy", "pyarrow", "zarr", "dask", "distributed", "torch", "torchvision", "cv2", "av", "fsspec")
+# what the orchestration itself reads and writes with; a project adds its own in LIBRARIES
+# (a mapping: name in the manifest -> distribution)
+PIPELINE_LIBRARIES = {name: name for name in ("numpy", "pyarrow", "zarr", "dask", "distributed", "fsspec")}
 
 
 @dataclass(frozen=True)
@@ -137,7 +139,7 @@ def execute_task(spec: TaskSpec, *upstream_results: Mapping) -> dict:
             "upstream": [list(u[:3]) for u in spec.upstream],
             "files": files, "arrays": arrays, "zarr_group": writer.has_zarr_group, "summary": _jsonable(summary),
             "timings": {"started": started, "seconds": round(time.time() - started, 3)},
-            "created": time.time(), "libraries": _library_versions(), "host": socket.gethostname(),
+            "created": time.time(), "libraries": _library_versions(spec.project_module), "host": socket.gethostname(),
             "python": platform.python_version(), "code_version": spec.code_version,
             "code_modules": dict(spec.code_modules),
         }
@@ -192,21 +194,23 @@ def _jsonable(value: Any) -> Any:
     return json.loads(json.dumps(value, default=_json_default))
 
 
-_versions: dict | None = None
+_versions: dict[str, dict] = {}
 
 
-def _library_versions() -> dict:
-    global _versions
-    if _versions is None:
+def _library_versions(project_module: str) -> dict:
+    """Versions of the orchestration's libraries and of the project's (its module's LIBRARIES)."""
+    if project_module not in _versions:
         from importlib import metadata
-        names = {"cv2": "opencv-python-headless"}
-        _versions = {}
-        for lib in _LIBRARIES:
+        project = importlib.import_module(project_module)
+        names = {**PIPELINE_LIBRARIES, **dict(getattr(project, "LIBRARIES", {}))}
+        found = {}
+        for name, distribution in names.items():
             try:
-                _versions[lib] = metadata.version(names.get(lib, lib))
+                found[name] = metadata.version(distribution)
             except metadata.PackageNotFoundError:
                 continue
-    return _versions
+        _versions[project_module] = found
+    return _versions[project_module]
 
 
 # ---- schedulers ----------------------------------------------------------------------------

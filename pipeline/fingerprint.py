@@ -180,7 +180,7 @@ class SourceAnalysis:
 
     def __init__(self, path: str | None = None):
         base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-        self.path = path or os.path.join(base, "droid-pipeline", "source-analysis.json")
+        self.path = path or os.path.join(base, "pipeline", "source-analysis.json")
         self._entries: dict | None = None
         self._dirty = False
         self._lock = threading.Lock()

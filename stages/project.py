@@ -29,6 +29,11 @@ SOURCE_MODULES = (
     "stages.sources.hdd",
     "stages.sources.videos",
 )
+# the project's distribution (its version is the manifests' code_version) and the libraries whose
+# versions every manifest records beside the orchestration's own (name -> distribution)
+DISTRIBUTION = "droid-pipeline"
+LIBRARIES = {"torch": "torch", "torchvision": "torchvision", "cv2": "opencv-python-headless", "av": "av"}
+
 COMMAND_MODULES = (
     "stages.synth.cli",
     "stages.sources.cli",
@@ -50,6 +55,15 @@ def stages():
 def sources():
     """Source kinds: kind -> class (pipeline.source.Source)."""
     return {cls.kind: cls for cls in _import_all(SOURCE_MODULES, "SOURCE")}
+
+
+def gpu_available() -> bool:
+    """Whether this machine can run the CUDA stages (a local Dask cluster then gives its workers a GPU)."""
+    try:
+        import torch
+    except ImportError:
+        return False
+    return bool(torch.cuda.is_available())
 
 
 def commands():
