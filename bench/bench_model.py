@@ -2,7 +2,7 @@
 
 * `paper` config: forward time at batch 1 on CPU (eval, no grad), clean window and a
   window with holes (the masked partial-conv path), for temporal stride 1 and 2 before
-  Mixed_3c (the SPEC 7 choice and its cost).
+  Mixed_3c (the docs/MODEL.md choice and its cost).
 * `tiny` config: forward+backward time per step at batch 8 (train mode), throughput in
   windows/s, and the process's peak RSS (resource.getrusage maxrss).
 

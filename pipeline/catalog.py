@@ -6,7 +6,7 @@ Params are validated against each stage's (or source kind's) frozen
 dataclass: unknown keys, wrong types and unknown backends are errors.  String
 values may use ``${ENV_VAR}`` or ``${ENV_VAR:-default}``.
 
-Top-level shape (SPEC 5): ``store``, ``sources``, ``stages``; optional
+Top-level shape (docs/ORCHESTRATION.md): ``store``, ``sources``, ``stages``; optional
 ``store_options`` (fsspec storage options, e.g. an S3 endpoint) and
 ``workdir`` (local directory for generated sources; default beside a local
 store).

@@ -1,4 +1,4 @@
-"""Fingerprints you can trust (SPEC 5).
+"""Fingerprints you can trust (docs/ORCHESTRATION.md).
 
 fingerprint = sha256(canonical JSON of {stage, stage version, hash of the
 stage's own source, normalised params, backend, schema version, sorted

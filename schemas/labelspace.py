@@ -1,4 +1,4 @@
-"""Canonical semantic label space (SPEC 4) shared by SynthHDD, segmentation and graphs.
+"""Canonical semantic label space (docs/DATA_MODEL.md) shared by SynthHDD, segmentation and graphs.
 
 Index = the uint8 value stored in segmentation label maps.  Stuff classes are
 the paper's eight (Ego-Stuff graph nodes); Thing classes are the detector's.

@@ -3,7 +3,7 @@
 RISK_SCORES_TABLE — one row per (window, tracklet present in the window, method).
 Candidates (``candidate``) are the tracklets matched to a detection at the window's
 last (label) frame; only they can be a method's pick (rank 1).
-SPEC 4 columns first, then documented extras:
+docs/DATA_MODEL.md columns first, then documented extras:
 
   session string, clip_id string, window_end_frame int64 (source frame),
   timestamp_ms int64, track_id int64, class string (labelspace.THING_CLASSES),

@@ -4,7 +4,7 @@ Inputs: `graphs`, `frames` and `labels` of the train and val clips.  The
 stage declares `splits=("train", "val")`, so it never reads a test clip and
 its fingerprint does not depend on them: test sessions are touched only by
 `score`/`evaluate` for the reported tables, and anything tuned is tuned on
-val (SPEC 8).  Within those clips it selects windows by the *window* split
+val (docs/METRICS.md).  Within those clips it selects windows by the *window* split
 column of the labels windows table: `train` windows are fitted, `val` windows
 are the validation set whose metrics go into the VALIDATION table.  A source
 without validation sessions (an HDD release with no splits/val.txt) still
@@ -71,7 +71,7 @@ class TrainParams:
     checkpoint_every: int = execution_knob(50)  # steps between resumable checkpoints
     amp: bool = True                           # mixed precision, cuda only
     train_split: str = LS.SPLIT_TRAIN          # window split fitted
-    val_split: str = LS.SPLIT_VAL              # window split validated (never a test split: SPEC 8)
+    val_split: str = LS.SPLIT_VAL              # window split validated (never a test split: docs/METRICS.md)
     val_batch_size: int = execution_knob(16, "batch")
     max_val_windows: int | None = None         # evenly spaced subset for a quick validation
     i3d_weights: str | None = content_path()   # local pytorch-i3d rgb_imagenet.pt (paper: ImageNet-inflated I3D)

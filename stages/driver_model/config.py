@@ -1,4 +1,4 @@
-"""`ModelConfig`: every hyper-parameter of the driver behavior model (SPEC 7).
+"""`ModelConfig`: every hyper-parameter of the driver behavior model (docs/MODEL.md).
 
 Two named configs run the same code:
 
@@ -8,7 +8,7 @@ Two named configs run the same code:
 * `tiny` — the same graph at width 0.25, 96 px input, temporal stride 2 before Mixed_3c
   and small hidden sizes, so it trains on the SynthHDD demo data on 2 CPU cores.
 
-Mixed_3c temporal stride (SPEC 7).  Standard I3D halves time in Conv3d_1a (20 frames ->
+Mixed_3c temporal stride (docs/MODEL.md).  Standard I3D halves time in Conv3d_1a (20 frames ->
 10 steps at Mixed_3c).  We default to `temporal_stride_before_mixed3c = 1`: Conv3d_1a keeps
 time, so Mixed_3c has one step per sampled frame and the Ego-Thing/Ego-Stuff graphs are
 built per frame exactly as the paper describes (K boxes of *that* frame, features of
@@ -81,7 +81,7 @@ class ModelConfig:
     input_size: int = 224              # px; batches hold 224 frames, smaller = resized
     frames: int = 20                   # T sampled frames per window (3 fps, ~6.7 s)
     temporal_stride_before_mixed3c: int = 1   # 1 = graphs per frame (see module note)
-    border: str = "ones"               # partial-conv mask padding (SPEC 7 default); see partial_conv.py
+    border: str = "ones"               # partial-conv mask padding (docs/MODEL.md default); see partial_conv.py
     bn_momentum: float = 0.01          # pytorch-i3d's; tiny (from scratch, few steps) uses 0.1
     # graphs
     top_k: int = 20                    # K Thing nodes; N = K + 1 with the ego in slot 0

@@ -1,4 +1,4 @@
-"""Node features and the Ego-Thing / Ego-Stuff graphs (paper §4.2, SPEC 7).
+"""Node features and the Ego-Thing / Ego-Stuff graphs (paper §4.2, docs/MODEL.md).
 
 Node features (per graph step t, i.e. per sampled frame at temporal stride 1):
 * Thing nodes and the ego: RoIAlign (torchvision.ops.roi_align, aligned=True, adaptive

@@ -1,4 +1,4 @@
-"""Intervention: remove a tracklet from a window (paper §5, SPEC 7) — ONE function for
+"""Intervention: remove a tracklet from a window (paper §5, docs/MODEL.md) — ONE function for
 training-time augmentation and for DROID scoring, so the two can never drift apart.
 
 Removing object k from a window (an object is a tracklet, or several once fragments

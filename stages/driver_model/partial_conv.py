@@ -1,4 +1,4 @@
-"""3D partial convolution (Liu et al. 2018) with a one-channel mask (SPEC 7).
+"""3D partial convolution (Liu et al. 2018) with a one-channel mask (docs/MODEL.md).
 
 For input X (B, C, T, H, W) and mask M (B, 1, T, H, W), 1 = keep:
 
@@ -21,7 +21,7 @@ formula and keeps an all-ones mask bit-compatible with `nn.Conv3d` (no `- b + b`
   stays a hole.  With "ones" the padding counts as valid, so such holes are eaten from
   the border inwards layer by layer: for 20 frames, by Mixed_3c the first and last ~6
   frames have no hole left in the mask (their hole features are still computed from
-  zeroed inputs, but they are no longer excluded).  "ones" stays the default (SPEC 7).
+  zeroed inputs, but they are no longer excluded).  "ones" stays the default (docs/MODEL.md).
 
 In both modes a window that sees no valid input outputs exactly 0, bias included.  The
 ratio is recomputed on every call (a 1-channel conv, cheap next to the C-channel one), so

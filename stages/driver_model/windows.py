@@ -2,7 +2,7 @@
 
 A window is T sampled frames ending at `end_idx` (sampled index within the
 clip); its labels are those of the windows table row (the last frame's
-label, SPEC 3).  Everything is read from the cached Zarr arrays through the
+label, docs/DATA_MODEL.md).  Everything is read from the cached Zarr arrays through the
 artifact readers, never from the video, so a training epoch costs one Zarr
 slice per array per window.
 

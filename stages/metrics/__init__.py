@@ -1,5 +1,5 @@
 """Metric functions (pure numpy; no torch, no IO).
 
 `response` holds the driver-response and intention metrics of paper section
-6.2 / SPEC 8.  Other modules of this package hold the other metric families.
+6.2 / docs/METRICS.md.  Other modules of this package hold the other metric families.
 """

@@ -1,4 +1,4 @@
-"""DROID risk-object metrics (paper §6.3, SPEC 8) and SynthHDD counterfactual agreement.
+"""DROID risk-object metrics (paper §6.3, docs/METRICS.md) and SynthHDD counterfactual agreement.
 
 Accuracy at an IoU threshold: a window's pick is correct when
 ``IoU(selected box, ground-truth box) > threshold`` — strictly greater, so an

@@ -1,4 +1,4 @@
-"""Frame-level risk-object metrics (RiskBench style, beyond the paper; SPEC 8).
+"""Frame-level risk-object metrics (RiskBench style, beyond the paper; docs/METRICS.md).
 
 Table 4 asks "is the one pick right on a Stop frame"; a deployed risk
 detector is also judged on how often it flags the wrong object and how often

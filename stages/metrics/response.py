@@ -1,4 +1,4 @@
-"""Driver response and intention metrics (paper section 6.2, SPEC 8).
+"""Driver response and intention metrics (paper section 6.2, docs/METRICS.md).
 
 Definitions chosen here, where the paper leaves room:
 
@@ -16,9 +16,9 @@ Definitions chosen here, where the paper leaves room:
   (R_n - R_{n-1}) * P_n; tied scores form one threshold.  Written here rather
   than imported so that the metric is ours to test against the reference.
 - **response mAP** = mean of AP(Go) and AP(Stop), each class scored by its own
-  probability column (per-frame mAP, SPEC 8).
+  probability column (per-frame mAP, docs/METRICS.md).
 - **intention mAP** = mean AP over the 12 intention classes, *background
-  included* by default (SPEC says "over the 12 classes");
+  included* by default (docs/METRICS.md: "over the 12 classes");
   `include_background=False` drops class 0.  A class absent from the ground
   truth has undefined AP: it is skipped and listed in `skipped`.
 

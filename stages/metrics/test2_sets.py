@@ -1,4 +1,4 @@
-"""Which frames the DROID benchmark evaluates: the Test2 sets (paper §3, Table 1; SPEC 8).
+"""Which frames the DROID benchmark evaluates: the Test2 sets (paper §3, Table 1; docs/METRICS.md).
 
 The paper's Test2 is 630 frames = 630 different risk objects, every one a Stop
 frame of one of the four Cause scenarios.  A dense set (every frame of every

@@ -17,7 +17,7 @@ tests/driver_model/test_frame_features.py), and ``intervention_scorer`` picks a 
 the score stage from what bench/bench_score.py and bench/bench_shared_windows.py measured
 on CPU.
 
-Candidates (SPEC 7) are the tracklets that are a valid node -- matched to a
+Candidates (docs/MODEL.md) are the tracklets that are a valid node -- matched to a
 detection -- at the window's last (label) frame; only they can be the pick.
 Every present tracklet is still removed (its Δ is reported), but the placebo
 rows (stages/scoring/placebo.py) are built for candidates only, so a window

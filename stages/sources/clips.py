@@ -1,4 +1,4 @@
-"""Cutting a session's sampled timeline into clips (SPEC 3).
+"""Cutting a session's sampled timeline into clips (docs/DATA_MODEL.md).
 
 Design note.  Clips are cut in *sampled* frames: a clip holds L =
 round(clip_seconds * sample_fps) sampled frames (120 s -> 360 at 3 fps) and

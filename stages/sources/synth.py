@@ -12,7 +12,7 @@ exercises the real reader.  Its clips also carry ``ground_truth_dir`` for the
 
 The params dataclass is built from SynthParams' own fields at import time, so
 a flag added to the generator is a catalog key here without an edit.  While
-``stages.synth`` has no SynthParams yet, a fallback with the SPEC's keys keeps
+``stages.synth`` has no SynthParams yet, a fallback with the documented synth keys (docs/CATALOG.md) keeps
 the catalog loadable and listing raises a clear error.
 """
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The two-stage optimisation of the driver model (paper section 6.1, SPEC 7).
+"""The two-stage optimisation of the driver model (paper section 6.1, docs/MODEL.md).
 
 Stage 1 fits the backbone on intention (cross-entropy on the intention logits
 that `DriverModel.forward_backbone_intention` computes from Mixed_5c; GCN and

@@ -1,4 +1,4 @@
-"""PartialConv3d against nn.Conv3d, a slow loop reference and the SPEC 7 vectors."""
+"""PartialConv3d against nn.Conv3d, a slow loop reference and the docs/MODEL.md vectors."""
 from __future__ import annotations
 
 import itertools
@@ -71,7 +71,7 @@ def test_zeros_border_known_ratios():
 
 
 def slow_reference(pc: PartialConv3d, x, mask):
-    """Loop over output voxels, applying the SPEC 7 formula literally."""
+    """Loop over output voxels, applying the docs/MODEL.md formula literally."""
     pt, ph, pw = pc.padding
     kt, kh, kw = pc.kernel_size
     st, sh, sw = pc.stride
