@@ -49,12 +49,11 @@ FRAME_LEVEL_TABLE — RiskBench-style per-frame per-object metrics over the scor
   false_alarm_rate.
 RISK_SCORES_ALL_TABLE — every clip's risk_scores concatenated (schemas/scores.py).
 
-Files: REPORT_FILE (self-contained HTML, figures embedded as PNG data URIs) and
-each figure as ``fig_<name>.png``.
+Tables and figures' data only: the `report` stage draws them (schemas/report.py).
 """
 from __future__ import annotations
 
-SCHEMA_VERSION = "2"
+SCHEMA_VERSION = "3"  # 3: the report and its figures moved to the `report` artifact
 
 RESPONSE_TABLE = "response_metrics"
 CONFUSION_TABLE = "confusion"
@@ -65,8 +64,9 @@ PLACEBO_TABLE = "placebo"
 AGREEMENT_TABLE = "counterfactual_agreement"
 FRAME_LEVEL_TABLE = "frame_level"
 RISK_SCORES_ALL_TABLE = "risk_scores_all"
-REPORT_FILE = "report.html"
-FIGURE_PREFIX = "fig_"
+# the metric tables, in the order a reader meets them (RISK_SCORES_ALL_TABLE is data, not a metric)
+METRIC_TABLES = (RESPONSE_TABLE, CONFUSION_TABLE, DROID_TABLE, DROID_CURVE_TABLE, PAIRED_TABLE, PLACEBO_TABLE,
+                 AGREEMENT_TABLE, FRAME_LEVEL_TABLE)
 
 SPLIT_VAL = "val"
 SPLIT_TEST = "test"

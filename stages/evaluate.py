@@ -1,9 +1,9 @@
 """`evaluate` stage (fan-in over the val and test clips): the paper's tables, with intervals and controls.
 
 Reads every val/test clip's `score` artifact (risk_scores + predictions +
-score_info), its `labels` (windows, counterfactual ground truth) and its
-`frames` (only the few frames shown in the report).  Writes the tables of
-schemas/evaluation.py, the figures and the report.  Every table is computed
+score_info) and its `labels` (windows, counterfactual ground truth).  Writes the
+tables of schemas/evaluation.py, no presentation: the `report` stage
+(stages/report/stage.py) draws them.  Every table is computed
 for the val sessions (tuning) and the test sessions (reporting) separately.
 
 The protocol, where the paper leaves room:
@@ -40,10 +40,10 @@ import pyarrow as pa
 
 from pipeline.stage import Stage, StageContext
 from schemas import evaluation as EV
-from schemas import frames as FR
 from schemas import labels as LB
 from schemas import scores as SC
 from schemas.hdd_layout import TEST2_CAUSES
+from stages.evaluation_inputs import load_label_tables, load_score_tables
 from stages.metrics import bootstrap as BS
 from stages.metrics import frame_level as FL
 from stages.metrics import response as RM
@@ -64,7 +64,6 @@ I50, I75 = IOU_THRESHOLDS.index(0.5), IOU_THRESHOLDS.index(0.75)
 
 @dataclass(frozen=True)
 class EvaluateParams:
-    samples: int = 6                # sample windows shown in the report (Fig. 7 / Fig. 8)
     match_iou: float = 0.5          # tracklet <-> ground-truth instance match threshold (counterfactual)
     bootstrap: int = BS.DEFAULT_REPLICATES  # replicates per interval
     response_bootstrap: int = 200   # Table 2 intervals (each replicate recomputes every metric)
@@ -484,53 +483,6 @@ def frame_level_table(risk: pd.DataFrame, windows: pd.DataFrame, sampling, varia
     return pd.DataFrame(rows, columns=list(EV.FRAME_LEVEL_COLUMNS))
 
 
-# ---------------------------------------------------------------- loading ----
-
-def _concat(frames: list[pd.DataFrame], columns) -> pd.DataFrame:
-    frames = [f for f in frames if f is not None and len(f)]
-    return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(columns=list(columns))
-
-
-def load_score_tables(score_readers) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """(risk_scores, predictions) of every clip, concatenated."""
-    risk, preds = [], []
-    for clip_id in sorted(score_readers):
-        reader = score_readers[clip_id]
-        risk.append(reader.table(SC.RISK_SCORES_TABLE).to_pandas())
-        preds.append(reader.table(SC.PREDICTIONS_TABLE).to_pandas())
-    return _concat(risk, SC.RISK_SCORES_COLUMNS), _concat(preds, SC.PREDICTIONS_COLUMNS)
-
-
-def load_label_tables(label_readers, clip_ids) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """(windows, counterfactual) of the given clips; counterfactual gains a clip_id column."""
-    windows, cf = [], []
-    for clip_id in sorted(clip_ids):
-        reader = label_readers.get(clip_id)
-        if reader is None:
-            continue
-        if reader.exists(LB.WINDOWS_TABLE):
-            windows.append(reader.table(LB.WINDOWS_TABLE).to_pandas())
-        if reader.exists(LB.COUNTERFACTUAL_TABLE):
-            table = reader.table(LB.COUNTERFACTUAL_TABLE).to_pandas()
-            table[LB.COL_CLIP_ID] = clip_id
-            cf.append(table)
-    return _concat(windows, (LB.COL_CLIP_ID, LB.COL_WINDOW_END_FRAME)), (pd.concat(cf, ignore_index=True)
-                                                                         if cf else None)
-
-
-def frame_getter(frames_readers):
-    """(clip_id, sampled_idx) -> (perception-size RGB, source px -> image px scale)."""
-    def get(clip_id: str, idx: int):
-        reader = frames_readers.get(clip_id) if frames_readers else None
-        if reader is None:
-            return None
-        attrs = reader.attrs()
-        image = np.asarray(reader.array(FR.RGB_PERCEPTION)[idx])
-        sw, sh = attrs[FR.ATTR_SOURCE_SIZE]
-        return image, np.array([image.shape[1] / sw, image.shape[0] / sh])
-    return get
-
-
 def compute_tables(risk, predictions, windows, counterfactual, variant, params: EvaluateParams | None = None,
                    sampling: dict | None = None) -> dict[str, pd.DataFrame]:
     """Every table of schemas/evaluation.py from the concatenated score and label tables."""
@@ -551,8 +503,6 @@ def compute_tables(risk, predictions, windows, counterfactual, variant, params: 
 
 
 def run(ctx: StageContext) -> dict:
-    from stages.report.html import build_report  # matplotlib: only where the task runs
-
     params: EvaluateParams = ctx.params
     scores = ctx.inputs["score"]
     if not scores:
@@ -569,11 +519,6 @@ def run(ctx: StageContext) -> dict:
     schema = SC.risk_scores_schema(fingerprint)
     ctx.out.write_table(EV.RISK_SCORES_ALL_TABLE, pa.Table.from_pandas(risk, schema=schema, preserve_index=False)
                         if len(risk) else schema.empty_table())
-    report = build_report(tables, risk, predictions, windows, frame_getter(ctx.inputs.get("frames")),
-                          params.samples, title=f"DROID report — {variant}")
-    ctx.out.write_bytes(EV.REPORT_FILE, report.html.encode())
-    for name, png in report.figures.items():
-        ctx.out.write_bytes(f"{EV.FIGURE_PREFIX}{name}.png", png)
     droid = tables[EV.DROID_TABLE]
     main = droid[(droid[EV.COL_SPLIT] == EV.SPLIT_TEST) & (droid[EV.COL_SET] == EV.SET_DEFAULT)
                  & (droid[EV.COL_SUBSET] == EV.SUBSET_ALL) & (droid[EV.COL_SCENARIO] == EV.SCENARIO_ALL)]
@@ -586,12 +531,12 @@ def run(ctx: StageContext) -> dict:
 STAGE = Stage(
     name="evaluate",
     run=run,
-    version="2",
-    inputs=("score", "labels", "frames"),
+    version="3",
+    inputs=("score", "labels"),
     params=EvaluateParams,
     fan_in=True,
     splits=("val", "test"),
     schema_version=EV.SCHEMA_VERSION,
     description="Test1 response + ego-kinematics rows, Test2 sets with intervals, ceilings, placebo, "
-                "counterfactual agreement, frame-level metrics, HTML report",
+                "counterfactual agreement, frame-level metrics (tables only; the `report` stage draws them)",
 )

@@ -11,6 +11,7 @@ import pandas as pd
 from pipeline.api import Project
 from pipeline.errors import ArtifactMissingError, PipelineError
 from schemas import evaluation as EV
+from schemas import report as RP
 from schemas import scores as SC
 from stages.report import paper_tables as PT
 
@@ -70,7 +71,12 @@ def summary_text(project: Project, split: str = EV.SPLIT_TEST) -> str:
                 out += [caption, df.to_string(index=False, na_rep=PT.DASH), ""]
     artifact = store.full_url(store.artifact_dir("evaluate", evaluation.clip_id, evaluation.fingerprint))
     score = project.readers("score")
-    out += [f"HTML report:        {artifact}/{EV.REPORT_FILE}",
+    try:
+        drawn = project.reader("report")
+        report = f"{store.full_url(store.artifact_dir('report', drawn.clip_id, drawn.fingerprint))}/{RP.REPORT_FILE}"
+    except ArtifactMissingError:
+        report = "not drawn yet: `pipeline run --until report`, or `pipeline report --out DIR`"
+    out += [f"HTML report:        {report}",
             f"risk_scores (all):  {artifact}/{EV.RISK_SCORES_ALL_TABLE}.parquet",
             f"risk_scores (per clip, {len(score)} clips): "
             f"{store.full_url(store.path('score'))}/<clip_id>/<fingerprint>/{SC.RISK_SCORES_TABLE}.parquet"]

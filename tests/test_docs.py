@@ -39,3 +39,12 @@ def test_every_relative_link_of_the_markdown_resolves():
             if not (path.parent / target).exists():
                 broken.append(f"{path.relative_to(REPO)} -> {target}")
     assert broken == []
+
+
+def test_the_catalog_reference_is_current():
+    import stages.project as P
+    from pipeline.catalog import catalog_reference
+
+    text = (REPO / "docs" / "CATALOG.md").read_text(encoding="utf-8")
+    assert text == catalog_reference(P.stages(), P.sources()) + "\n", \
+        "docs/CATALOG.md is stale: run `pipeline params --markdown > docs/CATALOG.md`"

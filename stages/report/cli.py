@@ -1,9 +1,9 @@
 """`pipeline report` and `pipeline ablate`: thin click commands over two library functions.
 
-- ``regenerate_report(project, out_dir)`` rebuilds the HTML report (and its
-  PNGs) from the current `evaluate`, `score`, `labels` and `frames` artifacts —
-  no model run; use it after editing the report code or to put the report
-  somewhere else.
+- ``regenerate_report(project, out_dir)`` draws the HTML report (and its PNGs)
+  into a directory of the user's choice from the current `evaluate`, `score`,
+  `labels` and `frames` artifacts, as the `report` stage does into the store
+  (stages/report/stage.py) -- no model run.
 - ``run_ablations(raw_catalog, base_dir, names, ...)`` (stages/report/ablations.py)
   trains, scores and evaluates each of the paper's variants and writes Tables 2-5.
 """
@@ -14,6 +14,7 @@ import os
 import click
 
 from schemas import evaluation as EV
+from schemas import report as RP
 from stages.report.ablations import ABLATIONS, TEXT_FILE, merge_train_params, run_ablations
 
 __all__ = ["ABLATIONS", "COMMANDS", "merge_train_params", "regenerate_report", "run_ablations"]
@@ -21,25 +22,16 @@ __all__ = ["ABLATIONS", "COMMANDS", "merge_train_params", "regenerate_report", "
 
 def regenerate_report(project, out_dir: str, samples: int = 6) -> str:
     """Write report.html and fig_*.png under ``out_dir`` from current artifacts; returns the HTML path."""
-    from stages.evaluate import frame_getter, load_label_tables, load_score_tables
-    from stages.report.html import build_report
+    from stages.report.stage import render
 
-    evaluation = project.reader("evaluate")
-    tables = {name: evaluation.table(name).to_pandas() for name in
-              (EV.RESPONSE_TABLE, EV.CONFUSION_TABLE, EV.DROID_TABLE, EV.DROID_CURVE_TABLE, EV.PAIRED_TABLE,
-               EV.PLACEBO_TABLE, EV.AGREEMENT_TABLE, EV.FRAME_LEVEL_TABLE) if evaluation.exists(name)}
-    scores = project.readers("score")
-    risk, predictions = load_score_tables(scores)
-    windows, _ = load_label_tables(project.readers("labels"), scores.keys())
-    variant = ", ".join(sorted(set(tables[EV.RESPONSE_TABLE][EV.COL_VARIANT]))) or "?"
-    report = build_report(tables, risk, predictions, windows, frame_getter(project.readers("frames")), samples,
-                          title=f"DROID report — {variant}")
+    report = render(project.reader("evaluate"), project.readers("score"), project.readers("labels"),
+                    project.readers("frames"), samples)
     os.makedirs(out_dir, exist_ok=True)
-    path = os.path.join(out_dir, EV.REPORT_FILE)
+    path = os.path.join(out_dir, RP.REPORT_FILE)
     with open(path, "w", encoding="utf-8") as f:
         f.write(report.html)
     for name, png in report.figures.items():
-        with open(os.path.join(out_dir, f"{EV.FIGURE_PREFIX}{name}.png"), "wb") as f:
+        with open(os.path.join(out_dir, f"{RP.FIGURE_PREFIX}{name}.png"), "wb") as f:
             f.write(png)
     return path
 

@@ -1,7 +1,7 @@
 """Report figures as PNG bytes (matplotlib, Agg backend — no display needed).
 
 Each function takes plain arrays / DataFrames and returns PNG bytes, so the
-evaluate stage and `pipeline report` render the same figures from the same
+report stage and `pipeline report` render the same figures from the same
 tables.  Colours follow the paper: ground truth red, Causation green,
 Correlation blue (Fig. 7); in the risk-score figure (Fig. 8) each object has
 its own colour, shared by its box and its bar, and the no-intervention Go

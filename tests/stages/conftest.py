@@ -1,7 +1,7 @@
 """The one SynthHDD end-to-end run that the train, score and evaluate tests share.
 
 synth -> frames .. graphs (sim perception backends) -> labels -> train (the `mobile`
-config on a shorter schedule than its preset) -> score -> evaluate, through
+config on a shorter schedule than its preset) -> score -> evaluate -> report, through
 `Project.from_dict(...).run(scheduler="sync")`, then train -> score -> evaluate again for the
 second training seed on the same perception.  Built once per test session (about 13 minutes
 on a quiet 2-core machine), so the expensive part of CI is paid once.
@@ -62,7 +62,7 @@ def e2e_catalog(root: Path) -> dict:
             "unproject": {"params": {"position": "center"}}, "graphs": {},
             "train": {"device": "cpu", "params": dict(E2E_TRAIN)},
             "score": {"params": dict(E2E_FIRST_SEED_SCORE)},
-            "evaluate": {"params": {"samples": 3}},
+            "evaluate": {}, "report": {"params": {"samples": 3}},
         },
     }
 
@@ -91,7 +91,7 @@ def synth_e2e(tmp_path_factory) -> E2ERun:
         raw = e2e_catalog(root)
         (root / "catalog.yaml").write_text(yaml.safe_dump(raw))
         project = Project.from_dict(raw, base_dir=str(root))
-        report = project.run(until="evaluate", scheduler="sync")
+        report = project.run(until="report", scheduler="sync")
         assert report.ok, report.failures
     finally:
         torch.set_num_threads(threads)

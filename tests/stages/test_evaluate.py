@@ -7,6 +7,7 @@ import pytest
 
 from schemas import evaluation as EV
 from schemas import labels as LB
+from schemas import report as RP
 from schemas import scores as SC
 from schemas.hdd_layout import TEST2_CAUSES
 from stages.evaluate import (
@@ -284,14 +285,17 @@ def test_e2e_report_has_every_table_and_figure(synth_e2e):
     from stages.report import html as H
 
     project = synth_e2e.project
-    evaluation = project.reader("evaluate")
-    doc = evaluation.open(EV.REPORT_FILE).read().decode()
+    drawn = project.reader("report")
+    doc = drawn.open(RP.REPORT_FILE).read().decode()
     for name in H.REPORT_TABLES:
         assert f'id="table-{name}"' in doc
     for name in (H.FIG_ACCURACY_CURVES, H.FIG_RESPONSE_PR, H.FIG_CONFUSION_RESPONSE, H.FIG_CONFUSION_INTENTION,
                  f"{H.FIG_RISK_PREFIX}0", f"{H.FIG_PICKS_PREFIX}0"):
         assert f'id="fig-{name}"' in doc
-        assert evaluation.exists(f"{EV.FIGURE_PREFIX}{name}.png")
+        assert drawn.exists(f"{RP.FIGURE_PREFIX}{name}.png")
+    # evaluate computes, it draws nothing
+    evaluation = project.reader("evaluate")
+    assert not [f for f in evaluation.manifest["files"] if f.endswith((".png", ".html"))]
 
 
 @pytest.mark.slow
@@ -328,9 +332,10 @@ def test_e2e_report_command_regenerates_and_rerun_does_nothing(synth_e2e, tmp_pa
     out = tmp_path / "report"
     result = CliRunner().invoke(report_command, ["--catalog", str(root / "catalog.yaml"), "--out", str(out)])
     assert result.exit_code == 0, result.output
-    doc = (out / EV.REPORT_FILE).read_text()
+    doc = (out / RP.REPORT_FILE).read_text()
     assert 'id="table-droid_metrics"' in doc and (out / "fig_accuracy_vs_iou.png").exists()
-    again = project.run(until="evaluate", scheduler="sync")
+    assert doc == project.reader("report").open(RP.REPORT_FILE).read().decode()  # the stage's page
+    again = project.run(until="report", scheduler="sync")
     assert again.ok and not again.executed
 
 

@@ -1,0 +1,66 @@
+"""`report` stage (fan-in over the val and test clips): the HTML report a person reads.
+
+Draws the `evaluate` tables, the `score` tables of every val/test clip and a few
+frames of the sample windows into one self-contained page and its PNG figures
+(schemas/report.py), with stages/report/html.py.  All presentation lives here and
+in stages/report/; `evaluate` only computes.  `pipeline report --out DIR` draws the
+same page from the current artifacts into a directory of the user's choice.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping
+
+import pandas as pd
+
+from pipeline.stage import Stage, StageContext
+from schemas import evaluation as EV
+from schemas import report as RP
+from stages.evaluation_inputs import frame_getter, load_label_tables, load_score_tables
+
+
+@dataclass(frozen=True)
+class ReportParams:
+    samples: int = 6                # sample windows shown (Fig. 7 / Fig. 8)
+
+    def __post_init__(self):
+        if self.samples < 0:
+            raise ValueError(f"report: samples must be >= 0, got {self.samples}")
+
+
+def render(evaluation, scores: Mapping, labels: Mapping, frames: Mapping | None, samples: int):
+    """The report (stages/report/html.py `Report`: html, figures) from the readers of one run."""
+    from stages.report.html import build_report  # matplotlib: only where a report is drawn
+
+    tables = {name: evaluation.table(name).to_pandas() for name in EV.METRIC_TABLES if evaluation.exists(name)}
+    risk, predictions = load_score_tables(scores)
+    windows, _ = load_label_tables(labels, scores.keys())
+    response = tables.get(EV.RESPONSE_TABLE, pd.DataFrame())
+    variant = ", ".join(sorted(set(response[EV.COL_VARIANT]))) if EV.COL_VARIANT in response else ""
+    return build_report(tables, risk, predictions, windows, frame_getter(frames), samples,
+                        title=f"DROID report — {variant or '?'}")
+
+
+def run(ctx: StageContext) -> dict:
+    scores = ctx.inputs["score"]
+    if not scores:
+        raise ValueError("report: no score artifact among the val/test clips (is any clip in those splits?)")
+    report = render(ctx.inputs["evaluate"], scores, ctx.inputs.get("labels", {}), ctx.inputs.get("frames"),
+                    ctx.params.samples)
+    ctx.out.write_bytes(RP.REPORT_FILE, report.html.encode())
+    for name, png in report.figures.items():
+        ctx.out.write_bytes(f"{RP.FIGURE_PREFIX}{name}.png", png)
+    return {"figures": len(report.figures), "html_bytes": len(report.html)}
+
+
+STAGE = Stage(
+    name="report",
+    run=run,
+    version="1",
+    inputs=("evaluate", "score", "labels", "frames"),
+    params=ReportParams,
+    fan_in=True,
+    splits=("val", "test"),
+    schema_version=RP.SCHEMA_VERSION,
+    description="the HTML report and its figures, drawn from the evaluate and score tables",
+)
