@@ -33,6 +33,9 @@ def regenerate_report(project, out_dir: str, samples: int = 6) -> str:
     for name, png in report.figures.items():
         with open(os.path.join(out_dir, f"{RP.FIGURE_PREFIX}{name}.png"), "wb") as f:
             f.write(png)
+    for name, page in report.pages.items():
+        with open(os.path.join(out_dir, name), "w", encoding="utf-8") as f:
+            f.write(page)
     return path
 
 

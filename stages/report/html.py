@@ -14,7 +14,8 @@ Layout (test sessions; the val sessions' numbers are in the Parquet tables):
    subset, test2_mid and test2_dense; paired differences; the placebo control;
    accuracy vs IoU.
 3. Counterfactual agreement (SynthHDD only) and frame-level metrics.
-4. Sample windows — Fig. 8 (risk-score bars, no-intervention Go line) and
+4. Sessions — a linked page per session (stages/report/sessions.py).
+5. Sample windows — Fig. 8 (risk-score bars, no-intervention Go line) and
    Fig. 7 (Causation vs Correlation picks vs ground truth).
 
 Sample windows: up to ``samples`` Test2 windows that have scored tracklets,
@@ -36,6 +37,7 @@ from schemas import labels as LB
 from schemas import scores as SC
 from schemas.hdd_layout import INTENTION_CLASSES, RESPONSE_CLASSES
 from stages.report import paper_tables as PT
+from stages.report.sessions import session_pages, sessions_index_html
 
 REPORT_TABLES = (EV.RESPONSE_TABLE, EV.DROID_TABLE, EV.PAIRED_TABLE, EV.PLACEBO_TABLE, EV.AGREEMENT_TABLE,
                  EV.FRAME_LEVEL_TABLE)
@@ -54,6 +56,7 @@ FrameGetter = Callable[[str, int], "tuple[np.ndarray, np.ndarray] | None"]
 class Report:
     html: str
     figures: dict[str, bytes] = field(default_factory=dict)  # name -> PNG
+    pages: dict[str, str] = field(default_factory=dict)      # file name -> html: a page per session
 
 
 def _fmt(value) -> str:
@@ -246,6 +249,9 @@ def build_report(tables: dict[str, pd.DataFrame], risk: pd.DataFrame, prediction
                              "Frame-level (RiskBench style): per-object precision/recall/F1 inside Stop frames, "
                              "false-alarm rate on Go frames"))
 
+    parts.append("<h2>Sessions</h2>")
+    parts.append(sessions_index_html(risk))
+
     parts.append("<h2>Sample windows</h2>")
     samples_html = _sample_sections(risk, windows, frame_getter, samples, figs)
     parts.extend(samples_html or ["<p><em>no scored Test2 window</em></p>"])
@@ -255,4 +261,4 @@ def build_report(tables: dict[str, pd.DataFrame], risk: pd.DataFrame, prediction
              "figure{display:inline-block;margin:6px}img{max-width:100%}")
     doc = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
            f"<style>{style}</style></head><body>{''.join(parts)}</body></html>")
-    return Report(html=doc, figures=figs)
+    return Report(html=doc, figures=figs, pages=session_pages(risk, windows, title))

@@ -50,7 +50,9 @@ def run(ctx: StageContext) -> dict:
     ctx.out.write_bytes(RP.REPORT_FILE, report.html.encode())
     for name, png in report.figures.items():
         ctx.out.write_bytes(f"{RP.FIGURE_PREFIX}{name}.png", png)
-    return {"figures": len(report.figures), "html_bytes": len(report.html)}
+    for name, page in report.pages.items():
+        ctx.out.write_bytes(name, page.encode())
+    return {"figures": len(report.figures), "session_pages": len(report.pages), "html_bytes": len(report.html)}
 
 
 STAGE = Stage(

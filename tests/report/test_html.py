@@ -81,3 +81,61 @@ def test_sample_windows_are_evenly_spaced_and_deterministic():
     assert picks == [("c1", 0), ("c1", 400), ("c1", 900)]  # linspace 0, 4.5, 9 rounds half to even
     assert H.sample_windows(risk, 3) == picks
     assert LB.COL_CLIP_ID == SC.COL_CLIP_ID
+
+
+def html_table(doc: str, table_id: str) -> pd.DataFrame:
+    """The table with that id, read back with the standard library's HTML parser (cells as text)."""
+    from html.parser import HTMLParser
+
+    class Cells(HTMLParser):
+        def __init__(self):
+            super().__init__()
+            self.inside, self.rows, self.cell = False, [], None
+
+        def handle_starttag(self, tag, attrs):
+            if tag == "table" and dict(attrs).get("id") == table_id:
+                self.inside = True
+            elif self.inside and tag == "tr":
+                self.rows.append([])
+            elif self.inside and tag in ("td", "th"):
+                self.cell = ""
+
+        def handle_endtag(self, tag):
+            if tag == "table":
+                self.inside = False
+            elif self.inside and tag in ("td", "th"):
+                self.rows[-1].append(self.cell)
+                self.cell = None
+
+        def handle_data(self, data):
+            if self.cell is not None:
+                self.cell += data
+
+    parser = Cells()
+    parser.feed(doc)
+    assert parser.rows, f"no table {table_id!r}"
+    return pd.DataFrame(parser.rows[1:], columns=parser.rows[0])
+
+
+def test_a_page_per_session_lists_its_windows_and_each_methods_pick():
+    from stages.report import sessions as S
+
+    risk, preds, windows = _inputs()
+    other = risk.copy()
+    other[SC.COL_SESSION], other[SC.COL_CLIP_ID] = "s/2", "c2"
+    risk = pd.concat([risk, other], ignore_index=True)
+    report = H.build_report(compute_tables(risk, preds, windows, None, "droid"), risk, preds, windows, None)
+    assert sorted(report.pages) == sorted([S.page_name(s) for s in risk[SC.COL_SESSION].unique()])
+    assert S.page_name("s/2") == "session_s_2.html"
+    for name in report.pages:
+        assert f"href='{name}'" in report.html
+    page = report.pages[S.page_name(risk[SC.COL_SESSION].iloc[0])]
+    table = html_table(page, S.WINDOWS_TABLE_ID)
+    table[SC.COL_WINDOW_END_FRAME] = table[SC.COL_WINDOW_END_FRAME].astype(int)
+    assert table[SC.COL_WINDOW_END_FRAME].tolist() == [200, 300]
+    # risk_rows: causation = go_removed, correlation = attention; track 1 / 2 have the largest
+    # of each at frame 200, track 1 / 2 at frame 300 (tests/stages/evalrows.py)
+    assert table[SC.METHOD_CAUSATION].str.split().str[0].tolist() == ["1", "1"]
+    assert table[SC.METHOD_CORRELATION].str.split().str[0].tolist() == ["3", "2"]
+    assert table[LB.COL_CAUSE].tolist() == ["crossing pedestrian", "congestion"]
+    assert "c2" not in page

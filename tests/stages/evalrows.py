@@ -43,7 +43,7 @@ def risk_rows(clip, end_frame, tracks, go_removed, attention, go_baseline=0.2, c
         rank = {k: r + 1 for r, k in enumerate(order)}
         for k, tid in enumerate(tids):
             rows.append({SC.COL_SESSION: "s", SC.COL_CLIP_ID: clip, SC.COL_WINDOW_END_FRAME: end_frame,
-                         SC.COL_TRACK_ID: tid, **dict(zip(SC.BOX, tracks[tid])), SC.COL_GO_BASELINE: go_baseline,
+                         SC.COL_TIMESTAMP_MS: end_frame * 33, SC.COL_TRACK_ID: tid, SC.COL_CLASS: "car", **dict(zip(SC.BOX, tracks[tid])), SC.COL_GO_BASELINE: go_baseline,
                          SC.COL_GO_REMOVED: go_removed[k], SC.COL_RISK_SCORE: float(value[k]),
                          SC.COL_DELTA: go_removed[k] - go_baseline, SC.COL_RANK: rank[k], SC.COL_METHOD: method,
                          SC.COL_TEST2: True, SC.COL_WINDOW_END_IDX: end_frame // 10, SC.COL_SPLIT: split,
