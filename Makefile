@@ -5,7 +5,10 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 CATALOG ?= data_catalog.yaml
 
-.PHONY: demo test bench clean-cache
+.PHONY: demo test bench clean-cache browser
+
+# the report's browser test (tests/stages/test_report_browser.py) drives Debian's headless Chromium
+BROWSER ?= chromium-headless-shell
 
 $(VENV)/.base: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -24,7 +27,14 @@ demo: $(VENV)/.base
 	$(VENV)/bin/pipeline run --catalog $(CATALOG)
 	$(VENV)/bin/pipeline summary --catalog $(CATALOG)
 
-test: $(VENV)/.test
+browser:
+	@command -v $(BROWSER) >/dev/null 2>&1 || { \
+	  echo "installing $(BROWSER) (Debian) for the report's browser test"; \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  { $$SUDO apt-get update -qq && $$SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(BROWSER) >/dev/null; } \
+	  || echo "warning: could not install $(BROWSER): the browser test will fail (apt-get install $(BROWSER))"; }
+
+test: $(VENV)/.test browser
 	$(PY) -m pytest -q
 
 bench: $(VENV)/.test
