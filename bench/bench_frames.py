@@ -97,13 +97,13 @@ def list_clip(path: str, work: str):
 
 
 def frames_stage(path: str, work: str) -> tuple[int, float, dict]:
-    import stages.frames as FR
+    import stages.frames as frames_module
     from pipeline.executor import run_stage_once
 
     clip = list_clip(path, work)
     out = tempfile.mkdtemp(dir=work)
     t = time.perf_counter()
-    summary, _ = run_stage_once(FR.STAGE, clip, FR.FramesParams(), out)
+    summary, _ = run_stage_once(frames_module.STAGE, clip, frames_module.FramesParams(), out)
     dt = time.perf_counter() - t
     return int(clip.meta["n_frames"]), dt, summary
 

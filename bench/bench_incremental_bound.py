@@ -47,7 +47,7 @@ import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 
 from pipeline.api import Project  # noqa: E402
-from schemas import labels as LS  # noqa: E402
+from schemas import labels as LB  # noqa: E402
 from stages.driver_model.config import ModelConfig  # noqa: E402
 from stages.driver_model.intervention import remove_tracklet  # noqa: E402
 from stages.driver_model.model import build_model  # noqa: E402
@@ -67,10 +67,10 @@ def dirty_windows(project: Project, set_name: str, max_windows: int):
     """(window id, dirty (1, T, 224, 224) float) for every candidate of the first test Test2 windows."""
     labels, frames, graphs = project.readers("labels"), project.readers("frames"), project.readers("graphs")
     windows, _ = load_label_tables(labels, labels.keys())
-    rows = windows[(windows[LS.TEST2_SETS[set_name]]) & (windows[LS.COL_SPLIT] == LS.SPLIT_TEST1)]
-    rows = rows.sort_values([LS.COL_CLIP_ID, LS.COL_WINDOW_END_IDX]).head(max_windows)
+    rows = windows[(windows[LB.TEST2_SETS[set_name]]) & (windows[LB.COL_SPLIT] == LB.SPLIT_TEST1)]
+    rows = rows.sort_values([LB.COL_CLIP_ID, LB.COL_WINDOW_END_IDX]).head(max_windows)
     for _, r in rows.iterrows():
-        cid, end = r[LS.COL_CLIP_ID], int(r[LS.COL_WINDOW_END_IDX])
+        cid, end = r[LB.COL_CLIP_ID], int(r[LB.COL_WINDOW_END_IDX])
         window = load_window(frames[cid], graphs[cid], end)
         last = window.node_valid[0, -1] & (window.node_object[0, -1] >= 0)
         for k in torch.unique(window.node_object[0, -1][last]).tolist():
@@ -191,7 +191,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--catalog", default="data_catalog.yaml")
     ap.add_argument("--configs", nargs="+", default=["tiny", "mobile", "paper"])
-    ap.add_argument("--set", default="test2", choices=sorted(LS.TEST2_SETS))
+    ap.add_argument("--set", default="test2", choices=sorted(LB.TEST2_SETS))
     ap.add_argument("--max-windows", type=int, default=20)
     ap.add_argument("--per-layer", action="store_true", help="also print each layer's dirty share")
     args = ap.parse_args()

@@ -36,7 +36,7 @@ import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 
 from pipeline.api import Project  # noqa: E402
-from schemas import labels as LS  # noqa: E402
+from schemas import labels as LB  # noqa: E402
 from stages.driver_model.i3d import I3DBackbone  # noqa: E402
 from stages.driver_model.intervention import remove_tracklet  # noqa: E402
 from stages.driver_model.mobilenet import MobileNetV2Backbone, block_strides  # noqa: E402
@@ -52,9 +52,9 @@ def candidate_windows(project: Project, split: str, limit: int):
     """[(window B=1, [candidate object ids])] of `split`'s test2_dense windows, evenly subsampled."""
     refs = []
     for clip in project.clips():
-        labels = project.reader("labels", clip.clip_id).table(LS.WINDOWS_TABLE).to_pandas()
-        rows = labels[(labels[LS.COL_SPLIT] == split) & labels[LS.COL_TEST2_DENSE]]
-        refs += [(clip.clip_id, int(e)) for e in rows[LS.COL_WINDOW_END_IDX]]
+        labels = project.reader("labels", clip.clip_id).table(LB.WINDOWS_TABLE).to_pandas()
+        rows = labels[(labels[LB.COL_SPLIT] == split) & labels[LB.COL_TEST2_DENSE]]
+        refs += [(clip.clip_id, int(e)) for e in rows[LB.COL_WINDOW_END_IDX]]
     if limit and len(refs) > limit:
         refs = [refs[i] for i in np.linspace(0, len(refs) - 1, limit).round().astype(int)]
     out = []
@@ -181,7 +181,7 @@ def _shares(window, object_id: int, m3: torch.Tensor, size: int, stride: int, sp
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--catalog", default="data_catalog.yaml")
-    ap.add_argument("--split", default=LS.SPLIT_VAL, help="the sessions measured (validation: defaults are picked here)")
+    ap.add_argument("--split", default=LB.SPLIT_VAL, help="the sessions measured (validation: defaults are picked here)")
     ap.add_argument("--windows", type=int, default=40, help="test2_dense windows, evenly spaced (0 = all)")
     ap.add_argument("--backbone", default="i3d", choices=("i3d", "mobilenet_v2"))
     args = ap.parse_args()

@@ -31,7 +31,7 @@ import pandas as pd  # noqa: E402
 
 from pipeline.api import Project  # noqa: E402
 from schemas import evaluation as EV  # noqa: E402
-from schemas import labels as LS  # noqa: E402
+from schemas import labels as LB  # noqa: E402
 from schemas import scores as SC  # noqa: E402
 from stages.evaluate import load_label_tables  # noqa: E402
 from stages.report.ablations import merge_train_params  # noqa: E402
@@ -40,8 +40,8 @@ from stages.report.ablations import merge_train_params  # noqa: E402
 def held_out_stop_share(project: Project, split: str) -> float:
     labels = project.readers("labels")
     windows, _ = load_label_tables(labels, labels.keys())
-    responses = windows.loc[(windows[LS.COL_SPLIT] == split) & (windows[LS.COL_RESPONSE] >= 0), LS.COL_RESPONSE]
-    return float(np.mean(responses == LS.RESPONSE_STOP)) if len(responses) else float("nan")
+    responses = windows.loc[(windows[LB.COL_SPLIT] == split) & (windows[LB.COL_RESPONSE] >= 0), LB.COL_RESPONSE]
+    return float(np.mean(responses == LB.RESPONSE_STOP)) if len(responses) else float("nan")
 
 
 def seed_row(project: Project, seed: int, wall_s: float, test2_set: str = EV.SET_DEFAULT) -> dict:
@@ -59,7 +59,7 @@ def seed_row(project: Project, seed: int, wall_s: float, test2_set: str = EV.SET
                     & (paired[EV.COL_METHOD] == SC.METHOD_CAUSATION)].set_index(EV.COL_BASELINE)
     placebo = evaluation.table(EV.PLACEBO_TABLE).to_pandas()
     placebo = placebo[(placebo[EV.COL_SPLIT] == EV.SPLIT_TEST) & (placebo[EV.COL_SET] == test2_set)]
-    stop = held_out_stop_share(project, LS.SPLIT_TEST1)
+    stop = held_out_stop_share(project, LB.SPLIT_TEST1)
     model = by_method.loc[EV.RESPONSE_METHOD_MODEL]
     row = {
         "seed": seed, "wall_s": round(wall_s, 1), "test2_set": test2_set,

@@ -28,7 +28,7 @@ cv2.setNumThreads(1)
 
 def bench_render(n: int = 200) -> dict:
     from stages.synth import SynthParams, session_infos
-    from stages.synth import scenarios as SC
+    from stages.synth import scenarios as SCN
     from stages.synth import world as W
     from stages.synth.camera import intrinsics
     from stages.synth.render import Photometric
@@ -37,7 +37,7 @@ def bench_render(n: int = 200) -> dict:
 
     p = SynthParams(sessions=1, size=(640, 360), fps=10.0, duration=40.0)
     info = session_infos(p)[0]
-    plan = SC.build_session(seed=info.seed, session_index=0, duration=41.0, world_seed=info.seed % 100000)
+    plan = SCN.build_session(seed=info.seed, session_index=0, duration=41.0, world_seed=info.seed % 100000)
     ego, agents = frame_tables(plan, p.fps, 400, np.random.default_rng(0), math.radians(p.pitch_deg), 1.0)
     cam = Camera(intrinsics(640, 360, 80.0), 640, 360, 1.45, math.radians(1.5), 10.0, 80.0, 1.0)
     W.ground_tile(0)

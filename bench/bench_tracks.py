@@ -147,12 +147,12 @@ def _session_inputs(clip, labels_reader, max_step: int):
 
 
 def _run_setting(clip, truth, model, times, images, fps, corr, stitch):
-    from schemas import frames as FS
+    from schemas import frames as FR
     from stages.frames import tracking_series
     from stages.tracks import Stitching, TracksParams
 
     p = TracksParams(track_fps=fps, sim_miss_correlation_s=corr, stitch=stitch)
-    step = FS.track_step(3.0, fps)
+    step = FR.track_step(3.0, fps)
     series, _, _ = tracking_series(model, times, step)
     rate = 3.0 * step
     source_size = tuple(int(x) for x in clip.meta["source_size"])
@@ -167,12 +167,12 @@ def _run_setting(clip, truth, model, times, images, fps, corr, stitch):
 
 
 def _identity_metrics(tracks, truth, model, detector, stops, clip):
-    from schemas import tracks as TS
+    from schemas import tracks as TK
     from stages.perception.deepsort.metrics import tracking_metrics
 
     scale = np.array([W / clip.meta["source_size"][0], H / clip.meta["source_size"][1]] * 2)
     gt_ids, gt_boxes, tr_ids, tr_boxes = [], [], [], []
-    by_frame = dict(tuple(tracks.groupby(TS.COL_FRAME)))
+    by_frame = dict(tuple(tracks.groupby(TK.COL_FRAME)))
     for k, f in enumerate(model):
         gt = truth.boxes(int(f))
         boxes = gt[["x1", "y1", "x2", "y2"]].to_numpy(float).reshape(-1, 4) * scale
@@ -182,31 +182,31 @@ def _identity_metrics(tracks, truth, model, detector, stops, clip):
         gt_ids.append(gt["instance_id"].to_numpy(np.int64)[keep])
         gt_boxes.append(boxes[keep])
         rows = by_frame.get(k)
-        tr_ids.append(np.zeros(0, np.int64) if rows is None else rows[TS.COL_OBJECT_ID].to_numpy())
-        tr_boxes.append(np.zeros((0, 4)) if rows is None else rows[list(TS.BOX_COLUMNS)].to_numpy(float))
+        tr_ids.append(np.zeros(0, np.int64) if rows is None else rows[TK.COL_OBJECT_ID].to_numpy())
+        tr_boxes.append(np.zeros((0, 4)) if rows is None else rows[list(TK.BOX_COLUMNS)].to_numpy(float))
     metrics = tracking_metrics(gt_ids, gt_boxes, tr_ids, tr_boxes)
 
     from stages.perception.deepsort.stitching import majority_instance
 
-    majority = tracks.groupby(TS.COL_TRACK_ID)[TS.COL_INSTANCE_ID].agg(lambda s: majority_instance(s.to_numpy()))
-    frag = tracks.groupby(TS.COL_OBJECT_ID)[TS.COL_TRACK_ID].unique()
+    majority = tracks.groupby(TK.COL_TRACK_ID)[TK.COL_INSTANCE_ID].agg(lambda s: majority_instance(s.to_numpy()))
+    frag = tracks.groupby(TK.COL_OBJECT_ID)[TK.COL_TRACK_ID].unique()
     stitched = [ts_ for ts_ in frag if len(ts_) > 1]
     false = sum(len({majority[t] for t in ts_} - {-1}) > 1 for ts_ in stitched)
 
     one_object = one_track = 0
     shares = []
     for end, risk in stops:
-        rows = tracks[(tracks[TS.COL_FRAME] > end - 20) & (tracks[TS.COL_FRAME] <= end)
-                      & (tracks[TS.COL_INSTANCE_ID] == risk)]
-        one_object += rows[TS.COL_OBJECT_ID].nunique() == 1
-        one_track += rows[TS.COL_TRACK_ID].nunique() == 1
-        shares.append(rows[TS.COL_FRAME].nunique() / 20)
+        rows = tracks[(tracks[TK.COL_FRAME] > end - 20) & (tracks[TK.COL_FRAME] <= end)
+                      & (tracks[TK.COL_INSTANCE_ID] == risk)]
+        one_object += rows[TK.COL_OBJECT_ID].nunique() == 1
+        one_track += rows[TK.COL_TRACK_ID].nunique() == 1
+        shares.append(rows[TK.COL_FRAME].nunique() / 20)
     return metrics, len(stitched), false, one_object, one_track, shares
 
 
 def identity(args):
     from pipeline.api import Project
-    from schemas import tracks as TS
+    from schemas import tracks as TK
 
     project = Project.load(args.catalog)
     clips = [c for c in project.clips() if c.meta.get("ground_truth_dir")][: args.sessions or None]
@@ -226,8 +226,8 @@ def identity(args):
             a["idsw"] += m["IDSW"]
             a["stitched"] += n_st
             a["false"] += n_false
-            a["objects"] += tracks[TS.COL_OBJECT_ID].nunique()
-            a["tracks"] += tracks[TS.COL_TRACK_ID].nunique()
+            a["objects"] += tracks[TK.COL_OBJECT_ID].nunique()
+            a["tracks"] += tracks[TK.COL_TRACK_ID].nunique()
             a["one_obj"] += one_obj
             a["one_trk"] += one_trk
             a["shares"] += shares

@@ -22,8 +22,8 @@ import numpy as np
 import torch
 
 from pipeline.stage import Clip, StageContext
-from schemas import train as TS
-from stages import train as T
+from schemas import train as TR
+from stages import train as train_stage
 from stages.training.fixtures import DirArtifact, fabricate_clip
 
 
@@ -44,20 +44,20 @@ def main() -> None:
         f, g, l = fabricate_clip(root, cid, n_frames=60, size=224, top_k=20, split=split, seed=i)
         clips.append(Clip(cid, cid[:12], "bench", split, "id"))
         inputs["frames"][cid], inputs["graphs"][cid], inputs["labels"][cid] = f, g, l
-    params = T.TrainParams(config=args.config, stage1_iters=args.steps, stage2_iters=args.steps,
+    params = train_stage.TrainParams(config=args.config, stage1_iters=args.steps, stage2_iters=args.steps,
                            batch_size=args.batch, num_workers=args.workers, checkpoint_every=10 ** 9,
                            max_val_windows=16)
     out = DirArtifact(f"{root}/store/train/_all/bench")   # DirArtifact: the last 3 parts are the key
     ctx = StageContext(stage="train", fingerprint="bench", params=params, backend=None, device=args.device,
                        inputs=inputs, out=out, scratch=f"{root}/scratch", clips=tuple(clips), show_progress=False)
     t0 = time.perf_counter()
-    T.run(ctx)
+    train_stage.run(ctx)
     wall = time.perf_counter() - t0
-    log = out.table(TS.TRAIN_LOG_TABLE).to_pandas()
+    log = out.table(TR.TRAIN_LOG_TABLE).to_pandas()
     res = {"config": args.config, "batch": args.batch, "threads": args.threads, "workers": args.workers,
            "steps_per_stage": args.steps, "wall_s": round(wall, 1)}
     for stage in (1, 2):
-        rate = log[log[TS.COL_STAGE] == stage][TS.COL_WINDOWS_PER_S].to_numpy()[2:]  # skip warm-up
+        rate = log[log[TR.COL_STAGE] == stage][TR.COL_WINDOWS_PER_S].to_numpy()[2:]  # skip warm-up
         res[f"stage{stage}_windows_per_s"] = round(float(np.median(rate)), 2)
     res["peak_rss_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     if args.device.startswith("cuda"):

@@ -1,0 +1,11 @@
+"""Every column name, array name and layout, one module per artifact.
+
+Code imports a schema module under one alias everywhere (ALIASES; tests/test_vocabulary.py
+holds every import to it), so an alias always means the same module.
+"""
+
+ALIASES = {
+    "depth": "DP", "evaluation": "EV", "frames": "FR", "graphs": "GR", "hdd_layout": "HL", "labels": "LB",
+    "labelspace": "LSP", "report": "RP", "scores": "SC", "scores_dictionary": "SD", "segmentation": "SG",
+    "synth": "SY", "tracks": "TK", "train": "TR", "unproject": "UP",
+}

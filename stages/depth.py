@@ -19,8 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.stage import Stage, StageContext, content_path, execution_knob
-from schemas import depth as D
-from schemas import frames as F
+from schemas import depth as DP
+from schemas import frames as FR
 from stages.perception import camera as cam
 from stages.perception import depth as dep
 from stages.segmentation import frame_blocks, load_truth, output_size_for
@@ -52,7 +52,7 @@ class DepthParams:
 def clip_camera(ctx: StageContext, params) -> cam.Camera:
     """The clip's camera at source size (calibration file, else the default camera params)."""
     attrs = ctx.inputs["frames"].attrs()
-    source_size = tuple(int(x) for x in attrs[F.ATTR_SOURCE_SIZE])
+    source_size = tuple(int(x) for x in attrs[FR.ATTR_SOURCE_SIZE])
     default = cam.DefaultCamera(hfov_deg=params.default_hfov_deg,
                                 camera_height_m=params.default_camera_height_m,
                                 pitch_rad=params.default_pitch_rad)
@@ -85,10 +85,10 @@ def run(ctx: StageContext) -> dict:
     camera = clip_camera(ctx, p).scaled(size)
     backend = make_backend(ctx, camera)
     frames = ctx.inputs["frames"]
-    n = frames.table(F.INDEX_TABLE).num_rows
+    n = frames.table(FR.INDEX_TABLE).num_rows
     w, h = size
-    out = ctx.out.create_array(D.DEPTH, shape=(n, h, w), dtype="float16",
-                               chunks=(max(1, min(n, F.WINDOW_CHUNK)), h, w))
+    out = ctx.out.create_array(DP.DEPTH, shape=(n, h, w), dtype="float16",
+                               chunks=(max(1, min(n, FR.WINDOW_CHUNK)), h, w))
     lo, hi, total = np.inf, -np.inf, 0.0
     for start, stop, rgb, src, idx in frame_blocks(frames, backend.needs_rgb):
         maps = backend.predict(rgb, src, idx)  # (n, H, W) float32
@@ -99,20 +99,20 @@ def run(ctx: StageContext) -> dict:
         lo, hi = min(lo, float(maps.min())), max(hi, float(maps.max()))
         total += float(np.median(maps, axis=(1, 2)).sum())
     attrs = {
-        D.ATTR_KIND: backend.kind,
-        D.ATTR_QUANTITY: backend.quantity,
-        D.ATTR_SIZE: [w, h],
-        D.ATTR_PERCEPTION_SIZE: list(perception),
-        D.ATTR_BACKEND: ctx.backend or "sim",
-        D.ATTR_FAR_M: p.far_m,
-        D.ATTR_CAMERA: camera.to_dict(),
+        DP.ATTR_KIND: backend.kind,
+        DP.ATTR_QUANTITY: backend.quantity,
+        DP.ATTR_SIZE: [w, h],
+        DP.ATTR_PERCEPTION_SIZE: list(perception),
+        DP.ATTR_BACKEND: ctx.backend or "sim",
+        DP.ATTR_FAR_M: p.far_m,
+        DP.ATTR_CAMERA: camera.to_dict(),
     }
     summary = {"frames": n, "kind": backend.kind, "quantity": backend.quantity,
                "min": lo if n else None, "max": hi if n else None,
                "mean_frame_median": total / n if n else None}
     if isinstance(backend, dep.HFDepth):
-        attrs[D.ATTR_FIT] = backend.fit_summary()
-        summary["fit"] = attrs[D.ATTR_FIT]
+        attrs[DP.ATTR_FIT] = backend.fit_summary()
+        summary["fit"] = attrs[DP.ATTR_FIT]
     ctx.out.set_attrs(**attrs)
     return summary
 
@@ -124,7 +124,7 @@ STAGE = Stage(
     inputs=("frames",),
     params=DepthParams,
     backends=("sim", "ground-plane", "hf"),
-    schema_version=D.SCHEMA_VERSION,
+    schema_version=DP.SCHEMA_VERSION,
     gpu=True,
     description="per-frame depth maps (attr kind: metric or relative inverse depth)",
 )

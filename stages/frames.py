@@ -28,7 +28,7 @@ import numpy as np
 import pyarrow as pa
 
 from pipeline.stage import SOURCE, Stage, StageContext
-from schemas import frames as FS
+from schemas import frames as FR
 from schemas.labels import WINDOW_LENGTH
 from stages.sources import clips as C
 from stages.sources import video as V
@@ -45,9 +45,9 @@ class FramesParams:
 
 
 INDEX_SCHEMA = pa.schema([
-    (FS.COL_SAMPLED_IDX, pa.int32()), (FS.COL_SESSION_IDX, pa.int32()),
-    (FS.COL_SOURCE_FRAME, pa.int64()), (FS.COL_TIMESTAMP_MS, pa.int64()), (FS.COL_DECODED, pa.bool_()),
-], metadata={"schema_version": FS.SCHEMA_VERSION})
+    (FR.COL_SAMPLED_IDX, pa.int32()), (FR.COL_SESSION_IDX, pa.int32()),
+    (FR.COL_SOURCE_FRAME, pa.int64()), (FR.COL_TIMESTAMP_MS, pa.int64()), (FR.COL_DECODED, pa.bool_()),
+], metadata={"schema_version": FR.SCHEMA_VERSION})
 
 
 class _ChunkWriter:
@@ -58,7 +58,7 @@ class _ChunkWriter:
     decode overlap on two cores; memory stays at two chunks per array.
     """
 
-    def __init__(self, array, n: int, h: int, w: int, pool, chunk: int = FS.WINDOW_CHUNK):
+    def __init__(self, array, n: int, h: int, w: int, pool, chunk: int = FR.WINDOW_CHUNK):
         self.array, self.n, self.pool, self.size = array, n, pool, chunk
         self.bufs = [np.zeros((chunk, h, w, 3), np.uint8) for _ in range(2)]  # 2 chunks
         self.pending = [None, None]  # future writing bufs[i]
@@ -98,9 +98,9 @@ class _ChunkWriter:
 
 
 TRACK_INDEX_SCHEMA = pa.schema([
-    (FS.COL_TRACK_IDX, pa.int32()), (FS.COL_SOURCE_FRAME, pa.int64()), (FS.COL_TIMESTAMP_MS, pa.int64()),
-    (FS.COL_SAMPLED_IDX, pa.int32()), (FS.COL_DECODED, pa.bool_()),
-], metadata={"schema_version": FS.SCHEMA_VERSION})
+    (FR.COL_TRACK_IDX, pa.int32()), (FR.COL_SOURCE_FRAME, pa.int64()), (FR.COL_TIMESTAMP_MS, pa.int64()),
+    (FR.COL_SAMPLED_IDX, pa.int32()), (FR.COL_DECODED, pa.bool_()),
+], metadata={"schema_version": FR.SCHEMA_VERSION})
 
 
 def tracking_series(wanted: np.ndarray, times: np.ndarray, step: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -114,7 +114,7 @@ def tracking_series(wanted: np.ndarray, times: np.ndarray, step: int) -> tuple[n
     ta, tb = times[:-1, None], times[1:, None]
     frames = np.r_[np.rint(a + j * (b - a)).astype(np.int64).ravel(), wanted[-1:]]
     ms = np.r_[np.rint(ta + j * (tb - ta)).astype(np.int64).ravel(), times[-1:]]
-    sampled = np.full(len(frames), FS.NOT_SAMPLED, np.int32)
+    sampled = np.full(len(frames), FR.NOT_SAMPLED, np.int32)
     sampled[::step] = np.arange(len(wanted), dtype=np.int32)
     return frames, ms, sampled
 
@@ -130,9 +130,9 @@ def run(ctx: StageContext) -> dict:
     sw, sh = (int(x) for x in meta["source_size"])
     pw, ph = V.fit_inside((sw, sh), p.perception_size)
     mw, mh = (int(x) for x in p.model_size)
-    rgb_p = ctx.out.create_array(FS.RGB_PERCEPTION, (n, ph, pw, 3), "uint8", (FS.WINDOW_CHUNK, ph, pw, 3))
-    rgb_m = ctx.out.create_array(FS.RGB_MODEL, (n, mh, mw, 3), "uint8", (FS.WINDOW_CHUNK, mh, mw, 3))
-    step = FS.track_step(p.fps, p.track_fps)
+    rgb_p = ctx.out.create_array(FR.RGB_PERCEPTION, (n, ph, pw, 3), "uint8", (FR.WINDOW_CHUNK, ph, pw, 3))
+    rgb_m = ctx.out.create_array(FR.RGB_MODEL, (n, mh, mw, 3), "uint8", (FR.WINDOW_CHUNK, mh, mw, 3))
+    step = FR.track_step(p.fps, p.track_fps)
     series, series_ms, series_sampled = tracking_series(wanted, times, step)
     n_series = len(series)
     decoded = np.zeros(n, bool)
@@ -142,14 +142,14 @@ def run(ctx: StageContext) -> dict:
         out_p, out_m = _ChunkWriter(rgb_p, n, ph, pw, pool), _ChunkWriter(rgb_m, n, mh, mw, pool)
         out_t = None
         if step > 1:
-            chunk = FS.WINDOW_CHUNK * step
-            rgb_t = ctx.out.create_array(FS.RGB_TRACK, (n_series, ph, pw, 3), "uint8", (chunk, ph, pw, 3))
+            chunk = FR.WINDOW_CHUNK * step
+            rgb_t = ctx.out.create_array(FR.RGB_TRACK, (n_series, ph, pw, 3), "uint8", (chunk, ph, pw, 3))
             out_t = _ChunkWriter(rgb_t, n_series, ph, pw, pool, chunk)
         # one decode pass over the tracking series (the model frames are every step-th of it)
         for k, (img_p, img_m) in V.decode_sampled(video, series, [(pw, ph), (mw, mh)],
                                                   start_pts=meta.get("start_pts"),
                                                   pts_step=meta.get("pts_step"), stats=stats,
-                                                  every_size=series_sampled != FS.NOT_SAMPLED):
+                                                  every_size=series_sampled != FR.NOT_SAMPLED):
             series_decoded[k] = True
             if out_t is not None:
                 out_t.put(k, img_p)  # (ph, pw, 3) uint8
@@ -182,29 +182,29 @@ def run(ctx: StageContext) -> dict:
                         "it has no windows", video, clip.clip_id, n, WINDOW_LENGTH)
     first = int(meta.get("first_sampled_index", 0))
     index = pa.table({
-        FS.COL_SAMPLED_IDX: pa.array(np.arange(n, dtype=np.int32)),
-        FS.COL_SESSION_IDX: pa.array(np.arange(first, first + n, dtype=np.int32)),
-        FS.COL_SOURCE_FRAME: pa.array(wanted.astype(np.int64)),
-        FS.COL_TIMESTAMP_MS: pa.array(times.astype(np.int64)),
-        FS.COL_DECODED: pa.array(decoded),
+        FR.COL_SAMPLED_IDX: pa.array(np.arange(n, dtype=np.int32)),
+        FR.COL_SESSION_IDX: pa.array(np.arange(first, first + n, dtype=np.int32)),
+        FR.COL_SOURCE_FRAME: pa.array(wanted.astype(np.int64)),
+        FR.COL_TIMESTAMP_MS: pa.array(times.astype(np.int64)),
+        FR.COL_DECODED: pa.array(decoded),
     }, schema=INDEX_SCHEMA)
-    ctx.out.write_table(FS.INDEX_TABLE, index, schema=INDEX_SCHEMA)
+    ctx.out.write_table(FR.INDEX_TABLE, index, schema=INDEX_SCHEMA)
     if step > 1:
-        ctx.out.write_table(FS.TRACK_INDEX_TABLE, pa.table({
-            FS.COL_TRACK_IDX: pa.array(np.arange(n_series, dtype=np.int32)),
-            FS.COL_SOURCE_FRAME: pa.array(series), FS.COL_TIMESTAMP_MS: pa.array(series_ms),
-            FS.COL_SAMPLED_IDX: pa.array(series_sampled), FS.COL_DECODED: pa.array(series_decoded),
+        ctx.out.write_table(FR.TRACK_INDEX_TABLE, pa.table({
+            FR.COL_TRACK_IDX: pa.array(np.arange(n_series, dtype=np.int32)),
+            FR.COL_SOURCE_FRAME: pa.array(series), FR.COL_TIMESTAMP_MS: pa.array(series_ms),
+            FR.COL_SAMPLED_IDX: pa.array(series_sampled), FR.COL_DECODED: pa.array(series_decoded),
         }, schema=TRACK_INDEX_SCHEMA), schema=TRACK_INDEX_SCHEMA)
     ctx.out.set_attrs(**{
-        FS.ATTR_TRACK_STEP: step, FS.ATTR_TRACK_FPS: float(p.fps) * step,
-        FS.ATTR_SOURCE_SIZE: [sw, sh], FS.ATTR_PERCEPTION_SIZE: [pw, ph], FS.ATTR_MODEL_SIZE: [mw, mh],
-        FS.ATTR_FPS: float(p.fps), FS.ATTR_LOST_FRAMES: lost, FS.ATTR_SOURCE_FPS: float(meta["source_fps"]),
-        FS.ATTR_TRUNCATED_FRAMES: truncated, FS.ATTR_CORRUPT_PACKETS: int(stats.corrupt_packets),
-        FS.ATTR_VIDEO: video,
+        FR.ATTR_TRACK_STEP: step, FR.ATTR_TRACK_FPS: float(p.fps) * step,
+        FR.ATTR_SOURCE_SIZE: [sw, sh], FR.ATTR_PERCEPTION_SIZE: [pw, ph], FR.ATTR_MODEL_SIZE: [mw, mh],
+        FR.ATTR_FPS: float(p.fps), FR.ATTR_LOST_FRAMES: lost, FR.ATTR_SOURCE_FPS: float(meta["source_fps"]),
+        FR.ATTR_TRUNCATED_FRAMES: truncated, FR.ATTR_CORRUPT_PACKETS: int(stats.corrupt_packets),
+        FR.ATTR_VIDEO: video,
     })
     return {"frames": n, "lost_frames": lost, "truncated_frames": truncated}
 
 
 STAGE = Stage(name="frames", run=run, version="1", inputs=(SOURCE,), params=FramesParams,
-              schema_version=FS.SCHEMA_VERSION,
+              schema_version=FR.SCHEMA_VERSION,
               description="sampled RGB at perception and model size + frame index")

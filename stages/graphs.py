@@ -34,11 +34,11 @@ import numpy as np
 import pandas as pd
 
 from pipeline.stage import Stage, StageContext
-from schemas import depth as D
-from schemas import frames as F
-from schemas import tracks as T
-from schemas import graphs as G
-from schemas import unproject as U
+from schemas import depth as DP
+from schemas import frames as FR
+from schemas import tracks as TK
+from schemas import graphs as GR
+from schemas import unproject as UP
 from schemas.labelspace import STUFF_CLASSES
 
 
@@ -55,7 +55,7 @@ class GraphsParams:
 
 def thresholds(params: GraphsParams, depth_kind: str) -> tuple[float, float]:
     """(mu_thing, mu_stuff) for a depth kind, explicit params winning."""
-    metric = depth_kind == D.KIND_METRIC
+    metric = depth_kind == DP.KIND_METRIC
     mu_t = params.mu_thing if params.mu_thing is not None else (
         params.mu_thing_metric if metric else params.mu_thing_relative)
     mu_s = params.mu_stuff if params.mu_stuff is not None else (
@@ -85,7 +85,7 @@ def object_slots(frame: np.ndarray, track_id: np.ndarray, score: np.ndarray, box
     by descending score within a frame; M = the most boxes in one frame (at least 1)."""
     counts = np.bincount(frame, minlength=n_frames) if len(frame) else np.zeros(n_frames, np.int64)
     m = max(1, int(counts.max(initial=0)))
-    tids = np.full((n_frames, m), G.EMPTY_TRACK_ID, np.int64)
+    tids = np.full((n_frames, m), GR.EMPTY_TRACK_ID, np.int64)
     boxes = np.zeros((n_frames, m, 4), np.float32)
     if len(frame):
         order = np.lexsort((track_id, -score, frame))
@@ -140,62 +140,62 @@ def run(ctx: StageContext) -> dict:
     clip_id = ctx.clip.clip_id if ctx.clip else "?"
     un, frames = ctx.inputs["unproject"], ctx.inputs["frames"]
     uattrs, fattrs = un.attrs(), frames.attrs()
-    kind = uattrs[U.ATTR_DEPTH_KIND]
+    kind = uattrs[UP.ATTR_DEPTH_KIND]
     mu_t, mu_s = thresholds(p, kind)
-    n = frames.table(F.INDEX_TABLE).num_rows
-    perception = [int(x) for x in fattrs[F.ATTR_PERCEPTION_SIZE]]
-    model_size = [int(x) for x in fattrs.get(F.ATTR_MODEL_SIZE, (224, 224))]
+    n = frames.table(FR.INDEX_TABLE).num_rows
+    perception = [int(x) for x in fattrs[FR.ATTR_PERCEPTION_SIZE]]
+    model_size = [int(x) for x in fattrs.get(FR.ATTR_MODEL_SIZE, (224, 224))]
     sx, sy = model_size[0] / perception[0], model_size[1] / perception[1]
 
     # Thing rows come from unproject (one per tracks row, with 3D position); the
     # tracks table is an input so that node boxes are the tracker's own boxes.
-    things = un.table(U.THINGS_TABLE).to_pandas()
-    tracks = ctx.inputs["tracks"].table(T.TRACKS_TABLE, columns=[T.COL_FRAME, T.COL_TRACK_ID, T.COL_OBJECT_ID,
-                                                                 *T.BOX_COLUMNS])
-    tracks = tracks.to_pandas().rename(columns={T.COL_FRAME: U.COL_FRAME, T.COL_TRACK_ID: U.COL_TRACK_ID})
+    things = un.table(UP.THINGS_TABLE).to_pandas()
+    tracks = ctx.inputs["tracks"].table(TK.TRACKS_TABLE, columns=[TK.COL_FRAME, TK.COL_TRACK_ID, TK.COL_OBJECT_ID,
+                                                                 *TK.BOX_COLUMNS])
+    tracks = tracks.to_pandas().rename(columns={TK.COL_FRAME: UP.COL_FRAME, TK.COL_TRACK_ID: UP.COL_TRACK_ID})
     # the object (stitched tracklets) of each track: the unit an intervention removes
-    object_of_track = dict(zip(tracks[U.COL_TRACK_ID].to_numpy(np.int64), tracks[T.COL_OBJECT_ID].to_numpy(np.int64)))
+    object_of_track = dict(zip(tracks[UP.COL_TRACK_ID].to_numpy(np.int64), tracks[TK.COL_OBJECT_ID].to_numpy(np.int64)))
     try:
-        things = things.merge(tracks, on=[U.COL_FRAME, U.COL_TRACK_ID], how="left", validate="one_to_one")
+        things = things.merge(tracks, on=[UP.COL_FRAME, UP.COL_TRACK_ID], how="left", validate="one_to_one")
     except pd.errors.MergeError:
         raise ValueError(f"clip {clip_id}: the tracks table has a track twice in one frame") from None
-    if len(things) and things[list(T.BOX_COLUMNS)].isna().any().any():
+    if len(things) and things[list(TK.BOX_COLUMNS)].isna().any().any():
         raise ValueError(f"clip {clip_id}: unproject rows without a tracks row; the artifacts are inconsistent")
-    if len(things) and (things[U.COL_FRAME].max() >= n):
-        raise ValueError(f"clip {clip_id}: unproject has frame {things[U.COL_FRAME].max()} but frames has {n}")
+    if len(things) and (things[UP.COL_FRAME].max() >= n):
+        raise ValueError(f"clip {clip_id}: unproject has frame {things[UP.COL_FRAME].max()} but frames has {n}")
 
-    frame = things[U.COL_FRAME].to_numpy(np.int64)
-    tid = things[U.COL_TRACK_ID].to_numpy(np.int64)
-    score = things[U.COL_SCORE].to_numpy(np.float32)
+    frame = things[UP.COL_FRAME].to_numpy(np.int64)
+    tid = things[UP.COL_TRACK_ID].to_numpy(np.int64)
+    score = things[UP.COL_SCORE].to_numpy(np.float32)
     k = int(p.top_k)
     slots = select_top_k(frame, tid, score, n, k)  # (F, K)
     filled = slots >= 0
     rows = np.where(filled, slots, 0)
     nn = k + 1
 
-    node_tid = np.full((n, nn), G.EMPTY_TRACK_ID, dtype=np.int64)
+    node_tid = np.full((n, nn), GR.EMPTY_TRACK_ID, dtype=np.int64)
     node_valid = np.zeros((n, nn), dtype=bool)
     node_class = np.full((n, nn), -1, dtype=np.int8)
     node_score = np.zeros((n, nn), dtype=np.float32)
     node_box = np.zeros((n, nn, 4), dtype=np.float32)
     node_pos = np.zeros((n, nn, 3), dtype=np.float32)
 
-    node_tid[:, 0] = G.EGO_TRACK_ID
+    node_tid[:, 0] = GR.EGO_TRACK_ID
     node_valid[:, 0] = True
     node_score[:, 0] = 1.0
     node_box[:, 0] = [0.0, 0.0, model_size[0], model_size[1]]
-    node_pos[:, 0] = np.asarray(un.array(U.EGO_POS)[:], dtype=np.float32)
+    node_pos[:, 0] = np.asarray(un.array(UP.EGO_POS)[:], dtype=np.float32)
     box = np.zeros((0, 4))
     if len(things):
-        box = things[list(T.BOX_COLUMNS)].to_numpy(np.float64) * np.array([sx, sy, sx, sy])
+        box = things[list(TK.BOX_COLUMNS)].to_numpy(np.float64) * np.array([sx, sy, sx, sy])
         box[:, [0, 2]] = np.clip(box[:, [0, 2]], 0, model_size[0])
         box[:, [1, 3]] = np.clip(box[:, [1, 3]], 0, model_size[1])
     if len(things) and k:
-        pos = things[list(U.POS_COLUMNS)].to_numpy(np.float32)
-        pos = np.where(things[U.COL_VALID].to_numpy(bool)[:, None], pos, np.nan)
-        node_tid[:, 1:] = np.where(filled, tid[rows], G.EMPTY_TRACK_ID)
+        pos = things[list(UP.POS_COLUMNS)].to_numpy(np.float32)
+        pos = np.where(things[UP.COL_VALID].to_numpy(bool)[:, None], pos, np.nan)
+        node_tid[:, 1:] = np.where(filled, tid[rows], GR.EMPTY_TRACK_ID)
         node_valid[:, 1:] = filled
-        node_class[:, 1:] = np.where(filled, things[U.COL_CLASS_ID].to_numpy(np.int8)[rows], -1)
+        node_class[:, 1:] = np.where(filled, things[UP.COL_CLASS_ID].to_numpy(np.int8)[rows], -1)
         node_score[:, 1:] = np.where(filled, score[rows], 0.0)
         node_box[:, 1:] = np.where(filled[..., None], box[rows], 0.0)
         node_pos[:, 1:] = np.where(filled[..., None], pos[rows], 0.0)  # NaN: detected, depth invalid
@@ -205,41 +205,41 @@ def run(ctx: StageContext) -> dict:
     node_object_id = node_tid.copy()
     node_object_id[:, 1:] = _objects_of(node_tid[:, 1:], object_of_track)
 
-    stuff_present = np.asarray(un.array(U.STUFF_PRESENT)[:], dtype=np.uint8)
-    stuff_dist = np.asarray(un.array(U.STUFF_DIST)[:], dtype=np.float32)
+    stuff_present = np.asarray(un.array(UP.STUFF_PRESENT)[:], dtype=np.uint8)
+    stuff_dist = np.asarray(un.array(UP.STUFF_DIST)[:], dtype=np.float32)
     stuff_adj = ((stuff_dist <= mu_s) & stuff_present.astype(bool)).astype(np.uint8)
 
-    chunk = max(1, min(n, F.WINDOW_CHUNK))
+    chunk = max(1, min(n, FR.WINDOW_CHUNK))
     out = ctx.out
-    out.write_array(G.NODE_TRACK_ID, node_tid, chunks=(chunk, nn))
-    out.write_array(G.NODE_VALID, node_valid.astype(np.uint8), chunks=(chunk, nn))
-    out.write_array(G.NODE_CLASS, node_class, chunks=(chunk, nn))
-    out.write_array(G.NODE_SCORE, node_score, chunks=(chunk, nn))
-    out.write_array(G.NODE_BOX, node_box, chunks=(chunk, nn, 4))
-    out.write_array(G.NODE_POS, node_pos, chunks=(chunk, nn, 3))
-    out.write_array(G.THING_ADJ, thing_adj, chunks=(chunk, nn, nn))
+    out.write_array(GR.NODE_TRACK_ID, node_tid, chunks=(chunk, nn))
+    out.write_array(GR.NODE_VALID, node_valid.astype(np.uint8), chunks=(chunk, nn))
+    out.write_array(GR.NODE_CLASS, node_class, chunks=(chunk, nn))
+    out.write_array(GR.NODE_SCORE, node_score, chunks=(chunk, nn))
+    out.write_array(GR.NODE_BOX, node_box, chunks=(chunk, nn, 4))
+    out.write_array(GR.NODE_POS, node_pos, chunks=(chunk, nn, 3))
+    out.write_array(GR.THING_ADJ, thing_adj, chunks=(chunk, nn, nn))
     m = object_tid.shape[1]
-    out.write_array(G.NODE_OBJECT_ID, node_object_id, chunks=(chunk, nn))
-    out.write_array(G.OBJECT_ID, object_id, chunks=(chunk, m))
-    out.write_array(G.OBJECT_TRACK_ID, object_tid, chunks=(chunk, m))
-    out.write_array(G.OBJECT_BOX, object_box, chunks=(chunk, m, 4))
+    out.write_array(GR.NODE_OBJECT_ID, node_object_id, chunks=(chunk, nn))
+    out.write_array(GR.OBJECT_ID, object_id, chunks=(chunk, m))
+    out.write_array(GR.OBJECT_TRACK_ID, object_tid, chunks=(chunk, m))
+    out.write_array(GR.OBJECT_BOX, object_box, chunks=(chunk, m, 4))
     s = len(STUFF_CLASSES)
-    masks = out.create_array(G.STUFF_MASK, shape=(n, s, G.MASK_SIZE, G.MASK_SIZE), dtype="uint8",
-                             chunks=(chunk, s, G.MASK_SIZE, G.MASK_SIZE))
-    src = un.array(U.STUFF_MASK)
-    for start in range(0, n, F.WINDOW_CHUNK):
-        masks[start:start + F.WINDOW_CHUNK] = np.asarray(src[start:start + F.WINDOW_CHUNK])
-    out.write_array(G.STUFF_PRESENT, stuff_present, chunks=(chunk, s))
-    out.write_array(G.STUFF_DIST, stuff_dist, chunks=(chunk, s))
-    out.write_array(G.STUFF_ADJ, stuff_adj, chunks=(chunk, s))
+    masks = out.create_array(GR.STUFF_MASK, shape=(n, s, GR.MASK_SIZE, GR.MASK_SIZE), dtype="uint8",
+                             chunks=(chunk, s, GR.MASK_SIZE, GR.MASK_SIZE))
+    src = un.array(UP.STUFF_MASK)
+    for start in range(0, n, FR.WINDOW_CHUNK):
+        masks[start:start + FR.WINDOW_CHUNK] = np.asarray(src[start:start + FR.WINDOW_CHUNK])
+    out.write_array(GR.STUFF_PRESENT, stuff_present, chunks=(chunk, s))
+    out.write_array(GR.STUFF_DIST, stuff_dist, chunks=(chunk, s))
+    out.write_array(GR.STUFF_ADJ, stuff_adj, chunks=(chunk, s))
     out.set_attrs(**{
-        G.ATTR_TOP_K: k,
-        G.ATTR_MU_THING: mu_t,
-        G.ATTR_MU_STUFF: mu_s,
-        G.ATTR_DEPTH_KIND: kind,
-        G.ATTR_MODEL_SIZE: model_size,
-        G.ATTR_PERCEPTION_SIZE: perception,
-        G.ATTR_STUFF_CLASSES: list(STUFF_CLASSES),
+        GR.ATTR_TOP_K: k,
+        GR.ATTR_MU_THING: mu_t,
+        GR.ATTR_MU_STUFF: mu_s,
+        GR.ATTR_DEPTH_KIND: kind,
+        GR.ATTR_MODEL_SIZE: model_size,
+        GR.ATTR_PERCEPTION_SIZE: perception,
+        GR.ATTR_STUFF_CLASSES: list(STUFF_CLASSES),
     })
 
     frac, pairs = connected_pair_fraction(thing_adj, node_valid)
@@ -266,6 +266,6 @@ STAGE = Stage(
     version="2",
     inputs=("unproject", "tracks", "frames"),
     params=GraphsParams,
-    schema_version=G.SCHEMA_VERSION,
+    schema_version=GR.SCHEMA_VERSION,
     description="per-frame top-K Thing nodes + ego, spatial indicators, 28x28 Stuff masks",
 )

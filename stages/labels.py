@@ -38,8 +38,8 @@ import pandas as pd
 import pyarrow as pa
 
 from pipeline.stage import Stage, StageContext, source_facet
-from schemas import hdd_layout as L
-from schemas import labels as LS
+from schemas import hdd_layout as HL
+from schemas import labels as LB
 from stages.metrics.test2_sets import MODES as TEST2_MODES
 from stages.metrics.test2_sets import select_test2
 from stages.sources import annotations as A
@@ -54,7 +54,7 @@ log = logging.getLogger("stages.labels")
 @dataclass(frozen=True)
 class LabelsParams:
     label_offset: int = 0  # window label = frame (end + offset); 1 = next-frame variant
-    window: int = LS.WINDOW_LENGTH  # T
+    window: int = LB.WINDOW_LENGTH  # T
     fps: float = 3.0  # must equal the frames stage's and the source's sampling rate
     # how `test2` picks its frames (stages/metrics/test2_sets.py): onset | annotated |
     # auto = onset where the source has dense risk boxes (SynthHDD ground truth), else annotated
@@ -66,30 +66,30 @@ class LabelsParams:
 
 
 FRAMES_SCHEMA = pa.schema([
-    (LS.COL_SAMPLED_IDX, pa.int32()), (LS.COL_SOURCE_FRAME, pa.int64()), (LS.COL_TIMESTAMP_MS, pa.int64()),
-    (LS.COL_INTENTION, pa.int8()), (LS.COL_RESPONSE, pa.int8()), (LS.COL_RESPONSE_RAW, pa.string()),
-    (LS.COL_CAUSE, pa.string()), *[(c, pa.float32()) for c in LS.RISK_BOX], (LS.COL_RISK_TRACK_ID, pa.int64()),
-    (LS.COL_EVENT_ID, pa.int64()), (LS.COL_EGO_SPEED, pa.float32()), (LS.COL_EGO_ACCEL, pa.float32()),
-], metadata={"schema_version": LS.SCHEMA_VERSION})
+    (LB.COL_SAMPLED_IDX, pa.int32()), (LB.COL_SOURCE_FRAME, pa.int64()), (LB.COL_TIMESTAMP_MS, pa.int64()),
+    (LB.COL_INTENTION, pa.int8()), (LB.COL_RESPONSE, pa.int8()), (LB.COL_RESPONSE_RAW, pa.string()),
+    (LB.COL_CAUSE, pa.string()), *[(c, pa.float32()) for c in LB.RISK_BOX], (LB.COL_RISK_TRACK_ID, pa.int64()),
+    (LB.COL_EVENT_ID, pa.int64()), (LB.COL_EGO_SPEED, pa.float32()), (LB.COL_EGO_ACCEL, pa.float32()),
+], metadata={"schema_version": LB.SCHEMA_VERSION})
 
 WINDOWS_SCHEMA = pa.schema([
-    (LS.COL_SESSION, pa.string()), (LS.COL_CLIP_ID, pa.string()), (LS.COL_WINDOW_END_IDX, pa.int32()),
-    (LS.COL_WINDOW_END_FRAME, pa.int64()), (LS.COL_TIMESTAMP_MS, pa.int64()), (LS.COL_INTENTION, pa.int8()),
-    (LS.COL_RESPONSE, pa.int8()), (LS.COL_CAUSE, pa.string()), (LS.COL_SPLIT, pa.string()),
-    (LS.COL_TEST2, pa.bool_()), *[(c, pa.float32()) for c in LS.RISK_BOX], (LS.COL_RISK_TRACK_ID, pa.int64()),
-    (LS.COL_EVENT_ID, pa.int64()), (LS.COL_TEST2_MID, pa.bool_()), (LS.COL_TEST2_DENSE, pa.bool_()),
-    (LS.COL_RESPONSE_NEXT, pa.int8()), (LS.COL_EGO_SPEED, pa.float32()), (LS.COL_EGO_ACCEL, pa.float32()),
-], metadata={"schema_version": LS.SCHEMA_VERSION})
+    (LB.COL_SESSION, pa.string()), (LB.COL_CLIP_ID, pa.string()), (LB.COL_WINDOW_END_IDX, pa.int32()),
+    (LB.COL_WINDOW_END_FRAME, pa.int64()), (LB.COL_TIMESTAMP_MS, pa.int64()), (LB.COL_INTENTION, pa.int8()),
+    (LB.COL_RESPONSE, pa.int8()), (LB.COL_CAUSE, pa.string()), (LB.COL_SPLIT, pa.string()),
+    (LB.COL_TEST2, pa.bool_()), *[(c, pa.float32()) for c in LB.RISK_BOX], (LB.COL_RISK_TRACK_ID, pa.int64()),
+    (LB.COL_EVENT_ID, pa.int64()), (LB.COL_TEST2_MID, pa.bool_()), (LB.COL_TEST2_DENSE, pa.bool_()),
+    (LB.COL_RESPONSE_NEXT, pa.int8()), (LB.COL_EGO_SPEED, pa.float32()), (LB.COL_EGO_ACCEL, pa.float32()),
+], metadata={"schema_version": LB.SCHEMA_VERSION})
 
 COUNTERFACTUAL_SCHEMA = pa.schema([
-    (LS.COL_WINDOW_END_FRAME, pa.int64()), (LS.COL_INSTANCE_ID, pa.int64()), (LS.COL_CLASS, pa.string()),
-    *[(c, pa.float32()) for c in LS.BOX], (LS.COL_CAUSAL, pa.bool_()),
-], metadata={"schema_version": LS.SCHEMA_VERSION})
+    (LB.COL_WINDOW_END_FRAME, pa.int64()), (LB.COL_INSTANCE_ID, pa.int64()), (LB.COL_CLASS, pa.string()),
+    *[(c, pa.float32()) for c in LB.BOX], (LB.COL_CAUSAL, pa.bool_()),
+], metadata={"schema_version": LB.SCHEMA_VERSION})
 
 
 def box_tolerance(meta) -> int:
     """Half a sample period in source frames: a box labels the sample it falls closest to."""
-    fps = float(meta.get("source_fps") or L.SOURCE_FPS)
+    fps = float(meta.get("source_fps") or HL.SOURCE_FPS)
     return max(1, int(round(fps / float(meta.get("sample_fps", 3.0)) / 2)))
 
 
@@ -100,11 +100,11 @@ def session_frame_labels(meta, frames: np.ndarray, ts: np.ndarray):
     n = len(frames)
     box = np.full((n, 4), np.nan, np.float32)
     tid = np.full(n, -1, np.int64)
-    event = np.full(n, LS.NO_EVENT, np.int64)
+    event = np.full(n, LB.NO_EVENT, np.int64)
     ann = meta.get("annotations") or {}
     if kind == "events":
         events = A.session_events(meta)
-        event_fps = float(meta.get("event_fps") or L.SOURCE_FPS)
+        event_fps = float(meta.get("event_fps") or HL.SOURCE_FPS)
         intention, raw, cause = A.frame_labels(events, ts, event_fps)
         event = A.stimulus_event_ids(events, ts, event_fps)
         boxes = A.risk_boxes_for(ann.get("risk_boxes"), meta["session"], bool(ann.get("trust_pickle")))
@@ -179,8 +179,8 @@ def test2_mode(params, meta) -> str:
 def response_code(raw: np.ndarray) -> np.ndarray:
     """(F,) int8: Stop for stop *and* deviate (HDDS), Go for go, -1 unlabelled."""
     out = np.full(len(raw), -1, np.int8)
-    out[np.isin(raw, ["stop", "deviate"])] = LS.RESPONSE_STOP
-    out[raw == "go"] = LS.RESPONSE_GO
+    out[np.isin(raw, ["stop", "deviate"])] = LB.RESPONSE_STOP
+    out[raw == "go"] = LB.RESPONSE_GO
     return out
 
 
@@ -200,11 +200,11 @@ def counterfactual_rows(path: str, label_frames: np.ndarray, end_frames: np.ndar
         if abs(int(cf_frames[j]) - int(lf)) > tolerance:
             continue
         rows = cf[cf["frame"] == cf_frames[j]]
-        parts.append(pd.DataFrame({LS.COL_WINDOW_END_FRAME: np.full(len(rows), ef, np.int64),
-                                   LS.COL_INSTANCE_ID: rows["instance_id"].to_numpy(np.int64),
-                                   LS.COL_CLASS: rows["class"].astype(str).to_numpy(),
-                                   **{b: rows[s].to_numpy(np.float32) for b, s in zip(LS.BOX, need[3:7])},
-                                   LS.COL_CAUSAL: rows["causal"].to_numpy(bool)}))
+        parts.append(pd.DataFrame({LB.COL_WINDOW_END_FRAME: np.full(len(rows), ef, np.int64),
+                                   LB.COL_INSTANCE_ID: rows["instance_id"].to_numpy(np.int64),
+                                   LB.COL_CLASS: rows["class"].astype(str).to_numpy(),
+                                   **{b: rows[s].to_numpy(np.float32) for b, s in zip(LB.BOX, need[3:7])},
+                                   LB.COL_CAUSAL: rows["causal"].to_numpy(bool)}))
     df = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame({f.name: [] for f in COUNTERFACTUAL_SCHEMA})
     return pa.Table.from_pandas(df, schema=COUNTERFACTUAL_SCHEMA, preserve_index=False)
 
@@ -225,55 +225,55 @@ def run(ctx: StageContext) -> dict:
     speed, accel = ego_kinematics(meta, all_frames)
     own = slice(first, first + n)
 
-    ctx.out.write_table(LS.FRAMES_TABLE, pa.table({
-        LS.COL_SAMPLED_IDX: np.arange(n, dtype=np.int32), LS.COL_SOURCE_FRAME: frames,
-        LS.COL_TIMESTAMP_MS: ts, LS.COL_INTENTION: intention[own], LS.COL_RESPONSE: response[own],
-        LS.COL_RESPONSE_RAW: pa.array([str(x) for x in raw[own]], pa.string()),
-        LS.COL_CAUSE: pa.array([str(x) for x in cause[own]], pa.string()),
-        **{c: box[own, i] for i, c in enumerate(LS.RISK_BOX)}, LS.COL_RISK_TRACK_ID: tid[own],
-        LS.COL_EVENT_ID: event[own], LS.COL_EGO_SPEED: speed[own], LS.COL_EGO_ACCEL: accel[own],
+    ctx.out.write_table(LB.FRAMES_TABLE, pa.table({
+        LB.COL_SAMPLED_IDX: np.arange(n, dtype=np.int32), LB.COL_SOURCE_FRAME: frames,
+        LB.COL_TIMESTAMP_MS: ts, LB.COL_INTENTION: intention[own], LB.COL_RESPONSE: response[own],
+        LB.COL_RESPONSE_RAW: pa.array([str(x) for x in raw[own]], pa.string()),
+        LB.COL_CAUSE: pa.array([str(x) for x in cause[own]], pa.string()),
+        **{c: box[own, i] for i, c in enumerate(LB.RISK_BOX)}, LB.COL_RISK_TRACK_ID: tid[own],
+        LB.COL_EVENT_ID: event[own], LB.COL_EGO_SPEED: speed[own], LB.COL_EGO_ACCEL: accel[own],
     }, schema=FRAMES_SCHEMA), schema=FRAMES_SCHEMA)
 
     ends = np.arange(p.window - 1, n, dtype=np.int64)  # local end idx of every window in the clip
     lab = first + ends + p.label_offset  # session idx of each window's label frame
     keep = (lab >= 0) & (lab < len(all_frames))  # label frame past the session's end: no label, no window
     ends, lab = ends[keep], lab[keep]
-    is_test = clip.split != LS.SPLIT_TRAIN
+    is_test = clip.split != LB.SPLIT_TRAIN
     sets = select_test2(response, cause, box, tid, event, test2_mode(p, meta),
                         first_window_idx=p.window - 1 + p.label_offset)
-    flags = {name: (sets[name][lab] & is_test) if len(lab) else np.zeros(0, bool) for name in LS.TEST2_SETS}
+    flags = {name: (sets[name][lab] & is_test) if len(lab) else np.zeros(0, bool) for name in LB.TEST2_SETS}
     nxt = lab + 1
     response_next = np.where(nxt < len(all_frames), response[np.minimum(nxt, len(all_frames) - 1)], -1)
-    split = {LS.SPLIT_TRAIN: LS.SPLIT_TRAIN, LS.SPLIT_VAL: LS.SPLIT_VAL}.get(clip.split, LS.SPLIT_TEST1)
+    split = {LB.SPLIT_TRAIN: LB.SPLIT_TRAIN, LB.SPLIT_VAL: LB.SPLIT_VAL}.get(clip.split, LB.SPLIT_TEST1)
     m = len(ends)
     windows = pa.table({
-        LS.COL_SESSION: pa.array([clip.session] * m, pa.string()),
-        LS.COL_CLIP_ID: pa.array([clip.clip_id] * m, pa.string()),
-        LS.COL_WINDOW_END_IDX: ends.astype(np.int32), LS.COL_WINDOW_END_FRAME: frames[ends],
-        LS.COL_TIMESTAMP_MS: ts[ends], LS.COL_INTENTION: intention[lab], LS.COL_RESPONSE: response[lab],
-        LS.COL_CAUSE: pa.array([str(x) for x in cause[lab]], pa.string()),
-        LS.COL_SPLIT: pa.array([split] * m, pa.string()),
-        LS.COL_TEST2: pa.array(flags["test2"], pa.bool_()),
-        **{c: box[lab, i] for i, c in enumerate(LS.RISK_BOX)}, LS.COL_RISK_TRACK_ID: tid[lab],
-        LS.COL_EVENT_ID: event[lab],
-        LS.COL_TEST2_MID: pa.array(flags["test2_mid"], pa.bool_()),
-        LS.COL_TEST2_DENSE: pa.array(flags["test2_dense"], pa.bool_()),
-        LS.COL_RESPONSE_NEXT: response_next.astype(np.int8),
-        LS.COL_EGO_SPEED: speed[lab], LS.COL_EGO_ACCEL: accel[lab],
+        LB.COL_SESSION: pa.array([clip.session] * m, pa.string()),
+        LB.COL_CLIP_ID: pa.array([clip.clip_id] * m, pa.string()),
+        LB.COL_WINDOW_END_IDX: ends.astype(np.int32), LB.COL_WINDOW_END_FRAME: frames[ends],
+        LB.COL_TIMESTAMP_MS: ts[ends], LB.COL_INTENTION: intention[lab], LB.COL_RESPONSE: response[lab],
+        LB.COL_CAUSE: pa.array([str(x) for x in cause[lab]], pa.string()),
+        LB.COL_SPLIT: pa.array([split] * m, pa.string()),
+        LB.COL_TEST2: pa.array(flags["test2"], pa.bool_()),
+        **{c: box[lab, i] for i, c in enumerate(LB.RISK_BOX)}, LB.COL_RISK_TRACK_ID: tid[lab],
+        LB.COL_EVENT_ID: event[lab],
+        LB.COL_TEST2_MID: pa.array(flags["test2_mid"], pa.bool_()),
+        LB.COL_TEST2_DENSE: pa.array(flags["test2_dense"], pa.bool_()),
+        LB.COL_RESPONSE_NEXT: response_next.astype(np.int8),
+        LB.COL_EGO_SPEED: speed[lab], LB.COL_EGO_ACCEL: accel[lab],
     }, schema=WINDOWS_SCHEMA)
-    ctx.out.write_table(LS.WINDOWS_TABLE, windows, schema=WINDOWS_SCHEMA)
+    ctx.out.write_table(LB.WINDOWS_TABLE, windows, schema=WINDOWS_SCHEMA)
 
     cf_path = (meta.get("annotations") or {}).get("counterfactual")
     n_cf = 0
     if cf_path:
         sel = flags["test2"] | flags["test2_mid"] | flags["test2_dense"]
         cf = counterfactual_rows(cf_path, all_frames[lab[sel]], frames[ends[sel]], box_tolerance(meta))
-        ctx.out.write_table(LS.COUNTERFACTUAL_TABLE, cf, schema=COUNTERFACTUAL_SCHEMA)
+        ctx.out.write_table(LB.COUNTERFACTUAL_TABLE, cf, schema=COUNTERFACTUAL_SCHEMA)
         n_cf = cf.num_rows
     return {"frames": n, "windows": m, **{name: int(np.sum(f)) for name, f in flags.items()},
-            "stop_windows": int(np.sum(response[lab] == LS.RESPONSE_STOP)), "counterfactual_rows": n_cf}
+            "stop_windows": int(np.sum(response[lab] == LB.RESPONSE_STOP)), "counterfactual_rows": n_cf}
 
 
 STAGE = Stage(name="labels", run=run, version="2", inputs=(source_facet(C.LABELS_FACET),), params=LabelsParams,
-              schema_version=LS.SCHEMA_VERSION,
+              schema_version=LB.SCHEMA_VERSION,
               description="HDDS per-frame labels and windows (train/val/test1, the Test2 sets, ego kinematics)")

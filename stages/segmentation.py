@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.stage import Stage, StageContext, content_path, execution_knob
-from schemas import frames as F
-from schemas import segmentation as S
+from schemas import frames as FR
+from schemas import segmentation as SG
 from schemas.labelspace import LABELS
 from stages.perception import segmentation as seg
 
@@ -48,23 +48,23 @@ def load_truth(ctx: StageContext):
 
 def frame_blocks(frames_reader, need_rgb: bool):
     """Yield (start, stop, rgb or None, source_frames, sampled_idx) per window chunk."""
-    index = frames_reader.table(F.INDEX_TABLE).to_pandas().sort_values(F.COL_SAMPLED_IDX)
-    source_frames = index[F.COL_SOURCE_FRAME].to_numpy(np.int64)
-    sampled = index[F.COL_SAMPLED_IDX].to_numpy(np.int64)
-    rgb = frames_reader.array(F.RGB_PERCEPTION) if need_rgb else None
+    index = frames_reader.table(FR.INDEX_TABLE).to_pandas().sort_values(FR.COL_SAMPLED_IDX)
+    source_frames = index[FR.COL_SOURCE_FRAME].to_numpy(np.int64)
+    sampled = index[FR.COL_SAMPLED_IDX].to_numpy(np.int64)
+    rgb = frames_reader.array(FR.RGB_PERCEPTION) if need_rgb else None
     n = len(index)
     if rgb is not None and rgb.shape[0] != n:
-        raise ValueError(f"frames artifact {frames_reader.clip_id}: {F.RGB_PERCEPTION} has {rgb.shape[0]} "
-                         f"frames but {F.INDEX_TABLE} lists {n}")
-    for start in range(0, n, F.WINDOW_CHUNK):
-        stop = min(n, start + F.WINDOW_CHUNK)
+        raise ValueError(f"frames artifact {frames_reader.clip_id}: {FR.RGB_PERCEPTION} has {rgb.shape[0]} "
+                         f"frames but {FR.INDEX_TABLE} lists {n}")
+    for start in range(0, n, FR.WINDOW_CHUNK):
+        stop = min(n, start + FR.WINDOW_CHUNK)
         block = np.asarray(rgb[start:stop]) if rgb is not None else None  # (n, Hp, Wp, 3) uint8
         yield start, stop, block, source_frames[start:stop], sampled[start:stop]
 
 
 def output_size_for(ctx: StageContext, output_size) -> tuple[tuple[int, int], tuple[int, int]]:
     attrs = ctx.inputs["frames"].attrs()
-    perception = tuple(int(x) for x in attrs[F.ATTR_PERCEPTION_SIZE])
+    perception = tuple(int(x) for x in attrs[FR.ATTR_PERCEPTION_SIZE])
     size = tuple(int(x) for x in output_size) if output_size else perception
     if len(size) != 2 or min(size) <= 0:
         raise ValueError(f"stage {ctx.stage}: output_size must be [W, H] > 0, got {output_size!r}")
@@ -85,20 +85,20 @@ def run(ctx: StageContext) -> dict:
     size, perception = output_size_for(ctx, ctx.params.output_size)
     backend = make_backend(ctx, size)
     frames = ctx.inputs["frames"]
-    n = frames.table(F.INDEX_TABLE).num_rows
+    n = frames.table(FR.INDEX_TABLE).num_rows
     w, h = size
-    out = ctx.out.create_array(S.LABEL_MAP, shape=(n, h, w), dtype="uint8",
-                               chunks=(max(1, min(n, F.WINDOW_CHUNK)), h, w))
+    out = ctx.out.create_array(SG.LABEL_MAP, shape=(n, h, w), dtype="uint8",
+                               chunks=(max(1, min(n, FR.WINDOW_CHUNK)), h, w))
     counts = np.zeros(256, dtype=np.int64)
     for start, stop, rgb, src, idx in frame_blocks(frames, backend.needs_rgb):
         maps = backend.predict(rgb, src, idx)  # (n, H, W) uint8
         out[start:stop] = maps
         counts += np.bincount(maps.ravel(), minlength=256)
-    attrs = {S.ATTR_SIZE: [w, h], S.ATTR_PERCEPTION_SIZE: list(perception), S.ATTR_LABELS: list(LABELS),
-             S.ATTR_BACKEND: ctx.backend or "sim"}
+    attrs = {SG.ATTR_SIZE: [w, h], SG.ATTR_PERCEPTION_SIZE: list(perception), SG.ATTR_LABELS: list(LABELS),
+             SG.ATTR_BACKEND: ctx.backend or "sim"}
     if isinstance(backend, seg.HFSegmentation):
-        attrs[S.ATTR_UNKNOWN_CLASSES] = backend.unknown_classes
-        attrs[S.ATTR_MODEL] = backend.model_name
+        attrs[SG.ATTR_UNKNOWN_CLASSES] = backend.unknown_classes
+        attrs[SG.ATTR_MODEL] = backend.model_name
         if backend.unknown_classes:
             ctx.log.warning("segmentation model classes mapped to background: %s", backend.unknown_classes)
     ctx.out.set_attrs(**attrs)
@@ -107,7 +107,7 @@ def run(ctx: StageContext) -> dict:
         "frames": n,
         "size": [w, h],
         "label_fractions": {LABELS[i]: round(int(c) / total, 5) for i, c in enumerate(counts[: len(LABELS)]) if c},
-        "unknown_classes": attrs.get(S.ATTR_UNKNOWN_CLASSES, []),
+        "unknown_classes": attrs.get(SG.ATTR_UNKNOWN_CLASSES, []),
     }
 
 
@@ -118,7 +118,7 @@ STAGE = Stage(
     inputs=("frames",),
     params=SegmentationParams,
     backends=("sim", "hf"),
-    schema_version=S.SCHEMA_VERSION,
+    schema_version=SG.SCHEMA_VERSION,
     gpu=True,
     description="per-frame semantic label maps in the canonical label space",
 )

@@ -38,8 +38,8 @@ import numpy as np
 import pyarrow as pa
 
 from pipeline.stage import Stage, StageContext, content_path, execution_knob
-from schemas import frames as fs
-from schemas import tracks as ts
+from schemas import frames as FR
+from schemas import tracks as TK
 from schemas.labelspace import THING_CLASSES
 from stages.perception import detection
 from stages.perception.deepsort.embedders import EmbedderParams, build_embedder
@@ -159,9 +159,9 @@ def build_detector(ctx: StageContext, attrs) -> object:
         from stages.synth.truth import SessionTruth
 
         return detection.SimDetector(
-            SessionTruth.load(gt_dir), ctx.clip.clip_id, tuple(attrs[fs.ATTR_SOURCE_SIZE]),
-            tuple(attrs[fs.ATTR_PERCEPTION_SIZE]), p.sim(), p.score_threshold, p.top_k,
-            source_fps=float(attrs.get(fs.ATTR_SOURCE_FPS) or 30.0),
+            SessionTruth.load(gt_dir), ctx.clip.clip_id, tuple(attrs[FR.ATTR_SOURCE_SIZE]),
+            tuple(attrs[FR.ATTR_PERCEPTION_SIZE]), p.sim(), p.score_threshold, p.top_k,
+            source_fps=float(attrs.get(FR.ATTR_SOURCE_FPS) or 30.0),
         )
     if backend == "torchvision":
         return detection.TorchvisionDetector(p.torchvision(), ctx.device, p.score_threshold, p.top_k)
@@ -238,7 +238,7 @@ def _tables(per_frame, tracks, objects: np.ndarray, keep_every: int = 1) -> tupl
     offsets = np.r_[0, np.cumsum(counts)]  # flat row of (model frame f, det d) = offsets[f] + d
     boxes = _concat(kept, "boxes").reshape(-1, 4)
     class_ids = _concat(kept, "class_ids").astype(np.int8)
-    det_track = np.full(len(class_ids), ts.NO_TRACK, np.int64)
+    det_track = np.full(len(class_ids), TK.NO_TRACK, np.int64)
 
     rows = [(f // keep_every, k, d, c) for k, t in enumerate(tracks) for f, d, c in t.history if f % keep_every == 0]
     first: dict[int, int] = {}
@@ -257,44 +257,44 @@ def _tables(per_frame, tracks, objects: np.ndarray, keep_every: int = 1) -> tupl
 
     names = np.array(THING_CLASSES)
     common = {
-        ts.COL_CLASS: names[class_ids].astype(str) if len(class_ids) else np.zeros(0, str),
-        ts.COL_CLASS_ID: class_ids,
-        ts.COL_SCORE: _concat(kept, "scores").astype(np.float32),
-        **{c: boxes[:, i].astype(np.float32) for i, c in enumerate(ts.BOX_COLUMNS)},
-        ts.COL_INSTANCE_ID: _concat(kept, "instance_ids").astype(np.int64),
+        TK.COL_CLASS: names[class_ids].astype(str) if len(class_ids) else np.zeros(0, str),
+        TK.COL_CLASS_ID: class_ids,
+        TK.COL_SCORE: _concat(kept, "scores").astype(np.float32),
+        **{c: boxes[:, i].astype(np.float32) for i, c in enumerate(TK.BOX_COLUMNS)},
+        TK.COL_INSTANCE_ID: _concat(kept, "instance_ids").astype(np.int64),
     }
     dets_tbl = pa.table(
         {
-            ts.COL_FRAME: np.repeat(np.arange(len(kept), dtype=np.int32), counts),
-            ts.COL_DET_INDEX: (np.arange(len(class_ids)) - np.repeat(offsets[:-1], counts)).astype(np.int32),
+            TK.COL_FRAME: np.repeat(np.arange(len(kept), dtype=np.int32), counts),
+            TK.COL_DET_INDEX: (np.arange(len(class_ids)) - np.repeat(offsets[:-1], counts)).astype(np.int32),
             **common,
-            ts.COL_TRACK_ID: det_track,
+            TK.COL_TRACK_ID: det_track,
         },
-        schema=ts.DETECTIONS_SCHEMA,
+        schema=TK.DETECTIONS_SCHEMA,
     )
     tracks_tbl = pa.table(
         {
-            ts.COL_FRAME: h[:, 0].astype(np.int32),
-            ts.COL_TRACK_ID: h[:, 1],
+            TK.COL_FRAME: h[:, 0].astype(np.int32),
+            TK.COL_TRACK_ID: h[:, 1],
             **{k: v[flat] for k, v in common.items()},
-            ts.COL_CONFIRMED: h[:, 3].astype(bool),
-            ts.COL_AGE: h[:, 4].astype(np.int32),
-            ts.COL_DET_INDEX: h[:, 2].astype(np.int32),
-            ts.COL_OBJECT_ID: h[:, 5],
+            TK.COL_CONFIRMED: h[:, 3].astype(bool),
+            TK.COL_AGE: h[:, 4].astype(np.int32),
+            TK.COL_DET_INDEX: h[:, 2].astype(np.int32),
+            TK.COL_OBJECT_ID: h[:, 5],
         },
-        schema=ts.TRACKS_SCHEMA,
+        schema=TK.TRACKS_SCHEMA,
     )
     return dets_tbl, tracks_tbl
 
 
 def _tracking_input(p: TracksParams, reader, attrs, n_model: int, clip: str):
     """(images, source frames, step m, rate in fps) of the series this clip is tracked on."""
-    fps = float(attrs.get(fs.ATTR_FPS) or 3.0)
-    step = fs.track_step(fps, p.track_fps)
+    fps = float(attrs.get(FR.ATTR_FPS) or 3.0)
+    step = FR.track_step(fps, p.track_fps)
     if step == 1:
-        index = reader.table(fs.INDEX_TABLE, columns=[fs.COL_SOURCE_FRAME])
-        return reader.array(fs.RGB_PERCEPTION), index.column(fs.COL_SOURCE_FRAME).to_numpy(), 1, fps
-    have = int(attrs.get(fs.ATTR_TRACK_STEP) or 1)
+        index = reader.table(FR.INDEX_TABLE, columns=[FR.COL_SOURCE_FRAME])
+        return reader.array(FR.RGB_PERCEPTION), index.column(FR.COL_SOURCE_FRAME).to_numpy(), 1, fps
+    have = int(attrs.get(FR.ATTR_TRACK_STEP) or 1)
     if have != step:
         what = f"a tracking series of {have} frames per model frame" if have > 1 else "no tracking series"
         raise ValueError(
@@ -302,32 +302,32 @@ def _tracking_input(p: TracksParams, reader, attrs, n_model: int, clip: str):
             f"({fps * step:g} fps) but its frames artifact has {what}; set the frames param "
             f"track_fps to {p.track_fps} as well"
         )
-    images = reader.array(fs.RGB_TRACK)  # (F', H, W, 3) uint8, lazy
-    index = reader.table(fs.TRACK_INDEX_TABLE, columns=[fs.COL_SOURCE_FRAME, fs.COL_SAMPLED_IDX])
-    sampled = index.column(fs.COL_SAMPLED_IDX).to_numpy()
-    expected = np.full((n_model - 1) * step + 1 if n_model else 0, fs.NOT_SAMPLED)
+    images = reader.array(FR.RGB_TRACK)  # (F', H, W, 3) uint8, lazy
+    index = reader.table(FR.TRACK_INDEX_TABLE, columns=[FR.COL_SOURCE_FRAME, FR.COL_SAMPLED_IDX])
+    sampled = index.column(FR.COL_SAMPLED_IDX).to_numpy()
+    expected = np.full((n_model - 1) * step + 1 if n_model else 0, FR.NOT_SAMPLED)
     expected[::step] = np.arange(n_model)
     if images.shape[0] != len(expected) or not np.array_equal(sampled, expected):
         raise ValueError(
-            f"tracks: clip {clip}: {fs.TRACK_INDEX_TABLE} does not put model frame k at tracking frame "
+            f"tracks: clip {clip}: {FR.TRACK_INDEX_TABLE} does not put model frame k at tracking frame "
             f"k * {step} for the {n_model} model frames ({images.shape[0]} tracking frames)"
         )
-    return images, index.column(fs.COL_SOURCE_FRAME).to_numpy(), step, fps * step
+    return images, index.column(FR.COL_SOURCE_FRAME).to_numpy(), step, fps * step
 
 
 def run(ctx: StageContext) -> dict:
     p: TracksParams = ctx.params
     reader = ctx.inputs["frames"]
     attrs = dict(reader.attrs())
-    model_images = reader.array(fs.RGB_PERCEPTION)  # (F, H, W, 3) uint8, lazy
-    index = reader.table(fs.INDEX_TABLE, columns=[fs.COL_SAMPLED_IDX])
-    sampled = index.column(fs.COL_SAMPLED_IDX).to_numpy()
+    model_images = reader.array(FR.RGB_PERCEPTION)  # (F, H, W, 3) uint8, lazy
+    index = reader.table(FR.INDEX_TABLE, columns=[FR.COL_SAMPLED_IDX])
+    sampled = index.column(FR.COL_SAMPLED_IDX).to_numpy()
     clip = ctx.clip.clip_id if ctx.clip else "?"
     n_model = int(model_images.shape[0])
     if len(sampled) != n_model or not np.array_equal(sampled, np.arange(len(sampled))):
         raise ValueError(
             f"tracks: clip {clip}: frames index has {len(sampled)} rows (sampled_idx 0..F-1 expected) "
-            f"but {fs.RGB_PERCEPTION} has {n_model} frames"
+            f"but {FR.RGB_PERCEPTION} has {n_model} frames"
         )
     images, source_frames, step, rate = _tracking_input(p, reader, attrs, n_model, clip)
     detector = build_detector(ctx, attrs)
@@ -335,24 +335,24 @@ def run(ctx: StageContext) -> dict:
     stitching = Stitching(p.stitch, p.stitching(rate))
     dets, tracks = track_clip(detector, embedder, images, source_frames, p.tracker(rate), max(1, p.batch_size),
                               keep_every=step, stitching=stitching)
-    ctx.out.write_table(ts.DETECTIONS_TABLE, dets, schema=ts.DETECTIONS_SCHEMA)
-    ctx.out.write_table(ts.TRACKS_TABLE, tracks, schema=ts.TRACKS_SCHEMA)
-    counts = np.bincount(dets.column(ts.COL_FRAME).to_numpy(), minlength=n_model).astype(np.int32)
-    ctx.out.write_array(ts.NUM_DETECTIONS, counts)  # (F,)
+    ctx.out.write_table(TK.DETECTIONS_TABLE, dets, schema=TK.DETECTIONS_SCHEMA)
+    ctx.out.write_table(TK.TRACKS_TABLE, tracks, schema=TK.TRACKS_SCHEMA)
+    counts = np.bincount(dets.column(TK.COL_FRAME).to_numpy(), minlength=n_model).astype(np.int32)
+    ctx.out.write_array(TK.NUM_DETECTIONS, counts)  # (F,)
     ctx.out.set_attrs(
         **{
-            ts.ATTR_PERCEPTION_SIZE: list(attrs[fs.ATTR_PERCEPTION_SIZE]),
-            ts.ATTR_SOURCE_SIZE: list(attrs[fs.ATTR_SOURCE_SIZE]),
-            ts.ATTR_FPS: attrs.get(fs.ATTR_FPS),
-            ts.ATTR_TRACK_FPS: rate,
-            ts.ATTR_STITCH: p.stitch,
-            ts.ATTR_BACKEND: ctx.backend or "sim",
-            ts.ATTR_EMBEDDER: p.embedder,
-            ts.ATTR_NUM_FRAMES: n_model,
+            TK.ATTR_PERCEPTION_SIZE: list(attrs[FR.ATTR_PERCEPTION_SIZE]),
+            TK.ATTR_SOURCE_SIZE: list(attrs[FR.ATTR_SOURCE_SIZE]),
+            TK.ATTR_FPS: attrs.get(FR.ATTR_FPS),
+            TK.ATTR_TRACK_FPS: rate,
+            TK.ATTR_STITCH: p.stitch,
+            TK.ATTR_BACKEND: ctx.backend or "sim",
+            TK.ATTR_EMBEDDER: p.embedder,
+            TK.ATTR_NUM_FRAMES: n_model,
         }
     )
-    n_tracks = len(set(tracks.column(ts.COL_TRACK_ID).to_pylist()))
-    n_objects = len(set(tracks.column(ts.COL_OBJECT_ID).to_pylist()))
+    n_tracks = len(set(tracks.column(TK.COL_TRACK_ID).to_pylist()))
+    n_objects = len(set(tracks.column(TK.COL_OBJECT_ID).to_pylist()))
     return {"frames": n_model, "tracking_frames": int(images.shape[0]), "detections": dets.num_rows,
             "track_rows": tracks.num_rows, "tracks": n_tracks, "objects": n_objects}
 
@@ -364,7 +364,7 @@ STAGE = Stage(
     inputs=("frames",),
     params=TracksParams,
     backends=detection.DETECTION_BACKENDS,
-    schema_version=ts.SCHEMA_VERSION,
+    schema_version=TK.SCHEMA_VERSION,
     gpu=True,
     description="Thing detection (sim / Mask R-CNN) + Deep SORT tracks + offline stitching into objects",
 )

@@ -34,10 +34,10 @@ import numpy as np
 import pyarrow as pa
 
 from pipeline.stage import Stage, StageContext, content_path, execution_knob
-from schemas import graphs as GS
+from schemas import graphs as GR
 from schemas import hdd_layout as HL
-from schemas import labels as LS
-from schemas import train as TS
+from schemas import labels as LB
+from schemas import train as TR
 from stages.metrics import response as RM
 
 # (stage1_iters, stage2_iters, batch_size) per named model config
@@ -70,8 +70,8 @@ class TrainParams:
     num_workers: int = execution_knob(2)       # DataLoader worker processes (0 = in-process)
     checkpoint_every: int = execution_knob(50)  # steps between resumable checkpoints
     amp: bool = True                           # mixed precision, cuda only
-    train_split: str = LS.SPLIT_TRAIN          # window split fitted
-    val_split: str = LS.SPLIT_VAL              # window split validated (never a test split: docs/METRICS.md)
+    train_split: str = LB.SPLIT_TRAIN          # window split fitted
+    val_split: str = LB.SPLIT_VAL              # window split validated (never a test split: docs/METRICS.md)
     val_batch_size: int = execution_knob(16, "batch")
     max_val_windows: int | None = None         # evenly spaced subset for a quick validation
     i3d_weights: str | None = content_path()   # local pytorch-i3d rgb_imagenet.pt (paper: ImageNet-inflated I3D)
@@ -157,7 +157,7 @@ def _collect(ctx: StageContext, split: str):
 
 def _check_graphs(clips: Mapping, config) -> None:
     for cid, (_, graphs) in clips.items():
-        top_k = graphs.attrs().get(GS.ATTR_TOP_K)
+        top_k = graphs.attrs().get(GR.ATTR_TOP_K)
         if top_k is not None and int(top_k) != config.top_k:
             raise ValueError(f"train: graphs of clip {cid} have top_k={top_k} but the model config has "
                              f"top_k={config.top_k}; set train.params.model_overrides.top_k")
@@ -170,35 +170,35 @@ def _chance_map(labels: np.ndarray, classes) -> float:
     return float(np.mean(prevalence)) if prevalence else float("nan")
 
 
-VALIDATION_SCHEMA = pa.schema([(TS.COL_METRIC, pa.string()), (TS.COL_VALUE, pa.float64()),
-                               (TS.COL_SPLIT, pa.string()), (TS.COL_VARIANT, pa.string()),
-                               (TS.COL_COUNT, pa.int64())])
+VALIDATION_SCHEMA = pa.schema([(TR.COL_METRIC, pa.string()), (TR.COL_VALUE, pa.float64()),
+                               (TR.COL_SPLIT, pa.string()), (TR.COL_VARIANT, pa.string()),
+                               (TR.COL_COUNT, pa.int64())])
 
 
 def validation_rows(pred: Mapping[str, np.ndarray], split: str, variant: str, majority: int) -> dict[str, list]:
     """Long-format VALIDATION rows from `loop.predict` output."""
-    rows = {c: [] for c in TS.VALIDATION_COLUMNS}
+    rows = {c: [] for c in TR.VALIDATION_COLUMNS}
 
     def add(metric, value, count):
-        rows[TS.COL_METRIC].append(metric)
-        rows[TS.COL_VALUE].append(float(value))
-        rows[TS.COL_SPLIT].append(split)
-        rows[TS.COL_VARIANT].append(variant)
-        rows[TS.COL_COUNT].append(int(count))
+        rows[TR.COL_METRIC].append(metric)
+        rows[TR.COL_VALUE].append(float(value))
+        rows[TR.COL_SPLIT].append(split)
+        rows[TR.COL_VARIANT].append(variant)
+        rows[TR.COL_COUNT].append(int(count))
 
     y_r, y_i = pred["response_label"], pred["intention_label"]
     n_r, n_i = int((y_r >= 0).sum()), int((y_i >= 0).sum())
     for metric, value in RM.response_metrics(pred["response"], y_r).items():
         add(metric, value, n_r)
-    add(TS.METRIC_MAJORITY_ACCURACY, np.mean(y_r[y_r >= 0] == majority) if n_r else np.nan, n_r)
-    add(TS.METRIC_RESPONSE_MAP_CHANCE, _chance_map(y_r, (0, 1)), n_r)
+    add(TR.METRIC_MAJORITY_ACCURACY, np.mean(y_r[y_r >= 0] == majority) if n_r else np.nan, n_r)
+    add(TR.METRIC_RESPONSE_MAP_CHANCE, _chance_map(y_r, (0, 1)), n_r)
     full = RM.intention_map(pred["intention"], y_i, include_background=True)
-    add(TS.METRIC_INTENTION_MAP, full.value, n_i)
-    add(TS.METRIC_INTENTION_MAP_CHANCE, _chance_map(y_i, full.per_class), n_i)
-    add(TS.METRIC_INTENTION_MAP_NO_BG, RM.intention_map(pred["intention"], y_i, include_background=False).value, n_i)
+    add(TR.METRIC_INTENTION_MAP, full.value, n_i)
+    add(TR.METRIC_INTENTION_MAP_CHANCE, _chance_map(y_i, full.per_class), n_i)
+    add(TR.METRIC_INTENTION_MAP_NO_BG, RM.intention_map(pred["intention"], y_i, include_background=False).value, n_i)
     for c, name in enumerate(HL.INTENTION_CLASSES[:pred["intention"].shape[1]]):
         # absent classes get a NaN row so the table says which were skipped
-        add(f"{TS.METRIC_INTENTION_AP}/{name}", full.per_class.get(c, np.nan), int((y_i == c).sum()))
+        add(f"{TR.METRIC_INTENTION_AP}/{name}", full.per_class.get(c, np.nan), int((y_i == c).sum()))
     return rows
 
 
@@ -233,7 +233,7 @@ def run(ctx: StageContext) -> dict:
             raise ValueError(f"train: response_weighting='balanced' needs both classes; train has go={go}, stop={stop}")
         n = go + stop
         class_weights = (n / (2 * go), n / (2 * stop))
-    majority = LS.RESPONSE_GO if go >= stop else LS.RESPONSE_STOP
+    majority = LB.RESPONSE_GO if go >= stop else LB.RESPONSE_STOP
 
     torch.manual_seed(p.seed)  # model init
     model = build_model(config)
@@ -275,31 +275,31 @@ def run(ctx: StageContext) -> dict:
     if pred is None:  # no validation sessions: nothing to measure, and no made-up NaN metrics
         ctx.log.warning("train: no windows with split %r in the labels of %d clips; the validation table "
                         "is empty", p.val_split, len(ctx.clips))
-        val = {c: [] for c in TS.VALIDATION_COLUMNS}
+        val = {c: [] for c in TR.VALIDATION_COLUMNS}
     else:
         val = validation_rows(pred, p.val_split, config.variant, majority)
 
-    ckpt = os.path.join(ctx.scratch, TS.CHECKPOINT_FILE)
+    ckpt = os.path.join(ctx.scratch, TR.CHECKPOINT_FILE)
     extra = {
-        TS.EXTRA_PARAMS: _jsonable(dataclasses.asdict(p)),
-        TS.EXTRA_STEPS: result.steps,
-        TS.EXTRA_TRAIN_WINDOWS: len(train_refs),
-        TS.EXTRA_FINGERPRINT: ctx.fingerprint,
+        TR.EXTRA_PARAMS: _jsonable(dataclasses.asdict(p)),
+        TR.EXTRA_STEPS: result.steps,
+        TR.EXTRA_TRAIN_WINDOWS: len(train_refs),
+        TR.EXTRA_FINGERPRINT: ctx.fingerprint,
     }
     save_checkpoint(ckpt, model.cpu(), config, extra)
-    ctx.out.write_file(TS.CHECKPOINT_FILE, ckpt)
-    ctx.out.write_table(TS.TRAIN_LOG_TABLE, pa.table(result.log_rows))
-    ctx.out.write_table(TS.VALIDATION_TABLE, pa.table(val, schema=VALIDATION_SCHEMA))
-    ctx.out.set_attrs(**{TS.ATTR_VARIANT: config.variant, TS.ATTR_CONFIG: config.to_dict(),
-                         TS.ATTR_DEVICE: ctx.device})
-    metrics = dict(zip(val[TS.COL_METRIC], val[TS.COL_VALUE]))
+    ctx.out.write_file(TR.CHECKPOINT_FILE, ckpt)
+    ctx.out.write_table(TR.TRAIN_LOG_TABLE, pa.table(result.log_rows))
+    ctx.out.write_table(TR.VALIDATION_TABLE, pa.table(val, schema=VALIDATION_SCHEMA))
+    ctx.out.set_attrs(**{TR.ATTR_VARIANT: config.variant, TR.ATTR_CONFIG: config.to_dict(),
+                         TR.ATTR_DEVICE: ctx.device})
+    metrics = dict(zip(val[TR.COL_METRIC], val[TR.COL_VALUE]))
     return {
         "train_windows": len(train_refs), "val_windows": len(val_refs), "go": go, "stop": stop,
         "steps": result.steps, "resumed_from": list(result.resumed_from) if result.resumed_from else None,
         **{k: metrics.get(k, float("nan"))  # NaN: no validation windows
-           for k in (TS.METRIC_PERPLEXITY, TS.METRIC_MICRO_ACCURACY, TS.METRIC_MACRO_ACCURACY,
-                     TS.METRIC_RESPONSE_MAP, TS.METRIC_INTENTION_MAP, TS.METRIC_MAJORITY_ACCURACY,
-                     TS.METRIC_RESPONSE_MAP_CHANCE, TS.METRIC_INTENTION_MAP_CHANCE)},
+           for k in (TR.METRIC_PERPLEXITY, TR.METRIC_MICRO_ACCURACY, TR.METRIC_MACRO_ACCURACY,
+                     TR.METRIC_RESPONSE_MAP, TR.METRIC_INTENTION_MAP, TR.METRIC_MAJORITY_ACCURACY,
+                     TR.METRIC_RESPONSE_MAP_CHANCE, TR.METRIC_INTENTION_MAP_CHANCE)},
     }
 
 
@@ -318,8 +318,8 @@ STAGE = Stage(
     inputs=("graphs", "frames", "labels"),
     params=TrainParams,
     fan_in=True,
-    splits=(LS.SPLIT_TRAIN, LS.SPLIT_VAL),  # clip splits: train windows fitted, val windows validated
-    schema_version=TS.SCHEMA_VERSION,
+    splits=(LB.SPLIT_TRAIN, LB.SPLIT_VAL),  # clip splits: train windows fitted, val windows validated
+    schema_version=TR.SCHEMA_VERSION,
     gpu=True,
     description="two-stage fit of the driver behavior model on train clips + validation metrics on val clips",
 )

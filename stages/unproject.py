@@ -42,11 +42,11 @@ import numpy as np
 import pyarrow as pa
 
 from pipeline.stage import Stage, StageContext
-from schemas import depth as D
-from schemas import frames as F
-from schemas import segmentation as S
-from schemas import tracks as T
-from schemas import unproject as U
+from schemas import depth as DP
+from schemas import frames as FR
+from schemas import segmentation as SG
+from schemas import tracks as TK
+from schemas import unproject as UP
 from schemas.labelspace import LABEL_INDEX, STUFF_CLASSES, STUFF_INDEX, THING_CLASSES
 from stages.perception.camera import Camera, camera_from_dict
 
@@ -125,7 +125,7 @@ def thing_depths(depth: np.ndarray, labels: np.ndarray | None, boxes: np.ndarray
 class StuffGrid:
     """Precomputed 28x28 cell index of every pixel of an (H, W) map."""
 
-    def __init__(self, size: tuple[int, int], cells: int = U.MASK_SIZE):
+    def __init__(self, size: tuple[int, int], cells: int = UP.MASK_SIZE):
         w, h = size
         self.size = (w, h)
         self.cells = cells
@@ -188,11 +188,11 @@ def _resolve_position(position: str, depth_backend: str) -> str:
 def _tracks_frame(tracks) -> dict:
     """frame -> row indices into the tracks table, plus numpy columns."""
     cols = {
-        "frame": tracks[T.COL_FRAME].to_numpy(zero_copy_only=False).astype(np.int64),
-        "track_id": tracks[T.COL_TRACK_ID].to_numpy(zero_copy_only=False).astype(np.int64),
-        "class_id": tracks[T.COL_CLASS_ID].to_numpy(zero_copy_only=False).astype(np.int64),
-        "score": tracks[T.COL_SCORE].to_numpy(zero_copy_only=False).astype(np.float32),
-        "box": np.stack([tracks[c].to_numpy(zero_copy_only=False).astype(np.float64) for c in T.BOX_COLUMNS],
+        "frame": tracks[TK.COL_FRAME].to_numpy(zero_copy_only=False).astype(np.int64),
+        "track_id": tracks[TK.COL_TRACK_ID].to_numpy(zero_copy_only=False).astype(np.int64),
+        "class_id": tracks[TK.COL_CLASS_ID].to_numpy(zero_copy_only=False).astype(np.int64),
+        "score": tracks[TK.COL_SCORE].to_numpy(zero_copy_only=False).astype(np.float32),
+        "box": np.stack([tracks[c].to_numpy(zero_copy_only=False).astype(np.float64) for c in TK.BOX_COLUMNS],
                         axis=1).reshape(-1, 4),
     }
     return cols
@@ -204,22 +204,22 @@ def run(ctx: StageContext) -> dict:
     clip_id = ctx.clip.clip_id if ctx.clip else "?"
     depth_r, seg_r, tracks_r = ctx.inputs["depth"], ctx.inputs["segmentation"], ctx.inputs["tracks"]
     dattrs, sattrs = depth_r.attrs(), seg_r.attrs()
-    kind = dattrs[D.ATTR_KIND]
-    quantity = dattrs.get(D.ATTR_QUANTITY, D.QUANTITY_DEPTH if kind == D.KIND_METRIC else D.QUANTITY_INVERSE_DEPTH)
-    position = _resolve_position(p.position, dattrs.get(D.ATTR_BACKEND, ""))
-    if not dattrs.get(D.ATTR_CAMERA):
-        raise ValueError(f"clip {clip_id}: depth artifact has no '{D.ATTR_CAMERA}' attr; rebuild it")
-    camera = camera_from_dict(dattrs[D.ATTR_CAMERA], where=f"depth artifact of clip {clip_id}")
-    depth_arr, label_arr = depth_r.array(D.DEPTH), seg_r.array(S.LABEL_MAP)
+    kind = dattrs[DP.ATTR_KIND]
+    quantity = dattrs.get(DP.ATTR_QUANTITY, DP.QUANTITY_DEPTH if kind == DP.KIND_METRIC else DP.QUANTITY_INVERSE_DEPTH)
+    position = _resolve_position(p.position, dattrs.get(DP.ATTR_BACKEND, ""))
+    if not dattrs.get(DP.ATTR_CAMERA):
+        raise ValueError(f"clip {clip_id}: depth artifact has no '{DP.ATTR_CAMERA}' attr; rebuild it")
+    camera = camera_from_dict(dattrs[DP.ATTR_CAMERA], where=f"depth artifact of clip {clip_id}")
+    depth_arr, label_arr = depth_r.array(DP.DEPTH), seg_r.array(SG.LABEL_MAP)
     n, h, w = depth_arr.shape
     if label_arr.shape[0] != n:
         raise ValueError(f"clip {clip_id}: depth has {n} frames but segmentation has {label_arr.shape[0]}")
     if tuple(camera.size) != (w, h):
         camera = camera.scaled((w, h))
-    perception = tuple(int(x) for x in dattrs.get(D.ATTR_PERCEPTION_SIZE, sattrs.get(S.ATTR_PERCEPTION_SIZE)))
+    perception = tuple(int(x) for x in dattrs.get(DP.ATTR_PERCEPTION_SIZE, sattrs.get(SG.ATTR_PERCEPTION_SIZE)))
     sx, sy = w / perception[0], h / perception[1]
 
-    cols = _tracks_frame(tracks_r.table(T.TRACKS_TABLE))
+    cols = _tracks_frame(tracks_r.table(TK.TRACKS_TABLE))
     if len(cols["frame"]) and (cols["frame"].min() < 0 or cols["frame"].max() >= n):
         raise ValueError(f"clip {clip_id}: tracks reference frames {cols['frame'].min()}..{cols['frame'].max()} "
                          f"outside the clip's {n} sampled frames")
@@ -230,8 +230,8 @@ def run(ctx: StageContext) -> dict:
     grid = StuffGrid((w, h))
     n_stuff = len(STUFF_CLASSES)
     ego_pos = np.zeros((n, 3), dtype=np.float32)
-    stuff_mask = ctx.out.create_array(U.STUFF_MASK, shape=(n, n_stuff, U.MASK_SIZE, U.MASK_SIZE), dtype="uint8",
-                                      chunks=(max(1, min(n, F.WINDOW_CHUNK)), n_stuff, U.MASK_SIZE, U.MASK_SIZE))
+    stuff_mask = ctx.out.create_array(UP.STUFF_MASK, shape=(n, n_stuff, UP.MASK_SIZE, UP.MASK_SIZE), dtype="uint8",
+                                      chunks=(max(1, min(n, FR.WINDOW_CHUNK)), n_stuff, UP.MASK_SIZE, UP.MASK_SIZE))
     stuff_present = np.zeros((n, n_stuff), dtype=np.uint8)
     stuff_dist = np.full((n, n_stuff), np.inf, dtype=np.float32)
     m = len(order)
@@ -241,14 +241,14 @@ def run(ctx: StageContext) -> dict:
     eu, ev = int(ego_u), int(ego_v)
     class_names = np.asarray([THING_CLASSES[c] if 0 <= c < len(THING_CLASSES) else "" for c in cols["class_id"]])
 
-    for start in range(0, n, F.WINDOW_CHUNK):
-        stop = min(n, start + F.WINDOW_CHUNK)
+    for start in range(0, n, FR.WINDOW_CHUNK):
+        stop = min(n, start + FR.WINDOW_CHUNK)
         dblock = np.asarray(depth_arr[start:stop], dtype=np.float32)  # (b, H, W)
         lblock = np.asarray(label_arr[start:stop])  # (b, Hs, Ws) uint8
-        masks = np.zeros((stop - start, n_stuff, U.MASK_SIZE, U.MASK_SIZE), dtype=np.uint8)
+        masks = np.zeros((stop - start, n_stuff, UP.MASK_SIZE, UP.MASK_SIZE), dtype=np.uint8)
         for j, f in enumerate(range(start, stop)):
             dmap = dblock[j]
-            if quantity == D.QUANTITY_INVERSE_DEPTH:
+            if quantity == DP.QUANTITY_INVERSE_DEPTH:
                 dmap = relative_depth(dmap, p.relative_patch)
             labels = lblock[j]
             if labels.shape != (h, w):
@@ -270,34 +270,34 @@ def run(ctx: StageContext) -> dict:
     valid = np.isfinite(out_xyz).all(axis=1)
     table = pa.table(
         {
-            U.COL_FRAME: pa.array(frame_sorted.astype(np.int32)),
-            U.COL_TRACK_ID: pa.array(cols["track_id"][order]),
-            U.COL_CLASS_ID: pa.array(cols["class_id"][order].astype(np.int8)),
-            U.COL_SCORE: pa.array(cols["score"][order]),
-            U.COL_U: pa.array(out_u),
-            U.COL_V: pa.array(out_v),
-            U.COL_DEPTH: pa.array(out_z.astype(np.float32)),
-            U.COL_X: pa.array(out_xyz[:, 0]),
-            U.COL_Y: pa.array(out_xyz[:, 1]),
-            U.COL_Z: pa.array(out_xyz[:, 2]),
-            U.COL_VALID: pa.array(valid),
+            UP.COL_FRAME: pa.array(frame_sorted.astype(np.int32)),
+            UP.COL_TRACK_ID: pa.array(cols["track_id"][order]),
+            UP.COL_CLASS_ID: pa.array(cols["class_id"][order].astype(np.int8)),
+            UP.COL_SCORE: pa.array(cols["score"][order]),
+            UP.COL_U: pa.array(out_u),
+            UP.COL_V: pa.array(out_v),
+            UP.COL_DEPTH: pa.array(out_z.astype(np.float32)),
+            UP.COL_X: pa.array(out_xyz[:, 0]),
+            UP.COL_Y: pa.array(out_xyz[:, 1]),
+            UP.COL_Z: pa.array(out_xyz[:, 2]),
+            UP.COL_VALID: pa.array(valid),
         },
-        schema=U.THINGS_SCHEMA,
+        schema=UP.THINGS_SCHEMA,
     )
-    ctx.out.write_table(U.THINGS_TABLE, table, schema=U.THINGS_SCHEMA)
-    ctx.out.write_array(U.EGO_POS, ego_pos, chunks=(max(1, min(n, F.WINDOW_CHUNK)), 3))
-    ctx.out.write_array(U.STUFF_PRESENT, stuff_present, chunks=(max(1, min(n, F.WINDOW_CHUNK)), n_stuff))
-    ctx.out.write_array(U.STUFF_DIST, stuff_dist, chunks=(max(1, min(n, F.WINDOW_CHUNK)), n_stuff))
-    unit = ("metres" if kind == D.KIND_METRIC else
+    ctx.out.write_table(UP.THINGS_TABLE, table, schema=UP.THINGS_SCHEMA)
+    ctx.out.write_array(UP.EGO_POS, ego_pos, chunks=(max(1, min(n, FR.WINDOW_CHUNK)), 3))
+    ctx.out.write_array(UP.STUFF_PRESENT, stuff_present, chunks=(max(1, min(n, FR.WINDOW_CHUNK)), n_stuff))
+    ctx.out.write_array(UP.STUFF_DIST, stuff_dist, chunks=(max(1, min(n, FR.WINDOW_CHUNK)), n_stuff))
+    unit = ("metres" if kind == DP.KIND_METRIC else
             "relative: inverse depth normalised so the ego patch (middle-bottom) has depth 1")
     ctx.out.set_attrs(**{
-        U.ATTR_DEPTH_KIND: kind,
-        U.ATTR_POSITION: position,
-        U.ATTR_CAMERA: camera.to_dict(),
-        U.ATTR_MAP_SIZE: [w, h],
-        U.ATTR_PERCEPTION_SIZE: list(perception),
-        U.ATTR_STUFF_CLASSES: list(STUFF_CLASSES),
-        U.ATTR_RELATIVE_UNIT: unit,
+        UP.ATTR_DEPTH_KIND: kind,
+        UP.ATTR_POSITION: position,
+        UP.ATTR_CAMERA: camera.to_dict(),
+        UP.ATTR_MAP_SIZE: [w, h],
+        UP.ATTR_PERCEPTION_SIZE: list(perception),
+        UP.ATTR_STUFF_CLASSES: list(STUFF_CLASSES),
+        UP.ATTR_RELATIVE_UNIT: unit,
     })
     return {
         "frames": n,
@@ -316,6 +316,6 @@ STAGE = Stage(
     version="1",
     inputs=("tracks", "depth", "segmentation"),
     params=UnprojectParams,
-    schema_version=U.SCHEMA_VERSION,
+    schema_version=UP.SCHEMA_VERSION,
     description="Thing and ego 3D positions, Ego-Stuff 28x28 masks and min distance to ego",
 )

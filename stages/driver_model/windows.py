@@ -26,18 +26,18 @@ import pyarrow as pa
 import torch
 from torch.utils.data import Dataset
 
-from schemas import frames as FS
-from schemas import graphs as GS
+from schemas import frames as FR
+from schemas import graphs as GR
 from schemas import hdd_layout as HL
-from schemas import labels as LS
+from schemas import labels as LB
 from stages.driver_model.batch import WindowBatch
 
-GRAPH_ARRAYS = (GS.NODE_TRACK_ID, GS.NODE_VALID, GS.NODE_BOX, GS.THING_ADJ, GS.STUFF_MASK, GS.STUFF_ADJ)
+GRAPH_ARRAYS = (GR.NODE_TRACK_ID, GR.NODE_VALID, GR.NODE_BOX, GR.THING_ADJ, GR.STUFF_MASK, GR.STUFF_ADJ)
 # the objects an intervention removes (schemas/graphs.py, "Objects"); every graphs artifact
 # written by the graphs stage has them, hand-built arrays may leave them out
-OBJECT_ARRAYS = (GS.NODE_OBJECT_ID, GS.OBJECT_ID, GS.OBJECT_BOX)
+OBJECT_ARRAYS = (GR.NODE_OBJECT_ID, GR.OBJECT_ID, GR.OBJECT_BOX)
 # read where present: what category-aware augmentation needs (stages/training/augment.py)
-OPTIONAL_ARRAYS = (GS.NODE_CLASS,)
+OPTIONAL_ARRAYS = (GR.NODE_CLASS,)
 
 
 class WindowError(ValueError):
@@ -57,12 +57,12 @@ class WindowRef:
 
 def window_refs(labels_reader, split: str | None = None) -> list[WindowRef]:
     """Rows of one clip's windows table (optionally only `split`) as WindowRefs."""
-    cols = [LS.COL_CLIP_ID, LS.COL_WINDOW_END_IDX, LS.COL_INTENTION, LS.COL_RESPONSE, LS.COL_SPLIT]
+    cols = [LB.COL_CLIP_ID, LB.COL_WINDOW_END_IDX, LB.COL_INTENTION, LB.COL_RESPONSE, LB.COL_SPLIT]
     try:
-        table = labels_reader.table(LS.WINDOWS_TABLE, columns=cols + [LS.COL_CAUSE]).to_pydict()
+        table = labels_reader.table(LB.WINDOWS_TABLE, columns=cols + [LB.COL_CAUSE]).to_pydict()
     except (KeyError, pa.ArrowInvalid):   # a windows table from before cause labels: read without
-        table = labels_reader.table(LS.WINDOWS_TABLE, columns=cols).to_pydict()
-    causes = table.get(LS.COL_CAUSE) or [None] * len(table[LS.COL_CLIP_ID])
+        table = labels_reader.table(LB.WINDOWS_TABLE, columns=cols).to_pydict()
+    causes = table.get(LB.COL_CAUSE) or [None] * len(table[LB.COL_CLIP_ID])
     cause_index = {name: i for i, name in enumerate(HL.CAUSE_CLASSES)}
     refs = []
     for clip_id, end, intent, resp, sp, cause in zip(*(table[c] for c in cols), causes):
@@ -95,7 +95,7 @@ def future_labels(frame_response: np.ndarray, end_idx: int, T: int, steps: int) 
                     -1).astype(np.int64)
 
 
-def assemble_window(frames_arr, graph_arrs: Mapping[str, Any], end_idx: int, T: int = LS.WINDOW_LENGTH,
+def assemble_window(frames_arr, graph_arrs: Mapping[str, Any], end_idx: int, T: int = LB.WINDOW_LENGTH,
                     labels: tuple[int, int] | None = None, where: str = "window",
                     future: np.ndarray | None = None, cause: int | None = None) -> WindowBatch:
     """Build a B=1 WindowBatch from opened arrays (zarr or numpy); see module doc.
@@ -110,33 +110,33 @@ def assemble_window(frames_arr, graph_arrs: Mapping[str, Any], end_idx: int, T: 
     first, pad = _window_rows(end_idx, T, n_frames, where)
     rgb = _read(frames_arr, first, end_idx, pad)  # (T, H, W, 3) uint8
     if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
-        raise WindowError(f"{where}: {FS.RGB_MODEL} must be (F, H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
+        raise WindowError(f"{where}: {FR.RGB_MODEL} must be (F, H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
     g = {name: _read(arr, first, end_idx, pad) for name, arr in graph_arrs.items()}
     T_, H, W = rgb.shape[:3]
     intention, response = labels if labels is not None else (-1, -1)
     objects = {}
-    if GS.OBJECT_ID in g:
+    if GR.OBJECT_ID in g:
         objects = dict(
-            node_object_id=torch.from_numpy(g[GS.NODE_OBJECT_ID].astype(np.int64))[None],   # (1, T, N)
-            object_id=torch.from_numpy(g[GS.OBJECT_ID].astype(np.int64))[None],             # (1, T, M)
-            object_box=torch.from_numpy(g[GS.OBJECT_BOX].astype(np.float32))[None],         # (1, T, M, 4)
+            node_object_id=torch.from_numpy(g[GR.NODE_OBJECT_ID].astype(np.int64))[None],   # (1, T, N)
+            object_id=torch.from_numpy(g[GR.OBJECT_ID].astype(np.int64))[None],             # (1, T, M)
+            object_box=torch.from_numpy(g[GR.OBJECT_BOX].astype(np.float32))[None],         # (1, T, M, 4)
         )
     if future is not None:
         objects["future_response"] = torch.from_numpy(np.asarray(future, np.int64))[None]   # (1, T, D)
-    if GS.NODE_CLASS in g:
-        objects["node_class"] = torch.from_numpy(g[GS.NODE_CLASS].astype(np.int64))[None]           # (1, T, N)
+    if GR.NODE_CLASS in g:
+        objects["node_class"] = torch.from_numpy(g[GR.NODE_CLASS].astype(np.int64))[None]           # (1, T, N)
     if cause is not None:
         objects["cause"] = torch.tensor([cause], dtype=torch.int64)
     return WindowBatch(**objects,
         frames=torch.from_numpy(np.ascontiguousarray(rgb))[None],                        # (1, T, H, W, 3) uint8
         mask=torch.ones(1, T_, H, W, dtype=torch.float32),                                # (1, T, H, W) 1 = keep
-        node_box=torch.from_numpy(g[GS.NODE_BOX].astype(np.float32))[None],               # (1, T, N, 4) model px
-        node_valid=torch.from_numpy(g[GS.NODE_VALID] != 0)[None],                         # (1, T, N) bool
-        node_track_id=torch.from_numpy(g[GS.NODE_TRACK_ID].astype(np.int64))[None],       # (1, T, N)
-        thing_adj=torch.from_numpy(g[GS.THING_ADJ].astype(np.float32))[None],             # (1, T, N, N)
+        node_box=torch.from_numpy(g[GR.NODE_BOX].astype(np.float32))[None],               # (1, T, N, 4) model px
+        node_valid=torch.from_numpy(g[GR.NODE_VALID] != 0)[None],                         # (1, T, N) bool
+        node_track_id=torch.from_numpy(g[GR.NODE_TRACK_ID].astype(np.int64))[None],       # (1, T, N)
+        thing_adj=torch.from_numpy(g[GR.THING_ADJ].astype(np.float32))[None],             # (1, T, N, N)
         # the schema stores binary 28x28 masks (0/1); anything non-zero counts as inside
-        stuff_mask=torch.from_numpy((g[GS.STUFF_MASK] != 0).astype(np.float32))[None],    # (1, T, S, 28, 28)
-        stuff_adj=torch.from_numpy(g[GS.STUFF_ADJ].astype(np.float32))[None],             # (1, T, S)
+        stuff_mask=torch.from_numpy((g[GR.STUFF_MASK] != 0).astype(np.float32))[None],    # (1, T, S, 28, 28)
+        stuff_adj=torch.from_numpy(g[GR.STUFF_ADJ].astype(np.float32))[None],             # (1, T, S)
         intention=torch.tensor([intention], dtype=torch.int64),
         response=torch.tensor([response], dtype=torch.int64),
     )
@@ -144,7 +144,7 @@ def assemble_window(frames_arr, graph_arrs: Mapping[str, Any], end_idx: int, T: 
 
 def _open_arrays(frames_reader, graphs_reader, where: str):
     try:
-        frames_arr = frames_reader.array(FS.RGB_MODEL)
+        frames_arr = frames_reader.array(FR.RGB_MODEL)
         graph_arrs = {name: graphs_reader.array(name) for name in GRAPH_ARRAYS}
     except (KeyError, FileNotFoundError) as exc:
         raise WindowError(f"{where}: cached artifact lacks an array needed for windows: {exc}") from exc
@@ -165,7 +165,7 @@ def optional_object_arrays(graphs_reader, where: str) -> dict[str, Any]:
     return found
 
 
-def load_window(frames_reader, graphs_reader, end_idx: int, T: int = LS.WINDOW_LENGTH,
+def load_window(frames_reader, graphs_reader, end_idx: int, T: int = LB.WINDOW_LENGTH,
                 labels: tuple[int, int] | None = None) -> WindowBatch:
     """The window of T frames ending at `end_idx`, from a clip's frames and graphs readers.
 
@@ -188,7 +188,7 @@ class WindowDataset(Dataset):
     """
 
     def __init__(self, clips: Mapping[str, tuple[Any, Any]], refs: Sequence[WindowRef],
-                 T: int = LS.WINDOW_LENGTH, future_steps: int = 0):
+                 T: int = LB.WINDOW_LENGTH, future_steps: int = 0):
         missing = sorted({r.clip_id for r in refs} - set(clips))
         if missing:
             raise WindowError(f"windows refer to clips without frames/graphs artifacts: {missing[:5]}")

@@ -26,11 +26,11 @@ from typing import Any, Mapping
 import numpy as np
 import pandas as pd
 
-from schemas import hdd_layout as L
+from schemas import hdd_layout as HL
 from stages.sources.errors import AnnotationError
 
 STIMULUS_LABELS = ("stop", "deviate")
-LAYERS = (L.LAYER_GOAL, L.LAYER_STIMULUS, L.LAYER_CAUSE)
+LAYERS = (HL.LAYER_GOAL, HL.LAYER_STIMULUS, HL.LAYER_CAUSE)
 EVENTS_FRAME_COLUMNS = ("layer", "label", "start_ms", "end_ms")
 PICKLE_SUFFIXES = (".pkl", ".pickle")
 
@@ -45,9 +45,9 @@ def event_maps(goal=None, cause=None, stimulus=None) -> dict[str, dict[int, str]
     Every label must be a class of its layer (a typo in a catalog map is an
     error here, not a crash mid-run).
     """
-    maps = {L.LAYER_GOAL: _norm_map(goal, L.DEFAULT_GOAL_EVENTS),
-            L.LAYER_CAUSE: _norm_map(cause, L.DEFAULT_CAUSE_EVENTS),
-            L.LAYER_STIMULUS: _norm_map(stimulus, L.DEFAULT_STIMULUS_EVENTS)}
+    maps = {HL.LAYER_GOAL: _norm_map(goal, HL.DEFAULT_GOAL_EVENTS),
+            HL.LAYER_CAUSE: _norm_map(cause, HL.DEFAULT_CAUSE_EVENTS),
+            HL.LAYER_STIMULUS: _norm_map(stimulus, HL.DEFAULT_STIMULUS_EVENTS)}
     for layer, m in maps.items():
         bad = {k: v for k, v in m.items() if v not in _known_names(layer)}
         if bad:
@@ -56,8 +56,8 @@ def event_maps(goal=None, cause=None, stimulus=None) -> dict[str, dict[int, str]
 
 
 def _known_names(layer: str) -> tuple[str, ...]:
-    return {L.LAYER_GOAL: L.INTENTION_CLASSES, L.LAYER_STIMULUS: STIMULUS_LABELS,
-            L.LAYER_CAUSE: L.CAUSE_CLASSES}[layer]
+    return {HL.LAYER_GOAL: HL.INTENTION_CLASSES, HL.LAYER_STIMULUS: STIMULUS_LABELS,
+            HL.LAYER_CAUSE: HL.CAUSE_CLASSES}[layer]
 
 
 def _layer_of(text: str) -> str | None:
@@ -66,7 +66,7 @@ def _layer_of(text: str) -> str | None:
         if layer in t:
             return layer
     if "operation" in t or "tactical" in t:
-        return L.LAYER_GOAL
+        return HL.LAYER_GOAL
     return None
 
 
@@ -125,7 +125,7 @@ def events_from_table(path: str, session: str, maps, trust_pickle: bool = False)
     table = _read_table(path, trust_pickle, "events")
     missing = [c for c in ("session_id", "event_type", "start_ms", "end_ms") if c not in table.columns]
     if missing:
-        raise AnnotationError(f"{path}: events table lacks columns {missing}; expected {list(L.EVENT_COLUMNS)}")
+        raise AnnotationError(f"{path}: events table lacks columns {missing}; expected {list(HL.EVENT_COLUMNS)}")
     rows = table[table["session_id"].map(session_key) == session]
     out = []
     for layer, etype, s, e in zip(rows["layer"] if "layer" in rows else [None] * len(rows),
@@ -210,14 +210,14 @@ def frame_labels(events: pd.DataFrame, timestamps_ms: np.ndarray, event_fps: flo
     intention = np.zeros(len(ts), dtype=np.int8)
     response = np.array(["go"] * len(ts), dtype=object)
     cause = np.array(["none"] * len(ts), dtype=object)
-    for layer, target in ((L.LAYER_GOAL, intention), (L.LAYER_STIMULUS, response), (L.LAYER_CAUSE, cause)):
+    for layer, target in ((HL.LAYER_GOAL, intention), (HL.LAYER_STIMULUS, response), (HL.LAYER_CAUSE, cause)):
         ev = events[events["layer"] == layer].sort_values("start_ms", kind="stable")
         for label, s, e in zip(ev["label"], ev["start_ms"], ev["end_ms"]):
             f0 = int(float(s) * event_fps / 1000.0 + 1e-6)
             f1 = int(float(e) * event_fps / 1000.0 + 1e-6)
             hit = (ann_frame >= f0) & (ann_frame <= f1)
-            if layer == L.LAYER_GOAL:
-                target[hit] = L.INTENTION_CLASSES.index(label)
+            if layer == HL.LAYER_GOAL:
+                target[hit] = HL.INTENTION_CLASSES.index(label)
             else:
                 target[hit] = label
     return intention, response, cause
@@ -233,7 +233,7 @@ def stimulus_event_ids(events: pd.DataFrame, timestamps_ms: np.ndarray, event_fp
     ts = np.asarray(timestamps_ms, dtype=np.float64)
     ann_frame = np.round(ts * event_fps / 1000.0).astype(np.int64)
     out = np.full(len(ts), -1, dtype=np.int64)
-    ev = events[events["layer"] == L.LAYER_STIMULUS].sort_values("start_ms", kind="stable")
+    ev = events[events["layer"] == HL.LAYER_STIMULUS].sort_values("start_ms", kind="stable")
     for s, e in zip(ev["start_ms"], ev["end_ms"]):
         f0 = int(float(s) * event_fps / 1000.0 + 1e-6)
         f1 = int(float(e) * event_fps / 1000.0 + 1e-6)
@@ -250,7 +250,7 @@ def risk_boxes_for(path: str | None, session: str, trust_pickle: bool = False) -
     missing = [c for c in ("session_id", "frame", "x1", "y1", "x2", "y2") if c not in table.columns]
     if missing:
         raise AnnotationError(f"{path}: risk-box table lacks columns {missing}; "
-                              f"expected {list(L.RISK_BOX_COLUMNS)}")
+                              f"expected {list(HL.RISK_BOX_COLUMNS)}")
     rows = table[table["session_id"].map(session_key) == session].copy()
     if "cause" not in rows:
         rows["cause"] = ""

@@ -20,17 +20,17 @@ import click
 if typing.TYPE_CHECKING:  # pandas is imported where a command runs: declaring the CLI stays light
     import pandas as pd
 
-from schemas import hdd_layout as L
-from schemas import labels as LS
+from schemas import hdd_layout as HL
+from schemas import labels as LB
 
 ABBREV = ("BG", "IP", "LT", "RT", "LLC", "RLC", "LLB", "RLB", "CP", "RP", "MG", "UT")
 COLUMNS = ABBREV + ("STP", "G")
 
 
 def _counts(w: pd.DataFrame) -> list[int]:
-    intent = [int((w[LS.COL_INTENTION] == i).sum()) for i in range(len(L.INTENTION_CLASSES))]
-    return intent + [int((w[LS.COL_RESPONSE] == LS.RESPONSE_STOP).sum()),
-                     int((w[LS.COL_RESPONSE] == LS.RESPONSE_GO).sum())]
+    intent = [int((w[LB.COL_INTENTION] == i).sum()) for i in range(len(HL.INTENTION_CLASSES))]
+    return intent + [int((w[LB.COL_RESPONSE] == LB.RESPONSE_STOP).sum()),
+                     int((w[LB.COL_RESPONSE] == LB.RESPONSE_GO).sum())]
 
 
 def _flag(w: pd.DataFrame, col: str) -> pd.Series:
@@ -40,21 +40,21 @@ def _flag(w: pd.DataFrame, col: str) -> pd.Series:
     return w[col].fillna(False).astype(bool) if col in w else pd.Series(False, index=w.index)
 
 
-def _test2_windows(labelled: pd.DataFrame, col: str = LS.COL_TEST2) -> pd.DataFrame:
+def _test2_windows(labelled: pd.DataFrame, col: str = LB.COL_TEST2) -> pd.DataFrame:
     """Windows of the test sessions in one Test2 set (val windows carry the flags too)."""
-    return labelled[(labelled[LS.COL_SPLIT] == LS.SPLIT_TEST1) & _flag(labelled, col)]
+    return labelled[(labelled[LB.COL_SPLIT] == LB.SPLIT_TEST1) & _flag(labelled, col)]
 
 
 def stats_frame(windows: pd.DataFrame) -> pd.DataFrame:
     """Table 1 as a DataFrame indexed by (set, cause) with COLUMNS."""
-    labelled = windows[windows[LS.COL_RESPONSE] >= 0]
+    labelled = windows[windows[LB.COL_RESPONSE] >= 0]
     rows, index = [], []
-    for split, name in ((LS.SPLIT_TRAIN, "Train"), (LS.SPLIT_VAL, "Val"), (LS.SPLIT_TEST1, "Test1")):
-        rows.append(_counts(labelled[labelled[LS.COL_SPLIT] == split]))
+    for split, name in ((LB.SPLIT_TRAIN, "Train"), (LB.SPLIT_VAL, "Val"), (LB.SPLIT_TEST1, "Test1")):
+        rows.append(_counts(labelled[labelled[LB.COL_SPLIT] == split]))
         index.append((name, ""))
     t2 = _test2_windows(labelled)
-    for cause in L.TEST2_CAUSES:
-        rows.append(_counts(t2[t2[LS.COL_CAUSE] == cause]))
+    for cause in HL.TEST2_CAUSES:
+        rows.append(_counts(t2[t2[LB.COL_CAUSE] == cause]))
         index.append(("Test2", cause.title()))
     rows.append(_counts(t2))
     index.append(("Test2", "All"))
@@ -65,8 +65,8 @@ def stats_frame(windows: pd.DataFrame) -> pd.DataFrame:
 
 def totals_of_test2_sets(windows: pd.DataFrame) -> dict[str, int]:
     """Test2 set name -> windows of the test sessions in it (schemas.labels.TEST2_SETS)."""
-    labelled = windows[windows[LS.COL_RESPONSE] >= 0]
-    return {name: len(_test2_windows(labelled, col)) for name, col in LS.TEST2_SETS.items()}
+    labelled = windows[windows[LB.COL_RESPONSE] >= 0]
+    return {name: len(_test2_windows(labelled, col)) for name, col in LB.TEST2_SETS.items()}
 
 
 def format_stats(frame: pd.DataFrame, title: str, unlabelled: int = 0,
@@ -77,7 +77,7 @@ def format_stats(frame: pd.DataFrame, title: str, unlabelled: int = 0,
     widths = [max(len(h), *(len(r[i]) for r in cells)) for i, h in enumerate(header)]
     line = lambda r: "  ".join(x.rjust(w) if i >= 2 else x.ljust(w) for i, (x, w) in enumerate(zip(r, widths)))  # noqa: E731
     out = [title, line(header), line(["-" * w for w in widths])] + [line(r) for r in cells]
-    out.append("Intention: " + ", ".join(f"({a}) {n}" for a, n in zip(ABBREV, L.INTENTION_CLASSES))
+    out.append("Intention: " + ", ".join(f"({a}) {n}" for a, n in zip(ABBREV, HL.INTENTION_CLASSES))
                + ". Response: (STP) stop, (G) go. Counts are windows (their last frame).")
     if totals is not None:
         out.append("Test2 sets (test sessions): " + ", ".join(f"{n} {v:,}" for n, v in totals.items())
@@ -98,7 +98,7 @@ def collect_windows(project, source: str | None = None) -> tuple[dict[str, pd.Da
         if reader is None:
             missing.append(clip_id)
             continue
-        parts.setdefault(clip.source, []).append(reader.table(LS.WINDOWS_TABLE).to_pandas())
+        parts.setdefault(clip.source, []).append(reader.table(LB.WINDOWS_TABLE).to_pandas())
     import pandas as pd
 
     return {s: pd.concat(p, ignore_index=True) for s, p in parts.items()}, sorted(missing)
@@ -118,7 +118,7 @@ def stats_command(catalog_path: str, source: str | None) -> None:
                                f"{', '.join(project.catalog.sources)}")
     by_source, missing = collect_windows(project, source)
     for name, windows in sorted(by_source.items()):
-        unl = int((windows[LS.COL_RESPONSE] < 0).sum())
+        unl = int((windows[LB.COL_RESPONSE] < 0).sum())
         click.echo(format_stats(stats_frame(windows), f"source {name!r}: {len(windows):,} windows", unl,
                                 totals_of_test2_sets(windows)))
         click.echo("")

@@ -34,7 +34,7 @@ from typing import Any, Mapping
 
 from pipeline.source import SourceEnv
 from pipeline.stage import Clip
-from schemas import hdd_layout as L
+from schemas import hdd_layout as HL
 from stages.sources import clips as C
 from stages.sources import video as V
 from stages.sources.annotations import PICKLE_SUFFIXES, event_maps
@@ -46,11 +46,11 @@ log = logging.getLogger("stages.sources")
 @dataclass(frozen=True)
 class HddParams:
     root: str = field(default="", metadata={"path": "dir"})
-    session_glob: str = L.SESSION_GLOB
-    video_glob: str = L.VIDEO_GLOB
-    timestamps_file: str = L.TIMESTAMPS_FILE
-    calibration_file: str = L.CALIBRATION_FILE
-    can_file: str = L.CAN_FILE  # per session, optional: ego speed for the labels
+    session_glob: str = HL.SESSION_GLOB
+    video_glob: str = HL.VIDEO_GLOB
+    timestamps_file: str = HL.TIMESTAMPS_FILE
+    calibration_file: str = HL.CALIBRATION_FILE
+    can_file: str = HL.CAN_FILE  # per session, optional: ego speed for the labels
     # None -> <root>/annotations/events.parquet|.csv, <root>/annotations/eaf, risk_boxes.parquet|.csv if present
     events: str | None = field(default=None, metadata={"path": "file"})
     eaf_dir: str | None = field(default=None, metadata={"path": "dir"})
@@ -62,7 +62,7 @@ class HddParams:
     goal_events: Mapping[int, str] | None = None
     cause_events: Mapping[int, str] | None = None
     stimulus_events: Mapping[int, str] | None = None
-    event_fps: float = L.SOURCE_FPS  # annotation frame rate: frame = int(ms * event_fps / 1000)
+    event_fps: float = HL.SOURCE_FPS  # annotation frame rate: frame = int(ms * event_fps / 1000)
     trust_pickle: bool = False
     clip_seconds: float = C.DEFAULT_CLIP_SECONDS
     sample_fps: float = C.DEFAULT_SAMPLE_FPS  # must equal the frames/labels `fps`
@@ -130,16 +130,16 @@ class ReleaseReader:
             key = "splits"
             if p.splits is None:
                 files = {}
-                for split, rel in L.SPLIT_FILES.items():
+                for split, rel in HL.SPLIT_FILES.items():
                     path = os.path.join(self.root, rel)
                     if os.path.isfile(path):
                         files[split] = path
-                    elif split not in L.OPTIONAL_SPLITS:
+                    elif split not in HL.OPTIONAL_SPLITS:
                         raise CatalogError(self.env.name, "splits", f"session list for {split!r} not found: {path}",
                                            "give `splits: {train: FILE, val: FILE, test: FILE}` (val optional) "
                                            "or train_sessions/val_sessions/test_sessions")
             else:
-                unknown = sorted(str(k) for k in p.splits if k not in L.SPLIT_FILES)
+                unknown = sorted(str(k) for k in p.splits if k not in HL.SPLIT_FILES)
                 if unknown:
                     raise CatalogError(self.env.name, "splits", f"unknown split {unknown[0]!r}",
                                        "use train, val and test")
@@ -147,7 +147,7 @@ class ReleaseReader:
             lists = {split: _read_list(path) for split, path in files.items()}
             where = dict(files)
         out: dict[str, str] = {}
-        for split in L.SPLIT_FILES:  # train, val, test
+        for split in HL.SPLIT_FILES:  # train, val, test
             for s in lists.get(split, ()):
                 if out.get(s, split) != split:
                     raise CatalogError(self.env.name, key,
@@ -162,9 +162,9 @@ class ReleaseReader:
         if not os.path.isdir(self.root):
             raise CatalogError(self.env.name, "root", f"release folder does not exist: {self.root}")
         split_of = self.splits()
-        events = self._table_path("events", p.events, L.EVENTS_FILE)
-        risk = self._table_path("risk_boxes", p.risk_boxes, L.RISK_BOXES_FILE)
-        eaf_dir = self._given("eaf_dir", p.eaf_dir) if p.eaf_dir is not None else self._default(L.EAF_DIR)
+        events = self._table_path("events", p.events, HL.EVENTS_FILE)
+        risk = self._table_path("risk_boxes", p.risk_boxes, HL.RISK_BOXES_FILE)
+        eaf_dir = self._given("eaf_dir", p.eaf_dir) if p.eaf_dir is not None else self._default(HL.EAF_DIR)
         try:
             maps = event_maps(p.goal_events, p.cause_events, p.stimulus_events)
         except AnnotationError as exc:
@@ -204,7 +204,7 @@ class ReleaseReader:
         ts_file = os.path.join(folder, p.timestamps_file)
         ts_file = ts_file if os.path.isfile(ts_file) else None
         calib = os.path.join(folder, p.calibration_file)
-        gt = os.path.join(self.root, L.GROUND_TRUTH_DIR, sid) if self.ground_truth else None
+        gt = os.path.join(self.root, HL.GROUND_TRUTH_DIR, sid) if self.ground_truth else None
         gt = gt if gt and os.path.isdir(gt) else None
         cf = os.path.join(gt, "counterfactual.parquet") if gt else None
         can = os.path.join(folder, p.can_file)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from schemas import hdd_layout as L
+from schemas import hdd_layout as HL
 from stages.sources.annotations import session_key
 from stages.sources.errors import AnnotationError
 
@@ -21,15 +21,15 @@ def _intention(value) -> int:
     if pd.isna(value):
         return -1
     text = str(value).strip().lower()
-    if text in L.INTENTION_CLASSES:
-        return L.INTENTION_CLASSES.index(text)
+    if text in HL.INTENTION_CLASSES:
+        return HL.INTENTION_CLASSES.index(text)
     try:
         i = int(float(text))
     except ValueError:
-        raise AnnotationError(f"unknown intention {value!r}; expected 0..{len(L.INTENTION_CLASSES) - 1} "
-                              f"or one of {L.INTENTION_CLASSES}") from None
-    if not -1 <= i < len(L.INTENTION_CLASSES):
-        raise AnnotationError(f"intention {i} out of range 0..{len(L.INTENTION_CLASSES) - 1}")
+        raise AnnotationError(f"unknown intention {value!r}; expected 0..{len(HL.INTENTION_CLASSES) - 1} "
+                              f"or one of {HL.INTENTION_CLASSES}") from None
+    if not -1 <= i < len(HL.INTENTION_CLASSES):
+        raise AnnotationError(f"intention {i} out of range 0..{len(HL.INTENTION_CLASSES) - 1}")
     return i
 
 

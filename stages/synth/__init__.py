@@ -30,7 +30,7 @@ import numpy as np
 from pipeline.fingerprint import execution_fields
 from pipeline.stage import execution_knob
 from schemas import hdd_layout as HL
-from schemas import synth as S
+from schemas import synth as SY
 
 __all__ = ["SynthParams", "generate", "session_infos"]
 
@@ -134,8 +134,8 @@ def generate(out_dir: str, params: SynthParams) -> dict:
     from stages.synth.session import write_parquet
 
     out_dir = os.path.abspath(out_dir)
-    marker = os.path.join(out_dir, S.SUCCESS_MARKER)
-    summary_path = os.path.join(out_dir, S.SUMMARY_FILE)
+    marker = os.path.join(out_dir, SY.SUCCESS_MARKER)
+    summary_path = os.path.join(out_dir, SY.SUMMARY_FILE)
     if os.path.exists(marker) and os.path.exists(summary_path):
         with open(summary_path) as fh:
             summary = json.load(fh)
@@ -183,10 +183,10 @@ def generate(out_dir: str, params: SynthParams) -> dict:
     summary = {"params": _params_json(params), "sessions": len(ids), "train": len(train), "val": len(val),
                "test": len(test),
                "frames": int(sum(r["frames"] for r in results)), "events": int(len(events)),
-               "risk_boxes": int(len(risk)), "schema_version": S.SCHEMA_VERSION}
-    with open(os.path.join(tmp, S.SUMMARY_FILE), "w") as fh:
+               "risk_boxes": int(len(risk)), "schema_version": SY.SCHEMA_VERSION}
+    with open(os.path.join(tmp, SY.SUMMARY_FILE), "w") as fh:
         json.dump(summary, fh, indent=1, sort_keys=True)
-    with open(os.path.join(tmp, S.SUCCESS_MARKER), "w") as fh:
+    with open(os.path.join(tmp, SY.SUCCESS_MARKER), "w") as fh:
         fh.write("ok\n")
     if os.path.exists(marker) and os.path.exists(summary_path):
         with open(summary_path) as fh:

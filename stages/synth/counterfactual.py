@@ -19,8 +19,8 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from schemas import synth as S
-from stages.synth import events as EV
+from schemas import synth as SY
+from stages.synth import events as EVT
 from stages.synth import planner as PL
 from stages.synth.agents import DT
 
@@ -29,7 +29,7 @@ CF_TAIL_S = 3.0
 
 
 def empty_table() -> pd.DataFrame:
-    df = pd.DataFrame({c: [] for c in S.COUNTERFACTUAL_COLUMNS})
+    df = pd.DataFrame({c: [] for c in SY.COUNTERFACTUAL_COLUMNS})
     return _types(df)
 
 
@@ -40,7 +40,7 @@ def _types(df: pd.DataFrame) -> pd.DataFrame:
     df = df.astype(t)
     df["response"] = df["response"].astype(str)
     df["class"] = df["class"].astype(str)
-    return df[list(S.COUNTERFACTUAL_COLUMNS)]
+    return df[list(SY.COUNTERFACTUAL_COLUMNS)]
 
 
 def sample_frames(ego: pd.DataFrame, k0: int, k1: int, fps: float) -> list[int]:
@@ -49,7 +49,7 @@ def sample_frames(ego: pd.DataFrame, k0: int, k1: int, fps: float) -> list[int]:
     inside = np.nonzero((t >= k0 * DT - 1e-9) & (t <= k1 * DT + 1e-9))[0]
     out, last_bin = [], None
     for f in inside:
-        b = int(np.floor(t[f] * S.CF_SAMPLE_FPS + 1e-6))
+        b = int(np.floor(t[f] * SY.CF_SAMPLE_FPS + 1e-6))
         if b != last_bin:
             out.append(int(f))
             last_bin = b
@@ -68,19 +68,19 @@ def resimulate(plan, removed: int, k0: int, k1: int) -> tuple[PL.EgoTrace, np.nd
     cf.kind[k1:] = 0
     cf.offset[k1:] = 0.0
     cls_of = {a.iid: a.cls for a in plan.agents}
-    evs = EV.stimulus_events(cf, cls_of)
-    return cf, EV.responding_at(evs, len(cf.v))
+    evs = EVT.stimulus_events(cf, cls_of)
+    return cf, EVT.responding_at(evs, len(cf.v))
 
 
 def stops_without(plan, cf: PL.EgoTrace, responding: np.ndarray, k: int) -> bool:
     """Does the counterfactual ego still stop/deviate here (see module docstring)?"""
-    tol = int(round(S.CF_TOLERANCE_S / DT))
+    tol = int(round(SY.CF_TOLERANCE_S / DT))
     n = len(responding)
     lo, hi = max(k - tol, 0), min(k + tol + 1, n)
     idx = np.nonzero(responding[lo:hi])[0] + lo
     if not len(idx):
         return False
-    return bool((np.abs(cf.s[idx] - plan.trace.s[k]) < S.CF_SAME_PLACE_M).any())
+    return bool((np.abs(cf.s[idx] - plan.trace.s[k]) < SY.CF_SAME_PLACE_M).any())
 
 
 def counterfactual_table(plan, stim: list, ego: pd.DataFrame, boxes_at, fps: float) -> pd.DataFrame:
@@ -108,4 +108,4 @@ def counterfactual_table(plan, stim: list, ego: pd.DataFrame, boxes_at, fps: flo
                              r.visible_fraction, int(r.instance_id) == int(e.risk[q]), stops, not stops))
     if not rows:
         return empty_table()
-    return _types(pd.DataFrame(rows, columns=list(S.COUNTERFACTUAL_COLUMNS)))
+    return _types(pd.DataFrame(rows, columns=list(SY.COUNTERFACTUAL_COLUMNS)))

@@ -23,10 +23,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from schemas import hdd_layout as HL
-from schemas import synth as S
+from schemas import synth as SY
 from stages.synth import counterfactual as CF
-from stages.synth import events as EV
-from stages.synth import scenarios as SC
+from stages.synth import events as EVT
+from stages.synth import scenarios as SCN
 from stages.synth.agents import DT
 from stages.synth.camera import intrinsics
 from stages.synth.planner import KIND_CODES, AgentArrays, deviation_offsets
@@ -60,7 +60,7 @@ def _interp_angle(a0, a1, w):
     return a0 + d * w
 
 
-def frame_tables(plan: SC.SessionPlan, fps: float, n_frames: int, rng: np.random.Generator, pitch: float,
+def frame_tables(plan: SCN.SessionPlan, fps: float, n_frames: int, rng: np.random.Generator, pitch: float,
                  vibration: float) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Ego table (EGO_COLUMNS) and agents table (AGENT_COLUMNS) at the video frame times."""
     tr = plan.trace
@@ -111,12 +111,12 @@ def frame_tables(plan: SC.SessionPlan, fps: float, n_frames: int, rng: np.random
             "x": xy[:, 0], "y": xy[:, 1], "z": np.full(len(f), a.height / 2), "yaw": ya,
             "length": np.full(len(f), a.length), "width": np.full(len(f), a.width),
             "height": np.full(len(f), a.height), "speed_mps": sp}))
-    agents = pd.concat(rows, ignore_index=True) if rows else pd.DataFrame(columns=list(S.AGENT_COLUMNS))
+    agents = pd.concat(rows, ignore_index=True) if rows else pd.DataFrame(columns=list(SY.AGENT_COLUMNS))
     agents = agents.sort_values(["frame", "instance_id"], kind="stable").reset_index(drop=True)
-    return ego, agents[list(S.AGENT_COLUMNS)]
+    return ego, agents[list(SY.AGENT_COLUMNS)]
 
 
-def appearance_table(plan: SC.SessionPlan) -> pd.DataFrame:
+def appearance_table(plan: SCN.SessionPlan) -> pd.DataFrame:
     return pd.DataFrame({
         "instance_id": np.array([a.iid for a in plan.agents], np.int64),
         "class": [a.cls for a in plan.agents],
@@ -161,7 +161,7 @@ def write_session(root: str, info: SessionInfo, params) -> dict:
     fps = float(params.fps)
     width, height = params.size
     n_frames = int(math.floor(params.duration * fps + 1e-9))
-    plan = SC.build_session(seed=info.seed, session_index=info.index, duration=params.duration + 1.0,
+    plan = SCN.build_session(seed=info.seed, session_index=info.index, duration=params.duration + 1.0,
                             world_seed=info.seed % 100000, recipe=params.recipe)
     rng = np.random.default_rng(info.seed + 7)
     ego, agents = frame_tables(plan, fps, n_frames, rng, math.radians(params.pitch_deg), params.vibration)
@@ -182,23 +182,23 @@ def write_session(root: str, info: SessionInfo, params) -> dict:
                    "world": plan.world.to_json(), "session_id": info.session_id,
                    "extrinsics": {"frame": "ego", "translation_m": [cam.cam_forward_m, 0.0, params.camera_height_m],
                                   "pitch_rad": cam.pitch_rad, "roll_rad": 0.0, "yaw_rad": 0.0}}
-    for p in (os.path.join(gdir, S.CAMERA_FILE), os.path.join(sdir, HL.CALIBRATION_FILE)):
+    for p in (os.path.join(gdir, SY.CAMERA_FILE), os.path.join(sdir, HL.CALIBRATION_FILE)):
         with open(p, "w") as fh:
             json.dump(camera_json, fh, indent=1, sort_keys=True)
-    write_parquet(ego[list(S.EGO_COLUMNS)], os.path.join(gdir, S.EGO_TABLE))
-    write_parquet(ego[list(S.CAN_COLUMNS)], os.path.join(sdir, HL.CAN_FILE))
-    write_parquet(agents, os.path.join(gdir, S.AGENTS_TABLE))
-    write_parquet(app[list(S.APPEARANCE_COLUMNS)], os.path.join(gdir, S.APPEARANCE_TABLE))
+    write_parquet(ego[list(SY.EGO_COLUMNS)], os.path.join(gdir, SY.EGO_TABLE))
+    write_parquet(ego[list(SY.CAN_COLUMNS)], os.path.join(sdir, HL.CAN_FILE))
+    write_parquet(agents, os.path.join(gdir, SY.AGENTS_TABLE))
+    write_parquet(app[list(SY.APPEARANCE_COLUMNS)], os.path.join(gdir, SY.APPEARANCE_TABLE))
     path = plan.route.path
     sub = np.arange(0, len(path.s), max(int(round(1.0 / (path.s[1] - path.s[0]))), 1))
     off, _ = deviation_offsets(path, AgentArrays.build(plan.agents, plan.n_steps), set())
     write_parquet(pd.DataFrame({"s": path.s[sub], "x": path.pts[sub, 0], "y": path.pts[sub, 1], "offset": off[sub]}),
-                  os.path.join(gdir, S.ROUTE_TABLE))
+                  os.path.join(gdir, SY.ROUTE_TABLE))
     ego[["frame", "timestamp_ms"]].to_csv(os.path.join(sdir, HL.TIMESTAMPS_FILE), index=False)
     tr = plan.trace
     kf = np.clip(np.round(ego["timestamp_ms"].to_numpy() / 1000.0 / DT).astype(int), 0, len(tr.s) - 1)
     write_parquet(pd.DataFrame({"frame": ego["frame"], "kind": [KIND_CODES[k] for k in tr.kind[kf]],
-                                "agent_id": tr.agent[kf].astype(np.int64)}), os.path.join(gdir, S.CONSTRAINTS_TABLE))
+                                "agent_id": tr.agent[kf].astype(np.int64)}), os.path.join(gdir, SY.CONSTRAINTS_TABLE))
     lights = []
     for leg in plan.legs:
         if plan.world.control(leg.i, leg.j) != "signal":
@@ -206,16 +206,16 @@ def write_session(root: str, info: SessionInfo, params) -> dict:
         for f, tms in zip(ego["frame"], ego["timestamp_ms"]):
             lights.append((int(f), leg.i, leg.j, leg.heading, plan.world.light_state(leg.i, leg.j, leg.heading,
                                                                                       tms / 1000.0)))
-    write_parquet(pd.DataFrame(lights, columns=list(S.LIGHTS_COLUMNS)).astype({"frame": np.int64, "i": np.int64,
+    write_parquet(pd.DataFrame(lights, columns=list(SY.LIGHTS_COLUMNS)).astype({"frame": np.int64, "i": np.int64,
                                                                                 "j": np.int64}),
-                  os.path.join(gdir, S.LIGHTS_TABLE))
+                  os.path.join(gdir, SY.LIGHTS_TABLE))
     # ---------------------------------------------------------------- video
     video = os.path.join(vdir, f"{info.session_id}.mp4")
     write_video(scene, video, fps, params.noise_sigma, info.seed + 11)
     # ---------------------------------------------------------------- events
     cls_of = {a.iid: a.cls for a in plan.agents}
-    stim = EV.stimulus_events(tr, cls_of)
-    goals = EV.goal_events(plan.legs, tr)
+    stim = EVT.stimulus_events(tr, cls_of)
+    goals = EVT.goal_events(plan.legs, tr)
     dur_ms = int(round(n_frames * 1000 / fps))
     ev_rows = []
     ms = lambda k: int(round(k * DT * 1000))  # noqa: E731
@@ -263,5 +263,5 @@ def write_session(root: str, info: SessionInfo, params) -> dict:
     # ---------------------------------------------------------------- counterfactual
     cf = CF.counterfactual_table(plan, stim, ego, boxes_at, fps) if params.counterfactual else \
         CF.empty_table()
-    write_parquet(cf, os.path.join(gdir, S.COUNTERFACTUAL_TABLE))
+    write_parquet(cf, os.path.join(gdir, SY.COUNTERFACTUAL_TABLE))
     return {"events": ev_rows, "risk_boxes": risk_rows, "frames": n_frames, "stim": len(stim)}

@@ -30,18 +30,18 @@ import numpy as np
 import pandas as pd
 
 from schemas import hdd_layout as HL
-from schemas import labels as LS
+from schemas import labels as LB
 from schemas.labels import WINDOW_LENGTH
 
 LABEL_FPS = 3.0
 
 # label_frames columns (documented there)
-COLUMNS = (LS.COL_SESSION, LS.COL_SPLIT, LS.COL_SAMPLED_IDX, LS.COL_TIMESTAMP_MS, "frame", LS.COL_INTENTION,
-           LS.COL_RESPONSE, LS.COL_CAUSE, "risk_box", LS.COL_RISK_TRACK_ID, LS.COL_EVENT_ID,
-           *LS.TEST2_SETS.values(), "window")
+COLUMNS = (LB.COL_SESSION, LB.COL_SPLIT, LB.COL_SAMPLED_IDX, LB.COL_TIMESTAMP_MS, "frame", LB.COL_INTENTION,
+           LB.COL_RESPONSE, LB.COL_CAUSE, "risk_box", LB.COL_RISK_TRACK_ID, LB.COL_EVENT_ID,
+           *LB.TEST2_SETS.values(), "window")
 
 # session split (clip split) -> window split of the labels windows table
-WINDOW_SPLIT = {"train": LS.SPLIT_TRAIN, "val": LS.SPLIT_VAL, "test": LS.SPLIT_TEST1}
+WINDOW_SPLIT = {"train": LB.SPLIT_TRAIN, "val": LB.SPLIT_VAL, "test": LB.SPLIT_TEST1}
 
 
 def _splits(root: str) -> dict[str, str]:
@@ -102,11 +102,11 @@ def _session_frames(sid: str, folder: str, split: str, events_path: str | None, 
     flagged = split != "train"  # like the windows table: Test2 flags only on val/test sessions
     n = len(frame)
     return pd.DataFrame({
-        LS.COL_SESSION: sid, LS.COL_SPLIT: split, LS.COL_SAMPLED_IDX: np.arange(n), LS.COL_TIMESTAMP_MS: tms,
-        "frame": frame, LS.COL_INTENTION: [HL.INTENTION_CLASSES[i] for i in intention],
-        LS.COL_RESPONSE: np.where(response == LS.RESPONSE_STOP, "stop", "go"), LS.COL_CAUSE: cause.astype(str),
-        "risk_box": np.all(np.isfinite(box), axis=1), LS.COL_RISK_TRACK_ID: tid, LS.COL_EVENT_ID: event_id,
-        **{col: sets[name] & flagged for name, col in LS.TEST2_SETS.items()},
+        LB.COL_SESSION: sid, LB.COL_SPLIT: split, LB.COL_SAMPLED_IDX: np.arange(n), LB.COL_TIMESTAMP_MS: tms,
+        "frame": frame, LB.COL_INTENTION: [HL.INTENTION_CLASSES[i] for i in intention],
+        LB.COL_RESPONSE: np.where(response == LB.RESPONSE_STOP, "stop", "go"), LB.COL_CAUSE: cause.astype(str),
+        "risk_box": np.all(np.isfinite(box), axis=1), LB.COL_RISK_TRACK_ID: tid, LB.COL_EVENT_ID: event_id,
+        **{col: sets[name] & flagged for name, col in LB.TEST2_SETS.items()},
         "window": np.arange(n) >= window - 1,
     })
 
@@ -150,20 +150,20 @@ def table1(root: str, window: int = WINDOW_LENGTH) -> dict:
     """
     lf = label_frames(root, window)
     w = lf[lf["window"].astype(bool)]
-    split = w[LS.COL_SPLIT].map(WINDOW_SPLIT).rename(LS.COL_SPLIT)
-    ir = (w.groupby([split, w[LS.COL_INTENTION], w[LS.COL_RESPONSE]]).size()
-          .unstack(LS.COL_RESPONSE, fill_value=0).reindex(columns=["go", "stop"], fill_value=0))
+    split = w[LB.COL_SPLIT].map(WINDOW_SPLIT).rename(LB.COL_SPLIT)
+    ir = (w.groupby([split, w[LB.COL_INTENTION], w[LB.COL_RESPONSE]]).size()
+          .unstack(LB.COL_RESPONSE, fill_value=0).reindex(columns=["go", "stop"], fill_value=0))
     ir = ir.reindex([s for s in WINDOW_SPLIT.values() if s in set(split)], level=0)  # train, val, test1
-    ir.columns.name = LS.COL_RESPONSE
-    test = w[w[LS.COL_SPLIT] == "test"]
-    sets = {name: _by_cause(test[test[col].astype(bool)]) for name, col in LS.TEST2_SETS.items()}
+    ir.columns.name = LB.COL_RESPONSE
+    test = w[w[LB.COL_SPLIT] == "test"]
+    sets = {name: _by_cause(test[test[col].astype(bool)]) for name, col in LB.TEST2_SETS.items()}
     return {"intention_response": ir, "test2": sets["test2"], "test2_sets": sets}
 
 
 def _by_cause(frames: pd.DataFrame) -> pd.Series:
     """Rows per Test2 cause (hdd_layout.TEST2_CAUSES order, 0 where none)."""
-    counts = {c: int((frames[LS.COL_CAUSE] == c).sum()) for c in HL.TEST2_CAUSES}
-    return pd.Series(counts, dtype=np.int64).rename_axis(LS.COL_CAUSE)
+    counts = {c: int((frames[LB.COL_CAUSE] == c).sum()) for c in HL.TEST2_CAUSES}
+    return pd.Series(counts, dtype=np.int64).rename_axis(LB.COL_CAUSE)
 
 
 def format_table(tables: dict) -> str:

@@ -13,7 +13,7 @@ import os
 import numpy as np
 import pandas as pd
 
-from schemas import synth as S
+from schemas import synth as SY
 from stages.synth import world as W
 from stages.synth.scene import Camera, Scene
 
@@ -33,12 +33,12 @@ class SessionTruth:
     @classmethod
     def load(cls, ground_truth_session_dir: str) -> "SessionTruth":
         d = ground_truth_session_dir
-        need = (S.CAMERA_FILE, S.EGO_TABLE, S.AGENTS_TABLE, S.APPEARANCE_TABLE)
+        need = (SY.CAMERA_FILE, SY.EGO_TABLE, SY.AGENTS_TABLE, SY.APPEARANCE_TABLE)
         missing = [n for n in need if not os.path.exists(os.path.join(d, n))]
         if missing:
             raise SynthTruthError(f"SynthHDD ground truth {d!r} lacks {missing}; was the release written "
-                                  f"completely (look for {S.SUCCESS_MARKER} at its root)?")
-        with open(os.path.join(d, S.CAMERA_FILE)) as fh:
+                                  f"completely (look for {SY.SUCCESS_MARKER} at its root)?")
+        with open(os.path.join(d, SY.CAMERA_FILE)) as fh:
             cj = json.load(fh)
         try:
             cam = Camera(K=np.asarray(cj["K"], float), width=int(cj["width"]), height=int(cj["height"]),
@@ -47,10 +47,10 @@ class SessionTruth:
                          cam_forward_m=float(cj["cam_forward_m"]))
             world = W.WorldSpec.from_json(cj["world"])
         except (KeyError, TypeError, ValueError) as exc:
-            raise SynthTruthError(f"{os.path.join(d, S.CAMERA_FILE)}: bad or missing key: {exc}") from exc
-        ego = pd.read_parquet(os.path.join(d, S.EGO_TABLE))
-        agents = pd.read_parquet(os.path.join(d, S.AGENTS_TABLE))
-        app = pd.read_parquet(os.path.join(d, S.APPEARANCE_TABLE))
+            raise SynthTruthError(f"{os.path.join(d, SY.CAMERA_FILE)}: bad or missing key: {exc}") from exc
+        ego = pd.read_parquet(os.path.join(d, SY.EGO_TABLE))
+        agents = pd.read_parquet(os.path.join(d, SY.AGENTS_TABLE))
+        app = pd.read_parquet(os.path.join(d, SY.APPEARANCE_TABLE))
         scene = Scene(cam, world, int(cj.get("tile_seed", 0)), cj.get("lighting", "sunny"), ego, agents, app)
         return cls(scene, cj, d)
 
@@ -74,13 +74,13 @@ class SessionTruth:
     def boxes(self, source_frame: int) -> pd.DataFrame:
         """Visible agents at a frame: schemas.synth.BOX_COLUMNS (boxes in source px, x/y/z the
         3D box centre in camera coords, depth_m = its z)."""
-        return self.scene.boxes(self._check(source_frame))[list(S.BOX_COLUMNS)]
+        return self.scene.boxes(self._check(source_frame))[list(SY.BOX_COLUMNS)]
 
     def render(self, source_frame: int, size: tuple[int, int]) -> dict:
         """semantic (H, W) uint8 labelspace index, depth (H, W) float32 m (sky SKY_DEPTH_M),
         instance (H, W) int32 (0 = none) at size (W, H)."""
         r = self.scene.render(self._check(source_frame), tuple(size), truth=True, colour=False)
-        return {S.SEMANTIC: r["semantic"], S.DEPTH: r["depth"], S.INSTANCE: r["instance"]}
+        return {SY.SEMANTIC: r["semantic"], SY.DEPTH: r["depth"], SY.INSTANCE: r["instance"]}
 
     def image(self, source_frame: int, size: tuple[int, int] | None = None) -> np.ndarray:
         """Noise-free colour frame (H, W, 3) uint8 BGR (the video adds photometric noise)."""

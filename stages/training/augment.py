@@ -62,7 +62,7 @@ import numpy as np
 import torch
 
 from schemas import hdd_layout as HL
-from schemas import labels as LS
+from schemas import labels as LB
 from schemas import labelspace as LSP
 from stages.driver_model.batch import WindowBatch
 from stages.driver_model.intervention import remove_tracklet
@@ -113,7 +113,7 @@ def choose_placebo_holes(batch: WindowBatch, rng: np.random.Generator, stop_prob
     for b in range(B):
         objects = np.unique(rows.node_object[b][rows.thing_nodes(b)])
         u_stop, u_any = rng.random(), rng.random()
-        is_stop = int(batch.response[b]) == LS.RESPONSE_STOP
+        is_stop = int(batch.response[b]) == LB.RESPONSE_STOP
         if not ((is_stop and len(objects) > 1 and u_stop < stop_prob) or (len(objects) and u_any < any_prob)):
             continue
         k = int(objects[int(rng.integers(len(objects)))])
@@ -161,7 +161,7 @@ def choose_category_interventions(batch: WindowBatch, rng: np.random.Generator, 
     node_class = batch.node_class.detach().cpu().numpy()
     for b in range(B):
         cause = int(batch.cause[b])
-        if int(batch.response[b]) != LS.RESPONSE_STOP or cause not in cause_kind:
+        if int(batch.response[b]) != LB.RESPONSE_STOP or cause not in cause_kind:
             continue
         if rng.random() >= prob:
             continue
@@ -174,14 +174,14 @@ def choose_category_interventions(batch: WindowBatch, rng: np.random.Generator, 
         has_causal = causal is not None and len(of_kind[causal]) > 0
         if decoys and has_causal:
             if rng.random() < 0.5:
-                removals[b], response[b] = [int(k) for k in of_kind[causal]], LS.RESPONSE_GO
+                removals[b], response[b] = [int(k) for k in of_kind[causal]], LB.RESPONSE_GO
                 continue
             decoy_of[b] = [int(k) for k in of_kind[causal]]
             if others:
                 removals[b] = [int(k) for k in of_kind[others[int(rng.integers(len(others)))]]]
         elif has_causal and (not others or rng.random() < 0.5):
             removals[b] = [int(k) for k in of_kind[causal]]
-            response[b] = LS.RESPONSE_GO
+            response[b] = LB.RESPONSE_GO
         elif others:
             removals[b] = [int(k) for k in of_kind[others[int(rng.integers(len(others)))]]]
     return removals, response, decoy_of

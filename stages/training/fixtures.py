@@ -20,9 +20,9 @@ import pyarrow as pa
 
 from pipeline.store import Store
 
-from schemas import frames as FS
-from schemas import graphs as GS
-from schemas import labels as LS
+from schemas import frames as FR
+from schemas import graphs as GR
+from schemas import labels as LB
 from schemas.labelspace import STUFF_CLASSES, THING_INDEX
 
 
@@ -127,7 +127,7 @@ class DirArtifact:
 
 
 def fabricate_clip(root: str, clip_id: str, n_frames: int = 40, size: int = 224, top_k: int = 4,
-                   split: str = "train", T: int = LS.WINDOW_LENGTH, seed: int = 0):
+                   split: str = "train", T: int = LB.WINDOW_LENGTH, seed: int = 0):
     """Write frames, graphs and labels artifacts of one fake clip under `root`.
 
     Returns (frames, graphs, labels) DirArtifacts.  Content:
@@ -145,14 +145,14 @@ def fabricate_clip(root: str, clip_id: str, n_frames: int = 40, size: int = 224,
 
     rgb = np.broadcast_to((np.arange(n_frames) % 256).astype(np.uint8)[:, None, None, None],
                           (n_frames, size, size, 3))
-    frames.write_array(FS.RGB_MODEL, np.ascontiguousarray(rgb), chunks=(FS.WINDOW_CHUNK, size, size, 3))
+    frames.write_array(FR.RGB_MODEL, np.ascontiguousarray(rgb), chunks=(FR.WINDOW_CHUNK, size, size, 3))
 
     f_idx = np.arange(n_frames)[:, None]
     slot = np.arange(n)[None, :]
     track = (1000 * f_idx + slot).astype(np.int64)
-    track[:, 0] = GS.EGO_TRACK_ID
+    track[:, 0] = GR.EGO_TRACK_ID
     valid = np.ones((n_frames, n), np.uint8)
-    track[1::2, -1] = GS.EMPTY_TRACK_ID
+    track[1::2, -1] = GR.EMPTY_TRACK_ID
     valid[1::2, -1] = 0
     box = np.zeros((n_frames, n, 4), np.float32)
     box[:, 0] = (0, 0, size, size)
@@ -160,31 +160,31 @@ def fabricate_clip(root: str, clip_id: str, n_frames: int = 40, size: int = 224,
         box[:, j] = (10 * j, 5 * j, 10 * j + 30, 5 * j + 40)
     box[:, 1:, 0] += f_idx  # boxes drift with the frame so frames are distinguishable
     adj = (rng.random((n_frames, n, n)) < 0.5).astype(np.uint8)
-    stuff_mask = (rng.random((n_frames, S, GS.MASK_SIZE, GS.MASK_SIZE)) < 0.3).astype(np.uint8)
+    stuff_mask = (rng.random((n_frames, S, GR.MASK_SIZE, GR.MASK_SIZE)) < 0.3).astype(np.uint8)
     stuff_adj = (rng.random((n_frames, S)) < 0.5).astype(np.uint8)
-    graphs.write_array(GS.NODE_TRACK_ID, track)
-    graphs.write_array(GS.NODE_VALID, valid)
-    graphs.write_array(GS.NODE_BOX, box)
+    graphs.write_array(GR.NODE_TRACK_ID, track)
+    graphs.write_array(GR.NODE_VALID, valid)
+    graphs.write_array(GR.NODE_BOX, box)
     node_class = np.where(slot % 2 == 1, THING_INDEX["car"], THING_INDEX["person"]).astype(np.int8)
     node_class = np.where(valid.astype(bool) & (slot > 0), node_class, -1).astype(np.int8)
-    graphs.write_array(GS.NODE_CLASS, node_class)
-    graphs.write_array(GS.NODE_POS, np.broadcast_to(np.arange(n, dtype=np.float32)[None, :, None],
+    graphs.write_array(GR.NODE_CLASS, node_class)
+    graphs.write_array(GR.NODE_POS, np.broadcast_to(np.arange(n, dtype=np.float32)[None, :, None],
                                                     (n_frames, n, 3)).copy())
-    graphs.write_array(GS.THING_ADJ, adj)
-    graphs.write_array(GS.STUFF_MASK, stuff_mask)
-    graphs.write_array(GS.STUFF_ADJ, stuff_adj)
-    graphs.set_attrs(**{GS.ATTR_TOP_K: top_k, GS.ATTR_MODEL_SIZE: [size, size]})
+    graphs.write_array(GR.THING_ADJ, adj)
+    graphs.write_array(GR.STUFF_MASK, stuff_mask)
+    graphs.write_array(GR.STUFF_ADJ, stuff_adj)
+    graphs.set_attrs(**{GR.ATTR_TOP_K: top_k, GR.ATTR_MODEL_SIZE: [size, size]})
 
     ends = np.arange(T - 1, n_frames)
     windows = pa.table({
-        LS.COL_SESSION: [clip_id.split("_")[0]] * len(ends),
-        LS.COL_CLIP_ID: [clip_id] * len(ends),
-        LS.COL_WINDOW_END_IDX: ends.astype(np.int32),
-        LS.COL_INTENTION: (ends % 12).astype(np.int8),
-        LS.COL_RESPONSE: (ends % 2).astype(np.int8),
-        LS.COL_SPLIT: [split] * len(ends),
+        LB.COL_SESSION: [clip_id.split("_")[0]] * len(ends),
+        LB.COL_CLIP_ID: [clip_id] * len(ends),
+        LB.COL_WINDOW_END_IDX: ends.astype(np.int32),
+        LB.COL_INTENTION: (ends % 12).astype(np.int8),
+        LB.COL_RESPONSE: (ends % 2).astype(np.int8),
+        LB.COL_SPLIT: [split] * len(ends),
         # Stop windows cycle through an object cause of each kind and a sign; Go has none
-        LS.COL_CAUSE: [("congestion", "crossing pedestrian", "sign")[(e // 2) % 3] if e % 2 else "none" for e in ends],
+        LB.COL_CAUSE: [("congestion", "crossing pedestrian", "sign")[(e // 2) % 3] if e % 2 else "none" for e in ends],
     })
-    labels.write_table(LS.WINDOWS_TABLE, windows)
+    labels.write_table(LB.WINDOWS_TABLE, windows)
     return frames, graphs, labels

@@ -45,8 +45,8 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
-from schemas import labels as LS
-from schemas import train as TS
+from schemas import labels as LB
+from schemas import train as TR
 from stages.driver_model.batch import WindowBatch
 from stages.driver_model.windows import WindowDataset, collate
 from stages.training.schedule import StepBatchSampler, step_rng, torch_seed
@@ -118,7 +118,7 @@ def choose_interventions(batch: WindowBatch, rng: np.random.Generator, prob: flo
     B = batch.batch_size
     chosen = torch.full((B,), -1, dtype=torch.int64)
     for b in range(B):
-        if int(batch.response[b]) != LS.RESPONSE_GO:
+        if int(batch.response[b]) != LB.RESPONSE_GO:
             continue
         ids = batch.node_object[b][batch.node_valid[b] & (batch.node_object[b] >= 0)]
         tracks = torch.unique(ids)  # sorted
@@ -199,7 +199,7 @@ def _workers(requested: int) -> int:
 
 
 def _new_log() -> dict[str, list]:
-    return {c: [] for c in TS.TRAIN_LOG_COLUMNS}
+    return {c: [] for c in TR.TRAIN_LOG_COLUMNS}
 
 
 def run_training(model, config, dataset: WindowDataset, settings: LoopSettings, *, device: str,
@@ -214,7 +214,7 @@ def run_training(model, config, dataset: WindowDataset, settings: LoopSettings, 
     if state is not None:
         model.load_state_dict(state["model"])
         start_stage, start_step = int(state["stage"]), int(state["step"])
-        result.log_rows = {c: list(state["log"].get(c, [])) for c in TS.TRAIN_LOG_COLUMNS}
+        result.log_rows = {c: list(state["log"].get(c, [])) for c in TR.TRAIN_LOG_COLUMNS}
         result.resumed_from = (start_stage, start_step)
         log.info("resuming training from stage %d step %d", start_stage, start_step)
         if progress:
@@ -313,19 +313,19 @@ def run_training(model, config, dataset: WindowDataset, settings: LoopSettings, 
                     optimizer.step()
                 now = time.perf_counter()
                 rows = result.log_rows
-                rows[TS.COL_STEP].append(step)
-                rows[TS.COL_GLOBAL_STEP].append(step + (settings.stage1_iters if stage == 2 else 0))
-                rows[TS.COL_STAGE].append(stage)
-                rows[TS.COL_LOSS].append(loss.item())
-                rows[TS.COL_RESPONSE_LOSS].append(response_loss.item())
-                rows[TS.COL_INTENTION_LOSS].append(intention_loss.item())
-                rows[TS.COL_FUTURE_LOSS].append(future_loss.item())
-                rows[TS.COL_LR].append(lr)
-                rows[TS.COL_WINDOWS_PER_S].append(batch.batch_size / max(now - t0, 1e-9))
-                rows[TS.COL_AUGMENTED].append(n_aug)
-                rows[TS.COL_BATCH_SIZE].append(batch.batch_size)
-                rows[TS.COL_PLACEBO_HOLES].append(n_holes)
-                rows[TS.COL_DECOY_HOLES].append(n_decoys)
+                rows[TR.COL_STEP].append(step)
+                rows[TR.COL_GLOBAL_STEP].append(step + (settings.stage1_iters if stage == 2 else 0))
+                rows[TR.COL_STAGE].append(stage)
+                rows[TR.COL_LOSS].append(loss.item())
+                rows[TR.COL_RESPONSE_LOSS].append(response_loss.item())
+                rows[TR.COL_INTENTION_LOSS].append(intention_loss.item())
+                rows[TR.COL_FUTURE_LOSS].append(future_loss.item())
+                rows[TR.COL_LR].append(lr)
+                rows[TR.COL_WINDOWS_PER_S].append(batch.batch_size / max(now - t0, 1e-9))
+                rows[TR.COL_AUGMENTED].append(n_aug)
+                rows[TR.COL_BATCH_SIZE].append(batch.batch_size)
+                rows[TR.COL_PLACEBO_HOLES].append(n_holes)
+                rows[TR.COL_DECOY_HOLES].append(n_decoys)
                 t0 = now
                 if progress:
                     progress(1)
@@ -364,4 +364,4 @@ def predict(model, dataset: WindowDataset, *, device: str, batch_size: int, num_
 def response_counts(refs: Sequence) -> tuple[int, int]:
     """(go, stop) counts of labelled windows."""
     r = np.array([ref.response for ref in refs], dtype=np.int64)
-    return int((r == LS.RESPONSE_GO).sum()), int((r == LS.RESPONSE_STOP).sum())
+    return int((r == LB.RESPONSE_GO).sum()), int((r == LB.RESPONSE_STOP).sum())

@@ -6,7 +6,7 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from schemas import graphs as GS
+from schemas import graphs as GR
 from stages.driver_model.windows import (WindowDataset, WindowError, collate, load_window,
                                          window_refs)
 from stages.training.fixtures import fabricate_clip
@@ -28,17 +28,17 @@ def test_window_holds_frames_and_nodes_ending_at_end_idx(clip):
     assert w.frames[0, :, 0, 0, 0].tolist() == list(range(11, 31))  # pixel value = sampled index
     # node slot 1 of window step t is track 1000 * (11 + t) + 1
     assert w.node_track_id[0, :, 1].tolist() == [1000 * f + 1 for f in range(11, 31)]
-    assert (w.node_track_id[0, :, 0] == GS.EGO_TRACK_ID).all()
+    assert (w.node_track_id[0, :, 0] == GR.EGO_TRACK_ID).all()
     # last slot empty on odd frames
     odd = torch.tensor([f % 2 == 1 for f in range(11, 31)])
     assert torch.equal(~w.node_valid[0, :, -1], odd)
     assert torch.equal(w.node_box[0, :, 2, 0], torch.tensor([20.0 + f for f in range(11, 31)]))
     assert w.mask.shape == (1, T, 64, 64) and (w.mask == 1).all()
     assert w.thing_adj.shape == (1, T, 5, 5) and w.thing_adj.dtype == torch.float32
-    raw_adj = graphs.array(GS.THING_ADJ)[11:31]
+    raw_adj = graphs.array(GR.THING_ADJ)[11:31]
     assert np.array_equal(w.thing_adj[0].numpy(), raw_adj.astype(np.float32))
     assert w.stuff_mask.shape == (1, T, 8, 28, 28)
-    assert np.array_equal(w.stuff_mask[0].numpy(), graphs.array(GS.STUFF_MASK)[11:31].astype(np.float32))
+    assert np.array_equal(w.stuff_mask[0].numpy(), graphs.array(GR.STUFF_MASK)[11:31].astype(np.float32))
     assert w.intention.tolist() == [3] and w.response.tolist() == [1]
 
 

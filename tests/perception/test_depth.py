@@ -6,7 +6,7 @@ import socket
 import numpy as np
 import pytest
 
-from schemas import depth as D
+from schemas import depth as DP
 from stages.perception import depth as dep
 from stages.perception.camera import Camera, default_camera
 
@@ -20,7 +20,7 @@ def test_ground_plane_backend_rows_match_f_h_over_v_minus_v0():
     backend = dep.GroundPlaneDepth(level_camera(), far_m=500.0)
     maps = backend.predict(None, np.arange(3), np.arange(3))
     assert maps.shape == (3, 360, 640) and maps.dtype == np.float32
-    assert (backend.kind, backend.quantity) == (D.KIND_METRIC, D.QUANTITY_DEPTH)
+    assert (backend.kind, backend.quantity) == (DP.KIND_METRIC, DP.QUANTITY_DEPTH)
     # hand computed: 400 * 1.5 / (359 - 180) = 3.352 m, 400 * 1.5 / (240 - 180) = 10 m
     assert maps[0, 359, 5] == pytest.approx(600.0 / 179.0)
     assert maps[2, 240, 600] == pytest.approx(10.0)
@@ -94,7 +94,7 @@ def test_hf_dpt_loads_locally_relative_output_at_map_size(tmp_path, no_network):
     tiny_dpt(tmp_path)
     cam = default_camera((96, 54))
     backend = dep.HFDepth(str(tmp_path), cam, calibrate=False, batch_size=2)
-    assert (backend.kind, backend.quantity) == (D.KIND_RELATIVE, D.QUANTITY_INVERSE_DEPTH)
+    assert (backend.kind, backend.quantity) == (DP.KIND_RELATIVE, DP.QUANTITY_INVERSE_DEPTH)
     rgb = np.random.default_rng(0).integers(0, 256, (3, 54, 96, 3), dtype=np.uint8)
     out = backend.predict(rgb, np.arange(3), np.arange(3))
     assert out.shape == (3, 54, 96) and out.dtype == np.float32 and np.isfinite(out).all()
@@ -109,7 +109,7 @@ def test_hf_dpt_loads_locally_relative_output_at_map_size(tmp_path, no_network):
     np.testing.assert_allclose(out, want.numpy(), rtol=1e-5, atol=1e-7)
     # calibrated: metric or a clear error naming the clip (a random model may not fit)
     calibrated = dep.HFDepth(str(tmp_path), cam, calibrate=True, clip_id="clipX")
-    assert calibrated.kind == D.KIND_METRIC
+    assert calibrated.kind == DP.KIND_METRIC
     try:
         metric = calibrated.predict(rgb, np.arange(3), np.arange(3))
     except dep.DepthFitError as exc:

@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from schemas import tracks as TS
+from schemas import tracks as TK
 from stages.perception.deepsort.embedders import HistEmbedder
 from stages.perception.deepsort.stitching import Fragment, StitchParams, stitch, stitch_by_identity
 from stages.perception.deepsort.tracker import TrackerParams, rate_defaults
@@ -80,8 +80,8 @@ def test_a_missed_object_gets_two_tracks_and_one_object_after_stitching():
     frames = np.arange(0, 300, 10)
     _, off = run(paths, frames, mode="off")
     _, on = run(paths, frames, mode="motion")
-    assert len(ids_of(off, TS.COL_TRACK_ID)) == 2 and len(ids_of(off, TS.COL_OBJECT_ID)) == 2
-    assert len(ids_of(on, TS.COL_TRACK_ID)) == 2 and ids_of(on, TS.COL_OBJECT_ID) == [0]
+    assert len(ids_of(off, TK.COL_TRACK_ID)) == 2 and len(ids_of(off, TK.COL_OBJECT_ID)) == 2
+    assert len(ids_of(on, TK.COL_TRACK_ID)) == 2 and ids_of(on, TK.COL_OBJECT_ID) == [0]
 
 
 def test_a_crossing_pair_keeps_two_objects_through_a_joint_miss():
@@ -92,11 +92,11 @@ def test_a_crossing_pair_keeps_two_objects_through_a_joint_miss():
     frames = np.arange(0, 300, 10)
     dets, on = run(paths, frames, mode="motion")
     df = on.to_pandas()
-    assert df[TS.COL_TRACK_ID].nunique() == 4  # Deep SORT: two fragments each
-    assert df[TS.COL_OBJECT_ID].nunique() == 2
+    assert df[TK.COL_TRACK_ID].nunique() == 4  # Deep SORT: two fragments each
+    assert df[TK.COL_OBJECT_ID].nunique() == 2
     # each object holds the boxes of one true instance only (no swap at the crossing)
-    purity = df.groupby(TS.COL_OBJECT_ID)[TS.COL_INSTANCE_ID].nunique()
-    assert (purity == 1).all(), df.groupby(TS.COL_OBJECT_ID)[TS.COL_INSTANCE_ID].unique()
+    purity = df.groupby(TK.COL_OBJECT_ID)[TK.COL_INSTANCE_ID].nunique()
+    assert (purity == 1).all(), df.groupby(TK.COL_OBJECT_ID)[TK.COL_INSTANCE_ID].unique()
 
 
 def test_stitching_never_merges_fragments_that_share_a_frame():
@@ -142,13 +142,13 @@ def test_tracks_subsampled_from_a_higher_rate_land_exactly_on_the_model_frames()
     assert (sampled[1::3] == -1).all() and series[1:4].tolist() == [3, 7, 10]
     dets, tracks = run(paths, series, keep_every=3, fps=9.0)
     df = tracks.to_pandas()
-    assert df[TS.COL_FRAME].between(0, len(model_frames) - 1).all()
-    assert dets.to_pandas()[TS.COL_FRAME].max() == len(model_frames) - 1
+    assert df[TK.COL_FRAME].between(0, len(model_frames) - 1).all()
+    assert dets.to_pandas()[TK.COL_FRAME].max() == len(model_frames) - 1
     for _, r in df.iterrows():  # each box is the exact truth box at that model frame's source frame
-        truth = {i: b for i, *b in paths.boxes_at(int(model_frames[r[TS.COL_FRAME]]))}
-        np.testing.assert_allclose(r[list(TS.BOX_COLUMNS)].to_numpy(float), truth[r[TS.COL_INSTANCE_ID]],
+        truth = {i: b for i, *b in paths.boxes_at(int(model_frames[r[TK.COL_FRAME]]))}
+        np.testing.assert_allclose(r[list(TK.BOX_COLUMNS)].to_numpy(float), truth[r[TK.COL_INSTANCE_ID]],
                                    atol=1e-3)
-    assert df[TS.COL_OBJECT_ID].nunique() == 2 and df[TS.COL_TRACK_ID].nunique() == 2
+    assert df[TK.COL_OBJECT_ID].nunique() == 2 and df[TK.COL_TRACK_ID].nunique() == 2
 
 
 def test_tracking_and_stitching_never_read_instance_ids():
@@ -162,7 +162,7 @@ def test_tracking_and_stitching_never_read_instance_ids():
     for mode in ("motion", "off"):
         _, plain = run(paths, frames, mode=mode, detector_params=noisy)
         _, scrubbed = run(paths, frames, mode=mode, detector_params=noisy, scrub=True)
-        keep = [c for c in plain.column_names if c != TS.COL_INSTANCE_ID]
+        keep = [c for c in plain.column_names if c != TK.COL_INSTANCE_ID]
         assert plain.num_rows > 50
         assert plain.select(keep).equals(scrubbed.select(keep)), mode
 

@@ -118,19 +118,19 @@ def html_table(doc: str, table_id: str) -> pd.DataFrame:
 
 
 def test_a_page_per_session_lists_its_windows_and_each_methods_pick():
-    from stages.report import sessions as S
+    from stages.report import sessions as sessions_report
 
     risk, preds, windows = _inputs()
     other = risk.copy()
     other[SC.COL_SESSION], other[SC.COL_CLIP_ID] = "s/2", "c2"
     risk = pd.concat([risk, other], ignore_index=True)
     report = H.build_report(compute_tables(risk, preds, windows, None, "droid"), risk, preds, windows, None)
-    assert sorted(report.pages) == sorted([S.page_name(s) for s in risk[SC.COL_SESSION].unique()])
-    assert S.page_name("s/2") == "session_s_2.html"
+    assert sorted(report.pages) == sorted([sessions_report.page_name(s) for s in risk[SC.COL_SESSION].unique()])
+    assert sessions_report.page_name("s/2") == "session_s_2.html"
     for name in report.pages:
         assert f"href='{name}'" in report.html
-    page = report.pages[S.page_name(risk[SC.COL_SESSION].iloc[0])]
-    table = html_table(page, S.WINDOWS_TABLE_ID)
+    page = report.pages[sessions_report.page_name(risk[SC.COL_SESSION].iloc[0])]
+    table = html_table(page, sessions_report.WINDOWS_TABLE_ID)
     table[SC.COL_WINDOW_END_FRAME] = table[SC.COL_WINDOW_END_FRAME].astype(int)
     assert table[SC.COL_WINDOW_END_FRAME].tolist() == [200, 300]
     # risk_rows: causation = go_removed, correlation = attention; track 1 / 2 have the largest

@@ -7,7 +7,7 @@ import shutil
 import pandas as pd
 import pytest
 
-from schemas import hdd_layout as L
+from schemas import hdd_layout as HL
 from stages.sources import clips as C
 from stages.sources import hdd as H
 from stages.sources.errors import CatalogError
@@ -41,7 +41,7 @@ def _write(path, *lines):
 
 
 def test_no_val_file_means_no_val_split(hdd_release, tmp_path):
-    assert not os.path.exists(os.path.join(hdd_release, L.SPLIT_FILES["val"]))
+    assert not os.path.exists(os.path.join(hdd_release, HL.SPLIT_FILES["val"]))
     assert split_of(listing(hdd_release, tmp_path)) == {SESSION_A: {"train"}, SESSION_B: {"test"}}
 
 
@@ -97,7 +97,7 @@ def test_unknown_split_key_and_missing_required_list(release, tmp_path):
 
 
 def test_can_table_is_in_the_meta_and_the_labels_facet(release, tmp_path):
-    can = release / FOLDER_A / L.CAN_FILE
+    can = release / FOLDER_A / HL.CAN_FILE
     can.parent.mkdir(parents=True)
     pd.DataFrame({"frame": [0, 1], "timestamp_ms": [0, 33], "speed_mps": [5.0, 5.5],
                   "accel_mps2": [0.0, 0.1]}).to_parquet(can)

@@ -4,16 +4,16 @@ from __future__ import annotations
 
 import pandas as pd
 
-from schemas import labels as LS
+from schemas import labels as LB
 from stages.sources.cli import format_stats, stats_frame, totals_of_test2_sets
 
 
 def _windows(tmp_path, rows, drop=()):
     """A windows table from (split, intention, response, cause, test2, test2_mid, test2_dense) rows,
     round-tripped through Parquet like a labels artifact."""
-    cols = [LS.COL_SPLIT, LS.COL_INTENTION, LS.COL_RESPONSE, LS.COL_CAUSE, LS.COL_TEST2, LS.COL_TEST2_MID,
-            LS.COL_TEST2_DENSE]
-    df = pd.DataFrame(rows, columns=cols).astype({LS.COL_INTENTION: "int8", LS.COL_RESPONSE: "int8"})
+    cols = [LB.COL_SPLIT, LB.COL_INTENTION, LB.COL_RESPONSE, LB.COL_CAUSE, LB.COL_TEST2, LB.COL_TEST2_MID,
+            LB.COL_TEST2_DENSE]
+    df = pd.DataFrame(rows, columns=cols).astype({LB.COL_INTENTION: "int8", LB.COL_RESPONSE: "int8"})
     path = tmp_path / "windows.parquet"
     df.drop(columns=list(drop)).to_parquet(path, index=False)
     return pd.read_parquet(path)
@@ -59,9 +59,9 @@ def test_rows_train_val_test1_and_test2_of_test_sessions(tmp_path):
 
 
 def test_windows_tables_without_the_new_columns(tmp_path):
-    w = _windows(tmp_path, ROWS, drop=(LS.COL_TEST2_MID, LS.COL_TEST2_DENSE))
+    w = _windows(tmp_path, ROWS, drop=(LB.COL_TEST2_MID, LB.COL_TEST2_DENSE))
     assert totals_of_test2_sets(w) == {"test2": 2, "test2_mid": 0, "test2_dense": 0}
-    old = _windows(tmp_path, [r for r in ROWS if r[0] != "val"], drop=(LS.COL_TEST2_MID, LS.COL_TEST2_DENSE))
+    old = _windows(tmp_path, [r for r in ROWS if r[0] != "val"], drop=(LB.COL_TEST2_MID, LB.COL_TEST2_DENSE))
     t = stats_frame(old)
     assert t.loc[("Val", "")].sum() == 0 and t.loc[("Test2", "All"), "STP"] == 2
     assert "test2_dense 0" in format_stats(t, "x", totals=totals_of_test2_sets(old))

@@ -8,28 +8,28 @@ import shutil
 import pytest
 
 from schemas import synth as SY
-from stages.sources import synth as S
+from stages.sources import synth as synth_source
 from tests.sources.hddfix import SESSION_B
 from tests.sources.localctx import make_env
 
 
 def test_params_have_generator_and_clip_keys():
-    names = {f.name for f in dataclasses.fields(S.Params)}
+    names = {f.name for f in dataclasses.fields(synth_source.Params)}
     assert {"sessions", "seed", "size", "fps", "duration"} <= names
     assert {"sample_fps", "window", "clip_seconds"} <= names
 
 
 def test_release_dir_depends_on_generator_params_only():
-    a = S.Params()
+    a = synth_source.Params()
     b = dataclasses.replace(a, seed=a.seed + 1)
     c = dataclasses.replace(a, clip_seconds=60.0)
-    assert S.release_hash(a) != S.release_hash(b)
-    assert S.release_hash(a) == S.release_hash(c)  # clip cutting does not regenerate the data
+    assert synth_source.release_hash(a) != synth_source.release_hash(b)
+    assert synth_source.release_hash(a) == synth_source.release_hash(c)  # clip cutting does not regenerate the data
 
 
 def test_complete_release_is_listed_through_the_hdd_reader(hdd_release, tmp_path):
     env = make_env(tmp_path / "wd", tmp_path, name="demo")
-    src = S.SynthSource(S.Params(clip_seconds=10.0), env)
+    src = synth_source.SynthSource(synth_source.Params(clip_seconds=10.0), env)
     shutil.copytree(hdd_release, src.root)  # stands for an already generated release
     os.makedirs(os.path.join(src.root, "ground_truth", SESSION_B))
     open(os.path.join(src.root, SY.SUCCESS_MARKER), "w").close()
@@ -41,25 +41,25 @@ def test_complete_release_is_listed_through_the_hdd_reader(hdd_release, tmp_path
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(S.generate is None, reason="needs the SynthHDD generator")
+@pytest.mark.skipif(synth_source.generate is None, reason="needs the SynthHDD generator")
 def test_generated_release_end_to_end_labels(tmp_path):
-    import stages.labels as LB
-    from schemas import labels as LS
+    import stages.labels as labels_stage
+    from schemas import labels as LB
     from tests.sources.localctx import run_stage
 
     env = make_env(tmp_path / "wd", tmp_path, name="demo")
-    params = S.Params(sessions=2, seed=0, size=(160, 96), fps=10.0, duration=12.0, workers=1, clip_seconds=10.0)
-    src = S.SynthSource(params, env)
+    params = synth_source.Params(sessions=2, seed=0, size=(160, 96), fps=10.0, duration=12.0, workers=1, clip_seconds=10.0)
+    src = synth_source.SynthSource(params, env)
     clips = src.clips()
     assert os.path.isfile(os.path.join(src.root, SY.SUCCESS_MARKER))
     assert {c.split for c in clips} == {"train", "test"}
     assert all(c.meta["ground_truth_dir"] and os.path.isdir(c.meta["ground_truth_dir"]) for c in clips)
-    assert [c.identity for c in S.SynthSource(params, env).clips()] == [c.identity for c in clips]  # reused
+    assert [c.identity for c in synth_source.SynthSource(params, env).clips()] == [c.identity for c in clips]  # reused
     for c in clips:
-        _, reader, _ = run_stage(LB.STAGE, c, LB.LabelsParams(), tmp_path / c.clip_id)
-        frames = reader.table(LS.FRAMES_TABLE).to_pandas()
+        _, reader, _ = run_stage(labels_stage.STAGE, c, labels_stage.LabelsParams(), tmp_path / c.clip_id)
+        frames = reader.table(LB.FRAMES_TABLE).to_pandas()
         assert len(frames) == c.meta["n_sampled"]
-        assert set(frames[LS.COL_RESPONSE]) <= {0, 1}
+        assert set(frames[LB.COL_RESPONSE]) <= {0, 1}
 
 
 def test_two_processes_listing_a_fresh_synth_source_generate_once(tmp_path):

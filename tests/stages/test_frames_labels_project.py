@@ -7,8 +7,8 @@ import yaml
 from click.testing import CliRunner
 
 from pipeline.api import Project
-from schemas import frames as FS
-from schemas import labels as LS
+from schemas import frames as FR
+from schemas import labels as LB
 from stages.sources.cli import stats_command, stats_frame
 from tests.sources.hddfix import SESSION_A, SESSION_B, build_release
 from tests.sources.videogen import read_number
@@ -34,11 +34,11 @@ def test_run_frames_and_labels_then_stats(catalog):
     assert {c.session for c in clips} == {SESSION_A, SESSION_B}
     for clip in clips:
         frames = project.reader("frames", clip.clip_id)
-        rgb = frames.array(FS.RGB_PERCEPTION)
+        rgb = frames.array(FR.RGB_PERCEPTION)
         assert rgb.shape[1:] == (180, 320, 3)
         assert [read_number(x) for x in rgb[:]] == clip.meta["sampled_source_frames"]
-        windows = project.reader("labels", clip.clip_id).table(LS.WINDOWS_TABLE).to_pandas()
-        assert (windows[LS.COL_WINDOW_END_IDX] < rgb.shape[0]).all()
+        windows = project.reader("labels", clip.clip_id).table(LB.WINDOWS_TABLE).to_pandas()
+        assert (windows[LB.COL_WINDOW_END_IDX] < rgb.shape[0]).all()
     again = project.run(only=("frames", "labels"), scheduler="sync")
     assert again.executed == []  # everything fresh
 
@@ -46,11 +46,11 @@ def test_run_frames_and_labels_then_stats(catalog):
     result = CliRunner().invoke(stats_command, ["--catalog", str(tmp / "catalog.yaml")])
     assert result.exit_code == 0, result.output
     lines = {ln.split()[0]: ln for ln in result.output.splitlines() if ln.split()}
-    windows = pd.concat(project.reader("labels", c.clip_id).table(LS.WINDOWS_TABLE).to_pandas() for c in clips)
+    windows = pd.concat(project.reader("labels", c.clip_id).table(LB.WINDOWS_TABLE).to_pandas() for c in clips)
     table = stats_frame(windows)
     train = table.loc[("Train", "")]
-    assert train.sum() - train["STP"] - train["G"] == (windows[LS.COL_SPLIT] == "train").sum()
+    assert train.sum() - train["STP"] - train["G"] == (windows[LB.COL_SPLIT] == "train").sum()
     assert "Test2" in result.output and "Crossing Pedestrian" in result.output
     assert lines["Train"].split()[-2:] == [f"{train['STP']:,}", f"{train['G']:,}"]
     assert table.loc[("Test2", "Crossing Pedestrian"), "STP"] == 4
-    assert table.loc[("Test2", "All"), "STP"] == int(windows[LS.COL_TEST2].sum())
+    assert table.loc[("Test2", "All"), "STP"] == int(windows[LB.COL_TEST2].sum())

@@ -10,11 +10,11 @@ import pytest
 
 from pipeline.stage import Clip, StageContext
 from pipeline.store import Store
-from schemas import depth as D
+from schemas import depth as DP
 from schemas import frames as FR
-from schemas import graphs as G
-from schemas import tracks as T
-from schemas import unproject as U
+from schemas import graphs as GR
+from schemas import tracks as TK
+from schemas import unproject as UP
 from schemas.labelspace import STUFF_CLASSES, THING_CLASSES
 from stages import graphs as graphs_stage
 
@@ -42,7 +42,7 @@ def run_graphs(store, inputs, clip_id, **params):
     return store.reader("graphs", clip_id, "fp-graphs"), summary
 
 
-def build(tmp_path, kind=D.KIND_METRIC, object_of=None):
+def build(tmp_path, kind=DP.KIND_METRIC, object_of=None):
     """25 detections in frame 0 (> K), none in frame 1, two in frame 2 (one without valid depth).
 
     object_of: {track id: object id} for the tracks table's object_id column (default: its own)."""
@@ -70,13 +70,13 @@ def build(tmp_path, kind=D.KIND_METRIC, object_of=None):
                        FR.ATTR_SOURCE_SIZE: [640, 360]})
 
     def fill_tracks(w):
-        tab = {c: [] for c in T.TRACKS_SCHEMA.names}
+        tab = {c: [] for c in TK.TRACKS_SCHEMA.names}
         for r in rows:
             vals = [r["frame"], r["track_id"], r["cls"], THING_CLASSES.index(r["cls"]), r["score"], *r["box"], -1,
                     True, 0, 0, object_of.get(r["track_id"], r["track_id"])]
-            for c, v in zip(T.TRACKS_SCHEMA.names, vals):
+            for c, v in zip(TK.TRACKS_SCHEMA.names, vals):
                 tab[c].append(v)
-        w.write_table(T.TRACKS_TABLE, pa.table(tab, schema=T.TRACKS_SCHEMA), schema=T.TRACKS_SCHEMA)
+        w.write_table(TK.TRACKS_TABLE, pa.table(tab, schema=TK.TRACKS_SCHEMA), schema=TK.TRACKS_SCHEMA)
 
     stuff_present = np.zeros((N_FRAMES, S), np.uint8)
     stuff_dist = np.full((N_FRAMES, S), np.inf, np.float32)
@@ -86,25 +86,25 @@ def build(tmp_path, kind=D.KIND_METRIC, object_of=None):
     stuff_dist[0, 1] = 0.55
 
     def fill_unproject(w):
-        tab = pa.table({U.COL_FRAME: pa.array([r["frame"] for r in rows], pa.int32()),
-                        U.COL_TRACK_ID: pa.array([r["track_id"] for r in rows], pa.int64()),
-                        U.COL_CLASS_ID: pa.array([THING_CLASSES.index(r["cls"]) for r in rows], pa.int8()),
-                        U.COL_SCORE: pa.array([r["score"] for r in rows], pa.float32()),
-                        U.COL_U: pa.array([0.0] * len(rows), pa.float32()),
-                        U.COL_V: pa.array([0.0] * len(rows), pa.float32()),
-                        U.COL_DEPTH: pa.array([r["pos"][2] for r in rows], pa.float32()),
-                        U.COL_X: pa.array([r["pos"][0] for r in rows], pa.float32()),
-                        U.COL_Y: pa.array([r["pos"][1] for r in rows], pa.float32()),
-                        U.COL_Z: pa.array([r["pos"][2] for r in rows], pa.float32()),
-                        U.COL_VALID: pa.array([r["valid"] for r in rows])}, schema=U.THINGS_SCHEMA)
-        w.write_table(U.THINGS_TABLE, tab, schema=U.THINGS_SCHEMA)
-        w.write_array(U.EGO_POS, ego)
+        tab = pa.table({UP.COL_FRAME: pa.array([r["frame"] for r in rows], pa.int32()),
+                        UP.COL_TRACK_ID: pa.array([r["track_id"] for r in rows], pa.int64()),
+                        UP.COL_CLASS_ID: pa.array([THING_CLASSES.index(r["cls"]) for r in rows], pa.int8()),
+                        UP.COL_SCORE: pa.array([r["score"] for r in rows], pa.float32()),
+                        UP.COL_U: pa.array([0.0] * len(rows), pa.float32()),
+                        UP.COL_V: pa.array([0.0] * len(rows), pa.float32()),
+                        UP.COL_DEPTH: pa.array([r["pos"][2] for r in rows], pa.float32()),
+                        UP.COL_X: pa.array([r["pos"][0] for r in rows], pa.float32()),
+                        UP.COL_Y: pa.array([r["pos"][1] for r in rows], pa.float32()),
+                        UP.COL_Z: pa.array([r["pos"][2] for r in rows], pa.float32()),
+                        UP.COL_VALID: pa.array([r["valid"] for r in rows])}, schema=UP.THINGS_SCHEMA)
+        w.write_table(UP.THINGS_TABLE, tab, schema=UP.THINGS_SCHEMA)
+        w.write_array(UP.EGO_POS, ego)
         masks = np.zeros((N_FRAMES, S, 28, 28), np.uint8)
         masks[:, 3, 20:] = 1
-        w.write_array(U.STUFF_MASK, masks)
-        w.write_array(U.STUFF_PRESENT, stuff_present)
-        w.write_array(U.STUFF_DIST, stuff_dist)
-        w.set_attrs(**{U.ATTR_DEPTH_KIND: kind})
+        w.write_array(UP.STUFF_MASK, masks)
+        w.write_array(UP.STUFF_PRESENT, stuff_present)
+        w.write_array(UP.STUFF_DIST, stuff_dist)
+        w.set_attrs(**{UP.ATTR_DEPTH_KIND: kind})
 
     inputs = {"frames": commit(store, "frames", fill_frames), "tracks": commit(store, "tracks", fill_tracks),
               "unproject": commit(store, "unproject", fill_unproject)}
@@ -114,29 +114,29 @@ def build(tmp_path, kind=D.KIND_METRIC, object_of=None):
 def test_top_k_nodes_boxes_and_ego(tmp_path):
     store, inputs, rows, ego, *_ = build(tmp_path)
     g, summary = run_graphs(store, inputs, "clip_a")
-    tid = np.asarray(g.array(G.NODE_TRACK_ID)[:])
-    valid = np.asarray(g.array(G.NODE_VALID)[:]).astype(bool)
-    box = np.asarray(g.array(G.NODE_BOX)[:])
+    tid = np.asarray(g.array(GR.NODE_TRACK_ID)[:])
+    valid = np.asarray(g.array(GR.NODE_VALID)[:]).astype(bool)
+    box = np.asarray(g.array(GR.NODE_BOX)[:])
     assert tid.shape == (N_FRAMES, 21) and box.shape == (N_FRAMES, 21, 4)
     # ego in slot 0 of every frame with a full-frame box at model size
-    assert (tid[:, 0] == G.EGO_TRACK_ID).all() and valid[:, 0].all()
+    assert (tid[:, 0] == GR.EGO_TRACK_ID).all() and valid[:, 0].all()
     np.testing.assert_array_equal(box[:, 0], [[0, 0, 224, 224]] * N_FRAMES)
-    np.testing.assert_allclose(np.asarray(g.array(G.NODE_POS)[:, 0]), ego)
+    np.testing.assert_allclose(np.asarray(g.array(GR.NODE_POS)[:, 0]), ego)
     # frame 0: the 20 best of 25 by score, best first; the 3/4 tie broken by track id
     f0 = sorted((r for r in rows if r["frame"] == 0), key=lambda r: (-np.float32(r["score"]), r["track_id"]))
     assert tid[0, 1:].tolist() == [r["track_id"] for r in f0[:20]]
     first = f0[0]
     np.testing.assert_allclose(box[0, 1], np.array(first["box"]) * np.array([224 / PW, 224 / PH] * 2), rtol=1e-6)
-    scores = np.asarray(g.array(G.NODE_SCORE)[0, 1:])
+    scores = np.asarray(g.array(GR.NODE_SCORE)[0, 1:])
     assert (np.diff(scores) <= 0).all()
-    cls = np.asarray(g.array(G.NODE_CLASS)[:])
+    cls = np.asarray(g.array(GR.NODE_CLASS)[:])
     assert cls[0, 1] == THING_CLASSES.index(first["cls"]) and cls[0, 0] == -1
     # frame 1: no detections -> only the ego; frame 2: two nodes, then empty slots
-    assert valid[1].sum() == 1 and (tid[1, 1:] == G.EMPTY_TRACK_ID).all()
+    assert valid[1].sum() == 1 and (tid[1, 1:] == GR.EMPTY_TRACK_ID).all()
     assert tid[2, 1:3].tolist() == [3, 30] and valid[2].sum() == 3 and (cls[2, 3:] == -1).all()
     assert summary["frames_over_top_k"] == 1 and summary["mean_thing_nodes"] == pytest.approx(22 / 3, abs=1e-3)
     attrs = g.attrs()
-    assert attrs[G.ATTR_TOP_K] == 20 and attrs[G.ATTR_STUFF_CLASSES] == list(STUFF_CLASSES)
+    assert attrs[GR.ATTR_TOP_K] == 20 and attrs[GR.ATTR_STUFF_CLASSES] == list(STUFF_CLASSES)
 
 
 def brute_adjacency(pos, valid, mu):
@@ -150,14 +150,14 @@ def brute_adjacency(pos, valid, mu):
     return adj
 
 
-@pytest.mark.parametrize("kind,mu_t,mu_s", [(D.KIND_METRIC, 10.0, 2.0), (D.KIND_RELATIVE, 3.0, 0.6)])
+@pytest.mark.parametrize("kind,mu_t,mu_s", [(DP.KIND_METRIC, 10.0, 2.0), (DP.KIND_RELATIVE, 3.0, 0.6)])
 def test_spatial_indicators_match_brute_force_distances(tmp_path, kind, mu_t, mu_s):
     store, inputs, rows, ego, present, dist = build(tmp_path, kind)
     g, summary = run_graphs(store, inputs, f"clip_{kind}")
-    assert (g.attrs()[G.ATTR_MU_THING], g.attrs()[G.ATTR_MU_STUFF]) == (mu_t, mu_s)
-    pos = np.asarray(g.array(G.NODE_POS)[:])
-    valid = np.asarray(g.array(G.NODE_VALID)[:]).astype(bool)
-    adj = np.asarray(g.array(G.THING_ADJ)[:])
+    assert (g.attrs()[GR.ATTR_MU_THING], g.attrs()[GR.ATTR_MU_STUFF]) == (mu_t, mu_s)
+    pos = np.asarray(g.array(GR.NODE_POS)[:])
+    valid = np.asarray(g.array(GR.NODE_VALID)[:]).astype(bool)
+    adj = np.asarray(g.array(GR.THING_ADJ)[:])
     linked = pairs = 0
     for f in range(N_FRAMES):
         want = brute_adjacency(pos[f], valid[f], mu_t)
@@ -171,22 +171,22 @@ def test_spatial_indicators_match_brute_force_distances(tmp_path, kind, mu_t, mu
     assert adj[2, 2].sum() == 1 and adj[2, :, 2].sum() == 1
     assert summary["connected_pair_fraction"] == pytest.approx(linked / pairs, abs=1e-4)
     assert 0 < linked < pairs
-    stuff_adj = np.asarray(g.array(G.STUFF_ADJ)[:])
+    stuff_adj = np.asarray(g.array(GR.STUFF_ADJ)[:])
     np.testing.assert_array_equal(stuff_adj, (present.astype(bool) & (dist <= mu_s)).astype(np.uint8))
-    np.testing.assert_array_equal(np.asarray(g.array(G.STUFF_MASK)[:, 3, 20:]), 1)
+    np.testing.assert_array_equal(np.asarray(g.array(GR.STUFF_MASK)[:, 3, 20:]), 1)
 
 
 def test_explicit_thresholds_and_zero_top_k(tmp_path):
     store, inputs, *_ = build(tmp_path)
     g, summary = run_graphs(store, inputs, "clip_mu", mu_thing=0.0, mu_stuff=100.0)
-    adj = np.asarray(g.array(G.THING_ADJ)[:])
-    valid = np.asarray(g.array(G.NODE_VALID)[:]).astype(bool)
+    adj = np.asarray(g.array(GR.THING_ADJ)[:])
+    valid = np.asarray(g.array(GR.NODE_VALID)[:]).astype(bool)
     np.testing.assert_array_equal(adj, np.eye(21, dtype=np.uint8)[None] * valid[:, :, None])  # self-loops only
     assert summary["connected_pair_fraction"] == 0.0
-    assert np.asarray(g.array(G.STUFF_ADJ)[:]).sum() == 4  # every present stuff class
+    assert np.asarray(g.array(GR.STUFF_ADJ)[:]).sum() == 4  # every present stuff class
     g0, _ = run_graphs(store, inputs, "clip_k0", top_k=0)
-    assert g0.array(G.THING_ADJ).shape == (N_FRAMES, 1, 1)
-    assert (np.asarray(g0.array(G.THING_ADJ)[:]) == 1).all()
+    assert g0.array(GR.THING_ADJ).shape == (N_FRAMES, 1, 1)
+    assert (np.asarray(g0.array(GR.THING_ADJ)[:]) == 1).all()
 
 
 # ---------------------------------------------------------------------------------------
@@ -235,19 +235,19 @@ def _matched_positions(project, clip):
 
     truth = _truth(clip)
     index = project.reader("frames", clip.clip_id).table(FR.INDEX_TABLE).to_pandas()
-    tracks = project.reader("tracks", clip.clip_id).table(T.TRACKS_TABLE).to_pandas()
-    things = project.reader("unproject", clip.clip_id).table(U.THINGS_TABLE).to_pandas()
-    df = things.merge(tracks[[T.COL_FRAME, T.COL_TRACK_ID, T.COL_INSTANCE_ID]],
-                      left_on=[U.COL_FRAME, U.COL_TRACK_ID], right_on=[T.COL_FRAME, T.COL_TRACK_ID])
-    df = df[df[T.COL_INSTANCE_ID] >= 0]
+    tracks = project.reader("tracks", clip.clip_id).table(TK.TRACKS_TABLE).to_pandas()
+    things = project.reader("unproject", clip.clip_id).table(UP.THINGS_TABLE).to_pandas()
+    df = things.merge(tracks[[TK.COL_FRAME, TK.COL_TRACK_ID, TK.COL_INSTANCE_ID]],
+                      left_on=[UP.COL_FRAME, UP.COL_TRACK_ID], right_on=[TK.COL_FRAME, TK.COL_TRACK_ID])
+    df = df[df[TK.COL_INSTANCE_ID] >= 0]
     rows = []
-    for frame, group in df.groupby(U.COL_FRAME):
+    for frame, group in df.groupby(UP.COL_FRAME):
         src = int(index.loc[index[FR.COL_SAMPLED_IDX] == frame, FR.COL_SOURCE_FRAME].iloc[0])
         gt = truth.boxes(src).set_index("instance_id")
         for _, r in group.iterrows():
-            if r[T.COL_INSTANCE_ID] in gt.index:
-                g = gt.loc[r[T.COL_INSTANCE_ID]]
-                rows.append((frame, r[U.COL_TRACK_ID], r[U.COL_X], r[U.COL_Y], r[U.COL_Z], g["x"], g["y"], g["z"]))
+            if r[TK.COL_INSTANCE_ID] in gt.index:
+                g = gt.loc[r[TK.COL_INSTANCE_ID]]
+                rows.append((frame, r[UP.COL_TRACK_ID], r[UP.COL_X], r[UP.COL_Y], r[UP.COL_Z], g["x"], g["y"], g["z"]))
     return pd.DataFrame(rows, columns=["frame", "track_id", "x", "y", "z", "gx", "gy", "gz"])
 
 
@@ -259,8 +259,8 @@ def test_synth_pipeline_runs_and_summaries_are_in_the_manifest(synth_run):
     for clip in clips:
         g = project.reader("graphs", clip.clip_id)
         n = project.reader("frames", clip.clip_id).table(FR.INDEX_TABLE).num_rows
-        assert g.array(G.THING_ADJ).shape == (n, 21, 21)
-        assert g.attrs()[G.ATTR_DEPTH_KIND] == D.KIND_METRIC
+        assert g.array(GR.THING_ADJ).shape == (n, 21, 21)
+        assert g.attrs()[GR.ATTR_DEPTH_KIND] == DP.KIND_METRIC
         summary = g.manifest.get("summary") or {}
         assert 0.0 <= summary.get("connected_pair_fraction", -1) <= 1.0
 
@@ -299,11 +299,11 @@ def test_synth_graph_indicators_agree_with_ground_truth_distances(synth_run):
     agree = total = positives = 0
     for clip in synth_run.clips():
         g = synth_run.reader("graphs", clip.clip_id)
-        tid = np.asarray(g.array(G.NODE_TRACK_ID)[:])
-        pos = np.asarray(g.array(G.NODE_POS)[:])
-        adj = np.asarray(g.array(G.THING_ADJ)[:])
-        mu_default = g.attrs()[G.ATTR_MU_THING]
-        cam = camera_from_dict(synth_run.reader("depth", clip.clip_id).attrs()[D.ATTR_CAMERA])
+        tid = np.asarray(g.array(GR.NODE_TRACK_ID)[:])
+        pos = np.asarray(g.array(GR.NODE_POS)[:])
+        adj = np.asarray(g.array(GR.THING_ADJ)[:])
+        mu_default = g.attrs()[GR.ATTR_MU_THING]
+        cam = camera_from_dict(synth_run.reader("depth", clip.clip_id).attrs()[DP.ATTR_CAMERA])
         w, h = cam.size
         ego_gt = cam.unproject(np.array(float(w // 2)), np.array(float(h - 1)), cam.ground_depth(np.array(h - 1.0)))
         df = _matched_positions(synth_run, clip)
@@ -339,7 +339,7 @@ def test_synth_ground_plane_and_relative_depth_variants(synth_run, tmp_path_fact
     assert report.ok, report.failures
     assert {r["stage"] for r in report.executed} == {"depth", "unproject", "graphs"}
     clip = gp.clips()[0]
-    assert gp.reader("unproject", clip.clip_id).attrs()[U.ATTR_POSITION] == "bottom"
+    assert gp.reader("unproject", clip.clip_id).attrs()[UP.ATTR_POSITION] == "bottom"
     # flat-ground depth at the box bottom: the nearest bottom edge of the object, so a bit
     # nearer than its centre; a pitch/roll vibration of the synthetic camera adds error
     df = pd.concat([_matched_positions(gp, c) for c in gp.clips()])
@@ -351,9 +351,9 @@ def test_synth_ground_plane_and_relative_depth_variants(synth_run, tmp_path_fact
                                     base_dir=str(root))
     assert rel_project.run(until="graphs", scheduler="sync").ok
     g = rel_project.reader("graphs", clip.clip_id)
-    assert g.attrs()[G.ATTR_DEPTH_KIND] == D.KIND_RELATIVE
-    assert (g.attrs()[G.ATTR_MU_THING], g.attrs()[G.ATTR_MU_STUFF]) == (3.0, 0.6)
-    assert rel_project.reader("depth", clip.clip_id).attrs()[D.ATTR_QUANTITY] == D.QUANTITY_INVERSE_DEPTH
+    assert g.attrs()[GR.ATTR_DEPTH_KIND] == DP.KIND_RELATIVE
+    assert (g.attrs()[GR.ATTR_MU_THING], g.attrs()[GR.ATTR_MU_STUFF]) == (3.0, 0.6)
+    assert rel_project.reader("depth", clip.clip_id).attrs()[DP.ATTR_QUANTITY] == DP.QUANTITY_INVERSE_DEPTH
 
 
 @pytest.mark.slow
@@ -365,7 +365,7 @@ def test_synth_sim_segmentation_and_depth_follow_ground_truth(synth_run):
     truth = _truth(clip)
     index = synth_run.reader("frames", clip.clip_id).table(FR.INDEX_TABLE).to_pandas()
     labels = synth_run.reader("segmentation", clip.clip_id).array(SG.LABEL_MAP)
-    depth = synth_run.reader("depth", clip.clip_id).array(D.DEPTH)
+    depth = synth_run.reader("depth", clip.clip_id).array(DP.DEPTH)
     accuracy = []
     for f in range(0, len(index), 5):
         gt = truth.render(int(index[FR.COL_SOURCE_FRAME].iloc[f]), size=(320, 180))
@@ -418,44 +418,44 @@ def test_synth_hf_backends_with_tiny_models_through_the_stages(synth_run, tmp_pa
     got = set(np.unique(np.asarray(seg.array(SG.LABEL_MAP)[:])).tolist())
     assert got <= {LABEL_INDEX[x] for x in ("road", "sky", "lane marking", "car", "background")}
     depth = project.reader("depth", clip.clip_id)
-    assert depth.array(D.DEPTH).shape == (n, 90, 160)
-    assert depth.attrs()[D.ATTR_KIND] == D.KIND_RELATIVE
+    assert depth.array(DP.DEPTH).shape == (n, 90, 160)
+    assert depth.attrs()[DP.ATTR_KIND] == DP.KIND_RELATIVE
     # unproject read the 320x180 labels at the 160x90 depth size
-    assert project.reader("unproject", clip.clip_id).attrs()[U.ATTR_MAP_SIZE] == [160, 90]
+    assert project.reader("unproject", clip.clip_id).attrs()[UP.ATTR_MAP_SIZE] == [160, 90]
 
 
 def test_object_arrays_hold_every_tracked_box_also_beyond_top_k(tmp_path):
     store, inputs, rows, *_ = build(tmp_path)
     g, _ = run_graphs(store, inputs, "clip_obj")
-    oid = np.asarray(g.array(G.OBJECT_ID)[:])
-    otid = np.asarray(g.array(G.OBJECT_TRACK_ID)[:])
-    obox = np.asarray(g.array(G.OBJECT_BOX)[:])
+    oid = np.asarray(g.array(GR.OBJECT_ID)[:])
+    otid = np.asarray(g.array(GR.OBJECT_TRACK_ID)[:])
+    obox = np.asarray(g.array(GR.OBJECT_BOX)[:])
     assert oid.shape == (N_FRAMES, 25) and obox.shape == (N_FRAMES, 25, 4)   # M = 25 boxes in frame 0
     # frame 0: all 25 tracks (5 of them are not among the 20 nodes), best score first
     f0 = sorted((r for r in rows if r["frame"] == 0), key=lambda r: (-np.float32(r["score"]), r["track_id"]))
     assert otid[0].tolist() == [r["track_id"] for r in f0]
     outside = [r for r in f0[20:]]
-    node_ids = set(np.asarray(g.array(G.NODE_TRACK_ID)[0]).tolist())
+    node_ids = set(np.asarray(g.array(GR.NODE_TRACK_ID)[0]).tolist())
     assert len(outside) == 5 and not node_ids & {r["track_id"] for r in outside}
     for slot, r in enumerate(f0):
         np.testing.assert_allclose(obox[0, slot], np.array(r["box"]) * np.array([224 / PW, 224 / PH] * 2), rtol=1e-6)
     # frame 1: nothing; frame 2: tracks 3 and 30 then padding
-    assert (otid[1] == G.EMPTY_TRACK_ID).all()
-    assert otid[2, :2].tolist() == [3, 30] and (otid[2, 2:] == G.EMPTY_TRACK_ID).all()
+    assert (otid[1] == GR.EMPTY_TRACK_ID).all()
+    assert otid[2, :2].tolist() == [3, 30] and (otid[2, 2:] == GR.EMPTY_TRACK_ID).all()
     # no stitching in these tracks: one tracklet = one object
     np.testing.assert_array_equal(oid, otid)
-    np.testing.assert_array_equal(np.asarray(g.array(G.NODE_OBJECT_ID)[:]), np.asarray(g.array(G.NODE_TRACK_ID)[:]))
+    np.testing.assert_array_equal(np.asarray(g.array(GR.NODE_OBJECT_ID)[:]), np.asarray(g.array(GR.NODE_TRACK_ID)[:]))
 
 
 def test_object_ids_come_from_the_stitched_tracks(tmp_path):
     """Tracks 30 and 7 are fragments of object 100: both map to it in the object and node arrays."""
     store, inputs, rows, *_ = build(tmp_path, object_of={30: 100, 7: 100})
     g, _ = run_graphs(store, inputs, "clip_stitched")
-    oid = np.asarray(g.array(G.OBJECT_ID)[:])
-    otid = np.asarray(g.array(G.OBJECT_TRACK_ID)[:])
+    oid = np.asarray(g.array(GR.OBJECT_ID)[:])
+    otid = np.asarray(g.array(GR.OBJECT_TRACK_ID)[:])
     expected = np.where(np.isin(otid, [30, 7]), 100, otid)
     np.testing.assert_array_equal(oid, expected)
-    node_tid = np.asarray(g.array(G.NODE_TRACK_ID)[:])
-    node_oid = np.asarray(g.array(G.NODE_OBJECT_ID)[:])
+    node_tid = np.asarray(g.array(GR.NODE_TRACK_ID)[:])
+    node_oid = np.asarray(g.array(GR.NODE_OBJECT_ID)[:])
     np.testing.assert_array_equal(node_oid, np.where(np.isin(node_tid, [30, 7]), 100, node_tid))
-    assert node_oid[0, 0] == G.EGO_TRACK_ID and (oid[1] == G.EMPTY_TRACK_ID).all()
+    assert node_oid[0, 0] == GR.EGO_TRACK_ID and (oid[1] == GR.EMPTY_TRACK_ID).all()

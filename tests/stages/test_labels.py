@@ -6,9 +6,9 @@ import os
 import pandas as pd
 import pytest
 
-import stages.labels as LB
-from schemas import hdd_layout as L
-from schemas import labels as LS
+import stages.labels as labels_stage
+from schemas import hdd_layout as HL
+from schemas import labels as LB
 from stages.sources.errors import ClipError
 from stages.sources.hdd import HddParams, HddSource, ReleaseReader
 from stages.sources.videos import VideosParams, VideosSource
@@ -30,11 +30,11 @@ def hdd_clips(release, tmp_path_factory):
     return HddSource(HddParams(root=release, clip_seconds=10), env).clips()
 
 
-def run_all(clips, tmp_path, params=LB.LabelsParams()):
+def run_all(clips, tmp_path, params=labels_stage.LabelsParams()):
     out = {}
     for c in clips:
-        _, reader, _ = run_stage(LB.STAGE, c, params, tmp_path / c.clip_id)
-        out[c.clip_id] = (c, reader.table(LS.FRAMES_TABLE).to_pandas(), reader.table(LS.WINDOWS_TABLE).to_pandas())
+        _, reader, _ = run_stage(labels_stage.STAGE, c, params, tmp_path / c.clip_id)
+        out[c.clip_id] = (c, reader.table(LB.FRAMES_TABLE).to_pandas(), reader.table(LB.WINDOWS_TABLE).to_pandas())
     return out
 
 
@@ -43,7 +43,7 @@ def expected_intention_a(source_frame: int) -> int:
     label = 0
     for layer, ident, s, e in EVENTS_A:
         if layer == "goal" and int(s * 0.03) <= source_frame <= int(e * 0.03):
-            label = L.INTENTION_CLASSES.index(L.DEFAULT_GOAL_EVENTS[ident])
+            label = HL.INTENTION_CLASSES.index(HL.DEFAULT_GOAL_EVENTS[ident])
     return label
 
 
@@ -51,69 +51,69 @@ def test_per_frame_labels_match_the_events(hdd_clips, tmp_path):
     res = run_all([c for c in hdd_clips if c.session == SESSION_A], tmp_path)
     seen = {}
     for clip, frames, _ in res.values():
-        for f, i in zip(frames[LS.COL_SOURCE_FRAME], frames[LS.COL_INTENTION]):
+        for f, i in zip(frames[LB.COL_SOURCE_FRAME], frames[LB.COL_INTENTION]):
             assert seen.setdefault(int(f), int(i)) == int(i)  # clips that overlap agree
     assert sorted(seen) == list(range(0, 600, 10))
     assert all(seen[f] == expected_intention_a(f) for f in seen)
     # the intersection-passing event (frames 270..420) crosses the clip boundaries at 300 and 410
-    ip = L.INTENTION_CLASSES.index("intersection passing")
+    ip = HL.INTENTION_CLASSES.index("intersection passing")
     assert [f for f in seen if seen[f] == ip] == list(range(270, 421, 10))
 
 
 def test_deviate_is_stop_and_windows_take_the_last_frame(hdd_clips, tmp_path):
     res = run_all([c for c in hdd_clips if c.session == SESSION_A], tmp_path)
-    frames = pd.concat([f for _, f, _ in res.values()]).drop_duplicates(LS.COL_SOURCE_FRAME).set_index(
-        LS.COL_SOURCE_FRAME)
-    assert frames.loc[210:240, LS.COL_RESPONSE_RAW].tolist() == ["deviate"] * 4
-    assert frames.loc[210:240, LS.COL_RESPONSE].tolist() == [LS.RESPONSE_STOP] * 4
-    assert frames.loc[450:480, LS.COL_RESPONSE_RAW].tolist() == ["stop"] * 4
-    assert frames.loc[450:480, LS.COL_CAUSE].tolist() == ["congestion"] * 4
-    assert frames[LS.COL_RESPONSE].sum() == 8
+    frames = pd.concat([f for _, f, _ in res.values()]).drop_duplicates(LB.COL_SOURCE_FRAME).set_index(
+        LB.COL_SOURCE_FRAME)
+    assert frames.loc[210:240, LB.COL_RESPONSE_RAW].tolist() == ["deviate"] * 4
+    assert frames.loc[210:240, LB.COL_RESPONSE].tolist() == [LB.RESPONSE_STOP] * 4
+    assert frames.loc[450:480, LB.COL_RESPONSE_RAW].tolist() == ["stop"] * 4
+    assert frames.loc[450:480, LB.COL_CAUSE].tolist() == ["congestion"] * 4
+    assert frames[LB.COL_RESPONSE].sum() == 8
     windows = pd.concat([w for _, _, w in res.values()])
     # each window (end 19..59 in the session) belongs to exactly one clip
-    ends = sorted(windows[LS.COL_WINDOW_END_FRAME] // 10)
+    ends = sorted(windows[LB.COL_WINDOW_END_FRAME] // 10)
     assert ends == list(range(19, N_SAMPLED))
     for _, w in windows.iterrows():
-        assert w[LS.COL_RESPONSE] == frames.loc[w[LS.COL_WINDOW_END_FRAME], LS.COL_RESPONSE]
-        assert w[LS.COL_INTENTION] == frames.loc[w[LS.COL_WINDOW_END_FRAME], LS.COL_INTENTION]
-    assert set(windows[LS.COL_SPLIT]) == {"train"} and not windows[LS.COL_TEST2].any()
-    stop_ends = sorted(windows.loc[windows[LS.COL_RESPONSE] == 1, LS.COL_WINDOW_END_FRAME])
+        assert w[LB.COL_RESPONSE] == frames.loc[w[LB.COL_WINDOW_END_FRAME], LB.COL_RESPONSE]
+        assert w[LB.COL_INTENTION] == frames.loc[w[LB.COL_WINDOW_END_FRAME], LB.COL_INTENTION]
+    assert set(windows[LB.COL_SPLIT]) == {"train"} and not windows[LB.COL_TEST2].any()
+    stop_ends = sorted(windows.loc[windows[LB.COL_RESPONSE] == 1, LB.COL_WINDOW_END_FRAME])
     assert stop_ends == [210, 220, 230, 240, 450, 460, 470, 480]
 
 
 def test_test_split_and_test2_windows(hdd_clips, tmp_path):
     res = run_all([c for c in hdd_clips if c.session == SESSION_B], tmp_path)
     windows = pd.concat([w for _, _, w in res.values()])
-    assert set(windows[LS.COL_SPLIT]) == {"test1"}
-    t2 = windows[windows[LS.COL_TEST2]]
+    assert set(windows[LB.COL_SPLIT]) == {"test1"}
+    t2 = windows[windows[LB.COL_TEST2]]
     # stop for crossing pedestrian 12-13 s (frames 360..390) with risk boxes at 360..390
-    assert sorted(t2[LS.COL_WINDOW_END_FRAME]) == [360, 370, 380, 390]
-    assert set(t2[LS.COL_CAUSE]) == {"crossing pedestrian"} and set(t2[LS.COL_RESPONSE]) == {1}
-    assert t2[list(LS.RISK_BOX)].values.tolist() == [[10, 20, 50, 90]] * 4
-    assert set(t2[LS.COL_RISK_TRACK_ID]) == {7}
-    intent = windows.set_index(LS.COL_WINDOW_END_FRAME)[LS.COL_INTENTION]
-    assert intent.loc[190:270].tolist() == [L.INTENTION_CLASSES.index("right turn")] * 9  # EAF goal id 0
+    assert sorted(t2[LB.COL_WINDOW_END_FRAME]) == [360, 370, 380, 390]
+    assert set(t2[LB.COL_CAUSE]) == {"crossing pedestrian"} and set(t2[LB.COL_RESPONSE]) == {1}
+    assert t2[list(LB.RISK_BOX)].values.tolist() == [[10, 20, 50, 90]] * 4
+    assert set(t2[LB.COL_RISK_TRACK_ID]) == {7}
+    intent = windows.set_index(LB.COL_WINDOW_END_FRAME)[LB.COL_INTENTION]
+    assert intent.loc[190:270].tolist() == [HL.INTENTION_CLASSES.index("right turn")] * 9  # EAF goal id 0
 
 
 def test_label_offset_uses_the_next_frame_across_the_clip_end(hdd_clips, tmp_path):
     a = [c for c in hdd_clips if c.session == SESSION_A]
     base = run_all(a, tmp_path / "o0")
-    nxt = run_all(a, tmp_path / "o1", LB.LabelsParams(label_offset=1))
-    frames = pd.concat([f for _, f, _ in base.values()]).drop_duplicates(LS.COL_SOURCE_FRAME).set_index(
-        LS.COL_SOURCE_FRAME)
+    nxt = run_all(a, tmp_path / "o1", labels_stage.LabelsParams(label_offset=1))
+    frames = pd.concat([f for _, f, _ in base.values()]).drop_duplicates(LB.COL_SOURCE_FRAME).set_index(
+        LB.COL_SOURCE_FRAME)
     w1 = pd.concat([w for _, _, w in nxt.values()])
-    assert sorted(w1[LS.COL_WINDOW_END_FRAME] // 10) == list(range(19, N_SAMPLED - 1))  # the last has no next
+    assert sorted(w1[LB.COL_WINDOW_END_FRAME] // 10) == list(range(19, N_SAMPLED - 1))  # the last has no next
     for _, w in w1.iterrows():
-        assert w[LS.COL_RESPONSE] == frames.loc[w[LS.COL_WINDOW_END_FRAME] + 10, LS.COL_RESPONSE]
+        assert w[LB.COL_RESPONSE] == frames.loc[w[LB.COL_WINDOW_END_FRAME] + 10, LB.COL_RESPONSE]
     # clip 0's last window (end frame 290) takes frame 300's label from the lookahead
-    assert 290 in set(nxt[f"{SESSION_A}_000000"][2][LS.COL_WINDOW_END_FRAME])
+    assert 290 in set(nxt[f"{SESSION_A}_000000"][2][LB.COL_WINDOW_END_FRAME])
 
 
 def test_bad_offset_and_window_mismatch(hdd_clips, tmp_path):
     with pytest.raises(ClipError, match="label_offset"):
-        run_stage(LB.STAGE, hdd_clips[0], LB.LabelsParams(label_offset=40), tmp_path / "a")
+        run_stage(labels_stage.STAGE, hdd_clips[0], labels_stage.LabelsParams(label_offset=40), tmp_path / "a")
     with pytest.raises(ClipError, match="window"):
-        run_stage(LB.STAGE, hdd_clips[0], LB.LabelsParams(window=16), tmp_path / "b")
+        run_stage(labels_stage.STAGE, hdd_clips[0], labels_stage.LabelsParams(window=16), tmp_path / "b")
 
 
 def test_counterfactual_table_for_ground_truth_sessions(tmp_path):
@@ -132,12 +132,12 @@ def test_counterfactual_table_for_ground_truth_sessions(tmp_path):
     assert clips[0].meta["ground_truth_dir"] == gt
     rows = []
     for c in clips:
-        _, reader, _ = run_stage(LB.STAGE, c, LB.LabelsParams(), tmp_path / c.clip_id)
-        rows.append(reader.table(LS.COUNTERFACTUAL_TABLE).to_pandas())
+        _, reader, _ = run_stage(labels_stage.STAGE, c, labels_stage.LabelsParams(), tmp_path / c.clip_id)
+        rows.append(reader.table(LB.COUNTERFACTUAL_TABLE).to_pandas())
     cf = pd.concat(rows)
     # only the test2 window ending at 370 has a cf sample within half a period
-    assert cf[LS.COL_WINDOW_END_FRAME].tolist() == [370, 370]
-    assert cf.set_index(LS.COL_INSTANCE_ID)[LS.COL_CAUSAL].to_dict() == {7: True, 9: False}
+    assert cf[LB.COL_WINDOW_END_FRAME].tolist() == [370, 370]
+    assert cf.set_index(LB.COL_INSTANCE_ID)[LB.COL_CAUSAL].to_dict() == {7: True, 9: False}
 
 
 def test_videos_source_labels_table_and_unlabelled(tmp_path):
@@ -153,14 +153,14 @@ def test_videos_source_labels_table_and_unlabelled(tmp_path):
     clips = {c.session: c for c in VideosSource(VideosParams(path=str(folder), labels=str(labels)), env).clips()}
     assert sorted(clips) == ["drive_one", "other"]
     assert clips["drive_one"].split == "train" and clips["other"].split == "test"
-    _, reader, _ = run_stage(LB.STAGE, clips["drive_one"], LB.LabelsParams(), tmp_path / "a")
-    fr = reader.table(LS.FRAMES_TABLE).to_pandas().set_index(LS.COL_SOURCE_FRAME)
-    assert fr.loc[[190, 200, 240, 250], LS.COL_INTENTION].tolist() == [0, 2, 2, 0]
-    assert fr.loc[[190, 200, 240, 250], LS.COL_RESPONSE].tolist() == [0, 1, 1, 0]
-    _, reader, _ = run_stage(LB.STAGE, clips["other"], LB.LabelsParams(), tmp_path / "b")
-    w = reader.table(LS.WINDOWS_TABLE).to_pandas()
-    assert len(w) == 11 and set(w[LS.COL_RESPONSE]) == {-1} and set(w[LS.COL_INTENTION]) == {-1}
-    assert set(w[LS.COL_SPLIT]) == {"test1"}
+    _, reader, _ = run_stage(labels_stage.STAGE, clips["drive_one"], labels_stage.LabelsParams(), tmp_path / "a")
+    fr = reader.table(LB.FRAMES_TABLE).to_pandas().set_index(LB.COL_SOURCE_FRAME)
+    assert fr.loc[[190, 200, 240, 250], LB.COL_INTENTION].tolist() == [0, 2, 2, 0]
+    assert fr.loc[[190, 200, 240, 250], LB.COL_RESPONSE].tolist() == [0, 1, 1, 0]
+    _, reader, _ = run_stage(labels_stage.STAGE, clips["other"], labels_stage.LabelsParams(), tmp_path / "b")
+    w = reader.table(LB.WINDOWS_TABLE).to_pandas()
+    assert len(w) == 11 and set(w[LB.COL_RESPONSE]) == {-1} and set(w[LB.COL_INTENTION]) == {-1}
+    assert set(w[LB.COL_SPLIT]) == {"test1"}
 
 
 def test_videos_source_val_split_gives_val_windows(tmp_path):
@@ -172,5 +172,5 @@ def test_videos_source_val_split_gives_val_windows(tmp_path):
     env = make_env(tmp_path / "wd", tmp_path)
     (clip,) = VideosSource(VideosParams(path=str(folder), labels=str(labels)), env).clips()
     assert clip.split == "val"
-    _, reader, _ = run_stage(LB.STAGE, clip, LB.LabelsParams(), tmp_path / "a")
-    assert set(reader.table(LS.WINDOWS_TABLE).to_pandas()[LS.COL_SPLIT]) == {LS.SPLIT_VAL}
+    _, reader, _ = run_stage(labels_stage.STAGE, clip, labels_stage.LabelsParams(), tmp_path / "a")
+    assert set(reader.table(LB.WINDOWS_TABLE).to_pandas()[LB.COL_SPLIT]) == {LB.SPLIT_VAL}

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from schemas import hdd_layout as HL
-from schemas import labels as LS
+from schemas import labels as LB
 from schemas.labelspace import THING_INDEX
 from schemas.graphs import EGO_TRACK_ID, EMPTY_TRACK_ID
 from stages.driver_model.batch import WindowBatch
@@ -62,7 +62,7 @@ def _iou_area(a, b):
 
 
 def test_stop_windows_get_holes_that_never_touch_an_object_and_copy_an_objects_size():
-    stop, go = LS.RESPONSE_STOP, LS.RESPONSE_GO
+    stop, go = LB.RESPONSE_STOP, LB.RESPONSE_GO
     batch = batch_of([stop] * 12 + [go] * 12)
     holes, made = choose_placebo_holes(batch, np.random.default_rng(0), stop_prob=1.0, any_prob=0.0)
     holes = holes.numpy()
@@ -90,7 +90,7 @@ def test_stop_windows_get_holes_that_never_touch_an_object_and_copy_an_objects_s
 
 
 def test_any_window_gets_a_hole_with_placebo_prob_and_the_draw_is_reproducible():
-    batch = batch_of([LS.RESPONSE_GO, LS.RESPONSE_STOP] * 100, seed=1)
+    batch = batch_of([LB.RESPONSE_GO, LB.RESPONSE_STOP] * 100, seed=1)
     holes, made = choose_placebo_holes(batch, np.random.default_rng(3), stop_prob=0.0, any_prob=0.25)
     has = np.isfinite(holes.numpy()).all(-1).any(-1)
     assert 0.15 < has[0::2].mean() < 0.35 and 0.15 < has[1::2].mean() < 0.35, (has[0::2].mean(), has[1::2].mean())
@@ -99,11 +99,11 @@ def test_any_window_gets_a_hole_with_placebo_prob_and_the_draw_is_reproducible()
 
 
 def test_with_both_modes_eligible_windows_get_one_hole_whatever_their_label():
-    batch = batch_of([LS.RESPONSE_GO, LS.RESPONSE_STOP] * 20, seed=2)
+    batch = batch_of([LB.RESPONSE_GO, LB.RESPONSE_STOP] * 20, seed=2)
     removed = choose_interventions(batch, np.random.default_rng(0), 1.0)
     holes, _ = choose_placebo_holes(batch, np.random.default_rng(1), stop_prob=1.0, any_prob=0.0)
     placebo = np.isfinite(holes.numpy()).all(-1).any(-1)
-    go = batch.response.numpy() == LS.RESPONSE_GO
+    go = batch.response.numpy() == LB.RESPONSE_GO
     assert (removed.numpy()[go] >= 0).all() and (removed.numpy()[~go] < 0).all()
     assert placebo[~go].all() and not placebo[go].any()
 
@@ -135,7 +135,7 @@ def category_batch(rows):
 
 
 def test_category_removals_take_a_whole_kind_and_flip_only_for_the_causes_kind():
-    stop, go = LS.RESPONSE_STOP, LS.RESPONSE_GO
+    stop, go = LB.RESPONSE_STOP, LB.RESPONSE_GO
     rows = ([(stop, "congestion")] * 40 + [(stop, "crossing pedestrian")] * 40 + [(stop, "sign")] * 20
             + [(go, "none")] * 20 + [(stop, None)] * 10)
     batch = category_batch(rows)
@@ -159,7 +159,7 @@ def test_category_removals_take_a_whole_kind_and_flip_only_for_the_causes_kind()
 
 
 def test_category_prob_zero_leaves_the_batch_and_applying_removes_and_masks_future_labels():
-    stop, go = LS.RESPONSE_STOP, LS.RESPONSE_GO
+    stop, go = LB.RESPONSE_STOP, LB.RESPONSE_GO
     batch = category_batch([(stop, "congestion"), (stop, "crossing pedestrian"), (stop, "sign")])
     removals, response, decoy_of = choose_category_interventions(batch, np.random.default_rng(0), prob=0.0,
                                                                  decoys=True)
@@ -180,11 +180,11 @@ def test_category_prob_zero_leaves_the_batch_and_applying_removes_and_masks_futu
 
 def test_category_mode_needs_classes_and_causes():
     with pytest.raises(ValueError, match="node classes and cause labels"):
-        choose_category_interventions(batch_of([LS.RESPONSE_STOP]), np.random.default_rng(0), 1.0)
+        choose_category_interventions(batch_of([LB.RESPONSE_STOP]), np.random.default_rng(0), 1.0)
 
 
 def test_with_decoys_the_causes_kind_is_either_removed_for_go_or_kept_beside_decoys_for_stop():
-    stop, go = LS.RESPONSE_STOP, LS.RESPONSE_GO
+    stop, go = LB.RESPONSE_STOP, LB.RESPONSE_GO
     rows = [(stop, "congestion")] * 40 + [(stop, "crossing pedestrian")] * 40 + [(stop, "sign")] * 10 + [(go, "none")] * 10
     batch = category_batch(rows)
     removals, response, decoy_of = choose_category_interventions(batch, np.random.default_rng(1), prob=1.0, decoys=True)
@@ -204,7 +204,7 @@ def test_with_decoys_the_causes_kind_is_either_removed_for_go_or_kept_beside_dec
 
 
 def test_decoys_copy_each_objects_boxes_to_clear_places_that_do_not_overlap_each_other():
-    stop = LS.RESPONSE_STOP
+    stop = LB.RESPONSE_STOP
     batch = category_batch([(stop, "congestion")] * 16)
     decoy_of = [[10, 11]] * 8 + [[]] * 8
     holes, made = decoy_holes(batch, decoy_of, np.random.default_rng(0))

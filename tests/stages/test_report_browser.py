@@ -12,7 +12,7 @@ from click.testing import CliRunner
 
 from schemas import report as RP
 from schemas import scores as SC
-from stages.report import sessions as S
+from stages.report import sessions as sessions_report
 
 pytestmark = pytest.mark.slow
 
@@ -59,7 +59,7 @@ def test_the_report_in_a_real_browser(synth_e2e, tmp_path):
             page, problems = open_page(browser, (out / RP.REPORT_FILE).as_uri())
             images = page.evaluate("Array.from(document.images).map(i => [i.alt, i.complete, i.naturalWidth])")
             assert len(images) >= 6 and all(done and width > 0 for _, done, width in images), images
-            index = page.locator(f"#{S.INDEX_TABLE_ID} tbody tr")
+            index = page.locator(f"#{sessions_report.INDEX_TABLE_ID} tbody tr")
             assert index.count() == len(windows_per_session)
             assert page.locator("#table-response_metrics tbody tr").count() >= 3  # the model + 2 kinematics rows
             assert page.locator("#table-droid_metrics table").count() >= 1
@@ -67,12 +67,12 @@ def test_the_report_in_a_real_browser(synth_e2e, tmp_path):
             page.screenshot(path=str(screenshot), full_page=True)
             assert screenshot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
             assert problems == []
-            links = page.eval_on_selector_all(f"#{S.INDEX_TABLE_ID} a", "els => els.map(e => e.getAttribute('href'))")
-            assert sorted(links) == sorted(S.page_name(s) for s in windows_per_session)
+            links = page.eval_on_selector_all(f"#{sessions_report.INDEX_TABLE_ID} a", "els => els.map(e => e.getAttribute('href'))")
+            assert sorted(links) == sorted(sessions_report.page_name(s) for s in windows_per_session)
             for session, keys in sorted(windows_per_session.items()):
-                page, problems = open_page(browser, (out / S.page_name(session)).as_uri())
-                assert page.locator(f"#{S.WINDOWS_TABLE_ID} tbody tr").count() == len(keys), session
-                assert page.locator(f"#{S.OBJECTS_TABLE_ID} tbody tr").count() >= 1
+                page, problems = open_page(browser, (out / sessions_report.page_name(session)).as_uri())
+                assert page.locator(f"#{sessions_report.WINDOWS_TABLE_ID} tbody tr").count() == len(keys), session
+                assert page.locator(f"#{sessions_report.OBJECTS_TABLE_ID} tbody tr").count() >= 1
                 assert problems == []
                 page.click(f"a[href='{RP.REPORT_FILE}']")
                 assert page.title().startswith("DROID report")

@@ -18,7 +18,7 @@ from schemas import scores as SC
 from schemas import train as TR
 from schemas.graphs import EGO_TRACK_ID, EMPTY_TRACK_ID
 from schemas.labelspace import THING_CLASSES
-from stages import score as S
+from stages import score as score_stage
 from stages.driver_model.batch import WindowBatch
 from stages.driver_model.checkpoint import save_checkpoint
 from stages.driver_model.config import ModelConfig
@@ -268,11 +268,11 @@ def write_clip(root, model_and_cfg, with_labels=True, object_of=None):
 
 def run_stage(tmp_path, model_and_cfg, with_labels=True, object_of=None, **params):
     clip, inputs, g = write_clip(str(tmp_path / "in"), model_and_cfg, with_labels, object_of)
-    out = DirArtifact(str(tmp_path / "out"), "score", clip.clip_id, schema_version=S.STAGE.schema_version)
-    ctx = StageContext(stage="score", fingerprint="fp-score", params=S.ScoreParams(**params), backend=None,
+    out = DirArtifact(str(tmp_path / "out"), "score", clip.clip_id, schema_version=score_stage.STAGE.schema_version)
+    ctx = StageContext(stage="score", fingerprint="fp-score", params=score_stage.ScoreParams(**params), backend=None,
                        device="cpu", inputs=inputs, out=out, scratch=str(tmp_path / "scratch"), clip=clip,
                        show_progress=False)
-    summary = S.run(ctx)
+    summary = score_stage.run(ctx)
     return summary, out, inputs, g
 
 
@@ -344,7 +344,7 @@ def test_every_intervention_path_writes_the_same_risk_scores_and_says_which_ran(
         for col in (SC.COL_GO_BASELINE, SC.COL_GO_REMOVED, SC.COL_GO_PLACEBO):
             np.testing.assert_allclose(tables[path][col], ref[col], rtol=0, atol=1e-5, err_msg=f"{path} {col}")
     with pytest.raises(ValueError, match="intervention_path"):
-        S.ScoreParams(intervention_path="fastest")
+        score_stage.ScoreParams(intervention_path="fastest")
 
 
 def test_auto_intervention_path_follows_the_backbone_and_device():
@@ -444,9 +444,9 @@ def test_frame_stride_adds_evenly_spaced_windows(tmp_path, model):
 
 def test_bad_params_are_rejected():
     with pytest.raises(ValueError, match="windows must be one of"):
-        S.ScoreParams(windows="everything")
+        score_stage.ScoreParams(windows="everything")
     with pytest.raises(ValueError, match="chunk_size"):
-        S.ScoreParams(chunk_size=0)
+        score_stage.ScoreParams(chunk_size=0)
 
 
 @pytest.mark.parametrize("variant", ["pixel_attention", "object_attention"])
@@ -503,9 +503,9 @@ def test_fragments_count_the_tracklets_of_each_object_inside_the_window():
     oid = np.array([[7, -1], [7, 9], [9, -1], [-1, -1], [7, 9], [7, -1]])
     tid = np.array([[1, -1], [1, 2], [2, -1], [-1, -1], [4, 2], [4, -1]])
     arrs = {GR.OBJECT_ID: oid, GR.OBJECT_TRACK_ID: tid}
-    assert S.fragments_in_window(arrs, 5, 6, np.array([7, 9])).tolist() == [2, 1]
-    assert S.fragments_in_window(arrs, 5, 3, np.array([7, 9])).tolist() == [1, 1]  # frames 3-5: tracklet 4 only
-    assert S.fragments_in_window({}, 5, 6, np.array([7, 9])).tolist() == [1, 1]  # no object arrays
+    assert score_stage.fragments_in_window(arrs, 5, 6, np.array([7, 9])).tolist() == [2, 1]
+    assert score_stage.fragments_in_window(arrs, 5, 3, np.array([7, 9])).tolist() == [1, 1]  # frames 3-5: tracklet 4 only
+    assert score_stage.fragments_in_window({}, 5, 6, np.array([7, 9])).tolist() == [1, 1]  # no object arrays
 
 
 def test_a_stitched_object_is_scored_once_with_its_nodes_class_distance_and_fragments(tmp_path, model):

@@ -10,7 +10,7 @@ import pytest
 
 from pipeline.api import Project
 from schemas import hdd_layout as HL
-from schemas import labels as LS
+from schemas import labels as LB
 from stages.sources.cli import stats_frame
 from stages.synth.stats import table1
 
@@ -25,7 +25,7 @@ def _labels(tmp, clip_seconds):
     report = project.run(only=("labels",), scheduler="sync")
     assert report.ok, report.failures
     clips = project.clips()
-    windows = pd.concat([project.reader("labels", c.clip_id).table(LS.WINDOWS_TABLE).to_pandas() for c in clips],
+    windows = pd.concat([project.reader("labels", c.clip_id).table(LB.WINDOWS_TABLE).to_pandas() for c in clips],
                         ignore_index=True)
     root = os.path.dirname(os.path.dirname(clips[0].meta["ground_truth_dir"]))
     return clips, windows, root
@@ -39,17 +39,17 @@ def runs(tmp_path_factory):
 
 def _flagged(windows, col):
     w = windows[windows[col].astype(bool)]
-    return sorted(zip(w[LS.COL_SESSION], w[LS.COL_WINDOW_END_FRAME]))
+    return sorted(zip(w[LB.COL_SESSION], w[LB.COL_WINDOW_END_FRAME]))
 
 
 @pytest.mark.slow
 def test_labels_count_what_synth_stats_counts(runs):
     clips, windows, root = runs[120]
     stats = table1(root)
-    test = windows[windows[LS.COL_SPLIT] == LS.SPLIT_TEST1]
-    assert int(test[LS.COL_TEST2].sum()) > 0
-    for name, col in LS.TEST2_SETS.items():
-        by_cause = test[test[col]].groupby(LS.COL_CAUSE).size()
+    test = windows[windows[LB.COL_SPLIT] == LB.SPLIT_TEST1]
+    assert int(test[LB.COL_TEST2].sum()) > 0
+    for name, col in LB.TEST2_SETS.items():
+        by_cause = test[test[col]].groupby(LB.COL_CAUSE).size()
         for cause in HL.TEST2_CAUSES:
             assert int(by_cause.get(cause, 0)) == int(stats["test2_sets"][name][cause]), (name, cause)
     # `pipeline stats` (Table 1 from the labels artifacts) shows the same Test2 rows
@@ -57,21 +57,21 @@ def test_labels_count_what_synth_stats_counts(runs):
     for cause in HL.TEST2_CAUSES:
         assert frame.loc[("Test2", cause.title()), "STP"] == int(stats["test2"][cause])
     # val sessions carry their own flags (for tuning), train sessions none
-    assert windows[windows[LS.COL_SPLIT] == LS.SPLIT_VAL][LS.COL_TEST2_DENSE].any()
-    assert not windows[windows[LS.COL_SPLIT] == LS.SPLIT_TRAIN][list(LS.TEST2_SETS.values())].any().any()
+    assert windows[windows[LB.COL_SPLIT] == LB.SPLIT_VAL][LB.COL_TEST2_DENSE].any()
+    assert not windows[windows[LB.COL_SPLIT] == LB.SPLIT_TRAIN][list(LB.TEST2_SETS.values())].any().any()
 
 
 @pytest.mark.slow
 def test_one_frame_per_event_and_risk_object_the_first_one(runs):
     _, windows, _ = runs[120]
-    flagged = windows[windows[LS.COL_TEST2]]
-    pair = [LS.COL_SESSION, LS.COL_EVENT_ID, LS.COL_RISK_TRACK_ID]
+    flagged = windows[windows[LB.COL_TEST2]]
+    pair = [LB.COL_SESSION, LB.COL_EVENT_ID, LB.COL_RISK_TRACK_ID]
     assert not flagged.duplicated(pair).any()
-    assert (flagged[LS.COL_RESPONSE] == LS.RESPONSE_STOP).all() and (flagged[LS.COL_EVENT_ID] >= 0).all()
-    dense = windows[windows[LS.COL_TEST2_DENSE] & (windows[LS.COL_RESPONSE] == LS.RESPONSE_STOP)]
-    firsts = dense.sort_values(LS.COL_WINDOW_END_FRAME).groupby(pair).head(1)
-    assert _flagged(firsts, LS.COL_TEST2) == _flagged(flagged, LS.COL_TEST2)
-    mids = windows[windows[LS.COL_TEST2_MID]]
+    assert (flagged[LB.COL_RESPONSE] == LB.RESPONSE_STOP).all() and (flagged[LB.COL_EVENT_ID] >= 0).all()
+    dense = windows[windows[LB.COL_TEST2_DENSE] & (windows[LB.COL_RESPONSE] == LB.RESPONSE_STOP)]
+    firsts = dense.sort_values(LB.COL_WINDOW_END_FRAME).groupby(pair).head(1)
+    assert _flagged(firsts, LB.COL_TEST2) == _flagged(flagged, LB.COL_TEST2)
+    mids = windows[windows[LB.COL_TEST2_MID]]
     assert len(mids) == len(flagged) and not mids.duplicated(pair).any()
 
 
@@ -80,11 +80,11 @@ def test_sessions_cut_into_clips_flag_the_same_frames(runs):
     single_clips, single, _ = runs[120]
     multi_clips, multi, _ = runs[12]
     assert len(multi_clips) > len(single_clips)  # 45 s sessions in 12 s clips
-    for col in (LS.COL_TEST2, LS.COL_TEST2_MID, LS.COL_TEST2_DENSE):
+    for col in (LB.COL_TEST2, LB.COL_TEST2_MID, LB.COL_TEST2_DENSE):
         assert _flagged(multi, col) == _flagged(single, col), col
-    key = [LS.COL_SESSION, LS.COL_WINDOW_END_FRAME]
+    key = [LB.COL_SESSION, LB.COL_WINDOW_END_FRAME]
     a = single.set_index(key).sort_index()
     b = multi.set_index(key).sort_index()
     assert a.index.equals(b.index)
-    for col in (LS.COL_EVENT_ID, LS.COL_RESPONSE, LS.COL_RESPONSE_NEXT, LS.COL_EGO_SPEED):
+    for col in (LB.COL_EVENT_ID, LB.COL_RESPONSE, LB.COL_RESPONSE_NEXT, LB.COL_EGO_SPEED):
         pd.testing.assert_series_equal(a[col], b[col], check_names=False)

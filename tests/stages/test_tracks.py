@@ -18,8 +18,8 @@ import pytest
 import torch
 
 from pipeline.api import Project
-from schemas import frames as FS
-from schemas import tracks as TS
+from schemas import frames as FR
+from schemas import tracks as TK
 from schemas.labelspace import THING_CLASSES
 from stages.perception import detection as det
 
@@ -77,33 +77,33 @@ def test_frames_then_tracks_through_project(project_dir):
     assert report.ok, report.failures
     (clip,) = project.clips()
     reader = project.reader("tracks", clip.clip_id)
-    n_frames = project.reader("frames", clip.clip_id).array(FS.RGB_PERCEPTION).shape[0]
+    n_frames = project.reader("frames", clip.clip_id).array(FR.RGB_PERCEPTION).shape[0]
     attrs = reader.attrs()
-    assert attrs[TS.ATTR_NUM_FRAMES] == n_frames == 9
-    assert list(attrs[TS.ATTR_PERCEPTION_SIZE]) == [W, H] and attrs[TS.ATTR_BACKEND] == "torchvision"
+    assert attrs[TK.ATTR_NUM_FRAMES] == n_frames == 9
+    assert list(attrs[TK.ATTR_PERCEPTION_SIZE]) == [W, H] and attrs[TK.ATTR_BACKEND] == "torchvision"
 
-    dets = reader.table(TS.DETECTIONS_TABLE)
-    tracks = reader.table(TS.TRACKS_TABLE)
-    assert dets.schema.names == TS.DETECTIONS_SCHEMA.names and tracks.schema.names == TS.TRACKS_SCHEMA.names
+    dets = reader.table(TK.DETECTIONS_TABLE)
+    tracks = reader.table(TK.TRACKS_TABLE)
+    assert dets.schema.names == TK.DETECTIONS_SCHEMA.names and tracks.schema.names == TK.TRACKS_SCHEMA.names
     d, t = dets.to_pandas(), tracks.to_pandas()
-    counts = reader.array(TS.NUM_DETECTIONS)[:]
+    counts = reader.array(TK.NUM_DETECTIONS)[:]
     assert counts.shape == (n_frames,) and counts.sum() == len(d)
-    np.testing.assert_array_equal(counts, np.bincount(d[TS.COL_FRAME], minlength=n_frames))
-    assert len(d) > 0 and d.groupby(TS.COL_FRAME).size().max() <= 4  # top-K per frame
-    assert d[TS.COL_FRAME].between(0, n_frames - 1).all()
-    assert set(d[TS.COL_CLASS]) <= set(THING_CLASSES)
-    assert (d[TS.COL_CLASS] == np.array(THING_CLASSES)[d[TS.COL_CLASS_ID]]).all()
-    assert (d[TS.COL_X2] <= W + 1e-3).all() and (d[TS.COL_Y2] <= H + 1e-3).all()
+    np.testing.assert_array_equal(counts, np.bincount(d[TK.COL_FRAME], minlength=n_frames))
+    assert len(d) > 0 and d.groupby(TK.COL_FRAME).size().max() <= 4  # top-K per frame
+    assert d[TK.COL_FRAME].between(0, n_frames - 1).all()
+    assert set(d[TK.COL_CLASS]) <= set(THING_CLASSES)
+    assert (d[TK.COL_CLASS] == np.array(THING_CLASSES)[d[TK.COL_CLASS_ID]]).all()
+    assert (d[TK.COL_X2] <= W + 1e-3).all() and (d[TK.COL_Y2] <= H + 1e-3).all()
     # with n_init 1 every detection starts or continues a written track
-    assert (d[TS.COL_TRACK_ID] >= 0).all() and len(t) == len(d)
+    assert (d[TK.COL_TRACK_ID] >= 0).all() and len(t) == len(d)
     # a track appears at most once per frame; ids are 0..n-1 in order of first appearance
-    assert not t.duplicated([TS.COL_FRAME, TS.COL_TRACK_ID]).any()
-    first = t.groupby(TS.COL_TRACK_ID)[TS.COL_FRAME].min()
+    assert not t.duplicated([TK.COL_FRAME, TK.COL_TRACK_ID]).any()
+    first = t.groupby(TK.COL_TRACK_ID)[TK.COL_FRAME].min()
     assert list(first.index) == list(range(len(first))) and first.is_monotonic_increasing
     # each track row is its detection's row: same box and score (the detection's, not the Kalman's)
-    merged = t.merge(d, on=[TS.COL_FRAME, TS.COL_DET_INDEX], suffixes=("", "_det"))
+    merged = t.merge(d, on=[TK.COL_FRAME, TK.COL_DET_INDEX], suffixes=("", "_det"))
     assert len(merged) == len(t)
-    for c in (*TS.BOX_COLUMNS, TS.COL_SCORE, TS.COL_TRACK_ID):
+    for c in (*TK.BOX_COLUMNS, TK.COL_SCORE, TK.COL_TRACK_ID):
         np.testing.assert_array_equal(merged[c], merged[c + "_det"])
 
     again = project.run(only=("frames", "tracks"), scheduler="sync")
@@ -127,10 +127,10 @@ def test_tracking_at_a_higher_rate_through_project(project_dir):
     (clip,) = project.clips()
     reader = project.reader("tracks", clip.clip_id)
     attrs = reader.attrs()
-    assert attrs[TS.ATTR_NUM_FRAMES] == 9 and attrs[TS.ATTR_TRACK_FPS] == 9.0
-    d, t = reader.table(TS.DETECTIONS_TABLE).to_pandas(), reader.table(TS.TRACKS_TABLE).to_pandas()
-    assert d[TS.COL_FRAME].between(0, 8).all() and t[TS.COL_FRAME].between(0, 8).all()
-    np.testing.assert_array_equal(reader.array(TS.NUM_DETECTIONS)[:], np.bincount(d[TS.COL_FRAME], minlength=9))
+    assert attrs[TK.ATTR_NUM_FRAMES] == 9 and attrs[TK.ATTR_TRACK_FPS] == 9.0
+    d, t = reader.table(TK.DETECTIONS_TABLE).to_pandas(), reader.table(TK.TRACKS_TABLE).to_pandas()
+    assert d[TK.COL_FRAME].between(0, 8).all() and t[TK.COL_FRAME].between(0, 8).all()
+    np.testing.assert_array_equal(reader.array(TK.NUM_DETECTIONS)[:], np.bincount(d[TK.COL_FRAME], minlength=9))
 
 
 @pytest.mark.slow
@@ -165,13 +165,13 @@ def test_track_clip_with_no_detections_and_many_detections():
     empty = det.SimDetector(Truth([0] * 6), "c_0", (W, H), (W, H), det.SimDetectorParams(fp_rate=0.0))
     dets, tracks = track_clip(empty, HistEmbedder(), images, np.arange(6), TrackerParams(), batch_size=4)
     assert dets.num_rows == 0 and tracks.num_rows == 0
-    assert dets.schema == TS.DETECTIONS_SCHEMA and tracks.schema == TS.TRACKS_SCHEMA
+    assert dets.schema == TK.DETECTIONS_SCHEMA and tracks.schema == TK.TRACKS_SCHEMA
 
     crowded = det.SimDetector(Truth([20] * 6), "c_0", (W, H), (W, H), det.SimDetectorParams(fp_rate=0.0), top_k=8)
     dets, tracks = track_clip(crowded, HistEmbedder(), images, np.arange(6), TrackerParams(), batch_size=4)
     d = dets.to_pandas()
-    assert (d.groupby(TS.COL_FRAME).size() <= 8).all() and len(d) > 0
-    assert tracks.num_rows > 0 and tracks.column(TS.COL_TRACK_ID).to_numpy().max() < tracks.num_rows
+    assert (d.groupby(TK.COL_FRAME).size() <= 8).all() and len(d) > 0
+    assert tracks.num_rows > 0 and tracks.column(TK.COL_TRACK_ID).to_numpy().max() < tracks.num_rows
     # batch_size is an execution knob (left out of the fingerprint): any value, the same tables
     for batch_size in (1, 5):
         again = track_clip(crowded, HistEmbedder(), images, np.arange(6), TrackerParams(), batch_size=batch_size)
@@ -205,13 +205,13 @@ def _truth_per_frame(project, clip):
 
     truth = SessionTruth.load(clip.meta["ground_truth_dir"])
     frames = project.reader("frames", clip.clip_id)
-    index = frames.table(FS.INDEX_TABLE).to_pandas()
+    index = frames.table(FR.INDEX_TABLE).to_pandas()
     attrs = frames.attrs()
-    src, per = attrs[FS.ATTR_SOURCE_SIZE], attrs[FS.ATTR_PERCEPTION_SIZE]
+    src, per = attrs[FR.ATTR_SOURCE_SIZE], attrs[FR.ATTR_PERCEPTION_SIZE]
     scale = np.array([per[0] / src[0], per[1] / src[1]] * 2)
     detector = det.SimDetector(truth, clip.clip_id, tuple(src), tuple(per))
     out = []
-    for f in index[FS.COL_SOURCE_FRAME]:
+    for f in index[FR.COL_SOURCE_FRAME]:
         gt = truth.boxes(int(f))
         boxes = gt[["x1", "y1", "x2", "y2"]].to_numpy(float).reshape(-1, 4) * scale
         p = detector.detection_probability(gt.visible_fraction.to_numpy(), gt.depth_m.to_numpy(),
@@ -228,13 +228,13 @@ def test_sim_detection_precision_recall_on_synthhdd(synth_project):
     expected_recall = []
     for clip in synth_project.clips():
         gts = _truth_per_frame(synth_project, clip)
-        d = synth_project.reader("tracks", clip.clip_id).table(TS.DETECTIONS_TABLE).to_pandas()
+        d = synth_project.reader("tracks", clip.clip_id).table(TK.DETECTIONS_TABLE).to_pandas()
         for f, (ids, boxes, p, cls) in enumerate(gts):
-            rows = d[d[TS.COL_FRAME] == f]
+            rows = d[d[TK.COL_FRAME] == f]
             for _, r in rows.iterrows():
-                k = np.flatnonzero(ids == r[TS.COL_INSTANCE_ID])
-                box = r[list(TS.BOX_COLUMNS)].to_numpy(float)
-                n_true += bool(len(k)) and iou_xyxy(boxes[k[0]], box[None])[0] >= 0.5 and r[TS.COL_CLASS] == cls[k[0]]
+                k = np.flatnonzero(ids == r[TK.COL_INSTANCE_ID])
+                box = r[list(TK.BOX_COLUMNS)].to_numpy(float)
+                n_true += bool(len(k)) and iou_xyxy(boxes[k[0]], box[None])[0] >= 0.5 and r[TK.COL_CLASS] == cls[k[0]]
             n_det += len(rows)
             n_gt += len(ids)
             expected_recall.extend(p)
@@ -258,17 +258,17 @@ def test_sim_tracking_mota_idf1_hota_on_synthhdd(synth_project):
     for clip in synth_project.clips():
         gts = _truth_per_frame(synth_project, clip)
         reader = synth_project.reader("tracks", clip.clip_id)
-        t = reader.table(TS.TRACKS_TABLE).to_pandas()
-        d = reader.table(TS.DETECTIONS_TABLE).to_pandas()
+        t = reader.table(TK.TRACKS_TABLE).to_pandas()
+        d = reader.table(TK.DETECTIONS_TABLE).to_pandas()
         # ground truth = objects the detector model can see at all (p > 0.3: visible, near enough)
         gt_ids = [ids[p > 0.3] for ids, _, p, _ in gts]
         gt_boxes = [b[p > 0.3] for _, b, p, _ in gts]
         frames = range(len(gts))
-        pick = lambda df, col: [df[df[TS.COL_FRAME] == f][col].to_numpy() for f in frames]  # noqa: E731
-        boxes = lambda df: [df[df[TS.COL_FRAME] == f][list(TS.BOX_COLUMNS)].to_numpy(float) for f in frames]  # noqa: E731
-        ours = tracking_metrics(gt_ids, gt_boxes, pick(t, TS.COL_TRACK_ID), boxes(t))
-        true_dets = d[d[TS.COL_INSTANCE_ID] >= 0]
-        oracle = tracking_metrics(gt_ids, gt_boxes, pick(true_dets, TS.COL_INSTANCE_ID), boxes(true_dets))
+        pick = lambda df, col: [df[df[TK.COL_FRAME] == f][col].to_numpy() for f in frames]  # noqa: E731
+        boxes = lambda df: [df[df[TK.COL_FRAME] == f][list(TK.BOX_COLUMNS)].to_numpy(float) for f in frames]  # noqa: E731
+        ours = tracking_metrics(gt_ids, gt_boxes, pick(t, TK.COL_TRACK_ID), boxes(t))
+        true_dets = d[d[TK.COL_INSTANCE_ID] >= 0]
+        oracle = tracking_metrics(gt_ids, gt_boxes, pick(true_dets, TK.COL_INSTANCE_ID), boxes(true_dets))
         results.append((clip.clip_id, ours, oracle))
         print(clip.clip_id, "deep sort", ours, "oracle", oracle)
     for clip_id, ours, oracle in results:

@@ -14,10 +14,10 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from schemas import graphs as GS
-from schemas import labels as LS
-from schemas import train as TS
-from stages import train as T
+from schemas import graphs as GR
+from schemas import labels as LB
+from schemas import train as TR
+from stages import train as train_stage
 from stages.driver_model.windows import collate, load_window
 from stages.training.fixtures import DirArtifact, fabricate_clip
 from stages.training.loop import choose_interventions, masked_cross_entropy
@@ -79,9 +79,9 @@ def test_batch_order_is_a_function_of_the_step():
 
 def test_interventions_only_for_go_windows_with_several_tracklets(tmp_path):
     frames, graphs, _ = fabricate_clip(str(tmp_path), "201706061647_000000", n_frames=25, size=32, top_k=3)
-    go = load_window(frames, graphs, 20, labels=(0, LS.RESPONSE_GO))
-    stop = load_window(frames, graphs, 20, labels=(0, LS.RESPONSE_STOP))
-    lonely = load_window(frames, graphs, 21, labels=(0, LS.RESPONSE_GO))
+    go = load_window(frames, graphs, 20, labels=(0, LB.RESPONSE_GO))
+    stop = load_window(frames, graphs, 20, labels=(0, LB.RESPONSE_STOP))
+    lonely = load_window(frames, graphs, 21, labels=(0, LB.RESPONSE_GO))
     lonely.node_valid[:, :, 2:] = False  # only slot 1 tracks left, one per frame ...
     lonely.node_track_id[:, :, 1] = 7     # ... and all the same tracklet
     batch = collate([go, stop, lonely])
@@ -115,22 +115,22 @@ def reference_run(tmp_path_factory):
 def test_train_stage_writes_checkpoint_log_and_validation(reference_run):
     summary, out = reference_run
     from stages.driver_model.checkpoint import load_checkpoint
-    model, config, extra = load_checkpoint(str(out / TS.CHECKPOINT_FILE))
-    assert config.top_k == 4 and extra[TS.EXTRA_STEPS] == {"stage1": 3, "stage2": 4}
-    log = pq.read_table(out / f"{TS.TRAIN_LOG_TABLE}.parquet").to_pandas()
-    assert list(log.columns) == list(TS.TRAIN_LOG_COLUMNS)
-    assert log[TS.COL_STAGE].tolist() == [1] * 3 + [2] * 4
-    assert log[TS.COL_GLOBAL_STEP].tolist() == list(range(1, 8))
-    assert np.isfinite(log[TS.COL_LOSS]).all()
-    assert log[TS.COL_RESPONSE_LOSS][:3].isna().all() and log[TS.COL_RESPONSE_LOSS][3:].notna().all()
-    assert (log[TS.COL_AUGMENTED][:3] == 0).all()
-    val = pq.read_table(out / f"{TS.VALIDATION_TABLE}.parquet").to_pandas()
-    assert list(val.columns) == list(TS.VALIDATION_COLUMNS)
-    metrics = dict(zip(val[TS.COL_METRIC], val[TS.COL_VALUE]))
+    model, config, extra = load_checkpoint(str(out / TR.CHECKPOINT_FILE))
+    assert config.top_k == 4 and extra[TR.EXTRA_STEPS] == {"stage1": 3, "stage2": 4}
+    log = pq.read_table(out / f"{TR.TRAIN_LOG_TABLE}.parquet").to_pandas()
+    assert list(log.columns) == list(TR.TRAIN_LOG_COLUMNS)
+    assert log[TR.COL_STAGE].tolist() == [1] * 3 + [2] * 4
+    assert log[TR.COL_GLOBAL_STEP].tolist() == list(range(1, 8))
+    assert np.isfinite(log[TR.COL_LOSS]).all()
+    assert log[TR.COL_RESPONSE_LOSS][:3].isna().all() and log[TR.COL_RESPONSE_LOSS][3:].notna().all()
+    assert (log[TR.COL_AUGMENTED][:3] == 0).all()
+    val = pq.read_table(out / f"{TR.VALIDATION_TABLE}.parquet").to_pandas()
+    assert list(val.columns) == list(TR.VALIDATION_COLUMNS)
+    metrics = dict(zip(val[TR.COL_METRIC], val[TR.COL_VALUE]))
     # the fabricated val clip has windows 19..27; labels alternate, intention = end % 12
-    assert (val[TS.COL_COUNT][val[TS.COL_METRIC] == TS.METRIC_PERPLEXITY] == 9).all()
-    assert 0.0 <= metrics[TS.METRIC_MICRO_ACCURACY] <= 1.0 and metrics[TS.METRIC_PERPLEXITY] > 0
-    absent = [m for m in val[TS.COL_METRIC] if m.startswith(TS.METRIC_INTENTION_AP)
+    assert (val[TR.COL_COUNT][val[TR.COL_METRIC] == TR.METRIC_PERPLEXITY] == 9).all()
+    assert 0.0 <= metrics[TR.METRIC_MICRO_ACCURACY] <= 1.0 and metrics[TR.METRIC_PERPLEXITY] > 0
+    absent = [m for m in val[TR.COL_METRIC] if m.startswith(TR.METRIC_INTENTION_AP)
               and np.isnan(metrics[m])]
     assert len(absent) == 12 - 9  # 9 windows -> intentions 7..11, 0..3 present; 4, 5, 6 absent
     assert summary["train_windows"] == 18 and summary["val_windows"] == 9
@@ -151,14 +151,14 @@ def test_resume_after_kill_equals_uninterrupted_run(tmp_path, reference_run):
     assert ckpt.exists()
     summary, out_resumed = _run_script(tmp_path, "kill", scratch)
     assert summary["resumed_from"] is not None
-    ref = load_file(str(out_ref / TS.CHECKPOINT_FILE))
-    resumed = load_file(str(out_resumed / TS.CHECKPOINT_FILE))
+    ref = load_file(str(out_ref / TR.CHECKPOINT_FILE))
+    resumed = load_file(str(out_resumed / TR.CHECKPOINT_FILE))
     assert ref.keys() == resumed.keys()
     for name in ref:
         assert torch.equal(ref[name], resumed[name]), name
-    log_ref = pq.read_table(out_ref / f"{TS.TRAIN_LOG_TABLE}.parquet").to_pandas()
-    log_res = pq.read_table(out_resumed / f"{TS.TRAIN_LOG_TABLE}.parquet").to_pandas()
-    assert log_ref[TS.COL_LOSS].tolist() == log_res[TS.COL_LOSS].tolist()
+    log_ref = pq.read_table(out_ref / f"{TR.TRAIN_LOG_TABLE}.parquet").to_pandas()
+    log_res = pq.read_table(out_resumed / f"{TR.TRAIN_LOG_TABLE}.parquet").to_pandas()
+    assert log_ref[TR.COL_LOSS].tolist() == log_res[TR.COL_LOSS].tolist()
 
 
 @pytest.mark.slow
@@ -171,23 +171,23 @@ def test_execution_knobs_do_not_change_the_model(tmp_path, reference_run, knob):
 
     _, out_ref = reference_run
     _, out = _run_script(tmp_path, "knob", tmp_path / "scratch_knob", extra=knob)
-    ref, got = load_file(str(out_ref / TS.CHECKPOINT_FILE)), load_file(str(out / TS.CHECKPOINT_FILE))
+    ref, got = load_file(str(out_ref / TR.CHECKPOINT_FILE)), load_file(str(out / TR.CHECKPOINT_FILE))
     assert ref.keys() == got.keys() and all(torch.equal(ref[k], got[k]) for k in ref)
-    val_ref = pq.read_table(out_ref / f"{TS.VALIDATION_TABLE}.parquet").to_pandas()
-    val = pq.read_table(out / f"{TS.VALIDATION_TABLE}.parquet").to_pandas()
+    val_ref = pq.read_table(out_ref / f"{TR.VALIDATION_TABLE}.parquet").to_pandas()
+    val = pq.read_table(out / f"{TR.VALIDATION_TABLE}.parquet").to_pandas()
     if "val_batch_size" not in knob:
-        assert val[TS.COL_VALUE].equals(val_ref[TS.COL_VALUE])
+        assert val[TR.COL_VALUE].equals(val_ref[TR.COL_VALUE])
         return
     # rank metrics (AP) can jump when near-tied scores swap; the policy is on probabilities,
     # so compare a smooth metric here and the probabilities themselves below
-    ppl = lambda v: float(v.loc[v[TS.COL_METRIC] == TS.METRIC_PERPLEXITY, TS.COL_VALUE].iloc[0])  # noqa: E731
+    ppl = lambda v: float(v.loc[v[TR.COL_METRIC] == TR.METRIC_PERPLEXITY, TR.COL_VALUE].iloc[0])  # noqa: E731
     assert abs(ppl(val) - ppl(val_ref)) <= TOLERANCE
     from stages.driver_model.checkpoint import load_checkpoint
     from stages.driver_model.windows import WindowDataset, window_refs
     from stages.training.fixtures import DirArtifact
     from stages.training.loop import predict
 
-    model, config, _ = load_checkpoint(str(out_ref / TS.CHECKPOINT_FILE))
+    model, config, _ = load_checkpoint(str(out_ref / TR.CHECKPOINT_FILE))
     art, cid = out_ref.parent / "art_ref", "201706061642_000000"  # RUN_SCRIPT's val clip
     clip = (DirArtifact(str(art / "frames" / cid), "frames", cid), DirArtifact(str(art / "graphs" / cid), "graphs", cid))
     refs = window_refs(DirArtifact(str(art / "labels" / cid), "labels", cid))
@@ -218,8 +218,8 @@ def _validation(run):
     from pipeline.stage import ALL_CLIPS
 
     reader = run.project.reader("train", ALL_CLIPS)
-    val = reader.table(TS.VALIDATION_TABLE).to_pandas()
-    return reader, dict(zip(val[TS.COL_METRIC], val[TS.COL_VALUE])), val
+    val = reader.table(TR.VALIDATION_TABLE).to_pandas()
+    return reader, dict(zip(val[TR.COL_METRIC], val[TR.COL_VALUE])), val
 
 
 def _windows(run, split):
@@ -227,7 +227,7 @@ def _windows(run, split):
 
     labels = run.project.readers("labels")
     windows, _ = load_label_tables(labels, labels.keys())
-    return windows[windows[LS.COL_SPLIT] == split]
+    return windows[windows[LB.COL_SPLIT] == split]
 
 
 def _test1_row(run):
@@ -244,30 +244,30 @@ def test_train_on_synthhdd_through_project(synth_e2e):
     from stages.driver_model.checkpoint import load_checkpoint
 
     reader, metrics, val = _validation(synth_e2e)
-    assert set(val[TS.COL_SPLIT]) == {LS.SPLIT_VAL}
-    n_val = int(val.loc[val[TS.COL_METRIC] == TS.METRIC_PERPLEXITY, TS.COL_COUNT].iloc[0])
-    train, val_windows, test = (_windows(synth_e2e, s) for s in (LS.SPLIT_TRAIN, LS.SPLIT_VAL, LS.SPLIT_TEST1))
+    assert set(val[TR.COL_SPLIT]) == {LB.SPLIT_VAL}
+    n_val = int(val.loc[val[TR.COL_METRIC] == TR.METRIC_PERPLEXITY, TR.COL_COUNT].iloc[0])
+    train, val_windows, test = (_windows(synth_e2e, s) for s in (LB.SPLIT_TRAIN, LB.SPLIT_VAL, LB.SPLIT_TEST1))
     assert n_val == len(val_windows) > 0 and len(test) > 0
     # held-out means unseen sessions, not just unseen windows; val and test are disjoint too
-    sessions = [set(w[LS.COL_SESSION]) for w in (train, val_windows, test)]
+    sessions = [set(w[LB.COL_SESSION]) for w in (train, val_windows, test)]
     assert not (sessions[0] & sessions[1] or sessions[0] & sessions[2] or sessions[1] & sessions[2])
     assert [len(s) for s in sessions] == [18, 2, 6]
-    for name in (TS.METRIC_PERPLEXITY, TS.METRIC_MACRO_ACCURACY, TS.METRIC_MICRO_ACCURACY,
-                 TS.METRIC_RESPONSE_MAP, TS.METRIC_INTENTION_MAP):
+    for name in (TR.METRIC_PERPLEXITY, TR.METRIC_MACRO_ACCURACY, TR.METRIC_MICRO_ACCURACY,
+                 TR.METRIC_RESPONSE_MAP, TR.METRIC_INTENTION_MAP):
         assert np.isfinite(metrics[name]), name
     params = synth_e2e.catalog["stages"]["train"]["params"]
     trained = params["config"]
-    s1, s2, _ = T.TrainParams(**params).resolved()
-    log = reader.table(TS.TRAIN_LOG_TABLE).to_pandas()
+    s1, s2, _ = train_stage.TrainParams(**params).resolved()
+    log = reader.table(TR.TRAIN_LOG_TABLE).to_pandas()
     assert len(log) == s1 + s2
-    assert set(log.loc[log[TS.COL_STAGE] == 2, TS.COL_LR]) == {T.TrainParams().stage2_lr}
-    assert (log[TS.COL_AUGMENTED] > 0).any()  # Go windows with several tracklets lost one
+    assert set(log.loc[log[TR.COL_STAGE] == 2, TR.COL_LR]) == {train_stage.TrainParams().stage2_lr}
+    assert (log[TR.COL_AUGMENTED] > 0).any()  # Go windows with several tracklets lost one
     # the optimisation works: the stage-1 intention loss on the training batches falls
-    stage1 = log[log[TS.COL_STAGE] == 1][TS.COL_INTENTION_LOSS].to_numpy()
+    stage1 = log[log[TR.COL_STAGE] == 1][TR.COL_INTENTION_LOSS].to_numpy()
     assert stage1[-15:].mean() < 0.8 * stage1[:10].mean(), stage1
-    model, config, extra = load_checkpoint(reader.local_path(TS.CHECKPOINT_FILE))
-    assert config == T.model_config(T.TrainParams(config=trained))
-    assert extra[TS.EXTRA_TRAIN_WINDOWS] == len(train)
+    model, config, extra = load_checkpoint(reader.local_path(TR.CHECKPOINT_FILE))
+    assert config == train_stage.model_config(train_stage.TrainParams(config=trained))
+    assert extra[TR.EXTRA_TRAIN_WINDOWS] == len(train)
 
 
 @pytest.mark.slow
@@ -279,8 +279,8 @@ def test_model_beats_every_constant_predictor_and_ignores_placebo_holes(synth_e2
     row = _test1_row(run)
     summary = {k: round(float(row[k]), 3) for k in ("micro_accuracy", "macro_accuracy", "response_map",
                                                      "stop_auc")}
-    test = _windows(run, LS.SPLIT_TEST1)
-    stop_share = float(np.mean(test[LS.COL_RESPONSE] == LS.RESPONSE_STOP))
+    test = _windows(run, LB.SPLIT_TEST1)
+    stop_share = float(np.mean(test[LB.COL_RESPONSE] == LB.RESPONSE_STOP))
     assert row["windows"] == len(test), summary
     assert row["stop_auc"] >= 0.5 + MARGIN, summary
     assert row["response_map"] >= 0.5 + MARGIN, summary
@@ -307,14 +307,14 @@ def test_mobile_config_trains_on_the_frozen_wheel_mobilenet_and_fingerprints_it(
     from stages.driver_model.pretrained_files import wheel_weights_path
     mobile = {"config": "mobile", "model_overrides": {"top_k": 4, "input_size": 96}}
     summary, out = _run_script(tmp_path, "mobile", tmp_path / "scratch_mobile", extra=mobile)
-    saved = load_file(str(out / TS.CHECKPOINT_FILE))
+    saved = load_file(str(out / TR.CHECKPOINT_FILE))
     imagenet = torch.load(wheel_weights_path(), weights_only=True)
     backbone = {k[len("backbone."):]: v for k, v in saved.items() if k.startswith("backbone.")}
     assert len(backbone) == len(imagenet)
     assert all(torch.equal(v, imagenet[k]) for k, v in backbone.items())      # frozen: still ImageNet
-    assert T.TrainParams(**mobile).content_paths(None) == {"mobilenet_weights@wheel": str(wheel_weights_path())}
-    assert T.TrainParams(**mobile, pretrained=False).content_paths(None) == {}
-    assert T.TrainParams().content_paths(None) == {}                          # I3D: nothing to hash
+    assert train_stage.TrainParams(**mobile).content_paths(None) == {"mobilenet_weights@wheel": str(wheel_weights_path())}
+    assert train_stage.TrainParams(**mobile, pretrained=False).content_paths(None) == {}
+    assert train_stage.TrainParams().content_paths(None) == {}                          # I3D: nothing to hash
     bad = tmp_path / "mobilenet.pt"
     torch.save({"features.0.0.weight": torch.zeros(1)}, bad)
     proc = _run_script(tmp_path, "mobile_bad", tmp_path / "scratch_bad", extra={**mobile, "mobilenet_weights": str(bad)},
@@ -359,10 +359,10 @@ def test_trn_decoder_gradient_comes_from_future_labels(tmp_path):
 
 def test_init_checkpoint_with_no_steps_keeps_the_saved_model(tmp_path, reference_run):
     _, out_ref = reference_run
-    saved = str(out_ref / TS.CHECKPOINT_FILE)
+    saved = str(out_ref / TR.CHECKPOINT_FILE)
     summary, out = _run_script(tmp_path, "init", tmp_path / "scratch_init",
                                {"init_checkpoint": saved, "stage1_iters": 0, "stage2_iters": 0, "seed": 11})
-    ref, copied = load_file(saved), load_file(str(out / TS.CHECKPOINT_FILE))
+    ref, copied = load_file(saved), load_file(str(out / TR.CHECKPOINT_FILE))
     assert ref.keys() == copied.keys()
     for name in ref:  # a different init seed, but the weights are the saved model's
         assert torch.equal(ref[name], copied[name]), name
@@ -378,13 +378,13 @@ def test_init_checkpoint_with_no_steps_keeps_the_saved_model(tmp_path, reference
 
 def test_placebo_augmentation_cuts_holes_in_training_and_paper_mode_none(tmp_path, reference_run):
     _, out_ref = reference_run
-    ref_log = pq.read_table(out_ref / f"{TS.TRAIN_LOG_TABLE}.parquet").to_pandas()
-    assert (ref_log[TS.COL_PLACEBO_HOLES] == 0).all()  # augment: true = paper Algorithm 1 exactly
+    ref_log = pq.read_table(out_ref / f"{TR.TRAIN_LOG_TABLE}.parquet").to_pandas()
+    assert (ref_log[TR.COL_PLACEBO_HOLES] == 0).all()  # augment: true = paper Algorithm 1 exactly
     _, out = _run_script(tmp_path, "placebo", tmp_path / "scratch_placebo", {"augment": "placebo"})
-    log = pq.read_table(out / f"{TS.TRAIN_LOG_TABLE}.parquet").to_pandas()
-    stage2 = log[log[TS.COL_STAGE] == 2]
-    assert stage2[TS.COL_PLACEBO_HOLES].sum() > 0 and (log[log[TS.COL_STAGE] == 1][TS.COL_PLACEBO_HOLES] == 0).all()
-    assert stage2[TS.COL_AUGMENTED].tolist() == ref_log[ref_log[TS.COL_STAGE] == 2][TS.COL_AUGMENTED].tolist()
+    log = pq.read_table(out / f"{TR.TRAIN_LOG_TABLE}.parquet").to_pandas()
+    stage2 = log[log[TR.COL_STAGE] == 2]
+    assert stage2[TR.COL_PLACEBO_HOLES].sum() > 0 and (log[log[TR.COL_STAGE] == 1][TR.COL_PLACEBO_HOLES] == 0).all()
+    assert stage2[TR.COL_AUGMENTED].tolist() == ref_log[ref_log[TR.COL_STAGE] == 2][TR.COL_AUGMENTED].tolist()
 
 
 def test_windows_carry_cause_labels_and_node_classes(tmp_path):
@@ -392,17 +392,17 @@ def test_windows_carry_cause_labels_and_node_classes(tmp_path):
     from schemas import hdd_layout as HL
     _, graphs, labels = fabricate_clip(str(tmp_path), "201706061640_000000", n_frames=26, size=112, top_k=4)
     refs = window_refs(labels)
-    table = labels.table(LS.WINDOWS_TABLE).to_pandas()
-    assert [HL.CAUSE_CLASSES[r.cause] for r in refs] == table[LS.COL_CAUSE].tolist()
+    table = labels.table(LB.WINDOWS_TABLE).to_pandas()
+    assert [HL.CAUSE_CLASSES[r.cause] for r in refs] == table[LB.COL_CAUSE].tolist()
     frames = DirArtifact(str(tmp_path / "frames" / "201706061640_000000"), "frames", "201706061640_000000")
     batch = collate([WindowDataset({"201706061640_000000": (frames, graphs)}, refs)[i] for i in range(3)])
     assert batch.cause.tolist() == [r.cause for r in refs[:3]]
-    stored = np.asarray(graphs.array(GS.NODE_CLASS))
+    stored = np.asarray(graphs.array(GR.NODE_CLASS))
     assert torch.equal(batch.node_class[0], torch.from_numpy(stored[refs[0].end_idx - 19:refs[0].end_idx + 1]).long())
     # a windows table written before cause labels existed still reads: no cause (-1) on any row
     old_dir = tmp_path / "labels_without_cause" / "201706061640_000000"
     old_dir.mkdir(parents=True)
-    pq.write_table(labels.table(LS.WINDOWS_TABLE).drop_columns([LS.COL_CAUSE]), old_dir / f"{LS.WINDOWS_TABLE}.parquet")
+    pq.write_table(labels.table(LB.WINDOWS_TABLE).drop_columns([LB.COL_CAUSE]), old_dir / f"{LB.WINDOWS_TABLE}.parquet")
     old = window_refs(DirArtifact(str(old_dir), "labels", "201706061640_000000"))
     assert [(r.end_idx, r.response) for r in old] == [(r.end_idx, r.response) for r in refs]
     assert {r.cause for r in old} == {-1} and {r.cause for r in refs} != {-1}
@@ -410,29 +410,29 @@ def test_windows_carry_cause_labels_and_node_classes(tmp_path):
 
 def test_category_augmentation_removes_objects_from_stop_windows_in_training(tmp_path, reference_run):
     _, out_ref = reference_run
-    ref_log = pq.read_table(out_ref / f"{TS.TRAIN_LOG_TABLE}.parquet").to_pandas()
+    ref_log = pq.read_table(out_ref / f"{TR.TRAIN_LOG_TABLE}.parquet").to_pandas()
     _, out = _run_script(tmp_path, "category", tmp_path / "scratch_category",
                          {"augment": "category", "category_prob": 1.0, "stage2_iters": 6})
-    log = pq.read_table(out / f"{TS.TRAIN_LOG_TABLE}.parquet").to_pandas()
-    stage2, ref2 = log[log[TS.COL_STAGE] == 2], ref_log[ref_log[TS.COL_STAGE] == 2]
+    log = pq.read_table(out / f"{TR.TRAIN_LOG_TABLE}.parquet").to_pandas()
+    stage2, ref2 = log[log[TR.COL_STAGE] == 2], ref_log[ref_log[TR.COL_STAGE] == 2]
     # Algorithm 1 touches the Go rows only (the fabricated windows alternate Go / Stop); with
     # category_prob 1 every Stop row is touched too (each has objects of a removable kind).
     # The batches of a step are the same in both runs (the order is a function of seed and step).
-    both = stage2.merge(ref2, on=TS.COL_STEP, suffixes=("", "_paper"))
+    both = stage2.merge(ref2, on=TR.COL_STEP, suffixes=("", "_paper"))
     assert len(both) == len(ref2) >= 4
-    assert (both[TS.COL_AUGMENTED] == both[TS.COL_BATCH_SIZE]).all(), both[TS.COL_AUGMENTED]
-    extra = both[TS.COL_AUGMENTED] - both[f"{TS.COL_AUGMENTED}_paper"]
+    assert (both[TR.COL_AUGMENTED] == both[TR.COL_BATCH_SIZE]).all(), both[TR.COL_AUGMENTED]
+    extra = both[TR.COL_AUGMENTED] - both[f"{TR.COL_AUGMENTED}_paper"]
     assert (extra >= 0).all() and (extra > 0).any(), extra.tolist()   # some batches hold Stop rows
-    assert stage2[TS.COL_PLACEBO_HOLES].sum() > 0
+    assert stage2[TR.COL_PLACEBO_HOLES].sum() > 0
 
 
 def test_category_decoys_are_cut_in_training_and_logged(tmp_path):
     _, out = _run_script(tmp_path, "decoys", tmp_path / "scratch_decoys",
                          {"augment": "category", "category_prob": 1.0, "category_decoys": True,
                           "stage1_iters": 0, "stage2_iters": 4})
-    log = pq.read_table(out / f"{TS.TRAIN_LOG_TABLE}.parquet").to_pandas()
-    stage2 = log[log[TS.COL_STAGE] == 2]
+    log = pq.read_table(out / f"{TR.TRAIN_LOG_TABLE}.parquet").to_pandas()
+    stage2 = log[log[TR.COL_STAGE] == 2]
     # the fabricated Stop windows all have objects of their cause's kind: about half keep them
     # beside decoys, so some batch cuts decoys, and a batch's decoy rows count as holed rows
-    assert stage2[TS.COL_DECOY_HOLES].sum() > 0, stage2[TS.COL_DECOY_HOLES].tolist()
-    assert (stage2.loc[stage2[TS.COL_DECOY_HOLES] > 0, TS.COL_PLACEBO_HOLES] > 0).all()
+    assert stage2[TR.COL_DECOY_HOLES].sum() > 0, stage2[TR.COL_DECOY_HOLES].tolist()
+    assert (stage2.loc[stage2[TR.COL_DECOY_HOLES] > 0, TR.COL_PLACEBO_HOLES] > 0).all()

@@ -13,10 +13,10 @@ import pytest
 
 from pipeline.stage import Clip, StageContext
 from pipeline.store import Store
-from schemas import depth as D
-from schemas import segmentation as S
-from schemas import tracks as T
-from schemas import unproject as U
+from schemas import depth as DP
+from schemas import segmentation as SG
+from schemas import tracks as TK
+from schemas import unproject as UP
 from schemas.labelspace import LABEL_INDEX, STUFF_CLASSES, THING_INDEX
 from stages import unproject as unproject_stage
 from stages.perception.camera import default_camera
@@ -66,13 +66,13 @@ def scene():
 
 
 def tracks_table(rows):
-    cols = {c: [] for c in T.TRACKS_SCHEMA.names}
+    cols = {c: [] for c in TK.TRACKS_SCHEMA.names}
     for frame, tid, cls, score, box in rows:
-        vals = dict(zip(T.TRACKS_SCHEMA.names, [frame, tid, cls, THING_INDEX[cls], score,
+        vals = dict(zip(TK.TRACKS_SCHEMA.names, [frame, tid, cls, THING_INDEX[cls], score,
                                                  *box, -1, True, 0, 0, tid]))
         for c in cols:
             cols[c].append(vals[c])
-    return pa.table(cols, schema=T.TRACKS_SCHEMA)
+    return pa.table(cols, schema=TK.TRACKS_SCHEMA)
 
 
 def to_perception(box):
@@ -85,30 +85,30 @@ def artifacts(tmp_path):
     labels, depth, cam = scene()
 
     def fill_seg(w):
-        w.write_array(S.LABEL_MAP, np.repeat(labels[None], N_FRAMES, 0), chunks=(20, H, W))
-        w.set_attrs(**{S.ATTR_SIZE: [W, H], S.ATTR_PERCEPTION_SIZE: [PW, PH]})
+        w.write_array(SG.LABEL_MAP, np.repeat(labels[None], N_FRAMES, 0), chunks=(20, H, W))
+        w.set_attrs(**{SG.ATTR_SIZE: [W, H], SG.ATTR_PERCEPTION_SIZE: [PW, PH]})
 
     def fill_depth(kind, scale=1.0):
         def fill(w):
-            d = depth if kind == D.KIND_METRIC else scale / depth
-            w.write_array(D.DEPTH, np.repeat(d[None], N_FRAMES, 0).astype(np.float16), chunks=(20, H, W))
-            w.set_attrs(**{D.ATTR_KIND: kind, D.ATTR_QUANTITY: D.QUANTITY_DEPTH if kind == D.KIND_METRIC
-                           else D.QUANTITY_INVERSE_DEPTH, D.ATTR_SIZE: [W, H], D.ATTR_PERCEPTION_SIZE: [PW, PH],
-                           D.ATTR_BACKEND: "test", D.ATTR_CAMERA: cam.to_dict()})
+            d = depth if kind == DP.KIND_METRIC else scale / depth
+            w.write_array(DP.DEPTH, np.repeat(d[None], N_FRAMES, 0).astype(np.float16), chunks=(20, H, W))
+            w.set_attrs(**{DP.ATTR_KIND: kind, DP.ATTR_QUANTITY: DP.QUANTITY_DEPTH if kind == DP.KIND_METRIC
+                           else DP.QUANTITY_INVERSE_DEPTH, DP.ATTR_SIZE: [W, H], DP.ATTR_PERCEPTION_SIZE: [PW, PH],
+                           DP.ATTR_BACKEND: "test", DP.ATTR_CAMERA: cam.to_dict()})
         return fill
 
     rows = [(0, 7, "car", 0.9, to_perception(CAR)), (0, 8, "person", 0.8, to_perception(PERSON)),
             (2, 7, "car", 0.95, to_perception(CAR))]  # frame 1 has no detections
 
     def fill_tracks(w):
-        w.write_table(T.TRACKS_TABLE, tracks_table(rows), schema=T.TRACKS_SCHEMA)
-        w.set_attrs(**{T.ATTR_PERCEPTION_SIZE: [PW, PH], T.ATTR_NUM_FRAMES: N_FRAMES})
+        w.write_table(TK.TRACKS_TABLE, tracks_table(rows), schema=TK.TRACKS_SCHEMA)
+        w.set_attrs(**{TK.ATTR_PERCEPTION_SIZE: [PW, PH], TK.ATTR_NUM_FRAMES: N_FRAMES})
 
     return {
         "store": store, "labels": labels, "depth": depth, "cam": cam,
         "segmentation": commit(store, "segmentation", fill_seg),
-        "metric": commit(store, "depth", fill_depth(D.KIND_METRIC)),
-        "relative": commit(store, "depth_rel", fill_depth(D.KIND_RELATIVE, scale=37.0)),
+        "metric": commit(store, "depth", fill_depth(DP.KIND_METRIC)),
+        "relative": commit(store, "depth_rel", fill_depth(DP.KIND_RELATIVE, scale=37.0)),
         "tracks": commit(store, "tracks", fill_tracks),
     }
 
@@ -120,8 +120,8 @@ def run_unproject(a, depth_key="metric", **params):
 
 
 def things_by_track(reader, frame=0):
-    df = reader.table(U.THINGS_TABLE).to_pandas()
-    return df[df[U.COL_FRAME] == frame].set_index(U.COL_TRACK_ID)
+    df = reader.table(UP.THINGS_TABLE).to_pandas()
+    return df[df[UP.COL_FRAME] == frame].set_index(UP.COL_TRACK_ID)
 
 
 def test_box_centre_unprojected_with_its_depth_paper_mode(artifacts):
@@ -131,14 +131,14 @@ def test_box_centre_unprojected_with_its_depth_paper_mode(artifacts):
     u, v = (CAR[0] + CAR[2]) / 2, (CAR[1] + CAR[3]) / 2
     z_car = float(depth[CAR[3], CAR[0]])
     want = cam.unproject(np.array(u), np.array(v), np.array(z_car))
-    np.testing.assert_allclose(things.loc[7, list(U.POS_COLUMNS)].to_numpy(float), want, rtol=2e-3)
+    np.testing.assert_allclose(things.loc[7, list(UP.POS_COLUMNS)].to_numpy(float), want, rtol=2e-3)
     # u, v are reported in perception px
-    assert things.loc[7, U.COL_U] == pytest.approx(u * PW / W)
+    assert things.loc[7, UP.COL_U] == pytest.approx(u * PW / W)
     # the pedestrian's centre pixel is the road between its legs: the paper's choice sees the road
-    assert things.loc[8, U.COL_DEPTH] == pytest.approx(depth[int(round((PERSON[1] + PERSON[3]) / 2)), 35], rel=2e-3)
+    assert things.loc[8, UP.COL_DEPTH] == pytest.approx(depth[int(round((PERSON[1] + PERSON[3]) / 2)), 35], rel=2e-3)
     assert summary["things"] == 3 and summary["valid_things"] == 3 and summary["position"] == "center"
     # the ego is the unprojected middle-bottom pixel: on the road, 1.5 m below the camera
-    ego = np.asarray(reader.array(U.EGO_POS)[0])
+    ego = np.asarray(reader.array(UP.EGO_POS)[0])
     np.testing.assert_allclose(ego, cam.unproject(np.array(80.0), np.array(89.0), np.array(depth[89, 80])),
                                rtol=2e-3)
     assert ego[1] == pytest.approx(1.5, rel=2e-3)
@@ -147,23 +147,23 @@ def test_box_centre_unprojected_with_its_depth_paper_mode(artifacts):
 def test_median_mode_uses_the_objects_own_pixels(artifacts):
     reader, _ = run_unproject(artifacts, position="median")
     things = things_by_track(reader)
-    assert things.loc[8, U.COL_DEPTH] == pytest.approx(PERSON_DEPTH, rel=1e-3)
-    assert things.loc[7, U.COL_DEPTH] == pytest.approx(float(artifacts["depth"][CAR[3], CAR[0]]), rel=2e-3)
+    assert things.loc[8, UP.COL_DEPTH] == pytest.approx(PERSON_DEPTH, rel=1e-3)
+    assert things.loc[7, UP.COL_DEPTH] == pytest.approx(float(artifacts["depth"][CAR[3], CAR[0]]), rel=2e-3)
 
 
 def test_relative_depth_is_normalised_at_the_ego_pixel(artifacts):
     metric, _ = run_unproject(artifacts, "metric", position="center")
     relative, summary = run_unproject(artifacts, "relative", position="center")
-    assert relative.attrs()[U.ATTR_DEPTH_KIND] == D.KIND_RELATIVE
+    assert relative.attrs()[UP.ATTR_DEPTH_KIND] == DP.KIND_RELATIVE
     z_ego = float(artifacts["depth"][89, 80])
     # inverse depth 37/z, no shift: relative positions are the metric ones times one common
     # factor, the inverse of the depth of the small patch at the ego pixel (rows 87..89)
     m, r = things_by_track(metric), things_by_track(relative)
-    ratio = r[list(U.POS_COLUMNS)].to_numpy(float) / m[list(U.POS_COLUMNS)].to_numpy(float)
+    ratio = r[list(UP.POS_COLUMNS)].to_numpy(float) / m[list(UP.POS_COLUMNS)].to_numpy(float)
     np.testing.assert_allclose(ratio, ratio.mean(), rtol=5e-3)
     assert ratio.mean() == pytest.approx(1.0 / z_ego, rel=0.03)
-    assert np.asarray(relative.array(U.EGO_POS)[0])[2] == pytest.approx(1.0, rel=0.03)
-    assert summary["depth_kind"] == D.KIND_RELATIVE
+    assert np.asarray(relative.array(UP.EGO_POS)[0])[2] == pytest.approx(1.0, rel=0.03)
+    assert summary["depth_kind"] == DP.KIND_RELATIVE
 
 
 def slow_stuff_reference(labels, depth, cam, ego, threshold=0.1, cells=28):
@@ -192,11 +192,11 @@ def test_stuff_masks_and_min_distance_match_a_slow_reference(artifacts):
     reader, summary = run_unproject(artifacts)
     labels, cam = artifacts["labels"], artifacts["cam"]
     depth = artifacts["depth"].astype(np.float16).astype(np.float32)  # what the artifact holds
-    ego = np.asarray(reader.array(U.EGO_POS)[0], dtype=np.float64)
+    ego = np.asarray(reader.array(UP.EGO_POS)[0], dtype=np.float64)
     ref = slow_stuff_reference(labels, depth, cam, ego)
-    masks = np.asarray(reader.array(U.STUFF_MASK)[0])
-    dist = np.asarray(reader.array(U.STUFF_DIST)[0])
-    present = np.asarray(reader.array(U.STUFF_PRESENT)[0])
+    masks = np.asarray(reader.array(UP.STUFF_MASK)[0])
+    dist = np.asarray(reader.array(UP.STUFF_DIST)[0])
+    present = np.asarray(reader.array(UP.STUFF_PRESENT)[0])
     for s, name in enumerate(STUFF_CLASSES):
         want_mask, want_dist = ref[name]
         np.testing.assert_array_equal(masks[s], want_mask, err_msg=name)
@@ -213,17 +213,17 @@ def test_stuff_masks_and_min_distance_match_a_slow_reference(artifacts):
 
 def test_frames_without_detections_and_empty_tracks(artifacts):
     reader, _ = run_unproject(artifacts)
-    df = reader.table(U.THINGS_TABLE).to_pandas()
-    assert sorted(df[U.COL_FRAME].unique()) == [0, 2]
-    assert reader.array(U.EGO_POS).shape == (N_FRAMES, 3)
+    df = reader.table(UP.THINGS_TABLE).to_pandas()
+    assert sorted(df[UP.COL_FRAME].unique()) == [0, 2]
+    assert reader.array(UP.EGO_POS).shape == (N_FRAMES, 3)
 
     store = artifacts["store"]
-    empty = commit(store, "tracks_empty", lambda w: w.write_table(T.TRACKS_TABLE, tracks_table([]),
-                                                                  schema=T.TRACKS_SCHEMA))
+    empty = commit(store, "tracks_empty", lambda w: w.write_table(TK.TRACKS_TABLE, tracks_table([]),
+                                                                  schema=TK.TRACKS_SCHEMA))
     inputs = {"tracks": empty, "depth": artifacts["metric"], "segmentation": artifacts["segmentation"]}
     r2, summary = run_stage(store, unproject_stage, inputs, unproject_stage.UnprojectParams(), clip_id="clip_empty")
-    assert r2.table(U.THINGS_TABLE).num_rows == 0 and summary["things"] == 0
-    assert r2.array(U.STUFF_DIST).shape == (N_FRAMES, len(STUFF_CLASSES))
+    assert r2.table(UP.THINGS_TABLE).num_rows == 0 and summary["things"] == 0
+    assert r2.array(UP.STUFF_DIST).shape == (N_FRAMES, len(STUFF_CLASSES))
 
 
 def test_bad_params_and_inconsistent_tracks_are_clear_errors(artifacts):
@@ -231,7 +231,7 @@ def test_bad_params_and_inconsistent_tracks_are_clear_errors(artifacts):
         run_unproject(artifacts, position="centroid")
     store = artifacts["store"]
     bad = commit(store, "tracks_bad", lambda w: w.write_table(
-        T.TRACKS_TABLE, tracks_table([(5, 1, "car", 0.5, to_perception(CAR))]), schema=T.TRACKS_SCHEMA))
+        TK.TRACKS_TABLE, tracks_table([(5, 1, "car", 0.5, to_perception(CAR))]), schema=TK.TRACKS_SCHEMA))
     inputs = {"tracks": bad, "depth": artifacts["metric"], "segmentation": artifacts["segmentation"]}
     with pytest.raises(ValueError, match="clip_bad.*frames 5"):
         run_stage(store, unproject_stage, inputs, unproject_stage.UnprojectParams(), clip_id="clip_bad")

@@ -5,7 +5,7 @@ import pandas as pd
 import pytest
 
 from pipeline.api import Project
-from schemas import labels as LS
+from schemas import labels as LB
 
 
 @pytest.mark.slow
@@ -19,11 +19,11 @@ def test_synth_source_through_project_run(tmp_path):
     assert len({c.session for c in clips}) == 2
     report = project.run(only=("labels",), scheduler="sync")
     assert report.ok, report.failures
-    windows = pd.concat(project.reader("labels", c.clip_id).table(LS.WINDOWS_TABLE).to_pandas() for c in clips)
-    assert set(windows[LS.COL_RESPONSE]) == {LS.RESPONSE_GO, LS.RESPONSE_STOP}
-    assert set(windows[LS.COL_SPLIT]) == {"train", "test1"}
-    t2 = windows[windows[LS.COL_TEST2]]
+    windows = pd.concat(project.reader("labels", c.clip_id).table(LB.WINDOWS_TABLE).to_pandas() for c in clips)
+    assert set(windows[LB.COL_RESPONSE]) == {LB.RESPONSE_GO, LB.RESPONSE_STOP}
+    assert set(windows[LB.COL_SPLIT]) == {"train", "test1"}
+    t2 = windows[windows[LB.COL_TEST2]]
     # Test2 windows carry the SynthHDD risk object (instance id) and its box
     assert len(t2) > 0
-    assert (t2[LS.COL_RISK_TRACK_ID] > 0).all() and t2[list(LS.RISK_BOX)].notna().all().all()
-    assert (t2[LS.COL_RESPONSE] == LS.RESPONSE_STOP).all()
+    assert (t2[LB.COL_RISK_TRACK_ID] > 0).all() and t2[list(LB.RISK_BOX)].notna().all().all()
+    assert (t2[LB.COL_RESPONSE] == LB.RESPONSE_STOP).all()

@@ -13,7 +13,7 @@ import numpy as np
 import pandas as pd
 
 from schemas import hdd_layout as HL
-from schemas import synth as S
+from schemas import synth as SY
 from stages.synth import SynthParams, generate
 from stages.synth.stats import label_frames
 
@@ -23,7 +23,7 @@ def _sessions(root):
 
 
 def test_layout_and_session_ids(tiny_release, tiny_params):
-    assert os.path.exists(os.path.join(tiny_release, S.SUCCESS_MARKER))
+    assert os.path.exists(os.path.join(tiny_release, SY.SUCCESS_MARKER))
     sdirs = _sessions(tiny_release)
     assert len(sdirs) == tiny_params.sessions
     ids = []
@@ -38,13 +38,13 @@ def test_layout_and_session_ids(tiny_release, tiny_params):
         for rel in (HL.TIMESTAMPS_FILE, HL.CAN_FILE, HL.CALIBRATION_FILE):
             assert os.path.exists(os.path.join(sdir, rel)), rel
         gt = os.path.join(tiny_release, HL.GROUND_TRUTH_DIR, sid)
-        for name in (S.CAMERA_FILE, S.EGO_TABLE, S.AGENTS_TABLE, S.APPEARANCE_TABLE, S.COUNTERFACTUAL_TABLE,
-                     S.ROUTE_TABLE, S.LIGHTS_TABLE, S.CONSTRAINTS_TABLE):
+        for name in (SY.CAMERA_FILE, SY.EGO_TABLE, SY.AGENTS_TABLE, SY.APPEARANCE_TABLE, SY.COUNTERFACTUAL_TABLE,
+                     SY.ROUTE_TABLE, SY.LIGHTS_TABLE, SY.CONSTRAINTS_TABLE):
             assert os.path.exists(os.path.join(gt, name)), name
         cal = json.load(open(os.path.join(sdir, HL.CALIBRATION_FILE)))
         assert cal["width"] == tiny_params.size[0] and abs(cal["K"][0][0] - 160 / np.tan(np.radians(40))) < 1e-6
         can = pd.read_parquet(os.path.join(sdir, HL.CAN_FILE))
-        assert list(can.columns) == list(S.CAN_COLUMNS)
+        assert list(can.columns) == list(SY.CAN_COLUMNS)
         ids.append(sid)
     assert len(set(ids)) == len(ids)
     split = {}
@@ -106,8 +106,8 @@ def test_deterministic_tables(tiny_release, tiny_params, tmp_path):
     generate(other, tiny_params)
     names = [HL.EVENTS_FILE, HL.RISK_BOXES_FILE, *HL.SPLIT_FILES.values()]
     for sid in os.listdir(os.path.join(tiny_release, HL.GROUND_TRUTH_DIR)):
-        for n in (S.EGO_TABLE, S.AGENTS_TABLE, S.APPEARANCE_TABLE, S.COUNTERFACTUAL_TABLE, S.ROUTE_TABLE,
-                  S.CAMERA_FILE, S.LIGHTS_TABLE, S.CONSTRAINTS_TABLE):
+        for n in (SY.EGO_TABLE, SY.AGENTS_TABLE, SY.APPEARANCE_TABLE, SY.COUNTERFACTUAL_TABLE, SY.ROUTE_TABLE,
+                  SY.CAMERA_FILE, SY.LIGHTS_TABLE, SY.CONSTRAINTS_TABLE):
             names.append(os.path.join(HL.GROUND_TRUTH_DIR, sid, n))
     for rel in names:
         assert filecmp.cmp(os.path.join(tiny_release, rel), os.path.join(other, rel), shallow=False), rel
@@ -120,9 +120,9 @@ def test_deterministic_tables(tiny_release, tiny_params, tmp_path):
 
 
 def test_generate_is_idempotent(tiny_release, tiny_params):
-    before = os.path.getmtime(os.path.join(tiny_release, S.SUCCESS_MARKER))
+    before = os.path.getmtime(os.path.join(tiny_release, SY.SUCCESS_MARKER))
     summary = generate(tiny_release, tiny_params)
-    assert os.path.getmtime(os.path.join(tiny_release, S.SUCCESS_MARKER)) == before
+    assert os.path.getmtime(os.path.join(tiny_release, SY.SUCCESS_MARKER)) == before
     assert summary["sessions"] == tiny_params.sessions
 
 
@@ -132,9 +132,9 @@ def test_risk_object_is_on_the_planned_path(tiny_release):
     checked = 0
     for sid, g in rb.groupby("session_id"):
         gt = os.path.join(tiny_release, HL.GROUND_TRUTH_DIR, sid)
-        route = pd.read_parquet(os.path.join(gt, S.ROUTE_TABLE))
-        agents = pd.read_parquet(os.path.join(gt, S.AGENTS_TABLE))
-        ego = pd.read_parquet(os.path.join(gt, S.EGO_TABLE)).set_index("frame")
+        route = pd.read_parquet(os.path.join(gt, SY.ROUTE_TABLE))
+        agents = pd.read_parquet(os.path.join(gt, SY.AGENTS_TABLE))
+        ego = pd.read_parquet(os.path.join(gt, SY.EGO_TABLE)).set_index("frame")
         fps = 1000.0 / ego["timestamp_ms"].diff().median()
         pts = route[["x", "y"]].to_numpy()
         for r in g.iloc[:: max(len(g) // 10, 1)].itertuples(index=False):
@@ -154,8 +154,8 @@ def test_risk_object_is_on_the_planned_path(tiny_release):
 def test_counterfactual_table(tiny_release):
     cfs = []
     for sid in os.listdir(os.path.join(tiny_release, HL.GROUND_TRUTH_DIR)):
-        cf = pd.read_parquet(os.path.join(tiny_release, HL.GROUND_TRUTH_DIR, sid, S.COUNTERFACTUAL_TABLE))
-        assert list(cf.columns) == list(S.COUNTERFACTUAL_COLUMNS)
+        cf = pd.read_parquet(os.path.join(tiny_release, HL.GROUND_TRUTH_DIR, sid, SY.COUNTERFACTUAL_TABLE))
+        assert list(cf.columns) == list(SY.COUNTERFACTUAL_COLUMNS)
         assert (cf["causal"] == ~cf["ego_stops_without"]).all()
         cfs.append(cf)
     cf = pd.concat(cfs)

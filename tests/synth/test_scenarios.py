@@ -7,8 +7,8 @@ import pytest
 from schemas import hdd_layout as HL
 from stages.synth import SynthParams, session_infos
 from stages.synth import counterfactual as CF
-from stages.synth import events as EV
-from stages.synth import scenarios as SC
+from stages.synth import events as EVT
+from stages.synth import scenarios as SCN
 
 PARAMS = SynthParams(sessions=24, seed=0, duration=40.0)
 
@@ -17,20 +17,20 @@ PARAMS = SynthParams(sessions=24, seed=0, duration=40.0)
 def plans():
     out = []
     for info in session_infos(PARAMS)[:10]:
-        out.append(SC.build_session(seed=info.seed, session_index=info.index, duration=41.0,
+        out.append(SCN.build_session(seed=info.seed, session_index=info.index, duration=41.0,
                                     world_seed=info.seed % 100000))
     return out
 
 
 def _events(plan):
-    return EV.stimulus_events(plan.trace, {a.iid: a.cls for a in plan.agents})
+    return EVT.stimulus_events(plan.trace, {a.iid: a.cls for a in plan.agents})
 
 
 def _on_left_crosswalk(plan, leg, agent):
     """Is this pedestrian on the crosswalk of the arm to the ego's left at this leg?"""
     from stages.synth.paths import LEFT_OF
 
-    cwc, _ = SC._arm_crosswalk(leg, LEFT_OF[leg.heading])
+    cwc, _ = SCN._arm_crosswalk(leg, LEFT_OF[leg.heading])
     return np.hypot(*(agent.path.pts.mean(0) - cwc)) < 3.0
 
 
@@ -47,7 +47,7 @@ def test_left_crosswalk_pedestrian_matters_only_when_turning_left(plans):
                     _on_left_crosswalk(plan, leg, a)]
             for p in peds:
                 cf, k_cf = CF.resimulate(plan, p.iid, 0, plan.n_steps)
-                factual = EV.responding_at(evs, plan.n_steps)
+                factual = EVT.responding_at(evs, plan.n_steps)
                 if leg.maneuver == "L":
                     # labelled risk object, and without it the ego does not stop there
                     assert p.iid in risk_ids
@@ -113,7 +113,7 @@ def v2_plans():
     out = []
     for info in session_infos(params)[:12]:
         kw = dict(seed=info.seed, session_index=info.index, duration=21.0, world_seed=info.seed % 100000)
-        out.append((SC.build_session(**kw), SC.build_session(**kw, recipe="v2")))
+        out.append((SCN.build_session(**kw), SCN.build_session(**kw, recipe="v2")))
     return out
 
 
@@ -167,7 +167,7 @@ def test_recipe_is_checked_and_v1_releases_keep_their_hash():
     with pytest.raises(ValueError, match="recipe"):
         SynthParams(recipe="v3")
     with pytest.raises(ValueError, match="recipe"):
-        SC.build_session(seed=0, session_index=0, duration=5.0, world_seed=0, recipe="v3")
+        SCN.build_session(seed=0, session_index=0, duration=5.0, world_seed=0, recipe="v3")
     v1, v2 = Params(sessions=4), Params(sessions=4, recipe="v2")
     # the v1 hash is the one of releases written before the recipe field existed (data_catalog demo)
     assert release_hash(v1) == release_hash(Params(sessions=4, recipe="v1")) != release_hash(v2)

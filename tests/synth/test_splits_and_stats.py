@@ -17,8 +17,8 @@ import pytest
 
 import stages.synth as SYN
 from schemas import hdd_layout as HL
-from schemas import labels as LS
-from schemas import synth as S
+from schemas import labels as LB
+from schemas import synth as SY
 from stages.synth import SynthParams, generate
 from stages.synth.stats import format_table, label_frames, table1
 
@@ -69,7 +69,7 @@ def test_tiny_release_writes_the_val_split(tiny_release):
     # TINY: 3 sessions, test_fraction 0.34 -> S1; default val_fraction 0.1 -> at least one of [S0, S2]:
     # pick int(0.5 * 2 / 1) = 1 -> S2
     assert lists == {"train": [S0], "val": [S2], "test": [S1]}
-    with open(os.path.join(tiny_release, S.SUMMARY_FILE)) as fh:
+    with open(os.path.join(tiny_release, SY.SUMMARY_FILE)) as fh:
         summary = json.load(fh)
     assert (summary["train"], summary["val"], summary["test"]) == (1, 1, 1)
 
@@ -91,7 +91,7 @@ def test_split_does_not_change_what_a_session_contains(tmp_path):
                         (S2, "20170601/2017-06-01-09-04-00_new_0.75")):
         gt = os.path.join(HL.GROUND_TRUTH_DIR, sid)
         rels += [os.path.join(folder, HL.CAN_FILE), os.path.join(folder, HL.TIMESTAMPS_FILE),
-                 os.path.join(gt, S.EGO_TABLE), os.path.join(gt, S.AGENTS_TABLE)]
+                 os.path.join(gt, SY.EGO_TABLE), os.path.join(gt, SY.AGENTS_TABLE)]
     for rel in rels:
         assert filecmp.cmp(os.path.join(with_val, rel), os.path.join(no_val, rel), shallow=False), rel
 
@@ -164,23 +164,23 @@ def test_table1_counts_hand_written_labels(hand_release):
 
 def test_label_frames_carry_events_objects_and_sets(hand_release):
     lf = label_frames(hand_release)
-    assert {c: str(lf[c].dtype) for c in (LS.COL_EVENT_ID, LS.COL_RISK_TRACK_ID)} == {
-        LS.COL_EVENT_ID: "int64", LS.COL_RISK_TRACK_ID: "int64"}
-    s1 = lf[lf[LS.COL_SESSION] == S1].set_index(LS.COL_SAMPLED_IDX)
-    assert len(s1) == 30 and set(s1[LS.COL_SPLIT]) == {"test"}
+    assert {c: str(lf[c].dtype) for c in (LB.COL_EVENT_ID, LB.COL_RISK_TRACK_ID)} == {
+        LB.COL_EVENT_ID: "int64", LB.COL_RISK_TRACK_ID: "int64"}
+    s1 = lf[lf[LB.COL_SESSION] == S1].set_index(LB.COL_SAMPLED_IDX)
+    assert len(s1) == 30 and set(s1[LB.COL_SPLIT]) == {"test"}
     assert s1.loc[[19, 22, 25, 29], "frame"].tolist() == [63, 73, 83, 97]
-    assert s1.index[s1[LS.COL_RESPONSE] == "stop"].tolist() == [21, 22, 23, 24, 26, 27, 28, 29]
-    assert s1.loc[[20, 21, 24, 25, 26, 29], LS.COL_EVENT_ID].tolist() == [-1, 7000, 7000, -1, 8700, 8700]
-    assert s1.loc[[21, 22, 24, 25, 27], LS.COL_RISK_TRACK_ID].tolist() == [-1, 7, 9, 5, 3]
-    assert s1.index[s1[LS.COL_TEST2]].tolist() == [22, 24, 27]
-    assert s1.index[s1[LS.COL_TEST2_MID]].tolist() == [23, 24, 28]
-    assert s1.index[s1[LS.COL_TEST2_DENSE]].tolist() == [22, 23, 24, 27, 28, 29]
+    assert s1.index[s1[LB.COL_RESPONSE] == "stop"].tolist() == [21, 22, 23, 24, 26, 27, 28, 29]
+    assert s1.loc[[20, 21, 24, 25, 26, 29], LB.COL_EVENT_ID].tolist() == [-1, 7000, 7000, -1, 8700, 8700]
+    assert s1.loc[[21, 22, 24, 25, 27], LB.COL_RISK_TRACK_ID].tolist() == [-1, 7, 9, 5, 3]
+    assert s1.index[s1[LB.COL_TEST2]].tolist() == [22, 24, 27]
+    assert s1.index[s1[LB.COL_TEST2_MID]].tolist() == [23, 24, 28]
+    assert s1.index[s1[LB.COL_TEST2_DENSE]].tolist() == [22, 23, 24, 27, 28, 29]
     # the val session is flagged (as in the windows table), the train session never
-    s2 = lf[lf[LS.COL_SESSION] == S2].set_index(LS.COL_SAMPLED_IDX)
-    assert set(s2[LS.COL_SPLIT]) == {"val"} and s2.index[s2[LS.COL_TEST2]].tolist() == [23]
-    s0 = lf[lf[LS.COL_SESSION] == S0]
-    assert not s0[[LS.COL_TEST2, LS.COL_TEST2_MID, LS.COL_TEST2_DENSE]].to_numpy().any()
-    assert s0.loc[s0[LS.COL_RISK_TRACK_ID] == 8, LS.COL_SAMPLED_IDX].tolist() == [28]
+    s2 = lf[lf[LB.COL_SESSION] == S2].set_index(LB.COL_SAMPLED_IDX)
+    assert set(s2[LB.COL_SPLIT]) == {"val"} and s2.index[s2[LB.COL_TEST2]].tolist() == [23]
+    s0 = lf[lf[LB.COL_SESSION] == S0]
+    assert not s0[[LB.COL_TEST2, LB.COL_TEST2_MID, LB.COL_TEST2_DENSE]].to_numpy().any()
+    assert s0.loc[s0[LB.COL_RISK_TRACK_ID] == 8, LB.COL_SAMPLED_IDX].tolist() == [28]
 
 
 # ---------------------------------------------------------------- Table 1 on generated labels
@@ -192,12 +192,12 @@ def test_label_frames_sample_like_the_hdd_reader(tiny_release, tmp_path):
     lf = label_frames(tiny_release)
     clips = ReleaseReader(HddParams(root=tiny_release), make_env(tmp_path / "wd", tmp_path), "synth",
                           tiny_release).clips()
-    assert {c.session for c in clips} == set(lf[LS.COL_SESSION])
+    assert {c.session for c in clips} == set(lf[LB.COL_SESSION])
     for c in clips:  # 22 s sessions: one clip each
-        mine = lf[lf[LS.COL_SESSION] == c.session]
+        mine = lf[lf[LB.COL_SESSION] == c.session]
         assert mine["frame"].tolist() == c.meta["sampled_source_frames"]
-        assert mine[LS.COL_TIMESTAMP_MS].tolist() == c.meta["sampled_timestamps_ms"]
-        assert set(mine[LS.COL_SPLIT]) == {c.split}
+        assert mine[LB.COL_TIMESTAMP_MS].tolist() == c.meta["sampled_timestamps_ms"]
+        assert set(mine[LB.COL_SPLIT]) == {c.split}
 
 
 def test_table1_matches_a_recount_of_the_generated_tables(tiny_release):
@@ -211,14 +211,14 @@ def test_table1_matches_a_recount_of_the_generated_tables(tiny_release):
     total, stop = {}, {}
     folders = {re.sub(r"\D", "", os.path.basename(d))[:12]: d
                for d in glob.glob(os.path.join(tiny_release, HL.SESSION_GLOB))}
-    for sid, g in lf.groupby(LS.COL_SESSION):
+    for sid, g in lf.groupby(LB.COL_SESSION):
         ts = pd.read_csv(os.path.join(folders[sid], HL.TIMESTAMPS_FILE))["timestamp_ms"]
         n = int(np.floor(ts.iloc[-1] / (1000 / 3) + 1e-9)) + 1  # samples from 0 to the last frame
         assert len(g) == n
         name = window_split[splits[sid]]
         total[name] = total.get(name, 0) + n - 19
         e = ev[(ev.session_id == sid) & (ev.layer == HL.LAYER_STIMULUS)]
-        ann = np.round(g[LS.COL_TIMESTAMP_MS].to_numpy()[19:] * 0.03)
+        ann = np.round(g[LB.COL_TIMESTAMP_MS].to_numpy()[19:] * 0.03)
         covered = np.zeros(len(ann), bool)
         for s, t in zip(e.start_ms, e.end_ms):
             covered |= (ann >= int(s * 0.03 + 1e-6)) & (ann <= int(t * 0.03 + 1e-6))
@@ -230,18 +230,18 @@ def test_table1_matches_a_recount_of_the_generated_tables(tiny_release):
     # test2: exactly one frame per (stop event, risk object) of the test sessions, the first
     # Stop frame of that event at which the object carries the risk box
     w = lf[lf["window"]]
-    test = w[w[LS.COL_SPLIT] == "test"]
-    dense = test[(test[LS.COL_RESPONSE] == "stop") & test[LS.COL_CAUSE].isin(HL.TEST2_CAUSES)
-                 & test["risk_box"] & (test[LS.COL_EVENT_ID] >= 0)]
-    pair = [LS.COL_SESSION, LS.COL_EVENT_ID, LS.COL_RISK_TRACK_ID]
-    firsts = dense.sort_values(LS.COL_SAMPLED_IDX).groupby(pair).head(1)
-    picked = test[test[LS.COL_TEST2]]
+    test = w[w[LB.COL_SPLIT] == "test"]
+    dense = test[(test[LB.COL_RESPONSE] == "stop") & test[LB.COL_CAUSE].isin(HL.TEST2_CAUSES)
+                 & test["risk_box"] & (test[LB.COL_EVENT_ID] >= 0)]
+    pair = [LB.COL_SESSION, LB.COL_EVENT_ID, LB.COL_RISK_TRACK_ID]
+    firsts = dense.sort_values(LB.COL_SAMPLED_IDX).groupby(pair).head(1)
+    picked = test[test[LB.COL_TEST2]]
     assert len(firsts) > 0
-    assert sorted(zip(picked[LS.COL_SESSION], picked[LS.COL_SAMPLED_IDX])) == \
-        sorted(zip(firsts[LS.COL_SESSION], firsts[LS.COL_SAMPLED_IDX]))
+    assert sorted(zip(picked[LB.COL_SESSION], picked[LB.COL_SAMPLED_IDX])) == \
+        sorted(zip(firsts[LB.COL_SESSION], firsts[LB.COL_SAMPLED_IDX]))
     assert not picked.duplicated(pair).any()
-    by_cause = firsts.groupby(LS.COL_CAUSE).size()
+    by_cause = firsts.groupby(LB.COL_CAUSE).size()
     assert {c: int(by_cause.get(c, 0)) for c in HL.TEST2_CAUSES} == tabs["test2"].to_dict()
     # test2_dense: every test window with a Test2 cause and a risk box, Stop or not
-    eligible = test[test[LS.COL_CAUSE].isin(HL.TEST2_CAUSES) & test["risk_box"]]
+    eligible = test[test[LB.COL_CAUSE].isin(HL.TEST2_CAUSES) & test["risk_box"]]
     assert int(tabs["test2_sets"]["test2_dense"].sum()) == len(eligible) >= len(firsts)
