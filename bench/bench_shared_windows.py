@@ -127,7 +127,8 @@ def measure_mobile(n_frames: int, chunk: int, score_windows: int) -> None:
         score_window_incremental(model, window, chunk, frame_cache=cache)
     shared = time.perf_counter() - t0
     rows = sum(1 + len(present_tracklets(w)) for w in scored)
-    print(f"  interventions on {len(scored)} consecutive windows ({rows / len(scored):.1f} rows + placebos per window):")
+    print(f"  interventions on {len(scored)} consecutive windows ({rows / len(scored):.1f} rows per window: the "
+          f"clean pass and one removal per object; each candidate's placebo runs on top, not counted):")
     print(f"    batched, 1 row per forward, backbone frame cache   {batched / len(scored):7.3f} s/window")
     print(f"    incremental, per-frame features over the clip      {shared / len(scored):7.3f} s/window  "
           f"{batched / shared:6.2f}x  ({cache.frames_computed} frames computed, {cache.frames_reused} reused)")
