@@ -46,12 +46,16 @@ CATALOG = click.option("--catalog", "catalog_path", default="data_catalog.yaml",
 @click.command("report")
 @CATALOG
 @click.option("--out", "out_dir", default="report", show_default=True, help="Directory for report.html + PNGs.")
-@click.option("--samples", default=6, show_default=True, help="Sample windows shown (Fig. 7 / Fig. 8).")
-def report_command(catalog_path: str, out_dir: str, samples: int) -> None:
-    """Regenerate the HTML report from the current evaluate/score artifacts."""
+@click.option("--samples", type=int, default=None,
+              help="Sample windows shown (Fig. 7 / Fig. 8); default: the catalog's report.params.samples.")
+def report_command(catalog_path: str, out_dir: str, samples: int | None) -> None:
+    """Draw the HTML report from the current evaluate/score artifacts into a directory."""
     from pipeline.api import Project
 
-    path = regenerate_report(Project.load(catalog_path), out_dir, samples)
+    project = Project.load(catalog_path)
+    if samples is None:
+        samples = project.catalog.stages["report"].params.samples
+    path = regenerate_report(project, out_dir, samples)
     click.echo(f"report: {os.path.abspath(path)}")
 
 
