@@ -44,6 +44,8 @@ def project_module_name(name: str | None = None) -> str:
         raise PipelineError(f"no pipeline project: set ${PROJECT_ENV} to the project's module, or install a package "
                             f"that declares a {PROJECT_ENTRY_POINTS!r} entry point")
     raise PipelineError(f"several pipeline projects are installed ({', '.join(found)}): set ${PROJECT_ENV} to one")
+
+
 CLIP_ID = re.compile(r"[A-Za-z0-9_.-]+")
 
 
