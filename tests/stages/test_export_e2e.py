@@ -32,10 +32,10 @@ def expected_top_objects(scores: pd.DataFrame, top: int) -> pd.DataFrame:
 def expected_disagreements(scores: pd.DataFrame) -> pd.DataFrame:
     picks = scores[(scores[SC.COL_RANK] == 1) & scores[SC.COL_CANDIDATE]]
     window = [SC.COL_CLIP_ID, SC.COL_WINDOW_END_FRAME]
-    causation = picks[picks[SC.COL_METHOD] == SC.METHOD_CAUSATION].set_index(window)
-    correlation = picks[picks[SC.COL_METHOD] == SC.METHOD_CORRELATION].set_index(window)
-    both = causation.join(correlation[[SC.COL_TRACK_ID]], rsuffix="_correlation", how="inner")
-    both = both[both[SC.COL_TRACK_ID] != both[f"{SC.COL_TRACK_ID}_correlation"]].reset_index()
+    causation = picks[picks[SC.COL_METHOD] == SC.METHOD_CAUSATION]
+    correlation = picks[picks[SC.COL_METHOD] == SC.METHOD_CORRELATION]
+    both = causation.merge(correlation[[*window, SC.COL_TRACK_ID]], on=window, suffixes=("", "_correlation"))
+    both = both[both[SC.COL_TRACK_ID] != both[f"{SC.COL_TRACK_ID}_correlation"]]
     return both.sort_values([SC.COL_SESSION, *window]).reset_index(drop=True)
 
 
