@@ -105,7 +105,7 @@ def frames_stage(path: str, work: str) -> tuple[int, float, dict]:
     t = time.perf_counter()
     summary, _ = run_stage_once(frames_module.STAGE, clip, frames_module.FramesParams(), out)
     dt = time.perf_counter() - t
-    return int(clip.meta["n_frames"]), dt, summary
+    return int(clip.meta.n_frames), dt, summary
 
 
 def child(mode: str, path: str, work: str) -> None:

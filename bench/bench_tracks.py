@@ -136,9 +136,9 @@ def _session_inputs(clip, labels_reader, max_step: int):
     from stages.frames import tracking_series
     from stages.synth.truth import SessionTruth
 
-    truth = SessionTruth.load(clip.meta["ground_truth_dir"])
-    model = np.asarray(clip.meta["sampled_source_frames"], np.int64)
-    times = np.asarray(clip.meta["sampled_timestamps_ms"], np.int64)
+    truth = SessionTruth.load(clip.meta.ground_truth_dir)
+    model = np.asarray(clip.meta.sampled_source_frames, np.int64)
+    times = np.asarray(clip.meta.sampled_timestamps_ms, np.int64)
     series, _, _ = tracking_series(model, times, max_step)
     images = {int(f): truth.image(int(f), (W, H)) for f in np.unique(series)}
     win = labels_reader.table(LB.WINDOWS_TABLE).to_pandas()
@@ -155,9 +155,9 @@ def _run_setting(clip, truth, model, times, images, fps, corr, stitch):
     step = FR.track_step(3.0, fps)
     series, _, _ = tracking_series(model, times, step)
     rate = 3.0 * step
-    source_size = tuple(int(x) for x in clip.meta["source_size"])
+    source_size = tuple(int(x) for x in clip.meta.source_size)
     detector = det.SimDetector(truth, clip.clip_id, source_size, (W, H), p.sim(), p.score_threshold, p.top_k,
-                               source_fps=float(clip.meta["source_fps"]))
+                               source_fps=float(clip.meta.source_fps))
     embedder = build_embedder(p.embedder_params())
     stack = np.stack([images[int(f)] for f in series])
     t0 = time.perf_counter()
@@ -170,7 +170,7 @@ def _identity_metrics(tracks, truth, model, detector, stops, clip):
     from schemas import tracks as TK
     from stages.perception.deepsort.metrics import tracking_metrics
 
-    scale = np.array([W / clip.meta["source_size"][0], H / clip.meta["source_size"][1]] * 2)
+    scale = np.array([W / clip.meta.source_size[0], H / clip.meta.source_size[1]] * 2)
     gt_ids, gt_boxes, tr_ids, tr_boxes = [], [], [], []
     by_frame = dict(tuple(tracks.groupby(TK.COL_FRAME)))
     for k, f in enumerate(model):
@@ -209,7 +209,7 @@ def identity(args):
     from schemas import tracks as TK
 
     project = Project.load(args.catalog)
-    clips = [c for c in project.clips() if c.meta.get("ground_truth_dir")][: args.sessions or None]
+    clips = [c for c in project.clips() if c.meta.ground_truth_dir][: args.sessions or None]
     print(f"{len(clips)} SynthHDD clips of {args.catalog}; settings: rate, sim misses, stitching")
     agg = {label: {"mota": [], "idf1": [], "hota": [], "idsw": 0, "stitched": 0, "false": 0, "objects": 0,
                    "tracks": 0, "one_obj": 0, "one_trk": 0, "shares": [], "seconds": 0.0, "frames": 0, "stops": 0}

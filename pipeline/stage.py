@@ -81,9 +81,9 @@ class Clip:
     media (content hashes of the video and its timing, clip bounds, source
     params).  ``facets`` holds identities of other parts of the source that
     only some stages read (``"labels"``: annotation files, splits), so that a
-    label edit never invalidates perception caches.  ``meta`` is
-    JSON-serialisable and holds whatever the source's stages need (paths,
-    first/last source frame, fps ...).
+    label edit never invalidates perception caches.  ``meta`` is the
+    project's own record of what its stages need (paths, first/last source
+    frame, fps ...); it must pickle, since clips travel to the workers.
     """
 
     clip_id: str
@@ -91,7 +91,7 @@ class Clip:
     source: str
     split: str
     identity: str
-    meta: Mapping[str, Any] = field(default_factory=dict)
+    meta: Any = None
     facets: Mapping[str, str] = field(default_factory=dict)
 
 

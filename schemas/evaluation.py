@@ -53,6 +53,8 @@ Tables and figures' data only: the `report` stage draws them (schemas/report.py)
 """
 from __future__ import annotations
 
+from schemas import common as CM
+
 SCHEMA_VERSION = "3"  # 3: the report and its figures moved to the `report` artifact
 
 RESPONSE_TABLE = "response_metrics"
@@ -79,7 +81,7 @@ SUBSETS = (SUBSET_ALL, SUBSET_PREDICTED_STOP)
 SCENARIO_ALL = "all"
 
 COL_VARIANT = "variant"
-COL_SPLIT = "split"
+COL_SPLIT = CM.COL_SPLIT
 COL_SET = "set"
 COL_SUBSET = "subset"
 COL_WINDOWS = "windows"
@@ -123,9 +125,10 @@ COL_ACC_75 = "acc_75"
 COL_MACC = "macc"
 ACCURACY_COLUMNS = (COL_ACC_50, COL_ACC_75, COL_MACC)
 COL_CANDIDATES = "candidates"
-CEILING_COLUMNS = ("ceiling_50", "ceiling_75", "ceiling_macc")
-CHANCE_COLUMNS = ("chance_50", "chance_75", "chance_macc")
-NORM_COLUMNS = ("norm_50", "norm_75", "norm_macc")
+# the perception ceiling, chance and chance-normalised value of each accuracy column
+COL_CEILING_50, COL_CEILING_75, COL_CEILING_MACC = CEILING_COLUMNS = ("ceiling_50", "ceiling_75", "ceiling_macc")
+COL_CHANCE_50, COL_CHANCE_75, COL_CHANCE_MACC = CHANCE_COLUMNS = ("chance_50", "chance_75", "chance_macc")
+COL_NORM_50, COL_NORM_75, COL_NORM_MACC = NORM_COLUMNS = ("norm_50", "norm_75", "norm_macc")
 DROID_KEY_COLUMNS = (COL_VARIANT, COL_SPLIT, COL_SET, COL_SUBSET, COL_METHOD, COL_SCENARIO)
 DROID_COLUMNS = (*DROID_KEY_COLUMNS, COL_WINDOWS, COL_EVENTS,
                  *(c + suffix for c in ACCURACY_COLUMNS for suffix in ("", LO, HI)),
@@ -139,7 +142,7 @@ DROID_CURVE_COLUMNS = (COL_VARIANT, COL_SPLIT, COL_SET, COL_METHOD, COL_SCENARIO
                        COL_CEILING, COL_CHANCE)
 
 COL_BASELINE = "baseline"
-DIFF_COLUMNS = tuple(f"diff_{c}" for c in ACCURACY_COLUMNS)
+COL_DIFF_ACC_50, COL_DIFF_ACC_75, COL_DIFF_MACC = DIFF_COLUMNS = tuple(f"diff_{c}" for c in ACCURACY_COLUMNS)
 PAIRED_COLUMNS = (COL_VARIANT, COL_SPLIT, COL_SET, COL_SUBSET, COL_SCENARIO, COL_METHOD, COL_BASELINE, COL_WINDOWS,
                   COL_EVENTS, *(c + suffix for c in DIFF_COLUMNS for suffix in ("", LO, HI)))
 

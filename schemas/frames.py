@@ -16,6 +16,8 @@ Parquet table INDEX_TABLE with INDEX_COLUMNS; TRACK_INDEX_TABLE (with RGB_TRACK)
 """
 from __future__ import annotations
 
+from schemas import common as CM
+
 SCHEMA_VERSION = "1"
 
 RGB_PERCEPTION = "rgb_perception"
@@ -26,7 +28,7 @@ INDEX_TABLE = "index"
 COL_SAMPLED_IDX = "sampled_idx"      # int32, 0..F-1 within the clip
 COL_SESSION_IDX = "session_idx"      # int32, sampled index within the session
 COL_SOURCE_FRAME = "source_frame"    # int64, frame number in the source video
-COL_TIMESTAMP_MS = "timestamp_ms"    # int64
+COL_TIMESTAMP_MS = CM.COL_TIMESTAMP_MS    # int64
 INDEX_COLUMNS = (COL_SAMPLED_IDX, COL_SESSION_IDX, COL_SOURCE_FRAME, COL_TIMESTAMP_MS)
 
 ATTR_SOURCE_SIZE = "source_size"          # [W, H] of the source video

@@ -23,11 +23,17 @@ Frames are 30 fps source frames; an event's frames are ``int(ms * 0.03)``.
 """
 from __future__ import annotations
 
+from schemas import common as CM
+
 SESSION_GLOB = "*/*_new_0.75"
 VIDEO_GLOB = "camera/center/*.mp4"
 TIMESTAMPS_FILE = "camera/center/timestamps.csv"
 CAN_FILE = "general/can.parquet"
 CALIBRATION_FILE = "calibration.json"
+# its keys (json): K (3x3 at source size), width, height, camera_height_m, pitch_rad
+CALIBRATION_K = "K"
+CALIBRATION_WIDTH = "width"
+CALIBRATION_HEIGHT = "height"
 EVENTS_FILE = "annotations/events.parquet"
 EAF_DIR = "annotations/eaf"
 RISK_BOXES_FILE = "annotations/risk_boxes.parquet"
@@ -38,15 +44,24 @@ GROUND_TRUTH_DIR = "ground_truth"
 
 SOURCE_FPS = 30.0  # HDD: 30 fps video, labels at 3 fps
 
+# timestamps CSV (TIMESTAMPS_FILE)
+TIMESTAMPS_COLUMNS = (CM.COL_FRAME, CM.COL_TIMESTAMP_MS)
+
 # events table
-EVENT_COLUMNS = ("session_id", "layer", "event_type", "start_ms", "end_ms")
+COL_SESSION_ID = "session_id"  # the session folder name or its id
+COL_LAYER = "layer"            # LAYER_* below
+COL_EVENT_TYPE = "event_type"  # a raw event id of the layer (DEFAULT_*_EVENTS) or its name
+COL_START_MS = "start_ms"
+COL_END_MS = "end_ms"
+EVENT_COLUMNS = (COL_SESSION_ID, COL_LAYER, COL_EVENT_TYPE, COL_START_MS, COL_END_MS)
 # layer names as used in the events table
 LAYER_GOAL = "goal"
 LAYER_STIMULUS = "stimulus"
 LAYER_CAUSE = "cause"
 
 # risk-object boxes for Test2 (source pixels, 30 fps source frame)
-RISK_BOX_COLUMNS = ("session_id", "frame", "x1", "y1", "x2", "y2", "cause", "track_id")
+COL_CAUSE = "cause"  # CAUSE_CLASSES name
+RISK_BOX_COLUMNS = (COL_SESSION_ID, CM.COL_FRAME, *CM.BOX, COL_CAUSE, CM.COL_TRACK_ID)
 
 # The 12 goal-oriented classes of HDD (0 = background), in the index order the
 # model uses.

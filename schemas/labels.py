@@ -38,6 +38,8 @@ COUNTERFACTUAL_TABLE (SynthHDD only; absent otherwise), one row per
 """
 from __future__ import annotations
 
+from schemas import common as CM
+
 SCHEMA_VERSION = "2"
 WINDOW_LENGTH = 20  # T: sampled frames per window (paper)
 
@@ -45,11 +47,11 @@ FRAMES_TABLE = "frames"
 WINDOWS_TABLE = "windows"
 COUNTERFACTUAL_TABLE = "counterfactual"
 
-COL_SESSION = "session"
-COL_CLIP_ID = "clip_id"
+COL_SESSION = CM.COL_SESSION
+COL_CLIP_ID = CM.COL_CLIP_ID
 COL_SAMPLED_IDX = "sampled_idx"
 COL_SOURCE_FRAME = "source_frame"
-COL_TIMESTAMP_MS = "timestamp_ms"
+COL_TIMESTAMP_MS = CM.COL_TIMESTAMP_MS
 COL_INTENTION = "intention"
 COL_RESPONSE = "response"
 COL_RESPONSE_RAW = "response_raw"
@@ -59,7 +61,7 @@ COL_RISK_TRACK_ID = "risk_track_id"
 
 COL_WINDOW_END_IDX = "window_end_idx"
 COL_WINDOW_END_FRAME = "window_end_frame"
-COL_SPLIT = "split"
+COL_SPLIT = CM.COL_SPLIT
 COL_TEST2 = "test2"
 COL_TEST2_MID = "test2_mid"
 COL_TEST2_DENSE = "test2_dense"
@@ -77,9 +79,9 @@ SPLIT_TEST1 = "test1"
 # the named Test2 sets: name -> windows-table flag column
 TEST2_SETS = {"test2": COL_TEST2, "test2_mid": COL_TEST2_MID, "test2_dense": COL_TEST2_DENSE}
 
-COL_INSTANCE_ID = "instance_id"
-COL_CLASS = "class"
-BOX = ("x1", "y1", "x2", "y2")
+COL_INSTANCE_ID = CM.COL_INSTANCE_ID
+COL_CLASS = CM.COL_CLASS
+BOX = CM.BOX
 COL_CAUSAL = "causal"
 
 RESPONSE_GO = 0

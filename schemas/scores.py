@@ -64,20 +64,30 @@ from __future__ import annotations
 
 import pyarrow as pa
 
+from schemas import common as CM
+
 SCHEMA_VERSION = "3"  # 3: fragments
 
 RISK_SCORES_TABLE = "risk_scores"
 PREDICTIONS_TABLE = "predictions"
-SCORE_INFO = "score_info"  # JSON: model_fingerprint, code_version, windows_mode, labelled, variant, model_config,
-#                            intervention_path, intervention_rows_per_forward
+SCORE_INFO = "score_info"  # JSON object with the INFO_* keys
+INFO_MODEL_FINGERPRINT = "model_fingerprint"
+INFO_CODE_VERSION = "code_version"
+INFO_WINDOWS_MODE = "windows_mode"    # the score param `windows`
+INFO_FRAME_STRIDE = "frame_stride"
+INFO_LABELLED = "labelled"
+INFO_VARIANT = "variant"              # ModelConfig.variant
+INFO_INTERVENTION_PATH = "intervention_path"
+INFO_ROWS_PER_FORWARD = "intervention_rows_per_forward"
+INFO_MODEL_CONFIG = "model_config"    # ModelConfig.to_dict()
 
-COL_SESSION = "session"
-COL_CLIP_ID = "clip_id"
+COL_SESSION = CM.COL_SESSION
+COL_CLIP_ID = CM.COL_CLIP_ID
 COL_WINDOW_END_FRAME = "window_end_frame"
-COL_TIMESTAMP_MS = "timestamp_ms"
-COL_TRACK_ID = "track_id"
-COL_CLASS = "class"
-BOX = ("x1", "y1", "x2", "y2")
+COL_TIMESTAMP_MS = CM.COL_TIMESTAMP_MS
+COL_TRACK_ID = CM.COL_TRACK_ID
+COL_CLASS = CM.COL_CLASS
+BOX = CM.BOX
 COL_GO_BASELINE = "go_baseline"
 COL_GO_REMOVED = "go_removed"
 COL_RISK_SCORE = "risk_score"
@@ -88,7 +98,7 @@ COL_MODEL_FINGERPRINT = "model_fingerprint"
 COL_CODE_VERSION = "code_version"
 # extras
 COL_WINDOW_END_IDX = "window_end_idx"
-COL_SPLIT = "split"
+COL_SPLIT = CM.COL_SPLIT
 COL_TEST2 = "test2"
 COL_PREDICTED_STOP = "predicted_stop"
 COL_ATTENTION = "attention"

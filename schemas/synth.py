@@ -42,6 +42,9 @@ Files (all per session)
 """
 from __future__ import annotations
 
+from schemas import common as CM
+from schemas import hdd_layout as HL
+
 SCHEMA_VERSION = "1"
 
 CAMERA_FILE = "camera.json"
@@ -55,48 +58,89 @@ ROUTE_TABLE = "route.parquet"    # the ego's planned path: ROUTE_COLUMNS every ~
 SUCCESS_MARKER = "_SUCCESS"      # written last at the release root
 SUMMARY_FILE = "synth_summary.json"  # release root: params + counts
 
-# ego table
-COL_FRAME = "frame"
-COL_TIMESTAMP_MS = "timestamp_ms"
+# CAMERA_FILE keys read by more than one module: those of the calibration file
+CAMERA_K = HL.CALIBRATION_K
+CAMERA_WIDTH = HL.CALIBRATION_WIDTH
+CAMERA_HEIGHT = HL.CALIBRATION_HEIGHT
+
+# ego table: one row per frame
+COL_FRAME = CM.COL_FRAME                # int64 video frame
+COL_TIMESTAMP_MS = CM.COL_TIMESTAMP_MS  # int64
+COL_X = "x"                             # world m (ego centre; agents: box centre)
+COL_Y = "y"
+COL_YAW = "yaw"                         # rad, 0 = east
+COL_SPEED_MPS = "speed_mps"
+COL_ACCEL_MPS2 = "accel_mps2"
+COL_BRAKE = "brake"                     # 0..1
+COL_STEERING_RAD = "steering_rad"
+COL_YAW_RATE_RPS = "yaw_rate_rps"
+COL_CAM_PITCH_RAD = "cam_pitch_rad"     # the per-frame camera jitter used to render
+COL_CAM_ROLL_RAD = "cam_roll_rad"
+COL_CAM_DZ_M = "cam_dz_m"
+COL_EXPOSURE = "exposure"
 EGO_COLUMNS = (
-    "frame", "timestamp_ms", "x", "y", "yaw", "speed_mps", "accel_mps2", "brake",
-    "steering_rad", "yaw_rate_rps", "cam_pitch_rad", "cam_roll_rad", "cam_dz_m", "exposure",
+    COL_FRAME, COL_TIMESTAMP_MS, COL_X, COL_Y, COL_YAW, COL_SPEED_MPS, COL_ACCEL_MPS2, COL_BRAKE,
+    COL_STEERING_RAD, COL_YAW_RATE_RPS, COL_CAM_PITCH_RAD, COL_CAM_ROLL_RAD, COL_CAM_DZ_M, COL_EXPOSURE,
 )
 # CAN-like table at general/can.parquet (hdd_layout.CAN_FILE)
-CAN_COLUMNS = ("frame", "timestamp_ms", "speed_mps", "accel_mps2", "brake", "steering_rad",
-               "yaw_rate_rps")
+CAN_COLUMNS = (COL_FRAME, COL_TIMESTAMP_MS, COL_SPEED_MPS, COL_ACCEL_MPS2, COL_BRAKE, COL_STEERING_RAD,
+               COL_YAW_RATE_RPS)
 
 # agents table
+COL_INSTANCE_ID = CM.COL_INSTANCE_ID
+COL_CLASS = CM.COL_CLASS
+COL_Z = "z"
+COL_LENGTH = "length"  # the 3D box's extent (m)
+COL_WIDTH = "width"
+COL_HEIGHT = "height"
 AGENT_COLUMNS = (
-    "frame", "instance_id", "class", "x", "y", "z", "yaw", "length", "width", "height",
-    "speed_mps",
+    COL_FRAME, COL_INSTANCE_ID, COL_CLASS, COL_X, COL_Y, COL_Z, COL_YAW, COL_LENGTH, COL_WIDTH, COL_HEIGHT,
+    COL_SPEED_MPS,
 )
-APPEARANCE_COLUMNS = ("instance_id", "class", "kind", "role", "parts")  # role: "risk" if designed causal
+COL_KIND = "kind"    # appearance: the agent's behaviour; constraints: what bound the ego's speed
+COL_ROLE = "role"    # "risk" if designed causal
+COL_PARTS = "parts"  # json
+APPEARANCE_COLUMNS = (COL_INSTANCE_ID, COL_CLASS, COL_KIND, COL_ROLE, COL_PARTS)
 
-LIGHTS_COLUMNS = ("frame", "i", "j", "approach", "state")
+COL_INTERSECTION_I = "i"
+COL_INTERSECTION_J = "j"
+COL_APPROACH = "approach"
+COL_STATE = "state"
+LIGHTS_COLUMNS = (COL_FRAME, COL_INTERSECTION_I, COL_INTERSECTION_J, COL_APPROACH, COL_STATE)
 # s: arc length (m); x, y: lane centre line (world m); offset: the factual leftward shift
 # around parked vehicles (m); the ego centre is at (x, y) + offset * left normal
-ROUTE_COLUMNS = ("s", "x", "y", "offset")
-CONSTRAINT_COLUMNS = ("frame", "kind", "agent_id")
+COL_ARC_LENGTH = "s"
+COL_OFFSET = "offset"
+ROUTE_COLUMNS = (COL_ARC_LENGTH, COL_X, COL_Y, COL_OFFSET)
+COL_AGENT_ID = "agent_id"  # -1: none
+CONSTRAINT_COLUMNS = (COL_FRAME, COL_KIND, COL_AGENT_ID)
 
 # boxes returned by SessionTruth.boxes
+BOX = CM.BOX  # source px
+COL_VISIBLE_FRACTION = "visible_fraction"
+COL_TRUNCATION = "truncation"
+COL_DEPTH_M = "depth_m"
 BOX_COLUMNS = (
-    "instance_id", "class", "x1", "y1", "x2", "y2", "visible_fraction", "truncation",
-    "depth_m", "x", "y", "z",
+    COL_INSTANCE_ID, COL_CLASS, *BOX, COL_VISIBLE_FRACTION, COL_TRUNCATION, COL_DEPTH_M, COL_X, COL_Y, COL_Z,
 )
 
+COL_EVENT_ID = "event_id"
+COL_RESPONSE = "response"
+COL_IS_RISK = "is_risk"
+COL_EGO_STOPS_WITHOUT = "ego_stops_without"
+COL_CAUSAL = "causal"
 COUNTERFACTUAL_COLUMNS = (
-    "event_id",            # int32, index of the Stop/Deviate event in the session
-    "response",            # str: stop / deviate
-    "frame",               # int64 video frame
-    "timestamp_ms",        # int64
-    "instance_id",         # int64
-    "class",               # THING_CLASSES name
-    "x1", "y1", "x2", "y2",  # float32 source px
-    "visible_fraction",    # float32
-    "is_risk",             # bool: this is the labelled risk object at this frame
-    "ego_stops_without",   # bool
-    "causal",              # bool (= not ego_stops_without)
+    COL_EVENT_ID,           # int32, index of the Stop/Deviate event in the session
+    COL_RESPONSE,           # str: stop / deviate
+    COL_FRAME,              # int64 video frame
+    COL_TIMESTAMP_MS,       # int64
+    COL_INSTANCE_ID,        # int64
+    COL_CLASS,              # THING_CLASSES name
+    *BOX,                   # float32 source px
+    COL_VISIBLE_FRACTION,   # float32
+    COL_IS_RISK,            # bool: this is the labelled risk object at this frame
+    COL_EGO_STOPS_WITHOUT,  # bool
+    COL_CAUSAL,             # bool (= not ego_stops_without)
 )
 CF_TOLERANCE_S = 0.5
 CF_SAME_PLACE_M = 15.0  # a counterfactual stop farther than this from the factual ego is another stop

@@ -34,22 +34,24 @@ from __future__ import annotations
 
 import pyarrow as pa
 
+from schemas import common as CM
+
 SCHEMA_VERSION = "2"
 
 TRACKS_TABLE = "tracks"
 DETECTIONS_TABLE = "detections"
 
-COL_FRAME = "frame"
-COL_TRACK_ID = "track_id"
-COL_CLASS = "class"
+COL_FRAME = CM.COL_FRAME
+COL_TRACK_ID = CM.COL_TRACK_ID
+COL_CLASS = CM.COL_CLASS
 COL_CLASS_ID = "class_id"
 COL_SCORE = "score"
-COL_X1 = "x1"
-COL_Y1 = "y1"
-COL_X2 = "x2"
-COL_Y2 = "y2"
+COL_X1 = CM.COL_X1
+COL_Y1 = CM.COL_Y1
+COL_X2 = CM.COL_X2
+COL_Y2 = CM.COL_Y2
 BOX_COLUMNS = (COL_X1, COL_Y1, COL_X2, COL_Y2)
-COL_INSTANCE_ID = "instance_id"
+COL_INSTANCE_ID = CM.COL_INSTANCE_ID
 COL_CONFIRMED = "confirmed"
 COL_AGE = "age"
 COL_DET_INDEX = "det_index"

@@ -11,6 +11,8 @@ Group attrs: ATTR_* below.
 """
 from __future__ import annotations
 
+from schemas import common as CM
+
 SCHEMA_VERSION = "1"
 
 CHECKPOINT_FILE = "model.safetensors"
@@ -38,7 +40,7 @@ TRAIN_LOG_COLUMNS = (COL_STEP, COL_GLOBAL_STEP, COL_STAGE, COL_LOSS, COL_RESPONS
 # VALIDATION_TABLE columns
 COL_METRIC = "metric"      # string, see METRIC_* (per-class APs: f"{METRIC_INTENTION_AP}/{class name}")
 COL_VALUE = "value"        # float64 (fractions, perplexity in nats); NaN = undefined (class absent)
-COL_SPLIT = "split"        # string, window split evaluated (val)
+COL_SPLIT = CM.COL_SPLIT        # string, window split evaluated (val)
 COL_VARIANT = "variant"    # string, model variant (ModelConfig.variant)
 COL_COUNT = "count"        # int64, windows that entered the metric
 VALIDATION_COLUMNS = (COL_METRIC, COL_VALUE, COL_SPLIT, COL_VARIANT, COL_COUNT)

@@ -21,11 +21,13 @@ from __future__ import annotations
 
 import pyarrow as pa
 
+from schemas import common as CM
+
 SCHEMA_VERSION = "1"
 
 THINGS_TABLE = "things"
-COL_FRAME = "frame"
-COL_TRACK_ID = "track_id"
+COL_FRAME = CM.COL_FRAME
+COL_TRACK_ID = CM.COL_TRACK_ID
 COL_CLASS_ID = "class_id"
 COL_SCORE = "score"
 COL_U = "u"

@@ -57,7 +57,7 @@ def clip_camera(ctx: StageContext, params) -> cam.Camera:
                                 camera_height_m=params.default_camera_height_m,
                                 pitch_rad=params.default_pitch_rad)
     try:
-        return cam.camera_for_clip(ctx.clip.meta or {}, source_size, default)
+        return cam.camera_for_clip(ctx.clip.meta.calibration if ctx.clip.meta else None, source_size, default)
     except cam.CameraError as exc:
         raise cam.CameraError(f"clip {ctx.clip.clip_id}: {exc}") from None
 

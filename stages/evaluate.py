@@ -42,6 +42,7 @@ from pipeline.stage import Stage, StageContext
 from schemas import evaluation as EV
 from schemas import labels as LB
 from schemas import scores as SC
+from schemas import train as TR
 from schemas.hdd_layout import TEST2_CAUSES
 from stages.evaluation_inputs import load_label_tables, load_score_tables
 from stages.metrics import bootstrap as BS
@@ -93,8 +94,8 @@ def _logistic_fit(features: np.ndarray, labels: np.ndarray):
 
 def _point_metrics(probs: np.ndarray, labels: np.ndarray, intention=None) -> dict:
     m = RM.response_metrics(probs, labels)
-    out = {EV.COL_PERPLEXITY: m["perplexity"], EV.COL_MACRO_ACCURACY: m["macro_accuracy"],
-           EV.COL_MICRO_ACCURACY: m["micro_accuracy"], EV.COL_RESPONSE_MAP: m["response_map"]}
+    out = {EV.COL_PERPLEXITY: m[TR.METRIC_PERPLEXITY], EV.COL_MACRO_ACCURACY: m[TR.METRIC_MACRO_ACCURACY],
+           EV.COL_MICRO_ACCURACY: m[TR.METRIC_MICRO_ACCURACY], EV.COL_RESPONSE_MAP: m[TR.METRIC_RESPONSE_MAP]}
     if intention is not None:
         out[EV.COL_INTENTION_MAP] = RM.intention_map(*intention).value
     return out
@@ -134,8 +135,8 @@ def _response_row(probs: np.ndarray, labels: np.ndarray, intention=None, session
         sessions = np.asarray(sessions)[keep]
         row[EV.COL_SESSIONS] = int(len(np.unique(sessions)))
     m = RM.response_metrics(probs, labels)
-    row.update({EV.COL_PERPLEXITY: m["perplexity"], EV.COL_MACRO_ACCURACY: m["macro_accuracy"],
-                EV.COL_MICRO_ACCURACY: m["micro_accuracy"], EV.COL_RESPONSE_MAP: m["response_map"],
+    row.update({EV.COL_PERPLEXITY: m[TR.METRIC_PERPLEXITY], EV.COL_MACRO_ACCURACY: m[TR.METRIC_MACRO_ACCURACY],
+                EV.COL_MICRO_ACCURACY: m[TR.METRIC_MICRO_ACCURACY], EV.COL_RESPONSE_MAP: m[TR.METRIC_RESPONSE_MAP],
                 EV.COL_STOP_AUC: (float(roc_auc_score(labels, probs[:, 1])) if len(np.unique(labels)) == 2
                                   else float("nan"))})
     if intention is not None:
@@ -510,8 +511,8 @@ def run(ctx: StageContext) -> dict:
     risk, predictions = load_score_tables(scores)
     windows, counterfactual = load_label_tables(ctx.inputs.get("labels", {}), scores.keys())
     infos = {c: scores[c].json(SC.SCORE_INFO) for c in scores}
-    variant = "+".join(sorted({info.get("variant", "?") for info in infos.values()}))
-    sampling = {c: (info.get("windows_mode", ""), int(info.get("frame_stride", 0) or 0)) for c, info in infos.items()}
+    variant = "+".join(sorted({info.get(SC.INFO_VARIANT, "?") for info in infos.values()}))
+    sampling = {c: (info.get(SC.INFO_WINDOWS_MODE, ""), int(info.get(SC.INFO_FRAME_STRIDE, 0) or 0)) for c, info in infos.items()}
     tables = compute_tables(risk, predictions, windows, counterfactual, variant, params, sampling)
     for name, df in tables.items():
         ctx.out.write_table(name, pa.Table.from_pandas(df, preserve_index=False))

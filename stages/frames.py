@@ -124,10 +124,10 @@ def run(ctx: StageContext) -> dict:
     C.check_meta(clip)
     C.check_sampling(clip, p.fps, stage="frames")
     meta = clip.meta
-    video = meta["video"]
-    wanted, times = C.sampled_arrays(meta)  # (F,) source frames, (F,) ms
+    video = meta.video
+    wanted, times = meta.sampled_arrays()  # (F,) source frames, (F,) ms
     n = len(wanted)
-    sw, sh = (int(x) for x in meta["source_size"])
+    sw, sh = (int(x) for x in meta.source_size)
     pw, ph = V.fit_inside((sw, sh), p.perception_size)
     mw, mh = (int(x) for x in p.model_size)
     rgb_p = ctx.out.create_array(FR.RGB_PERCEPTION, (n, ph, pw, 3), "uint8", (FR.WINDOW_CHUNK, ph, pw, 3))
@@ -147,8 +147,8 @@ def run(ctx: StageContext) -> dict:
             out_t = _ChunkWriter(rgb_t, n_series, ph, pw, pool, chunk)
         # one decode pass over the tracking series (the model frames are every step-th of it)
         for k, (img_p, img_m) in V.decode_sampled(video, series, [(pw, ph), (mw, mh)],
-                                                  start_pts=meta.get("start_pts"),
-                                                  pts_step=meta.get("pts_step"), stats=stats,
+                                                  start_pts=meta.start_pts,
+                                                  pts_step=meta.pts_step, stats=stats,
                                                   every_size=series_sampled != FR.NOT_SAMPLED):
             series_decoded[k] = True
             if out_t is not None:
@@ -166,10 +166,10 @@ def run(ctx: StageContext) -> dict:
         raise VideoError(f"{video}: clip {clip.clip_id}: none of its {n} sampled frames could be decoded"
                          + (f" ({stats.error})" if stats.error else ""))
     truncated = 0
-    if meta.get("last_clip") and meta.get("declared_frames", 0) > meta.get("n_frames", 0):
-        truncated = int(meta["declared_frames"] - meta["n_frames"])
+    if meta.last_clip and meta.declared_frames > meta.n_frames:
+        truncated = int(meta.declared_frames - meta.n_frames)
         ctx.log.warning("%s: truncated file: the container declares %d frames but only %d are present; "
-                        "%d source frames lost at the end", video, meta["declared_frames"], meta["n_frames"],
+                        "%d source frames lost at the end", video, meta.declared_frames, meta.n_frames,
                         truncated)
     if lost:
         first_bad = int(np.argmin(decoded)) if not decoded.all() else n
@@ -180,7 +180,7 @@ def run(ctx: StageContext) -> dict:
     if n < WINDOW_LENGTH:
         ctx.log.warning("%s: clip %s has only %d sampled frames, shorter than one %d-frame window; "
                         "it has no windows", video, clip.clip_id, n, WINDOW_LENGTH)
-    first = int(meta.get("first_sampled_index", 0))
+    first = int(meta.first_sampled_index)
     index = pa.table({
         FR.COL_SAMPLED_IDX: pa.array(np.arange(n, dtype=np.int32)),
         FR.COL_SESSION_IDX: pa.array(np.arange(first, first + n, dtype=np.int32)),
@@ -198,7 +198,7 @@ def run(ctx: StageContext) -> dict:
     ctx.out.set_attrs(**{
         FR.ATTR_TRACK_STEP: step, FR.ATTR_TRACK_FPS: float(p.fps) * step,
         FR.ATTR_SOURCE_SIZE: [sw, sh], FR.ATTR_PERCEPTION_SIZE: [pw, ph], FR.ATTR_MODEL_SIZE: [mw, mh],
-        FR.ATTR_FPS: float(p.fps), FR.ATTR_LOST_FRAMES: lost, FR.ATTR_SOURCE_FPS: float(meta["source_fps"]),
+        FR.ATTR_FPS: float(p.fps), FR.ATTR_LOST_FRAMES: lost, FR.ATTR_SOURCE_FPS: float(meta.source_fps),
         FR.ATTR_TRUNCATED_FRAMES: truncated, FR.ATTR_CORRUPT_PACKETS: int(stats.corrupt_packets),
         FR.ATTR_VIDEO: video,
     })

@@ -40,6 +40,7 @@ import pyarrow as pa
 from pipeline.stage import Stage, StageContext, source_facet
 from schemas import hdd_layout as HL
 from schemas import labels as LB
+from schemas import synth as SY
 from stages.metrics.test2_sets import MODES as TEST2_MODES
 from stages.metrics.test2_sets import select_test2
 from stages.sources import annotations as A
@@ -47,6 +48,7 @@ from stages.sources import clips as C
 from stages.sources import video as V
 from stages.sources.errors import AnnotationError, ClipError
 from stages.sources.labels_table import table_frame_labels
+from stages.sources.meta import ClipMeta, ReleaseClipMeta, VideosClipMeta
 
 log = logging.getLogger("stages.labels")
 
@@ -87,31 +89,28 @@ COUNTERFACTUAL_SCHEMA = pa.schema([
 ], metadata={"schema_version": LB.SCHEMA_VERSION})
 
 
-def box_tolerance(meta) -> int:
+def box_tolerance(source_fps: float | None, sample_fps: float) -> int:
     """Half a sample period in source frames: a box labels the sample it falls closest to."""
-    fps = float(meta.get("source_fps") or HL.SOURCE_FPS)
-    return max(1, int(round(fps / float(meta.get("sample_fps", 3.0)) / 2)))
+    fps = float(source_fps or HL.SOURCE_FPS)
+    return max(1, int(round(fps / float(sample_fps) / 2)))
 
 
-def session_frame_labels(meta, frames: np.ndarray, ts: np.ndarray):
+def session_frame_labels(meta: ClipMeta, frames: np.ndarray, ts: np.ndarray):
     """Per sampled frame: intention (F,) int8, response_raw (F,) object, cause (F,) object,
     risk box (F, 4) float32 (NaN = none), risk track id (F,) int64, event id (F,) int64."""
-    kind = meta.get("label_kind", "none")
     n = len(frames)
     box = np.full((n, 4), np.nan, np.float32)
     tid = np.full(n, -1, np.int64)
     event = np.full(n, LB.NO_EVENT, np.int64)
-    ann = meta.get("annotations") or {}
-    if kind == "events":
+    if isinstance(meta, ReleaseClipMeta):
         events = A.session_events(meta)
-        event_fps = float(meta.get("event_fps") or HL.SOURCE_FPS)
+        event_fps = float(meta.event_fps or HL.SOURCE_FPS)
         intention, raw, cause = A.frame_labels(events, ts, event_fps)
         event = A.stimulus_event_ids(events, ts, event_fps)
-        boxes = A.risk_boxes_for(ann.get("risk_boxes"), meta["session"], bool(ann.get("trust_pickle")))
-        box, tid = A.nearest_boxes(boxes, frames, box_tolerance(meta))
-    elif kind == "table":
-        intention, raw, cause = table_frame_labels(ann["labels"], ann.get("label_keys", [meta["session"]]),
-                                                   frames, ts)
+        boxes = A.risk_boxes_for(meta.risk_boxes, meta.session, meta.trust_pickle)
+        box, tid = A.nearest_boxes(boxes, frames, box_tolerance(meta.source_fps, meta.sample_fps))
+    elif isinstance(meta, VideosClipMeta) and meta.labels:
+        intention, raw, cause = table_frame_labels(meta.labels, meta.label_keys or (meta.session,), frames, ts)
     else:
         intention = np.full(n, -1, np.int8)
         raw = np.array([""] * n, object)
@@ -119,61 +118,61 @@ def session_frame_labels(meta, frames: np.ndarray, ts: np.ndarray):
     return intention, raw, cause, box, tid, event
 
 
-def session_timeline(meta) -> tuple[np.ndarray, np.ndarray, int]:
+def session_timeline(meta: ClipMeta) -> tuple[np.ndarray, np.ndarray, int]:
     """(source frames, ms) of the sampled frames to label and the clip's first frame in them.
 
     The whole session when it can be known (see module note), else the clip's own
     frames plus its lookahead.
     """
-    frames, ts = C.sampled_arrays(meta)
-    clip_view = (np.concatenate([frames, np.asarray(meta.get("lookahead_source_frames", []), np.int64)]),
-                 np.concatenate([ts, np.asarray(meta.get("lookahead_timestamps_ms", []), np.int64)]), 0)
-    first = int(meta.get("first_sampled_index", 0))
-    if first == 0 and meta.get("last_clip", True):
+    frames, ts = meta.sampled_arrays()
+    clip_view = (np.concatenate([frames, np.asarray(meta.lookahead_source_frames, np.int64)]),
+                 np.concatenate([ts, np.asarray(meta.lookahead_timestamps_ms, np.int64)]), 0)
+    first = int(meta.first_sampled_index)
+    if first == 0 and meta.last_clip:
         return clip_view  # the clip is the session
-    ts_file, n, fps = meta.get("timestamps"), meta.get("n_frames"), meta.get("source_fps")
+    ts_file, n, fps = meta.timestamps, meta.n_frames, meta.source_fps
     if ts_file and n and fps:
         timeline = V.timeline_from_csv(ts_file, int(n), float(fps))
         if timeline is not None:
-            sampled = V.sample_indices(timeline, float(meta.get("sample_fps", C.DEFAULT_SAMPLE_FPS)))
+            sampled = V.sample_indices(timeline, float(meta.sample_fps))
             if np.array_equal(sampled[first:first + len(frames)], frames):
                 return sampled, np.round(timeline[sampled]).astype(np.int64), first
             log.warning("labels: session %s: sampling %s does not reproduce the clip's frames; "
-                        "Test2 onsets are found within the clip only", meta.get("session"), ts_file)
+                        "Test2 onsets are found within the clip only", meta.session, ts_file)
             return clip_view
     log.warning("labels: session %s has several clips and no timestamps file; Test2 onsets are found "
-                "within each clip only", meta.get("session"))
+                "within each clip only", meta.session)
     return clip_view
 
 
-def ego_kinematics(meta, source_frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def ego_kinematics(meta: ClipMeta, source_frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(F,) float32 ego speed (m/s) and acceleration (m/s^2) at each source frame from the
     session's CAN table (nearest row by frame); NaN without a CAN table."""
     n = len(source_frames)
     speed, accel = np.full(n, np.nan, np.float32), np.full(n, np.nan, np.float32)
-    path = meta.get("can")
+    path = meta.can if isinstance(meta, ReleaseClipMeta) else None
     if not path or n == 0:
         return speed, accel
     try:
-        can = pd.read_parquet(path, columns=["frame", "speed_mps", "accel_mps2"])
+        can = pd.read_parquet(path, columns=[SY.COL_FRAME, SY.COL_SPEED_MPS, SY.COL_ACCEL_MPS2])
     except Exception as exc:  # pyarrow raises several types for a bad file
         raise AnnotationError(f"{path}: cannot read the CAN table (frame, speed_mps, accel_mps2): {exc}") from exc
     if len(can) == 0:
         return speed, accel
-    can = can.sort_values("frame", kind="stable")
-    cf = can["frame"].to_numpy(np.int64)
+    can = can.sort_values(SY.COL_FRAME, kind="stable")
+    cf = can[SY.COL_FRAME].to_numpy(np.int64)
     f = np.asarray(source_frames, np.int64)
     right = np.clip(np.searchsorted(cf, f), 0, len(cf) - 1)
     left = np.clip(right - 1, 0, len(cf) - 1)
     pick = np.where(np.abs(cf[right] - f) < np.abs(cf[left] - f), right, left)
-    return can["speed_mps"].to_numpy(np.float32)[pick], can["accel_mps2"].to_numpy(np.float32)[pick]
+    return can[SY.COL_SPEED_MPS].to_numpy(np.float32)[pick], can[SY.COL_ACCEL_MPS2].to_numpy(np.float32)[pick]
 
 
-def test2_mode(params, meta) -> str:
+def test2_mode(params, meta: ClipMeta) -> str:
     """onset / annotated for this clip (see LabelsParams.test2_frame)."""
     if params.test2_frame != "auto":
         return params.test2_frame
-    return "onset" if meta.get("ground_truth_dir") else "annotated"
+    return "onset" if meta.ground_truth_dir else "annotated"
 
 
 def response_code(raw: np.ndarray) -> np.ndarray:
@@ -187,11 +186,11 @@ def response_code(raw: np.ndarray) -> np.ndarray:
 def counterfactual_rows(path: str, label_frames: np.ndarray, end_frames: np.ndarray, tolerance: int) -> pa.Table:
     """Counterfactual rows of the test2 windows: the cf sample nearest each window's label frame."""
     cf = pd.read_parquet(path)
-    need = ["frame", "instance_id", "class", "x1", "y1", "x2", "y2", "causal"]
+    need = [SY.COL_FRAME, SY.COL_INSTANCE_ID, SY.COL_CLASS, *SY.BOX, SY.COL_CAUSAL]
     missing = [c for c in need if c not in cf.columns]
     if missing:
         raise AnnotationError(f"{path}: counterfactual table lacks columns {missing}")
-    cf_frames = np.unique(cf["frame"].to_numpy(np.int64))
+    cf_frames = np.unique(cf[SY.COL_FRAME].to_numpy(np.int64))
     parts = []
     for lf, ef in zip(label_frames, end_frames):
         if len(cf_frames) == 0:
@@ -199,12 +198,12 @@ def counterfactual_rows(path: str, label_frames: np.ndarray, end_frames: np.ndar
         j = int(np.argmin(np.abs(cf_frames - lf)))
         if abs(int(cf_frames[j]) - int(lf)) > tolerance:
             continue
-        rows = cf[cf["frame"] == cf_frames[j]]
+        rows = cf[cf[SY.COL_FRAME] == cf_frames[j]]
         parts.append(pd.DataFrame({LB.COL_WINDOW_END_FRAME: np.full(len(rows), ef, np.int64),
-                                   LB.COL_INSTANCE_ID: rows["instance_id"].to_numpy(np.int64),
-                                   LB.COL_CLASS: rows["class"].astype(str).to_numpy(),
-                                   **{b: rows[s].to_numpy(np.float32) for b, s in zip(LB.BOX, need[3:7])},
-                                   LB.COL_CAUSAL: rows["causal"].to_numpy(bool)}))
+                                   LB.COL_INSTANCE_ID: rows[SY.COL_INSTANCE_ID].to_numpy(np.int64),
+                                   LB.COL_CLASS: rows[SY.COL_CLASS].astype(str).to_numpy(),
+                                   **{b: rows[s].to_numpy(np.float32) for b, s in zip(LB.BOX, SY.BOX)},
+                                   LB.COL_CAUSAL: rows[SY.COL_CAUSAL].to_numpy(bool)}))
     df = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame({f.name: [] for f in COUNTERFACTUAL_SCHEMA})
     return pa.Table.from_pandas(df, schema=COUNTERFACTUAL_SCHEMA, preserve_index=False)
 
@@ -216,7 +215,7 @@ def run(ctx: StageContext) -> dict:
     if not -(p.window - 1) <= p.label_offset <= p.window:
         raise ClipError(f"labels: label_offset must be in [-{p.window - 1}, {p.window}], got {p.label_offset}")
     meta = clip.meta
-    frames, ts = C.sampled_arrays(meta)  # (F,), (F,)
+    frames, ts = meta.sampled_arrays()  # (F,), (F,)
     n = len(frames)
     # session-level arrays (see module note); the clip's frame i is session frame first + i
     all_frames, all_ts, first = session_timeline(meta)
@@ -253,21 +252,22 @@ def run(ctx: StageContext) -> dict:
         LB.COL_TIMESTAMP_MS: ts[ends], LB.COL_INTENTION: intention[lab], LB.COL_RESPONSE: response[lab],
         LB.COL_CAUSE: pa.array([str(x) for x in cause[lab]], pa.string()),
         LB.COL_SPLIT: pa.array([split] * m, pa.string()),
-        LB.COL_TEST2: pa.array(flags["test2"], pa.bool_()),
+        LB.COL_TEST2: pa.array(flags[LB.COL_TEST2], pa.bool_()),
         **{c: box[lab, i] for i, c in enumerate(LB.RISK_BOX)}, LB.COL_RISK_TRACK_ID: tid[lab],
         LB.COL_EVENT_ID: event[lab],
-        LB.COL_TEST2_MID: pa.array(flags["test2_mid"], pa.bool_()),
-        LB.COL_TEST2_DENSE: pa.array(flags["test2_dense"], pa.bool_()),
+        LB.COL_TEST2_MID: pa.array(flags[LB.COL_TEST2_MID], pa.bool_()),
+        LB.COL_TEST2_DENSE: pa.array(flags[LB.COL_TEST2_DENSE], pa.bool_()),
         LB.COL_RESPONSE_NEXT: response_next.astype(np.int8),
         LB.COL_EGO_SPEED: speed[lab], LB.COL_EGO_ACCEL: accel[lab],
     }, schema=WINDOWS_SCHEMA)
     ctx.out.write_table(LB.WINDOWS_TABLE, windows, schema=WINDOWS_SCHEMA)
 
-    cf_path = (meta.get("annotations") or {}).get("counterfactual")
+    cf_path = meta.counterfactual if isinstance(meta, ReleaseClipMeta) else None
     n_cf = 0
     if cf_path:
-        sel = flags["test2"] | flags["test2_mid"] | flags["test2_dense"]
-        cf = counterfactual_rows(cf_path, all_frames[lab[sel]], frames[ends[sel]], box_tolerance(meta))
+        sel = flags[LB.COL_TEST2] | flags[LB.COL_TEST2_MID] | flags[LB.COL_TEST2_DENSE]
+        cf = counterfactual_rows(cf_path, all_frames[lab[sel]], frames[ends[sel]],
+                                 box_tolerance(meta.source_fps, meta.sample_fps))
         ctx.out.write_table(LB.COUNTERFACTUAL_TABLE, cf, schema=COUNTERFACTUAL_SCHEMA)
         n_cf = cf.num_rows
     return {"frames": n, "windows": m, **{name: int(np.sum(f)) for name, f in flags.items()},

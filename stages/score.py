@@ -261,12 +261,12 @@ def run(ctx: StageContext) -> dict:
     ctx.out.write_table(SC.RISK_SCORES_TABLE, pa.table(risk_rows, schema=SC.risk_scores_schema(fingerprint)))
     ctx.out.write_table(SC.PREDICTIONS_TABLE, pa.table(pred_rows, schema=SC.predictions_schema(fingerprint)))
     # a JSON file, not group attrs: this artifact has no arrays (and so no Zarr group)
-    ctx.out.write_json(SC.SCORE_INFO, {"model_fingerprint": fingerprint, "code_version": version,
-                                       "windows_mode": mode, "frame_stride": params.frame_stride,
-                                       "labelled": labelled, "variant": config.variant,
-                                       "intervention_path": scorer.path,
-                                       "intervention_rows_per_forward": scorer.rows_per_forward,
-                                       "model_config": config.to_dict()})
+    ctx.out.write_json(SC.SCORE_INFO, {SC.INFO_MODEL_FINGERPRINT: fingerprint, SC.INFO_CODE_VERSION: version,
+                                       SC.INFO_WINDOWS_MODE: mode, SC.INFO_FRAME_STRIDE: params.frame_stride,
+                                       SC.INFO_LABELLED: labelled, SC.INFO_VARIANT: config.variant,
+                                       SC.INFO_INTERVENTION_PATH: scorer.path,
+                                       SC.INFO_ROWS_PER_FORWARD: scorer.rows_per_forward,
+                                       SC.INFO_MODEL_CONFIG: config.to_dict()})
     return {"windows": int(len(todo)), "scored": n_scored, "risk_rows": len(risk_rows[SC.COL_TRACK_ID]),
             "intervention_path": scorer.path}
 

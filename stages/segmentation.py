@@ -36,7 +36,7 @@ class SegmentationParams:
 
 def load_truth(ctx: StageContext):
     """SynthHDD ground truth of the clip's session (the `sim` backends' data source)."""
-    gt_dir = (ctx.clip.meta or {}).get("ground_truth_dir")
+    gt_dir = ctx.clip.meta.ground_truth_dir if ctx.clip.meta else None
     if not gt_dir:
         raise ValueError(
             f"clip {ctx.clip.clip_id} (source {ctx.clip.source!r}): backend `sim` of stage {ctx.stage!r} "

@@ -150,7 +150,7 @@ def build_detector(ctx: StageContext, attrs) -> object:
     p: TracksParams = ctx.params
     backend = ctx.backend or "sim"
     if backend == "sim":
-        gt_dir = (ctx.clip.meta or {}).get("ground_truth_dir") if ctx.clip else None
+        gt_dir = ctx.clip.meta.ground_truth_dir if ctx.clip and ctx.clip.meta else None
         if not gt_dir:
             raise ValueError(
                 f"tracks: clip {ctx.clip.clip_id if ctx.clip else '?'} has no ground_truth_dir in its meta; "

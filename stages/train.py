@@ -28,7 +28,7 @@ from __future__ import annotations
 import dataclasses
 import os
 from dataclasses import dataclass, field
-from typing import Any, Literal, Mapping
+from typing import TYPE_CHECKING, Any, Literal, Mapping
 
 import numpy as np
 import pyarrow as pa
@@ -39,6 +39,9 @@ from schemas import hdd_layout as HL
 from schemas import labels as LB
 from schemas import train as TR
 from stages.metrics import response as RM
+
+if TYPE_CHECKING:
+    from stages.training.loop import Predictions
 
 # (stage1_iters, stage2_iters, batch_size) per named model config
 PRESETS = {"paper": (50_000, 20_000, 32), "tiny": (60, 150, 8), "mobile": (60, 150, 8)}  # tiny: `make demo` in ~10 min on 2 cores
@@ -105,7 +108,7 @@ def model_config(params: TrainParams):
     from stages.driver_model.config import ModelConfig
     overrides = dict(params.model_overrides)
     if params.variant is not None:
-        overrides["variant"] = params.variant
+        overrides["variant"] = params.variant  # not a column: a ModelConfig field
     return ModelConfig.named(params.config, **overrides)
 
 
@@ -175,7 +178,7 @@ VALIDATION_SCHEMA = pa.schema([(TR.COL_METRIC, pa.string()), (TR.COL_VALUE, pa.f
                                (TR.COL_COUNT, pa.int64())])
 
 
-def validation_rows(pred: Mapping[str, np.ndarray], split: str, variant: str, majority: int) -> dict[str, list]:
+def validation_rows(pred: Predictions, split: str, variant: str, majority: int) -> dict[str, list]:
     """Long-format VALIDATION rows from `loop.predict` output."""
     rows = {c: [] for c in TR.VALIDATION_COLUMNS}
 
@@ -186,17 +189,17 @@ def validation_rows(pred: Mapping[str, np.ndarray], split: str, variant: str, ma
         rows[TR.COL_VARIANT].append(variant)
         rows[TR.COL_COUNT].append(int(count))
 
-    y_r, y_i = pred["response_label"], pred["intention_label"]
+    y_r, y_i = pred.response_label, pred.intention_label
     n_r, n_i = int((y_r >= 0).sum()), int((y_i >= 0).sum())
-    for metric, value in RM.response_metrics(pred["response"], y_r).items():
+    for metric, value in RM.response_metrics(pred.response, y_r).items():
         add(metric, value, n_r)
     add(TR.METRIC_MAJORITY_ACCURACY, np.mean(y_r[y_r >= 0] == majority) if n_r else np.nan, n_r)
     add(TR.METRIC_RESPONSE_MAP_CHANCE, _chance_map(y_r, (0, 1)), n_r)
-    full = RM.intention_map(pred["intention"], y_i, include_background=True)
+    full = RM.intention_map(pred.intention, y_i, include_background=True)
     add(TR.METRIC_INTENTION_MAP, full.value, n_i)
     add(TR.METRIC_INTENTION_MAP_CHANCE, _chance_map(y_i, full.per_class), n_i)
-    add(TR.METRIC_INTENTION_MAP_NO_BG, RM.intention_map(pred["intention"], y_i, include_background=False).value, n_i)
-    for c, name in enumerate(HL.INTENTION_CLASSES[:pred["intention"].shape[1]]):
+    add(TR.METRIC_INTENTION_MAP_NO_BG, RM.intention_map(pred.intention, y_i, include_background=False).value, n_i)
+    for c, name in enumerate(HL.INTENTION_CLASSES[:pred.intention.shape[1]]):
         # absent classes get a NaN row so the table says which were skipped
         add(f"{TR.METRIC_INTENTION_AP}/{name}", full.per_class.get(c, np.nan), int((y_i == c).sum()))
     return rows

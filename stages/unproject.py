@@ -186,12 +186,12 @@ def _resolve_position(position: str, depth_backend: str) -> str:
 
 
 def _tracks_frame(tracks) -> dict:
-    """frame -> row indices into the tracks table, plus numpy columns."""
+    """The tracks table's columns as numpy arrays, keyed by column name, and "box" (n, 4)."""
     cols = {
-        "frame": tracks[TK.COL_FRAME].to_numpy(zero_copy_only=False).astype(np.int64),
-        "track_id": tracks[TK.COL_TRACK_ID].to_numpy(zero_copy_only=False).astype(np.int64),
-        "class_id": tracks[TK.COL_CLASS_ID].to_numpy(zero_copy_only=False).astype(np.int64),
-        "score": tracks[TK.COL_SCORE].to_numpy(zero_copy_only=False).astype(np.float32),
+        TK.COL_FRAME: tracks[TK.COL_FRAME].to_numpy(zero_copy_only=False).astype(np.int64),
+        TK.COL_TRACK_ID: tracks[TK.COL_TRACK_ID].to_numpy(zero_copy_only=False).astype(np.int64),
+        TK.COL_CLASS_ID: tracks[TK.COL_CLASS_ID].to_numpy(zero_copy_only=False).astype(np.int64),
+        TK.COL_SCORE: tracks[TK.COL_SCORE].to_numpy(zero_copy_only=False).astype(np.float32),
         "box": np.stack([tracks[c].to_numpy(zero_copy_only=False).astype(np.float64) for c in TK.BOX_COLUMNS],
                         axis=1).reshape(-1, 4),
     }
@@ -220,11 +220,12 @@ def run(ctx: StageContext) -> dict:
     sx, sy = w / perception[0], h / perception[1]
 
     cols = _tracks_frame(tracks_r.table(TK.TRACKS_TABLE))
-    if len(cols["frame"]) and (cols["frame"].min() < 0 or cols["frame"].max() >= n):
-        raise ValueError(f"clip {clip_id}: tracks reference frames {cols['frame'].min()}..{cols['frame'].max()} "
+    track_frames = cols[TK.COL_FRAME]
+    if len(track_frames) and (track_frames.min() < 0 or track_frames.max() >= n):
+        raise ValueError(f"clip {clip_id}: tracks reference frames {track_frames.min()}..{track_frames.max()} "
                          f"outside the clip's {n} sampled frames")
-    order = np.argsort(cols["frame"], kind="stable")
-    frame_sorted = cols["frame"][order]
+    order = np.argsort(track_frames, kind="stable")
+    frame_sorted = track_frames[order]
     bounds = np.searchsorted(frame_sorted, np.arange(n + 1))
 
     grid = StuffGrid((w, h))
@@ -239,7 +240,7 @@ def run(ctx: StageContext) -> dict:
     out_xyz = np.full((m, 3), np.nan, dtype=np.float32)
     ego_u, ego_v = ego_pixel((w, h))
     eu, ev = int(ego_u), int(ego_v)
-    class_names = np.asarray([THING_CLASSES[c] if 0 <= c < len(THING_CLASSES) else "" for c in cols["class_id"]])
+    class_names = np.asarray([THING_CLASSES[c] if 0 <= c < len(THING_CLASSES) else "" for c in cols[TK.COL_CLASS_ID]])
 
     for start in range(0, n, FR.WINDOW_CHUNK):
         stop = min(n, start + FR.WINDOW_CHUNK)
@@ -271,9 +272,9 @@ def run(ctx: StageContext) -> dict:
     table = pa.table(
         {
             UP.COL_FRAME: pa.array(frame_sorted.astype(np.int32)),
-            UP.COL_TRACK_ID: pa.array(cols["track_id"][order]),
-            UP.COL_CLASS_ID: pa.array(cols["class_id"][order].astype(np.int8)),
-            UP.COL_SCORE: pa.array(cols["score"][order]),
+            UP.COL_TRACK_ID: pa.array(cols[TK.COL_TRACK_ID][order]),
+            UP.COL_CLASS_ID: pa.array(cols[TK.COL_CLASS_ID][order].astype(np.int8)),
+            UP.COL_SCORE: pa.array(cols[TK.COL_SCORE][order]),
             UP.COL_U: pa.array(out_u),
             UP.COL_V: pa.array(out_v),
             UP.COL_DEPTH: pa.array(out_z.astype(np.float32)),

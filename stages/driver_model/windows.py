@@ -126,7 +126,7 @@ def assemble_window(frames_arr, graph_arrs: Mapping[str, Any], end_idx: int, T: 
     if GR.NODE_CLASS in g:
         objects["node_class"] = torch.from_numpy(g[GR.NODE_CLASS].astype(np.int64))[None]           # (1, T, N)
     if cause is not None:
-        objects["cause"] = torch.tensor([cause], dtype=torch.int64)
+        objects["cause"] = torch.tensor([cause], dtype=torch.int64)  # not a column: a WindowBatch field
     return WindowBatch(**objects,
         frames=torch.from_numpy(np.ascontiguousarray(rgb))[None],                        # (1, T, H, W, 3) uint8
         mask=torch.ones(1, T_, H, W, dtype=torch.float32),                                # (1, T, H, W) 1 = keep

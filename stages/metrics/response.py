@@ -32,6 +32,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from schemas import train as TR
+
 EPS = 1e-12  # clamps p(true) before the log so a confident miss costs ~27.6 nats, not inf
 
 
@@ -136,9 +138,9 @@ def response_metrics(probs, labels) -> dict[str, float]:
     """All response metrics of Table 1 (perplexity in nats, accuracies and mAP as fractions)."""
     nll = perplexity(probs, labels)
     return {
-        "perplexity": nll,
-        "perplexity_exp": float(np.exp(nll)),
-        "macro_accuracy": macro_accuracy(probs, labels),
-        "micro_accuracy": micro_accuracy(probs, labels),
-        "response_map": response_map(probs, labels).value,
+        TR.METRIC_PERPLEXITY: nll,
+        TR.METRIC_PERPLEXITY_EXP: float(np.exp(nll)),
+        TR.METRIC_MACRO_ACCURACY: macro_accuracy(probs, labels),
+        TR.METRIC_MICRO_ACCURACY: micro_accuracy(probs, labels),
+        TR.METRIC_RESPONSE_MAP: response_map(probs, labels).value,
     }

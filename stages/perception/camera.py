@@ -29,6 +29,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from schemas import hdd_layout as HL
+
 FAR_DEPTH_M = 1000.0  # depth written for sky / above-horizon pixels (fits float16)
 
 
@@ -151,14 +153,14 @@ def default_camera(size: tuple[int, int], default: DefaultCamera = DefaultCamera
 
 def camera_from_dict(d: Mapping[str, Any], where: str = "calibration") -> Camera:
     """Camera from a calibration mapping (keys K, width, height, camera_height_m, pitch_rad)."""
-    missing = [k for k in ("K", "width", "height") if k not in d]
+    missing = [k for k in (HL.CALIBRATION_K, HL.CALIBRATION_WIDTH, HL.CALIBRATION_HEIGHT) if k not in d]
     if missing:
         raise CameraError(f"{where}: missing key(s) {missing}; expected K (3x3), width, height, "
                           f"camera_height_m, pitch_rad")
-    k = np.asarray(d["K"], dtype=np.float64)
+    k = np.asarray(d[HL.CALIBRATION_K], dtype=np.float64)
     if k.shape != (3, 3) or not np.isfinite(k).all() or k[0, 0] <= 0 or k[1, 1] <= 0:
-        raise CameraError(f"{where}: K must be a finite 3x3 matrix with positive focal lengths, got {d['K']!r}")
-    w, h = int(d["width"]), int(d["height"])
+        raise CameraError(f"{where}: K must be a finite 3x3 matrix with positive focal lengths, got {d[HL.CALIBRATION_K]!r}")
+    w, h = int(d[HL.CALIBRATION_WIDTH]), int(d[HL.CALIBRATION_HEIGHT])
     if w <= 0 or h <= 0:
         raise CameraError(f"{where}: width/height must be positive, got {w}x{h}")
     return Camera(
@@ -183,10 +185,10 @@ def load_calibration(path: str) -> Camera:
     return camera_from_dict(d, where=f"calibration file {path}")
 
 
-def camera_for_clip(meta: Mapping[str, Any], source_size: tuple[int, int],
+def camera_for_clip(calibration: str | None, source_size: tuple[int, int],
                     default: DefaultCamera = DefaultCamera()) -> Camera:
     """The clip's camera at source size: its calibration file if any, else the default."""
-    path = meta.get("calibration") if meta else None
+    path = calibration
     if path:
         cam = load_calibration(str(path))
         if tuple(cam.size) != tuple(int(x) for x in source_size):

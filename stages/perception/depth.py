@@ -39,6 +39,7 @@ from typing import Protocol
 
 import numpy as np
 
+from schemas import synth as SY
 from schemas.depth import KIND_METRIC, KIND_RELATIVE, QUANTITY_DEPTH, QUANTITY_INVERSE_DEPTH
 from stages.perception.camera import FAR_DEPTH_M, Camera
 
@@ -95,7 +96,7 @@ class SimDepth:
         w, h = self.size
         out = np.empty((len(source_frames), h, w), dtype=np.float32)  # (N, H, W)
         for n, (src, idx) in enumerate(zip(source_frames, sampled_idx)):
-            z = np.asarray(self.truth.render(int(src), size=(w, h))["depth"], dtype=np.float32)
+            z = np.asarray(self.truth.render(int(src), size=(w, h))[SY.DEPTH], dtype=np.float32)
             if z.shape != (h, w):
                 raise ValueError(f"clip {self.clip_id}: ground truth depth of frame {src} has shape "
                                  f"{z.shape}, expected {(h, w)}")

@@ -50,6 +50,7 @@ from typing import Any
 
 import numpy as np
 
+from schemas import synth as SY
 from schemas.labelspace import THING_CLASSES, THING_INDEX
 
 DETECTION_BACKENDS = ("sim", "torchvision")
@@ -163,15 +164,15 @@ class SimDetector:
         gt = self.truth.boxes(source_frame)
         width, height = self.size
         n = len(gt)
-        boxes = gt[["x1", "y1", "x2", "y2"]].to_numpy(float).reshape(-1, 4) * self.scale  # (n, 4) perception px
-        depth = np.maximum(gt["depth_m"].to_numpy(float), 0.0) if n else np.zeros(0)
-        vis = gt["visible_fraction"].to_numpy(float) if n else np.zeros(0)
-        classes = [str(c) for c in gt["class"]] if n else []
+        boxes = gt[list(SY.BOX)].to_numpy(float).reshape(-1, 4) * self.scale  # (n, 4) perception px
+        depth = np.maximum(gt[SY.COL_DEPTH_M].to_numpy(float), 0.0) if n else np.zeros(0)
+        vis = gt[SY.COL_VISIBLE_FRACTION].to_numpy(float) if n else np.zeros(0)
+        classes = [str(c) for c in gt[SY.COL_CLASS]] if n else []
         known = np.array([c in THING_INDEX for c in classes], dtype=bool)
         p_det = self.detection_probability(vis, depth, boxes[:, 3] - boxes[:, 1]) * known  # (n,)
         draw = rng.random(n)  # drawn in every mode so the rest of the frame's noise is mode-independent
         if p.miss_correlation_s > 0 and n:
-            draw = self._miss_uniforms(gt["instance_id"].to_numpy(np.int64), source_frame / self.source_fps)
+            draw = self._miss_uniforms(gt[SY.COL_INSTANCE_ID].to_numpy(np.int64), source_frame / self.source_fps)
         hit = draw < p_det
 
         # jitter the detected boxes: noise relative to box size, growing with depth
@@ -185,7 +186,7 @@ class SimDetector:
         tp_boxes = np.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2], axis=1)[hit]
         tp_raw = rng.beta(*p.tp_beta, size=n)[hit]
         tp_cls = np.array([THING_INDEX[c] if c in THING_INDEX else -1 for c in classes], dtype=np.int64)[hit]
-        tp_inst = gt["instance_id"].to_numpy(np.int64)[hit] if n else np.zeros(0, np.int64)
+        tp_inst = gt[SY.COL_INSTANCE_ID].to_numpy(np.int64)[hit] if n else np.zeros(0, np.int64)
 
         n_fp = rng.poisson(p.fp_rate)
         fp_h = np.exp(rng.uniform(np.log(15.0), np.log(max(0.4 * height, 16.0)), n_fp))

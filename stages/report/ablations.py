@@ -156,7 +156,7 @@ def _seconds(reader) -> float:
 def collect(name: str, project) -> AblationResult:
     response, droid = main_rows(project.reader("evaluate"))
     resp = response.iloc[0].to_dict() if len(response) else {}
-    variant = str(resp.get(EV.COL_VARIANT) or ABLATIONS[name]["variant"])
+    variant = str(resp.get(EV.COL_VARIANT) or ABLATIONS[name]["variant"])  # not a column: a train param
     score = sum(_seconds(r) for r in project.readers("score").values())
     return AblationResult(name, variant, resp, droid.reset_index(drop=True), _seconds(project.reader("train")), score)
 
@@ -335,7 +335,7 @@ def run_ablations(raw: Mapping, base_dir: str, names: Sequence[str], out_dir: st
         echo(f"[ablate] {name}: train params {json.dumps(overrides, sort_keys=True)}")
         report = project.run(until="evaluate", scheduler=scheduler)
         if not report.ok:
-            failed = ", ".join(f"{r.get('stage')}/{r.get('clip_id')}" for r in report.failures[:5])
+            failed = ", ".join(f"{r.get('stage')}/{r.get('clip_id')}" for r in report.failures[:5])  # not a column: task results
             raise click.ClickException(f"ablation {name!r}: pipeline failed ({failed})")
         results[name] = collect(name, project)
         rows.append(ablation_row(results[name], overrides))

@@ -21,6 +21,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Rectangle  # noqa: E402
 
+from schemas import evaluation as EV  # noqa: E402
+
 GT_COLOR = "red"
 CAUSATION_COLOR = "green"
 CORRELATION_COLOR = "blue"
@@ -86,8 +88,8 @@ def picks_figure(image: np.ndarray, scale, gt_box, causation_box, correlation_bo
     return _png(fig)
 
 
-def accuracy_curves_figure(curves, thresholds_col="threshold", accuracy_col="accuracy",
-                           method_col="method", scenario_col="scenario") -> bytes:
+def accuracy_curves_figure(curves, thresholds_col=EV.COL_THRESHOLD, accuracy_col=EV.COL_ACCURACY,
+                           method_col=EV.COL_METHOD, scenario_col=EV.COL_SCENARIO, ceiling_col=EV.COL_CEILING) -> bytes:
     """Per-scenario accuracy vs IoU threshold, one line per method (from DROID_CURVE_TABLE)."""
     scenarios = list(dict.fromkeys(curves[scenario_col]))
     n = max(len(scenarios), 1)
@@ -98,9 +100,9 @@ def accuracy_curves_figure(curves, thresholds_col="threshold", accuracy_col="acc
             g = g.sort_values(thresholds_col)
             ax.plot(g[thresholds_col], g[accuracy_col], marker="o", markersize=3,
                     color=METHOD_COLORS.get(method), label=method)
-        if "ceiling" in sub.columns and len(sub):
+        if ceiling_col in sub.columns and len(sub):
             g = sub.drop_duplicates(thresholds_col).sort_values(thresholds_col)
-            ax.plot(g[thresholds_col], g["ceiling"], color="black", ls="--", lw=1, label="perception ceiling")
+            ax.plot(g[thresholds_col], g[ceiling_col], color="black", ls="--", lw=1, label="perception ceiling")
         ax.set_title(scenario if len(sub) and sub[accuracy_col].notna().any() else f"{scenario} (n = 0)", fontsize=9)
         ax.set_xlabel("IoU threshold", fontsize=8)
         ax.set_xlim(0.48, 0.97)

@@ -71,14 +71,14 @@ def table4_blocks(droid: pd.DataFrame, split: str = EV.SPLIT_TEST, set_name: str
         n = int(first[EV.COL_WINDOWS])
         caption = (f"{scenario}: n = {n} frames, {int(first[EV.COL_EVENTS])} events, "
                    f"{num(first[EV.COL_CANDIDATES], 2)} candidates/frame, perception ceiling mAcc "
-                   f"{num(first['ceiling_macc'])} (Acc@0.5 {num(first['ceiling_50'])}), chance mAcc "
-                   f"{num(first['chance_macc'])}")
+                   f"{num(first[EV.COL_CEILING_MACC])} (Acc@0.5 {num(first[EV.COL_CEILING_50])}), chance mAcc "
+                   f"{num(first[EV.COL_CHANCE_MACC])}")
         block = pd.DataFrame([{
             "method": r[EV.COL_METHOD],
             "Acc@0.5": with_interval(r[EV.COL_ACC_50], r[EV.COL_ACC_50 + EV.LO], r[EV.COL_ACC_50 + EV.HI]),
             "Acc@0.75": with_interval(r[EV.COL_ACC_75], r[EV.COL_ACC_75 + EV.LO], r[EV.COL_ACC_75 + EV.HI]),
             "mAcc": with_interval(r[EV.COL_MACC], r[EV.COL_MACC + EV.LO], r[EV.COL_MACC + EV.HI]),
-            "norm mAcc": num(r["norm_macc"]),
+            "norm mAcc": num(r[EV.COL_NORM_MACC]),
         } for _, r in rows.iterrows()])
         out.append((caption, block))
     return out
@@ -93,8 +93,8 @@ def paired_block(paired: pd.DataFrame, split: str = EV.SPLIT_TEST, set_name: str
                  & (paired[EV.COL_SUBSET] == subset) & (paired[EV.COL_SCENARIO] == scenario)]
     return pd.DataFrame([{
         "method": r[EV.COL_METHOD], "minus": r[EV.COL_BASELINE], "n": int(r[EV.COL_WINDOWS]),
-        "Δ mAcc": with_interval(r["diff_macc"], r["diff_macc" + EV.LO], r["diff_macc" + EV.HI]),
-        "Δ Acc@0.5": with_interval(r["diff_acc_50"], r["diff_acc_50" + EV.LO], r["diff_acc_50" + EV.HI]),
+        "Δ mAcc": with_interval(r[EV.COL_DIFF_MACC], r[EV.COL_DIFF_MACC + EV.LO], r[EV.COL_DIFF_MACC + EV.HI]),
+        "Δ Acc@0.5": with_interval(r[EV.COL_DIFF_ACC_50], r[EV.COL_DIFF_ACC_50 + EV.LO], r[EV.COL_DIFF_ACC_50 + EV.HI]),
     } for _, r in sub.iterrows()])
 
 

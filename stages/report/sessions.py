@@ -65,7 +65,7 @@ def _picks(rows: pd.DataFrame) -> pd.DataFrame:
 def _objects(rows: pd.DataFrame) -> pd.DataFrame:
     causation = rows[rows[SC.COL_METHOD] == SC.METHOD_CAUSATION]
     if causation.empty:
-        return pd.DataFrame(columns=[SC.COL_CLIP_ID, SC.COL_TRACK_ID, SC.COL_CLASS, "windows", "picked",
+        return pd.DataFrame(columns=[SC.COL_CLIP_ID, SC.COL_TRACK_ID, SC.COL_CLASS, "windows", "picked",  # not a column: page headings
                                      "max delta"])
     grouped = causation.groupby([SC.COL_CLIP_ID, SC.COL_TRACK_ID, SC.COL_CLASS], sort=True)
     out = grouped.agg(windows=(SC.COL_WINDOW_END_FRAME, "nunique"),
@@ -95,8 +95,8 @@ def session_pages(risk: pd.DataFrame, windows: pd.DataFrame | None, title: str =
                                                        LB.COL_WINDOW_END_FRAME: SC.COL_WINDOW_END_FRAME}),
                                 on=[SC.COL_CLIP_ID, SC.COL_WINDOW_END_FRAME], how="left")
             table[LB.COL_CAUSE] = table[LB.COL_CAUSE].fillna("")
-        table.insert(2, "time (s)", table.pop("timestamp_ms") / 1000.0)
-        table = table.rename(columns={"go_baseline": "P(go)"})
+        table.insert(2, "time (s)", table.pop(SC.COL_TIMESTAMP_MS) / 1000.0)
+        table = table.rename(columns={SC.COL_GO_BASELINE: "P(go)"})
         name = f"{html.escape(str(session))}"
         body = (f"<h1>Session {name}</h1><p><a href='{RP.REPORT_FILE}'>back to {html.escape(title)}</a></p>"
                 f"<h2>Windows ({len(table)})</h2><p>Each method's pick: object id, class (score); "

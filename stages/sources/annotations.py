@@ -26,12 +26,14 @@ from typing import Any, Mapping
 import numpy as np
 import pandas as pd
 
+from schemas import common as CM
 from schemas import hdd_layout as HL
 from stages.sources.errors import AnnotationError
+from stages.sources.meta import ReleaseClipMeta
 
 STIMULUS_LABELS = ("stop", "deviate")
 LAYERS = (HL.LAYER_GOAL, HL.LAYER_STIMULUS, HL.LAYER_CAUSE)
-EVENTS_FRAME_COLUMNS = ("layer", "label", "start_ms", "end_ms")
+EVENTS_FRAME_COLUMNS = (HL.COL_LAYER, "label", HL.COL_START_MS, HL.COL_END_MS)
 PICKLE_SUFFIXES = (".pkl", ".pickle")
 
 
@@ -123,13 +125,14 @@ def session_key(value: Any) -> str:
 
 def events_from_table(path: str, session: str, maps, trust_pickle: bool = False) -> pd.DataFrame:
     table = _read_table(path, trust_pickle, "events")
-    missing = [c for c in ("session_id", "event_type", "start_ms", "end_ms") if c not in table.columns]
+    need = (HL.COL_SESSION_ID, HL.COL_EVENT_TYPE, HL.COL_START_MS, HL.COL_END_MS)
+    missing = [c for c in need if c not in table.columns]
     if missing:
         raise AnnotationError(f"{path}: events table lacks columns {missing}; expected {list(HL.EVENT_COLUMNS)}")
-    rows = table[table["session_id"].map(session_key) == session]
+    rows = table[table[HL.COL_SESSION_ID].map(session_key) == session]
     out = []
-    for layer, etype, s, e in zip(rows["layer"] if "layer" in rows else [None] * len(rows),
-                                  rows["event_type"], rows["start_ms"], rows["end_ms"]):
+    for layer, etype, s, e in zip(rows[HL.COL_LAYER] if HL.COL_LAYER in rows else [None] * len(rows),
+                                  rows[HL.COL_EVENT_TYPE], rows[HL.COL_START_MS], rows[HL.COL_END_MS]):
         mapped = map_event(layer, etype, maps)
         if mapped is None or pd.isna(s) or pd.isna(e):
             continue
@@ -186,15 +189,14 @@ def events_from_eaf(path: str, maps) -> pd.DataFrame:
     return pd.DataFrame(out, columns=list(EVENTS_FRAME_COLUMNS))
 
 
-def session_events(meta: Mapping[str, Any]) -> pd.DataFrame:
+def session_events(meta: ReleaseClipMeta) -> pd.DataFrame:
     """All events of the clip's session from the annotation files named in its meta."""
-    ann = meta.get("annotations") or {}
-    maps = event_maps(*(meta.get("event_maps", {}).get(k) for k in ("goal", "cause", "stimulus")))
+    maps = meta.event_maps()  # validated by event_maps when the source listed the clip
     parts = []
-    if ann.get("events"):
-        parts.append(events_from_table(ann["events"], meta["session"], maps, bool(ann.get("trust_pickle"))))
-    if ann.get("eaf"):
-        parts.append(events_from_eaf(ann["eaf"], maps))
+    if meta.events:
+        parts.append(events_from_table(meta.events, meta.session, maps, meta.trust_pickle))
+    if meta.eaf:
+        parts.append(events_from_eaf(meta.eaf, maps))
     if not parts:
         return pd.DataFrame(columns=list(EVENTS_FRAME_COLUMNS))
     return pd.concat(parts, ignore_index=True).drop_duplicates()
@@ -211,8 +213,8 @@ def frame_labels(events: pd.DataFrame, timestamps_ms: np.ndarray, event_fps: flo
     response = np.array(["go"] * len(ts), dtype=object)
     cause = np.array(["none"] * len(ts), dtype=object)
     for layer, target in ((HL.LAYER_GOAL, intention), (HL.LAYER_STIMULUS, response), (HL.LAYER_CAUSE, cause)):
-        ev = events[events["layer"] == layer].sort_values("start_ms", kind="stable")
-        for label, s, e in zip(ev["label"], ev["start_ms"], ev["end_ms"]):
+        ev = events[events[HL.COL_LAYER] == layer].sort_values(HL.COL_START_MS, kind="stable")
+        for label, s, e in zip(ev["label"], ev[HL.COL_START_MS], ev[HL.COL_END_MS]):
             f0 = int(float(s) * event_fps / 1000.0 + 1e-6)
             f1 = int(float(e) * event_fps / 1000.0 + 1e-6)
             hit = (ann_frame >= f0) & (ann_frame <= f1)
@@ -233,8 +235,8 @@ def stimulus_event_ids(events: pd.DataFrame, timestamps_ms: np.ndarray, event_fp
     ts = np.asarray(timestamps_ms, dtype=np.float64)
     ann_frame = np.round(ts * event_fps / 1000.0).astype(np.int64)
     out = np.full(len(ts), -1, dtype=np.int64)
-    ev = events[events["layer"] == HL.LAYER_STIMULUS].sort_values("start_ms", kind="stable")
-    for s, e in zip(ev["start_ms"], ev["end_ms"]):
+    ev = events[events[HL.COL_LAYER] == HL.LAYER_STIMULUS].sort_values(HL.COL_START_MS, kind="stable")
+    for s, e in zip(ev[HL.COL_START_MS], ev[HL.COL_END_MS]):
         f0 = int(float(s) * event_fps / 1000.0 + 1e-6)
         f1 = int(float(e) * event_fps / 1000.0 + 1e-6)
         out[(ann_frame >= f0) & (ann_frame <= f1)] = int(round(float(s)))
@@ -243,21 +245,21 @@ def stimulus_event_ids(events: pd.DataFrame, timestamps_ms: np.ndarray, event_fp
 
 def risk_boxes_for(path: str | None, session: str, trust_pickle: bool = False) -> pd.DataFrame:
     """Risk-object boxes of one session: frame, x1, y1, x2, y2, cause, track_id."""
-    cols = ["frame", "x1", "y1", "x2", "y2", "cause", "track_id"]
+    cols = [CM.COL_FRAME, *CM.BOX, HL.COL_CAUSE, CM.COL_TRACK_ID]
     if not path:
         return pd.DataFrame(columns=cols)
     table = _read_table(path, trust_pickle, "risk_boxes")
-    missing = [c for c in ("session_id", "frame", "x1", "y1", "x2", "y2") if c not in table.columns]
+    missing = [c for c in (HL.COL_SESSION_ID, CM.COL_FRAME, *CM.BOX) if c not in table.columns]
     if missing:
         raise AnnotationError(f"{path}: risk-box table lacks columns {missing}; "
                               f"expected {list(HL.RISK_BOX_COLUMNS)}")
-    rows = table[table["session_id"].map(session_key) == session].copy()
-    if "cause" not in rows:
-        rows["cause"] = ""
-    if "track_id" not in rows:
-        rows["track_id"] = -1
-    rows["track_id"] = pd.to_numeric(rows["track_id"], errors="coerce").fillna(-1).astype(np.int64)
-    return rows[cols].sort_values("frame", kind="stable").reset_index(drop=True)
+    rows = table[table[HL.COL_SESSION_ID].map(session_key) == session].copy()
+    if HL.COL_CAUSE not in rows:
+        rows[HL.COL_CAUSE] = ""
+    if CM.COL_TRACK_ID not in rows:
+        rows[CM.COL_TRACK_ID] = -1
+    rows[CM.COL_TRACK_ID] = pd.to_numeric(rows[CM.COL_TRACK_ID], errors="coerce").fillna(-1).astype(np.int64)
+    return rows[cols].sort_values(CM.COL_FRAME, kind="stable").reset_index(drop=True)
 
 
 def nearest_boxes(boxes: pd.DataFrame, source_frames: np.ndarray, tolerance: int):
@@ -271,12 +273,12 @@ def nearest_boxes(boxes: pd.DataFrame, source_frames: np.ndarray, tolerance: int
     tid = np.full(len(f), -1, dtype=np.int64)
     if len(boxes) == 0 or len(f) == 0:
         return out, tid
-    bf = boxes["frame"].to_numpy(np.int64)
+    bf = boxes[CM.COL_FRAME].to_numpy(np.int64)
     right = np.clip(np.searchsorted(bf, f), 0, len(bf) - 1)
     left = np.clip(right - 1, 0, len(bf) - 1)
     pick = np.where(np.abs(bf[right] - f) < np.abs(bf[left] - f), right, left)
     ok = np.abs(bf[pick] - f) <= tolerance
-    xy = boxes[["x1", "y1", "x2", "y2"]].to_numpy(np.float32)
+    xy = boxes[list(CM.BOX)].to_numpy(np.float32)
     out[ok] = xy[pick[ok]]
-    tid[ok] = boxes["track_id"].to_numpy(np.int64)[pick[ok]]
+    tid[ok] = boxes[CM.COL_TRACK_ID].to_numpy(np.int64)[pick[ok]]
     return out, tid

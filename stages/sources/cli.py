@@ -60,7 +60,8 @@ def stats_frame(windows: pd.DataFrame) -> pd.DataFrame:
     index.append(("Test2", "All"))
     import pandas as pd
 
-    return pd.DataFrame(rows, columns=list(COLUMNS), index=pd.MultiIndex.from_tuples(index, names=["set", "cause"]))
+    index = pd.MultiIndex.from_tuples(index, names=["set", "cause"])  # not a column: Table 1's row labels
+    return pd.DataFrame(rows, columns=list(COLUMNS), index=index)
 
 
 def totals_of_test2_sets(windows: pd.DataFrame) -> dict[str, int]:

@@ -26,6 +26,7 @@ import numpy as np
 
 from pipeline.stage import Clip
 from stages.sources.errors import ClipError
+from stages.sources.meta import ClipMeta
 
 DEFAULT_CLIP_SECONDS = 120.0
 DEFAULT_WINDOW = 20  # T (schemas.labels.WINDOW_LENGTH)
@@ -87,12 +88,13 @@ def identity(parts: Mapping[str, Any]) -> str:
 
 def session_clips(*, source: str, session: str, split: str, sampled: np.ndarray, sampled_ms: np.ndarray,
                   clip_seconds: float, sample_fps: float, window: int,
-                  base_meta: Mapping[str, Any], identity_parts: Mapping[str, Any],
+                  base_meta: ClipMeta, identity_parts: Mapping[str, Any],
                   label_parts: Mapping[str, Any] | None = None, frame_pts=None) -> list[Clip]:
     """Clips of one session.
 
     sampled: (S,) int64 source frames chosen by video.sample_indices;
     sampled_ms: (S,) float64 their timestamps (ms from the first frame).
+    base_meta: the session's record; each clip's meta is it with the clip's cut filled in.
     frame_pts(index) -> PTS of a source frame (for seeking) or None.
     identity_parts: what the media depends on (video, timing, sampling); label_parts: what
     only the labels depend on (annotation files, event maps).  They give the clip's media
@@ -113,17 +115,16 @@ def session_clips(*, source: str, session: str, split: str, sampled: np.ndarray,
         if clip_id in seen:
             raise ClipError(f"session {session}: two clips start at source frame {start_frame}")
         seen.add(clip_id)
-        meta = dict(base_meta)
-        meta.update(
+        meta = base_meta.replace(
             session=session,
             start_frame=start_frame,
             end_frame=(frames[-1] + 1) if frames else 0,
             first_sampled_index=span.start,
             n_sampled=len(frames),
-            sampled_source_frames=frames,
-            sampled_timestamps_ms=times,
-            lookahead_source_frames=[int(x) for x in sampled[ahead]],
-            lookahead_timestamps_ms=[int(round(float(x))) for x in sampled_ms[ahead]],
+            sampled_source_frames=tuple(frames),
+            sampled_timestamps_ms=tuple(times),
+            lookahead_source_frames=tuple(int(x) for x in sampled[ahead]),
+            lookahead_timestamps_ms=tuple(int(round(float(x))) for x in sampled_ms[ahead]),
             sample_fps=float(sample_fps),
             window=int(window),
             clip_index=i,
@@ -131,7 +132,7 @@ def session_clips(*, source: str, session: str, split: str, sampled: np.ndarray,
             start_pts=frame_pts(start_frame) if (frame_pts and frames) else None,
         )
         ident = identity({**identity_parts, "span": [span.start, span.end],
-                          "frames": [start_frame, meta["end_frame"]]})
+                          "frames": [start_frame, meta.end_frame]})
         clips.append(Clip(clip_id=clip_id, session=session, source=source, split=split,
                           identity=ident, meta=meta, facets=label_facets(ident, split, label_parts)))
     return clips
@@ -143,19 +144,16 @@ def label_facets(media_identity: str, split: str, label_parts: Mapping[str, Any]
 
 
 def error_clip(*, source: str, session: str, split: str, message: str,
-               base_meta: Mapping[str, Any], identity_parts: Mapping[str, Any],
+               base_meta: ClipMeta, identity_parts: Mapping[str, Any],
                label_parts: Mapping[str, Any] | None = None) -> Clip:
     """A clip standing for a session whose video could not be listed.
 
     Listing must not fail for one bad file (other clips go on), so the error is
-    carried in meta["error"] and raised by the stages, which the orchestration
+    carried in its meta's ``error`` and raised by the stages, which the orchestration
     records per clip.
     """
     clip_id = validate_id(f"{session}_{0:06d}")
-    meta = dict(base_meta)
-    meta.update(session=session, error=message, start_frame=0, end_frame=0, first_sampled_index=0,
-                n_sampled=0, sampled_source_frames=[], sampled_timestamps_ms=[],
-                lookahead_source_frames=[], lookahead_timestamps_ms=[], last_clip=True, start_pts=None)
+    meta = base_meta.replace(session=session, error=message)
     ident = identity({**identity_parts, "error": message})
     return Clip(clip_id=clip_id, session=session, source=source, split=split,
                 identity=ident, meta=meta, facets=label_facets(ident, split, label_parts))
@@ -163,28 +161,22 @@ def error_clip(*, source: str, session: str, split: str, message: str,
 
 def check_meta(clip: Clip) -> None:
     """Raise the listing-time error of a clip, if any (called first by every stage)."""
-    err = clip.meta.get("error")
+    err = clip.meta.error
     if err:
         raise ClipError(f"clip {clip.clip_id}: {err}")
 
 
 def check_sampling(clip: Clip, fps: float, window: int | None = None, stage: str = "") -> None:
     """The stage's sampling params must match what the source cut the clip with."""
-    src = float(clip.meta.get("sample_fps", DEFAULT_SAMPLE_FPS))
+    src = float(clip.meta.sample_fps)
     if abs(float(fps) - src) > 1e-9:
         raise ClipError(f"clip {clip.clip_id}: stage {stage} samples at {fps} fps but source "
                         f"{clip.source!r} cut its clips at sample_fps={src}; set the source's "
                         f"`sample_fps` to {fps} (clips and ids depend on it)")
-    if window is not None and int(clip.meta.get("window", DEFAULT_WINDOW)) != int(window):
+    if window is not None and int(clip.meta.window) != int(window):
         raise ClipError(f"clip {clip.clip_id}: stage {stage} window={window} but source "
-                        f"{clip.source!r} overlaps clips for window={clip.meta.get('window')}; "
+                        f"{clip.source!r} overlaps clips for window={clip.meta.window}; "
                         f"set the source's `window` to {window}")
-
-
-def sampled_arrays(meta: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
-    """(F,) int64 source frames and (F,) int64 timestamps ms of a clip's sampled frames."""
-    return (np.asarray(meta.get("sampled_source_frames", []), dtype=np.int64),
-            np.asarray(meta.get("sampled_timestamps_ms", []), dtype=np.int64))
 
 
 def as_tuple(value: Sequence | None) -> tuple | None:

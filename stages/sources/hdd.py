@@ -35,10 +35,12 @@ from typing import Any, Mapping
 from pipeline.source import SourceEnv
 from pipeline.stage import Clip
 from schemas import hdd_layout as HL
+from schemas import synth as SY
 from stages.sources import clips as C
 from stages.sources import video as V
 from stages.sources.annotations import PICKLE_SUFFIXES, event_maps
 from stages.sources.errors import AnnotationError, CatalogError, SourceError
+from stages.sources.meta import ClipMeta, ReleaseClipMeta, event_map
 
 log = logging.getLogger("stages.sources")
 
@@ -170,9 +172,6 @@ class ReleaseReader:
         except AnnotationError as exc:
             key = str(exc).split(":")[0]
             raise CatalogError(self.env.name, key, str(exc).split(": ", 1)[1]) from None
-        json_maps = {"goal": {str(k): v for k, v in maps["goal"].items()},
-                     "cause": {str(k): v for k, v in maps["cause"].items()},
-                     "stimulus": {str(k): v for k, v in maps["stimulus"].items()}}
         wanted = set(str(s) for s in p.sessions) if p.sessions is not None else None
         found = {}
         for folder in sorted(glob.glob(os.path.join(self.root, p.session_glob))):
@@ -194,10 +193,10 @@ class ReleaseReader:
             if sid not in split_of:
                 log.info("source %s: session %s is in no split list; skipped", self.env.name, sid)
                 continue
-            out.extend(self._session(sid, folder, split_of[sid], events, risk, eaf_dir, json_maps, shared_ids))
+            out.extend(self._session(sid, folder, split_of[sid], events, risk, eaf_dir, maps, shared_ids))
         return out
 
-    def _session(self, sid, folder, split, events, risk, eaf_dir, json_maps, shared_ids) -> list[Clip]:
+    def _session(self, sid, folder, split, events, risk, eaf_dir, maps, shared_ids) -> list[Clip]:
         p, env = self.p, self.env
         eaf = os.path.join(eaf_dir, f"{sid}.eaf") if eaf_dir else None
         eaf = eaf if eaf and os.path.isfile(eaf) else None
@@ -206,18 +205,17 @@ class ReleaseReader:
         calib = os.path.join(folder, p.calibration_file)
         gt = os.path.join(self.root, HL.GROUND_TRUTH_DIR, sid) if self.ground_truth else None
         gt = gt if gt and os.path.isdir(gt) else None
-        cf = os.path.join(gt, "counterfactual.parquet") if gt else None
+        cf = os.path.join(gt, SY.COUNTERFACTUAL_TABLE) if gt else None
         can = os.path.join(folder, p.can_file)
         can = can if os.path.isfile(can) else None
-        base = {
-            "kind": self.kind, "session_dir": folder, "timestamps": ts_file,
-            "calibration": calib if os.path.isfile(calib) else None, "can": can,
-            "ground_truth_dir": gt,
-            "annotations": {"events": events, "eaf": eaf, "risk_boxes": risk,
-                            "counterfactual": cf if cf and os.path.isfile(cf) else None,
-                            "trust_pickle": bool(p.trust_pickle)},
-            "event_maps": json_maps, "event_fps": float(p.event_fps), "label_kind": "events",
-        }
+        base = ReleaseClipMeta(
+            kind=self.kind, session=sid, session_dir=folder, timestamps=ts_file,
+            calibration=calib if os.path.isfile(calib) else None, can=can, ground_truth_dir=gt,
+            events=events, eaf=eaf, risk_boxes=risk, counterfactual=cf if cf and os.path.isfile(cf) else None,
+            trust_pickle=bool(p.trust_pickle), goal_events=event_map(maps[HL.LAYER_GOAL]),
+            cause_events=event_map(maps[HL.LAYER_CAUSE]), stimulus_events=event_map(maps[HL.LAYER_STIMULUS]),
+            event_fps=float(p.event_fps))
+        json_maps = {layer: {str(k): v for k, v in m.items()} for layer, m in maps.items()}
         ident = {"kind": self.kind, **self.extra_identity, "session": sid,
                  "params": {"sample_fps": p.sample_fps, "window": p.window, "clip_seconds": p.clip_seconds},
                  "timestamps": env.file_identity(ts_file) if ts_file else None}
@@ -229,7 +227,7 @@ class ReleaseReader:
             msg = f"no video matching {p.video_glob!r} in {folder}"
             log.warning("source %s: %s", env.name, msg)
             return [C.error_clip(source=env.name, session=sid, split=split, message=msg,
-                                 base_meta={**base, "video": None}, identity_parts=ident, label_parts=labels)]
+                                 base_meta=base, identity_parts=ident, label_parts=labels)]
         if len(videos) > 1:
             log.warning("source %s: session %s has %d videos; using %s", env.name, sid, len(videos), videos[0])
         return list_video(env, sid, split, videos[0], ts_file, base, ident, labels,
@@ -251,7 +249,7 @@ def cached_probe(env: SourceEnv, path: str) -> tuple[V.Probe, str]:
 
 
 def list_video(env: SourceEnv, sid: str, split: str, path: str, ts_file: str | None,
-               base: Mapping[str, Any], ident: Mapping[str, Any], labels: Mapping[str, Any] | None, *,
+               base: ClipMeta, ident: Mapping[str, Any], labels: Mapping[str, Any] | None, *,
                clip_seconds: float, sample_fps: float, window: int) -> list[Clip]:
     """Probe, sample and cut one video into clips (errors -> one error clip)."""
     try:
@@ -261,11 +259,11 @@ def list_video(env: SourceEnv, sid: str, split: str, path: str, ts_file: str | N
     except SourceError as exc:
         log.warning("source %s: %s", env.name, exc)
         return [C.error_clip(source=env.name, session=sid, split=split, message=str(exc),
-                             base_meta={**base, "video": path}, identity_parts={**ident, "video": path},
+                             base_meta=base.replace(video=path), identity_parts={**ident, "video": path},
                              label_parts=labels)]
     sampled = V.sample_indices(ts, sample_fps)
-    meta = {**base, "video": path, "source_fps": pr.fps, "source_size": [pr.width, pr.height],
-            "n_frames": pr.n_frames, "declared_frames": pr.declared_frames, "pts_step": pr.pts_step}
+    meta = base.replace(video=path, source_fps=pr.fps, source_size=(pr.width, pr.height), n_frames=pr.n_frames,
+                        declared_frames=pr.declared_frames, pts_step=pr.pts_step)
     return C.session_clips(source=env.name, session=sid, split=split, sampled=sampled,
                            sampled_ms=ts[sampled], clip_seconds=clip_seconds, sample_fps=sample_fps,
                            window=window, base_meta=meta, identity_parts={**ident, "video": vid}, label_parts=labels,

@@ -13,6 +13,7 @@ import numpy as np
 import pandas as pd
 
 from schemas import hdd_layout as HL
+from schemas import video_labels as VL
 from stages.sources.annotations import session_key
 from stages.sources.errors import AnnotationError
 
@@ -51,38 +52,39 @@ def read_labels_table(path: str) -> pd.DataFrame:
         table = pd.read_parquet(path) if path.lower().endswith((".parquet", ".pq")) else pd.read_csv(path)
     except Exception as exc:  # readers raise many types for a bad file
         raise AnnotationError(f"{path}: cannot read labels table ({type(exc).__name__}: {exc})") from exc
-    if "session" in table:
-        table["session"] = table["session"].map(session_key)
-    elif "video" in table:
-        table["session"] = table["video"].map(lambda v: str(v).strip())
+    if VL.COL_SESSION in table:
+        table[VL.COL_SESSION] = table[VL.COL_SESSION].map(session_key)
+    elif VL.COL_VIDEO in table:
+        table[VL.COL_SESSION] = table[VL.COL_VIDEO].map(lambda v: str(v).strip())
     else:
         raise AnnotationError(f"{path}: labels table needs a 'session' or 'video' column")
-    if "frame" not in table and "timestamp_ms" not in table:
+    if VL.COL_FRAME not in table and VL.COL_TIMESTAMP_MS not in table:
         raise AnnotationError(f"{path}: labels table needs a 'frame' or 'timestamp_ms' column")
     try:
-        table["intention"] = table["intention"].map(_intention) if "intention" in table else -1
-        table["response"] = table["response"].map(_response) if "response" in table else ""
+        table[VL.COL_INTENTION] = table[VL.COL_INTENTION].map(_intention) if VL.COL_INTENTION in table else -1
+        table[VL.COL_RESPONSE] = table[VL.COL_RESPONSE].map(_response) if VL.COL_RESPONSE in table else ""
     except AnnotationError as exc:
         raise AnnotationError(f"{path}: {exc}") from None
-    table["cause"] = table["cause"].fillna("none").astype(str).str.lower() if "cause" in table else "none"
+    table[VL.COL_CAUSE] = (table[VL.COL_CAUSE].fillna("none").astype(str).str.lower() if VL.COL_CAUSE in table
+                           else "none")
     return table
 
 
 def table_frame_labels(path: str, keys, source_frames: np.ndarray, timestamps_ms: np.ndarray):
     """(intention int8 (F,), response_raw (F,) object, cause (F,) object) for one session."""
     table = read_labels_table(path)
-    rows = table[table["session"].isin([session_key(k) for k in keys])]
+    rows = table[table[VL.COL_SESSION].isin([session_key(k) for k in keys])]
     n = len(source_frames)
-    on = "frame" if "frame" in rows else "timestamp_ms"
-    query = pd.DataFrame({"pos": np.asarray(source_frames if on == "frame" else timestamps_ms, np.int64),
+    on = VL.COL_FRAME if VL.COL_FRAME in rows else VL.COL_TIMESTAMP_MS
+    query = pd.DataFrame({"pos": np.asarray(source_frames if on == VL.COL_FRAME else timestamps_ms, np.int64),
                           "order": np.arange(n)})
     if len(rows) == 0:
         return np.full(n, -1, np.int8), np.array([""] * n, object), np.array(["none"] * n, object)
-    right = rows[[on, "intention", "response", "cause"]].rename(columns={on: "pos"})
+    right = rows[[on, VL.COL_INTENTION, VL.COL_RESPONSE, VL.COL_CAUSE]].rename(columns={on: "pos"})
     right["pos"] = pd.to_numeric(right["pos"], errors="coerce")
     right = right.dropna(subset=["pos"]).astype({"pos": np.int64}).sort_values("pos", kind="stable")
     merged = pd.merge_asof(query.sort_values("pos"), right, on="pos", direction="backward").sort_values("order")
-    intention = merged["intention"].fillna(-1).to_numpy().astype(np.int8)
-    response = merged["response"].fillna("").to_numpy(object)
-    cause = merged["cause"].fillna("none").to_numpy(object)
+    intention = merged[VL.COL_INTENTION].fillna(-1).to_numpy().astype(np.int8)
+    response = merged[VL.COL_RESPONSE].fillna("").to_numpy(object)
+    cause = merged[VL.COL_CAUSE].fillna("none").to_numpy(object)
     return intention, response, cause

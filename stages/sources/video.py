@@ -42,6 +42,7 @@ from typing import Iterator, Sequence
 
 import numpy as np
 
+from schemas import common as CM
 from stages.sources.errors import VideoError
 
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv")
@@ -169,11 +170,11 @@ def read_timestamps_csv(path: str) -> tuple[np.ndarray, np.ndarray]:
     except Exception as exc:  # pandas raises several unrelated types for bad CSV
         raise VideoError(f"{path}: cannot read timestamps CSV ({exc})") from exc
     cols = {c.strip().lower(): c for c in table.columns}
-    if "timestamp_ms" not in cols:
+    if CM.COL_TIMESTAMP_MS not in cols:
         raise VideoError(f"{path}: timestamps CSV needs a 'timestamp_ms' column, found {list(table.columns)}")
-    ts = pd.to_numeric(table[cols["timestamp_ms"]], errors="coerce").to_numpy(np.float64)
-    if "frame" in cols:
-        frame = pd.to_numeric(table[cols["frame"]], errors="coerce").to_numpy(np.float64)
+    ts = pd.to_numeric(table[cols[CM.COL_TIMESTAMP_MS]], errors="coerce").to_numpy(np.float64)
+    if CM.COL_FRAME in cols:
+        frame = pd.to_numeric(table[cols[CM.COL_FRAME]], errors="coerce").to_numpy(np.float64)
     else:
         frame = np.arange(len(ts), dtype=np.float64)
     ok = np.isfinite(ts) & np.isfinite(frame)

@@ -22,10 +22,12 @@ from dataclasses import dataclass, field
 
 from pipeline.source import SourceEnv
 from pipeline.stage import Clip
+from schemas import video_labels as VL
 from stages.sources import clips as C
 from stages.sources.annotations import PICKLE_SUFFIXES, session_key
 from stages.sources.errors import CatalogError
 from stages.sources.hdd import list_video
+from stages.sources.meta import VideosClipMeta
 from stages.sources.video import VIDEO_EXTENSIONS
 
 log = logging.getLogger("stages.sources")
@@ -47,10 +49,10 @@ def _label_splits(path: str) -> tuple[set[str], dict[str, str]]:
     from stages.sources.labels_table import read_labels_table
 
     table = read_labels_table(path)
-    sessions = set(table["session"].map(session_key))
+    sessions = set(table[VL.COL_SESSION].map(session_key))
     splits = {}
-    if "split" in table:
-        for s, sp in zip(table["session"].map(session_key), table["split"].astype(str)):
+    if VL.COL_SPLIT in table:
+        for s, sp in zip(table[VL.COL_SESSION].map(session_key), table[VL.COL_SPLIT].astype(str)):
             name = sp.strip().lower()
             splits[s] = name if name in ("train", "val") else "test"
     return sessions, splits
@@ -104,12 +106,8 @@ class VideosSource:
             name = os.path.basename(path)
             has = sid in labelled or session_key(name) in labelled or session_key(stem) in labelled
             split = splits.get(sid, splits.get(name, splits.get(stem, "test")))
-            base = {"kind": self.kind, "session_dir": os.path.dirname(path), "timestamps": None,
-                    "calibration": None, "ground_truth_dir": None,
-                    "label_kind": "table" if has else "none",
-                    "annotations": {"labels": self.labels if has else None,
-                                    "label_keys": [sid, name, stem]},
-                    "event_fps": None}
+            base = VideosClipMeta(kind=self.kind, session=sid, session_dir=os.path.dirname(path),
+                                  labels=self.labels if has else None, label_keys=(sid, name, stem))
             ident = {"kind": self.kind, "session": sid,
                      "params": {"sample_fps": p.sample_fps, "window": p.window, "clip_seconds": p.clip_seconds}}
             labels = {"labels": labels_id if has else None}

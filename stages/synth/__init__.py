@@ -29,6 +29,7 @@ import numpy as np
 
 from pipeline.fingerprint import execution_fields
 from pipeline.stage import execution_knob
+from schemas import common as CM
 from schemas import hdd_layout as HL
 from schemas import synth as SY
 
@@ -163,11 +164,11 @@ def generate(out_dir: str, params: SynthParams) -> dict:
         results = [_one(j) for j in jobs]
     import pandas as pd  # here, not at import: `pipeline status` declares this source without pandas
 
-    events = pd.DataFrame([r for res in results for r in res["events"]], columns=list(HL.EVENT_COLUMNS))
-    events = events.astype({"event_type": np.int64, "start_ms": np.int64, "end_ms": np.int64})
+    rows = [r for res in results for r in res["events"]]  # not a column: write_session's result key
+    events = pd.DataFrame(rows, columns=list(HL.EVENT_COLUMNS))
+    events = events.astype({HL.COL_EVENT_TYPE: np.int64, HL.COL_START_MS: np.int64, HL.COL_END_MS: np.int64})
     risk = pd.DataFrame([r for res in results for r in res["risk_boxes"]], columns=list(HL.RISK_BOX_COLUMNS))
-    risk = risk.astype({"frame": np.int64, "x1": np.float32, "y1": np.float32, "x2": np.float32,
-                        "y2": np.float32, "track_id": np.int64})
+    risk = risk.astype({CM.COL_FRAME: np.int64, **{c: np.float32 for c in CM.BOX}, CM.COL_TRACK_ID: np.int64})
     for rel in (HL.EVENTS_FILE, HL.RISK_BOXES_FILE, *HL.SPLIT_FILES.values()):
         os.makedirs(os.path.dirname(os.path.join(tmp, rel)), exist_ok=True)
     write_parquet(events, os.path.join(tmp, HL.EVENTS_FILE))

@@ -34,18 +34,18 @@ def empty_table() -> pd.DataFrame:
 
 
 def _types(df: pd.DataFrame) -> pd.DataFrame:
-    t = {"event_id": np.int32, "frame": np.int64, "timestamp_ms": np.int64, "instance_id": np.int64,
-         "x1": np.float32, "y1": np.float32, "x2": np.float32, "y2": np.float32, "visible_fraction": np.float32,
-         "is_risk": bool, "ego_stops_without": bool, "causal": bool}
+    t = {SY.COL_EVENT_ID: np.int32, SY.COL_FRAME: np.int64, SY.COL_TIMESTAMP_MS: np.int64,
+         SY.COL_INSTANCE_ID: np.int64, **{c: np.float32 for c in (*SY.BOX, SY.COL_VISIBLE_FRACTION)},
+         SY.COL_IS_RISK: bool, SY.COL_EGO_STOPS_WITHOUT: bool, SY.COL_CAUSAL: bool}
     df = df.astype(t)
-    df["response"] = df["response"].astype(str)
-    df["class"] = df["class"].astype(str)
+    df[SY.COL_RESPONSE] = df[SY.COL_RESPONSE].astype(str)
+    df[SY.COL_CLASS] = df[SY.COL_CLASS].astype(str)
     return df[list(SY.COUNTERFACTUAL_COLUMNS)]
 
 
 def sample_frames(ego: pd.DataFrame, k0: int, k1: int, fps: float) -> list[int]:
     """Video frames inside steps [k0, k1], one per 1/CF_SAMPLE_FPS seconds."""
-    t = ego["timestamp_ms"].to_numpy() / 1000.0
+    t = ego[SY.COL_TIMESTAMP_MS].to_numpy() / 1000.0
     inside = np.nonzero((t >= k0 * DT - 1e-9) & (t <= k1 * DT + 1e-9))[0]
     out, last_bin = [], None
     for f in inside:
@@ -86,13 +86,13 @@ def stops_without(plan, cf: PL.EgoTrace, responding: np.ndarray, k: int) -> bool
 def counterfactual_table(plan, stim: list, ego: pd.DataFrame, boxes_at, fps: float) -> pd.DataFrame:
     rows = []
     n = plan.n_steps
-    ms = ego["timestamp_ms"].to_numpy()
+    ms = ego[SY.COL_TIMESTAMP_MS].to_numpy()
     for ei, e in enumerate(stim):
         frames = sample_frames(ego, e.k0, e.k1, fps)
         if not frames:
             continue
         per_frame = {f: boxes_at(f) for f in frames}
-        objects = sorted({int(i) for b in per_frame.values() for i in b["instance_id"]})
+        objects = sorted({int(i) for b in per_frame.values() for i in b[SY.COL_INSTANCE_ID]})
         k0 = max(e.k0 - int(CF_LEAD_S / DT), 0)
         k1 = min(e.k1 + int(CF_TAIL_S / DT), n)
         cache = {}

@@ -82,7 +82,7 @@ class AgentArrays:
                                np.zeros(0, np.int64), np.zeros(0, bool), np.zeros(0, bool))
         st = [a.states() for a in agents]
         return AgentArrays(
-            xy=np.stack([s["xy"] for s in st]), yaw=np.stack([s["yaw"] for s in st]),
+            xy=np.stack([s["xy"] for s in st]), yaw=np.stack([s["yaw"] for s in st]),  # not a column: a states() key
             speed=np.stack([s["speed"] for s in st]), present=np.stack([s["present"] for s in st]),
             half=np.array([[a.length / 2, a.width / 2] for a in agents]),
             iid=np.array([a.iid for a in agents], np.int64),
@@ -194,7 +194,7 @@ def simulate(route: Route, ag: AgentArrays, world, n: int, removed: frozenset = 
     pts = path.pts + nrm * offset[:, None]                      # deviated path (N, 2)
     step = float(path.s[1] - path.s[0])
     stride = max(int(round(1.0 / step)), 1)                      # corridor sampled every ~1 m
-    out = {k: np.zeros(n) for k in ("s", "v", "a")}
+    ss, vs, acs = np.zeros(n), np.zeros(n), np.zeros(n)
     kind = np.zeros(n, np.int8)
     agent = np.full(n, -1, np.int64)
     s, v = s_init, v_init
@@ -280,12 +280,11 @@ def simulate(route: Route, ag: AgentArrays, world, n: int, removed: frozenset = 
         acc = float(np.clip(best_a, -7.0, A_MAX))
         if best_a < a_free - BIND_MARGIN:
             kind[k], agent[k] = best_kind, best_agent
-        out["s"][k], out["v"][k], out["a"][k] = s, v, acc
+        ss[k], vs[k], acs[k] = s, v, acc
         v_new = max(v + acc * DT, 0.0)
         s = min(s + 0.5 * (v + v_new) * DT, path.length - 0.01)
         v = v_new
     sl = slice(k0, k1)
-    ss = out["s"]
     pos = path.pos(ss[sl]) + np.stack([np.interp(ss[sl], path.s, nrm[:, 0]),
                                        np.interp(ss[sl], path.s, nrm[:, 1])], -1) * \
         np.interp(ss[sl], path.s, offset)[:, None]
@@ -294,7 +293,7 @@ def simulate(route: Route, ag: AgentArrays, world, n: int, removed: frozenset = 
     dof = np.gradient(offset, path.s)
     yw[sl] = path.heading(ss[sl]) + np.arctan(np.interp(ss[sl], path.s, dof))
     off[sl] = np.interp(ss[sl], path.s, offset)
-    return EgoTrace(s=ss, v=out["v"], a=out["a"], x=x, y=y, yaw=yw, offset=off, kind=kind, agent=agent,
+    return EgoTrace(s=ss, v=vs, a=acs, x=x, y=y, yaw=yw, offset=off, kind=kind, agent=agent,
                     deviations=deviations)
 
 

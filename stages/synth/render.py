@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 
 from schemas.labelspace import LABEL_INDEX
-from schemas.synth import SKY_DEPTH_M
+from schemas.synth import DEPTH, INSTANCE, SEMANTIC, SKY_DEPTH_M
 from stages.synth import world as W
 from stages.synth.camera import Pose
 
@@ -281,9 +281,9 @@ def _draw_boxes(K, size, pose, boxes, lamp_bgr, lighting, truth, colour, invz, i
     if truth:
         with np.errstate(divide="ignore"):
             depth = np.where(invz > 1.0 / SKY_DEPTH_M, 1.0 / np.maximum(invz, 1e-12), SKY_DEPTH_M)
-        out["semantic"] = sem
-        out["depth"] = depth.astype(np.float32)
-        out["instance"] = inst
+        out[SEMANTIC] = sem
+        out[DEPTH] = depth.astype(np.float32)
+        out[INSTANCE] = inst
     return out
 
 

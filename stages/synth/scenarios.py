@@ -368,7 +368,7 @@ def _parked(b: Builder, path: Path, leg: Leg):
     cls = "car" if rng.random() < 0.8 else "truck"
     app = AG.make_vehicle(rng, cls)
     inner = float(rng.uniform(5.45, 6.3))   # edge nearest the median, offset from the road centre
-    off = inner + app["width"] / 2
+    off = inner + app["width"] / 2  # not a column: Agent keyword arguments
     c = np.array([leg.i * W.BLOCK, leg.j * W.BLOCK]) + fwd_vec(leg.heading) * along + right_vec(leg.heading) * off
     f = fwd_vec(leg.heading)
     pp = Path.from_points(np.stack([c - f * 0.5, c + f * 0.5]))
@@ -583,8 +583,9 @@ def _cross_vehicle(b: Builder, path: Path, leg: Leg, trace):
     t_enter = t_at(trace, s_conf - PL.EGO_LENGTH / 2 - 10.0)
     cls = "bicycle" if rng.random() < 0.15 else b.vehicle_cls(0.4)
     app = b.appearance(cls)
-    s_wait = 90.0 - W.STOP_LINE - app["length"] / 2 - 0.3
-    d_enter = max(along_c - (PL.EGO_WIDTH / 2 + 0.4) - app["width"] / 2 - (s_wait + app["length"] / 2), 0.5)
+    half_l, half_w = app["length"] / 2, app["width"] / 2  # not a column: Agent keyword arguments
+    s_wait = 90.0 - W.STOP_LINE - half_l - 0.3
+    d_enter = max(along_c - (PL.EGO_WIDTH / 2 + 0.4) - half_w - (s_wait + half_l), 0.5)
     a_go = float(rng.uniform(1.2, 1.8))
     t_go = t_enter + float(rng.uniform(-0.4, 0.4)) - np.sqrt(2 * d_enter / a_go)
     plan = [(0.0, 0.0, 2.0), (t_go, 9.0, a_go)]

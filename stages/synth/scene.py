@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 import pandas as pd
 
+from schemas import synth as SY
 from stages.synth import world as W
 from stages.synth.camera import Pose, project, rotation_world_to_cam, scale_intrinsics
 from stages.synth.render import LIGHTINGS, NEAR, BoxSet, render
@@ -38,11 +39,12 @@ class Camera:
 
     def pose(self, ego_row) -> Pose:
         """Camera pose for one ego-table row (x, y, yaw, cam_pitch_rad, cam_roll_rad, cam_dz_m)."""
-        yaw = float(ego_row["yaw"])
-        C = np.array([float(ego_row["x"]) + self.cam_forward_m * math.cos(yaw),
-                      float(ego_row["y"]) + self.cam_forward_m * math.sin(yaw),
-                      self.camera_height_m + float(ego_row["cam_dz_m"])])
-        return Pose(C, rotation_world_to_cam(yaw, float(ego_row["cam_pitch_rad"]), float(ego_row["cam_roll_rad"])))
+        yaw = float(ego_row[SY.COL_YAW])
+        C = np.array([float(ego_row[SY.COL_X]) + self.cam_forward_m * math.cos(yaw),
+                      float(ego_row[SY.COL_Y]) + self.cam_forward_m * math.sin(yaw),
+                      self.camera_height_m + float(ego_row[SY.COL_CAM_DZ_M])])
+        return Pose(C, rotation_world_to_cam(yaw, float(ego_row[SY.COL_CAM_PITCH_RAD]),
+                                             float(ego_row[SY.COL_CAM_ROLL_RAD])))
 
 
 class Scene:
@@ -54,22 +56,22 @@ class Scene:
         self.world = world
         self.tile_seed = tile_seed
         self.lighting = LIGHTINGS[lighting]
-        self.ego = ego.set_index("frame", drop=False)
+        self.ego = ego.set_index(SY.COL_FRAME, drop=False)
         self._ego_np = {c: ego[c].to_numpy() for c in ego.columns}
         self.agents = agents.reset_index(drop=True)
-        fr = self.agents["frame"].to_numpy()
+        fr = self.agents[SY.COL_FRAME].to_numpy()
         # rows of frame f are self.agents[self._start[f]:self._start[f+1]] (table sorted by frame)
         self._start = np.searchsorted(fr, np.arange(len(ego) + 1))
-        self._a = {c: self.agents[c].to_numpy() for c in ("instance_id", "x", "y", "z", "yaw", "length", "width",
-                                                            "height")}
+        self._a = {c: self.agents[c].to_numpy() for c in (SY.COL_INSTANCE_ID, SY.COL_X, SY.COL_Y, SY.COL_Z, SY.COL_YAW,
+                                                            SY.COL_LENGTH, SY.COL_WIDTH, SY.COL_HEIGHT)}
         self.parts = {int(r.instance_id): json.loads(r.parts) for r in appearance.itertuples()}
         # per agent: part offsets (P, 3), half extents (P, 3), colours (P, 3), labels (P,)
         self._parts_np = {}
         for iid, parts in self.parts.items():
             self._parts_np[iid] = (np.array([p[2:5] for p in parts], float), np.array([p[5:8] for p in parts], float) / 2,
                                    np.array([p[1] for p in parts], np.uint8), np.array([p[0] for p in parts], np.uint8))
-        self.cls = dict(zip(appearance["instance_id"].astype(int), appearance["class"]))
-        xs, ys = ego["x"].to_numpy(), ego["y"].to_numpy()
+        self.cls = dict(zip(appearance[SY.COL_INSTANCE_ID].astype(int), appearance[SY.COL_CLASS]))
+        xs, ys = ego[SY.COL_X].to_numpy(), ego[SY.COL_Y].to_numpy()
         bi = range(int(np.floor(xs.min() / W.BLOCK)) - 2, int(np.floor(xs.max() / W.BLOCK)) + 2)
         bj = range(int(np.floor(ys.min() / W.BLOCK)) - 2, int(np.floor(ys.max() / W.BLOCK)) + 2)
         sb = W.static_boxes(world, bi, bj)
@@ -83,7 +85,7 @@ class Scene:
         return len(self.ego)
 
     def time_s(self, frame: int) -> float:
-        return float(self._ego_np["timestamp_ms"][int(frame)]) / 1000.0
+        return float(self._ego_np[SY.COL_TIMESTAMP_MS][int(frame)]) / 1000.0
 
     def _rows(self, frame: int) -> slice:
         f = int(frame)
@@ -95,7 +97,7 @@ class Scene:
     def agent_boxes(self, frame: int, only: int | None = None) -> BoxSet:
         """Part boxes of the agents at a frame (or of agent ``only``)."""
         sl = self._rows(frame)
-        iids = self._a["instance_id"][sl]
+        iids = self._a[SY.COL_INSTANCE_ID][sl]
         sel = np.arange(len(iids)) if only is None else np.nonzero(iids == only)[0]
         if not len(sel):
             return BoxSet.concat([])
@@ -104,9 +106,9 @@ class Scene:
             o, hf, c, lb = self._parts_np[int(iids[q])]
             offs.append(o); halves.append(hf); cols.append(c); labs.append(lb)
             r = sl.start + q
-            yaws.append(np.full(len(o), self._a["yaw"][r]))
-            xs.append(np.full(len(o), self._a["x"][r]))
-            ys.append(np.full(len(o), self._a["y"][r]))
+            yaws.append(np.full(len(o), self._a[SY.COL_YAW][r]))
+            xs.append(np.full(len(o), self._a[SY.COL_X][r]))
+            ys.append(np.full(len(o), self._a[SY.COL_Y][r]))
             ids.append(np.full(len(o), iids[q], np.int32))
         o = np.concatenate(offs)
         yaw = np.concatenate(yaws)
@@ -133,8 +135,8 @@ class Scene:
 
     def pose(self, frame: int) -> Pose:
         f = int(frame)
-        return self.camera.pose({k: self._ego_np[k][f] for k in ("x", "y", "yaw", "cam_pitch_rad", "cam_roll_rad",
-                                                                 "cam_dz_m")})
+        return self.camera.pose({k: self._ego_np[k][f] for k in (SY.COL_X, SY.COL_Y, SY.COL_YAW, SY.COL_CAM_PITCH_RAD,
+                                                                 SY.COL_CAM_ROLL_RAD, SY.COL_CAM_DZ_M)})
 
     def render(self, frame: int, size: tuple[int, int] | None = None, truth: bool = False,
                colour: bool = True) -> dict:
@@ -157,8 +159,7 @@ class Scene:
         vis_size = (W_, H_) if vis_size is None else tuple(vis_size)
         pose = self.pose(frame)
         rows = self.agent_rows(frame)
-        cols = ("instance_id", "class", "x1", "y1", "x2", "y2", "visible_fraction", "truncation", "depth_m",
-                "x", "y", "z")
+        cols = SY.BOX_COLUMNS
         if not len(rows):
             return pd.DataFrame({c: [] for c in cols})
         Kv = scale_intrinsics(cam.K, (W_, H_), vis_size)
@@ -167,11 +168,12 @@ class Scene:
         proj = {}
         for q in range(sl.start, sl.stop):
             a = self._a
-            box3 = BoxSet(np.array([[a["x"][q], a["y"][q], a["z"][q]]]),
-                          np.array([[a["length"][q] / 2, a["width"][q] / 2, a["height"][q] / 2]]), np.array([a["yaw"][q]]),
+            box3 = BoxSet(np.array([[a[SY.COL_X][q], a[SY.COL_Y][q], a[SY.COL_Z][q]]]),
+                          np.array([[a[SY.COL_LENGTH][q] / 2, a[SY.COL_WIDTH][q] / 2, a[SY.COL_HEIGHT][q] / 2]]),
+                          np.array([a[SY.COL_YAW][q]]),
                           np.zeros((1, 3), np.uint8), np.zeros(1, np.uint8), np.zeros(1, np.int32),
                           np.full(1, -1, np.int32))
-            proj[int(a["instance_id"][q])] = projected_box(cam.K, pose, box3.corners()[0])
+            proj[int(a[SY.COL_INSTANCE_ID][q])] = projected_box(cam.K, pose, box3.corners()[0])
         sx, sy = vis_size[0] / W_, vis_size[1] / H_
         roi = np.array([[b[0] * sx - 1, b[1] * sy - 1, b[2] * sx + 1, b[3] * sy + 1] for b in proj.values()
                         if b is not None and b[2] >= 0 and b[0] <= W_ and b[3] >= 0 and b[1] <= H_])
@@ -180,8 +182,8 @@ class Scene:
         # instance pass only: no ground (it never hides an object standing on it), only faces
         # that can touch an agent's box
         inst = render(Kv, vis_size, pose, self.boxes_for(frame, pose), self.lamp_colours(self.time_s(frame)),
-                      truth=True, colour=False, ground=False, roi=roi)["instance"]
-        counts = np.bincount(inst.ravel(), minlength=int(rows["instance_id"].max()) + 1)
+                      truth=True, colour=False, ground=False, roi=roi)[SY.INSTANCE]
+        counts = np.bincount(inst.ravel(), minlength=int(rows[SY.COL_INSTANCE_ID].max()) + 1)
         out = []
         for r in rows.itertuples(index=False):
             iid = int(r.instance_id)
@@ -202,9 +204,9 @@ class Scene:
             out.append((iid, self.cls[iid], cx0, cy0, cx1, cy1, vis, float(trunc),
                         float(pc[2]), float(pc[0]), float(pc[1]), float(pc[2])))
         df = pd.DataFrame(out, columns=list(cols))
-        for c in ("x1", "y1", "x2", "y2", "visible_fraction", "truncation", "depth_m", "x", "y", "z"):
+        for c in (*SY.BOX, SY.COL_VISIBLE_FRACTION, SY.COL_TRUNCATION, SY.COL_DEPTH_M, SY.COL_X, SY.COL_Y, SY.COL_Z):
             df[c] = df[c].astype(np.float32)
-        df["instance_id"] = df["instance_id"].astype(np.int64)
+        df[SY.COL_INSTANCE_ID] = df[SY.COL_INSTANCE_ID].astype(np.int64)
         return df
 
 
@@ -235,7 +237,7 @@ def silhouette_area(K: np.ndarray, size: tuple[int, int], pose: Pose, boxes: Box
     cc = pose.to_cam(boxes.corners())                      # (M, 8, 3)
     if (cc[..., 2] < NEAR).any():                          # partly behind the camera: slow path
         r = render(K, size, pose, boxes, np.zeros((1, 3), np.uint8), truth=True, colour=False, ground=False)
-        return int((r["instance"] != 0).sum())
+        return int((r[SY.INSTANCE] != 0).sum())
     uv = project(K, cc)                                    # (M, 8, 2)
     x0 = max(int(np.floor(uv[..., 0].min())), 0)
     y0 = max(int(np.floor(uv[..., 1].min())), 0)

@@ -84,17 +84,17 @@ def frame_tables(plan: SCN.SessionPlan, fps: float, n_frames: int, rng: np.rando
     amp = vibration * (0.3 + 0.7 * np.clip(spd / 10.0, 0, 1))
     accel = lin(tr.a)
     ego = pd.DataFrame({
-        "frame": np.arange(n_frames, dtype=np.int64),
-        "timestamp_ms": np.round(t * 1000).astype(np.int64),
-        "x": lin(tr.x), "y": lin(tr.y), "yaw": yaw,
-        "speed_mps": spd, "accel_mps2": accel,
-        "brake": np.clip(-accel / 6.0, 0, 1),
-        "steering_rad": lin(steer), "yaw_rate_rps": lin(yaw_rate),
+        SY.COL_FRAME: np.arange(n_frames, dtype=np.int64),
+        SY.COL_TIMESTAMP_MS: np.round(t * 1000).astype(np.int64),
+        SY.COL_X: lin(tr.x), SY.COL_Y: lin(tr.y), SY.COL_YAW: yaw,
+        SY.COL_SPEED_MPS: spd, SY.COL_ACCEL_MPS2: accel,
+        SY.COL_BRAKE: np.clip(-accel / 6.0, 0, 1),
+        SY.COL_STEERING_RAD: lin(steer), SY.COL_YAW_RATE_RPS: lin(yaw_rate),
         # braking pitches the nose down a little
-        "cam_pitch_rad": pitch + amp * smooth(0.0025, 0.15) + 0.002 * vibration * np.clip(-accel, 0, 4) / 4,
-        "cam_roll_rad": amp * smooth(0.002, 0.2),
-        "cam_dz_m": amp * smooth(0.008, 0.1),
-        "exposure": 1.0 + smooth(0.03, 2.0),  # slow auto-exposure drift
+        SY.COL_CAM_PITCH_RAD: pitch + amp * smooth(0.0025, 0.15) + 0.002 * vibration * np.clip(-accel, 0, 4) / 4,
+        SY.COL_CAM_ROLL_RAD: amp * smooth(0.002, 0.2),
+        SY.COL_CAM_DZ_M: amp * smooth(0.008, 0.1),
+        SY.COL_EXPOSURE: 1.0 + smooth(0.03, 2.0),  # slow auto-exposure drift
     })
     rows = []
     for a in plan.agents:
@@ -104,25 +104,25 @@ def frame_tables(plan: SCN.SessionPlan, fps: float, n_frames: int, rng: np.rando
             continue
         f = np.nonzero(pres)[0]
         xy = st["xy"][k0[f]] * (1 - w[f, None]) + st["xy"][k1[f]] * w[f, None]
-        ya = _interp_angle(st["yaw"][k0[f]], st["yaw"][k1[f]], w[f])
+        ya = _interp_angle(st["yaw"][k0[f]], st["yaw"][k1[f]], w[f])  # not a column: a states() key
         sp = st["speed"][k0[f]] * (1 - w[f]) + st["speed"][k1[f]] * w[f]
         rows.append(pd.DataFrame({
-            "frame": f.astype(np.int64), "instance_id": np.int64(a.iid), "class": a.cls,
-            "x": xy[:, 0], "y": xy[:, 1], "z": np.full(len(f), a.height / 2), "yaw": ya,
-            "length": np.full(len(f), a.length), "width": np.full(len(f), a.width),
-            "height": np.full(len(f), a.height), "speed_mps": sp}))
+            SY.COL_FRAME: f.astype(np.int64), SY.COL_INSTANCE_ID: np.int64(a.iid), SY.COL_CLASS: a.cls,
+            SY.COL_X: xy[:, 0], SY.COL_Y: xy[:, 1], SY.COL_Z: np.full(len(f), a.height / 2), SY.COL_YAW: ya,
+            SY.COL_LENGTH: np.full(len(f), a.length), SY.COL_WIDTH: np.full(len(f), a.width),
+            SY.COL_HEIGHT: np.full(len(f), a.height), SY.COL_SPEED_MPS: sp}))
     agents = pd.concat(rows, ignore_index=True) if rows else pd.DataFrame(columns=list(SY.AGENT_COLUMNS))
-    agents = agents.sort_values(["frame", "instance_id"], kind="stable").reset_index(drop=True)
+    agents = agents.sort_values([SY.COL_FRAME, SY.COL_INSTANCE_ID], kind="stable").reset_index(drop=True)
     return ego, agents[list(SY.AGENT_COLUMNS)]
 
 
 def appearance_table(plan: SCN.SessionPlan) -> pd.DataFrame:
     return pd.DataFrame({
-        "instance_id": np.array([a.iid for a in plan.agents], np.int64),
-        "class": [a.cls for a in plan.agents],
-        "kind": [a.kind for a in plan.agents],
-        "role": [a.role for a in plan.agents],
-        "parts": [json.dumps([[p[0], list(p[1]), *[round(float(x), 4) for x in p[2:]]] for p in a.parts])
+        SY.COL_INSTANCE_ID: np.array([a.iid for a in plan.agents], np.int64),
+        SY.COL_CLASS: [a.cls for a in plan.agents],
+        SY.COL_KIND: [a.kind for a in plan.agents],
+        SY.COL_ROLE: [a.role for a in plan.agents],
+        SY.COL_PARTS: [json.dumps([[p[0], list(p[1]), *[round(float(x), 4) for x in p[2:]]] for p in a.parts])
                   for a in plan.agents],
     })
 
@@ -141,7 +141,7 @@ def write_video(scene: Scene, path: str, fps: float, noise_sigma: float, seed: i
         stream.thread_count = 1
         stream.options = {"crf": str(crf), "preset": "ultrafast"}
         n = 0
-        exposure = scene.ego["exposure"].to_numpy()
+        exposure = scene.ego[SY.COL_EXPOSURE].to_numpy()
         for f in range(scene.n_frames()):
             img = scene.render(f)["image"]
             img = photo.apply(img, float(exposure[f]))
@@ -176,10 +176,10 @@ def write_session(root: str, info: SessionInfo, params) -> dict:
     for d in (vdir, os.path.join(sdir, os.path.dirname(HL.CAN_FILE)), gdir):
         os.makedirs(d, exist_ok=True)
     # ---------------------------------------------------------------- camera + tables
-    camera_json = {"K": K.tolist(), "width": width, "height": height, "camera_height_m": params.camera_height_m,
-                   "pitch_rad": cam.pitch_rad, "fps": fps, "hfov_deg": params.hfov_deg,
-                   "cam_forward_m": cam.cam_forward_m, "lighting": plan.lighting, "tile_seed": params.seed,
-                   "world": plan.world.to_json(), "session_id": info.session_id,
+    camera_json = {SY.CAMERA_K: K.tolist(), SY.CAMERA_WIDTH: width, SY.CAMERA_HEIGHT: height,
+                   "camera_height_m": params.camera_height_m, "pitch_rad": cam.pitch_rad, "fps": fps,
+                   "hfov_deg": params.hfov_deg, "cam_forward_m": cam.cam_forward_m, "lighting": plan.lighting,
+                   "tile_seed": params.seed, "world": plan.world.to_json(), "session_id": info.session_id,
                    "extrinsics": {"frame": "ego", "translation_m": [cam.cam_forward_m, 0.0, params.camera_height_m],
                                   "pitch_rad": cam.pitch_rad, "roll_rad": 0.0, "yaw_rad": 0.0}}
     for p in (os.path.join(gdir, SY.CAMERA_FILE), os.path.join(sdir, HL.CALIBRATION_FILE)):
@@ -192,22 +192,23 @@ def write_session(root: str, info: SessionInfo, params) -> dict:
     path = plan.route.path
     sub = np.arange(0, len(path.s), max(int(round(1.0 / (path.s[1] - path.s[0]))), 1))
     off, _ = deviation_offsets(path, AgentArrays.build(plan.agents, plan.n_steps), set())
-    write_parquet(pd.DataFrame({"s": path.s[sub], "x": path.pts[sub, 0], "y": path.pts[sub, 1], "offset": off[sub]}),
-                  os.path.join(gdir, SY.ROUTE_TABLE))
-    ego[["frame", "timestamp_ms"]].to_csv(os.path.join(sdir, HL.TIMESTAMPS_FILE), index=False)
+    write_parquet(pd.DataFrame({SY.COL_ARC_LENGTH: path.s[sub], SY.COL_X: path.pts[sub, 0], SY.COL_Y: path.pts[sub, 1],
+                                SY.COL_OFFSET: off[sub]}), os.path.join(gdir, SY.ROUTE_TABLE))
+    ego[list(HL.TIMESTAMPS_COLUMNS)].to_csv(os.path.join(sdir, HL.TIMESTAMPS_FILE), index=False)
     tr = plan.trace
-    kf = np.clip(np.round(ego["timestamp_ms"].to_numpy() / 1000.0 / DT).astype(int), 0, len(tr.s) - 1)
-    write_parquet(pd.DataFrame({"frame": ego["frame"], "kind": [KIND_CODES[k] for k in tr.kind[kf]],
-                                "agent_id": tr.agent[kf].astype(np.int64)}), os.path.join(gdir, SY.CONSTRAINTS_TABLE))
+    kf = np.clip(np.round(ego[SY.COL_TIMESTAMP_MS].to_numpy() / 1000.0 / DT).astype(int), 0, len(tr.s) - 1)
+    write_parquet(pd.DataFrame({SY.COL_FRAME: ego[SY.COL_FRAME], SY.COL_KIND: [KIND_CODES[k] for k in tr.kind[kf]],
+                                SY.COL_AGENT_ID: tr.agent[kf].astype(np.int64)}),
+                  os.path.join(gdir, SY.CONSTRAINTS_TABLE))
     lights = []
     for leg in plan.legs:
         if plan.world.control(leg.i, leg.j) != "signal":
             continue
-        for f, tms in zip(ego["frame"], ego["timestamp_ms"]):
+        for f, tms in zip(ego[SY.COL_FRAME], ego[SY.COL_TIMESTAMP_MS]):
             lights.append((int(f), leg.i, leg.j, leg.heading, plan.world.light_state(leg.i, leg.j, leg.heading,
                                                                                       tms / 1000.0)))
-    write_parquet(pd.DataFrame(lights, columns=list(SY.LIGHTS_COLUMNS)).astype({"frame": np.int64, "i": np.int64,
-                                                                                "j": np.int64}),
+    types = {SY.COL_FRAME: np.int64, SY.COL_INTERSECTION_I: np.int64, SY.COL_INTERSECTION_J: np.int64}
+    write_parquet(pd.DataFrame(lights, columns=list(SY.LIGHTS_COLUMNS)).astype(types),
                   os.path.join(gdir, SY.LIGHTS_TABLE))
     # ---------------------------------------------------------------- video
     video = os.path.join(vdir, f"{info.session_id}.mp4")
@@ -252,7 +253,7 @@ def write_session(root: str, info: SessionInfo, params) -> dict:
             if cause not in HL.TEST2_CAUSES or rid < 0:
                 continue
             bx = boxes_at(int(f))
-            hit = bx[bx["instance_id"] == rid]
+            hit = bx[bx[SY.COL_INSTANCE_ID] == rid]
             if not len(hit):
                 continue
             h = hit.iloc[0]

@@ -29,6 +29,7 @@ import os
 import numpy as np
 import pandas as pd
 
+from schemas import common as CM
 from schemas import hdd_layout as HL
 from schemas import labels as LB
 from schemas.labels import WINDOW_LENGTH
@@ -36,7 +37,7 @@ from schemas.labels import WINDOW_LENGTH
 LABEL_FPS = 3.0
 
 # label_frames columns (documented there)
-COLUMNS = (LB.COL_SESSION, LB.COL_SPLIT, LB.COL_SAMPLED_IDX, LB.COL_TIMESTAMP_MS, "frame", LB.COL_INTENTION,
+COLUMNS = (LB.COL_SESSION, LB.COL_SPLIT, LB.COL_SAMPLED_IDX, LB.COL_TIMESTAMP_MS, CM.COL_FRAME, LB.COL_INTENTION,
            LB.COL_RESPONSE, LB.COL_CAUSE, "risk_box", LB.COL_RISK_TRACK_ID, LB.COL_EVENT_ID,
            *LB.TEST2_SETS.values(), "window")
 
@@ -96,14 +97,14 @@ def _session_frames(sid: str, folder: str, split: str, events_path: str | None, 
     intention, raw, cause = A.frame_labels(events, tms, HL.SOURCE_FPS)
     event_id = A.stimulus_event_ids(events, tms, HL.SOURCE_FPS)
     boxes = A.risk_boxes_for(risk_path, sid)
-    box, tid = A.nearest_boxes(boxes, frame, box_tolerance({"source_fps": pr.fps, "sample_fps": LABEL_FPS}))
+    box, tid = A.nearest_boxes(boxes, frame, box_tolerance(pr.fps, LABEL_FPS))
     response = response_code(raw)
     sets = select_test2(response, cause, box, tid, event_id, mode="onset", first_window_idx=window - 1)
     flagged = split != "train"  # like the windows table: Test2 flags only on val/test sessions
     n = len(frame)
     return pd.DataFrame({
         LB.COL_SESSION: sid, LB.COL_SPLIT: split, LB.COL_SAMPLED_IDX: np.arange(n), LB.COL_TIMESTAMP_MS: tms,
-        "frame": frame, LB.COL_INTENTION: [HL.INTENTION_CLASSES[i] for i in intention],
+        CM.COL_FRAME: frame, LB.COL_INTENTION: [HL.INTENTION_CLASSES[i] for i in intention],
         LB.COL_RESPONSE: np.where(response == LB.RESPONSE_STOP, "stop", "go"), LB.COL_CAUSE: cause.astype(str),
         "risk_box": np.all(np.isfinite(box), axis=1), LB.COL_RISK_TRACK_ID: tid, LB.COL_EVENT_ID: event_id,
         **{col: sets[name] & flagged for name, col in LB.TEST2_SETS.items()},
@@ -157,7 +158,7 @@ def table1(root: str, window: int = WINDOW_LENGTH) -> dict:
     ir.columns.name = LB.COL_RESPONSE
     test = w[w[LB.COL_SPLIT] == "test"]
     sets = {name: _by_cause(test[test[col].astype(bool)]) for name, col in LB.TEST2_SETS.items()}
-    return {"intention_response": ir, "test2": sets["test2"], "test2_sets": sets}
+    return {"intention_response": ir, "test2": sets["test2"], "test2_sets": sets}  # not a column: a set name
 
 
 def _by_cause(frames: pd.DataFrame) -> pd.Series:
@@ -167,7 +168,7 @@ def _by_cause(frames: pd.DataFrame) -> pd.Series:
 
 
 def format_table(tables: dict) -> str:
-    ir, t2 = tables["intention_response"], tables["test2"]
+    ir, t2 = tables["intention_response"], tables["test2"]  # not a column: a table1() key
     sets = tables.get("test2_sets", {"test2": t2})
     lines = ["intention x response (windows, T=%d at 3 fps; train / val / test1 sessions)" % WINDOW_LENGTH,
              ir.to_string(), "",

@@ -41,9 +41,9 @@ class SessionTruth:
         with open(os.path.join(d, SY.CAMERA_FILE)) as fh:
             cj = json.load(fh)
         try:
-            cam = Camera(K=np.asarray(cj["K"], float), width=int(cj["width"]), height=int(cj["height"]),
-                         camera_height_m=float(cj["camera_height_m"]), pitch_rad=float(cj["pitch_rad"]),
-                         fps=float(cj["fps"]), hfov_deg=float(cj["hfov_deg"]),
+            cam = Camera(K=np.asarray(cj[SY.CAMERA_K], float), width=int(cj[SY.CAMERA_WIDTH]),
+                         height=int(cj[SY.CAMERA_HEIGHT]), camera_height_m=float(cj["camera_height_m"]),
+                         pitch_rad=float(cj["pitch_rad"]), fps=float(cj["fps"]), hfov_deg=float(cj["hfov_deg"]),
                          cam_forward_m=float(cj["cam_forward_m"]))
             world = W.WorldSpec.from_json(cj["world"])
         except (KeyError, TypeError, ValueError) as exc:
@@ -58,8 +58,8 @@ class SessionTruth:
     def camera(self) -> dict:
         """K (3x3 at source size), width, height, camera_height_m, pitch_rad, fps (+ hfov_deg)."""
         c = self.scene.camera
-        return {"K": c.K.copy(), "width": c.width, "height": c.height, "camera_height_m": c.camera_height_m,
-                "pitch_rad": c.pitch_rad, "fps": c.fps, "hfov_deg": c.hfov_deg}
+        return {SY.CAMERA_K: c.K.copy(), SY.CAMERA_WIDTH: c.width, SY.CAMERA_HEIGHT: c.height,
+                "camera_height_m": c.camera_height_m, "pitch_rad": c.pitch_rad, "fps": c.fps, "hfov_deg": c.hfov_deg}
 
     @property
     def n_frames(self) -> int:
@@ -80,7 +80,7 @@ class SessionTruth:
         """semantic (H, W) uint8 labelspace index, depth (H, W) float32 m (sky SKY_DEPTH_M),
         instance (H, W) int32 (0 = none) at size (W, H)."""
         r = self.scene.render(self._check(source_frame), tuple(size), truth=True, colour=False)
-        return {SY.SEMANTIC: r["semantic"], SY.DEPTH: r["depth"], SY.INSTANCE: r["instance"]}
+        return {k: r[k] for k in (SY.SEMANTIC, SY.DEPTH, SY.INSTANCE)}
 
     def image(self, source_frame: int, size: tuple[int, int] | None = None) -> np.ndarray:
         """Noise-free colour frame (H, W, 3) uint8 BGR (the video adds photometric noise)."""
@@ -91,7 +91,7 @@ class SessionTruth:
         f = self._check(source_frame)
         rows = self.scene.agent_rows(f).copy()
         pose = self.scene.pose(f)
-        pc = pose.to_cam(rows[["x", "y", "z"]].to_numpy(float)) if len(rows) else np.zeros((0, 3))
+        pc = pose.to_cam(rows[[SY.COL_X, SY.COL_Y, SY.COL_Z]].to_numpy(float)) if len(rows) else np.zeros((0, 3))
         rows["cam_x"], rows["cam_y"], rows["cam_z"] = pc[:, 0], pc[:, 1], pc[:, 2]
         return rows.reset_index(drop=True)
 

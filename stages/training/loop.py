@@ -213,7 +213,7 @@ def run_training(model, config, dataset: WindowDataset, settings: LoopSettings, 
     start_stage, start_step = 1, 0
     if state is not None:
         model.load_state_dict(state["model"])
-        start_stage, start_step = int(state["stage"]), int(state["step"])
+        start_stage, start_step = int(state["stage"]), int(state["step"])  # not a column: checkpoint keys
         result.log_rows = {c: list(state["log"].get(c, [])) for c in TR.TRAIN_LOG_COLUMNS}
         result.resumed_from = (start_stage, start_step)
         log.info("resuming training from stage %d step %d", start_stage, start_step)
@@ -337,9 +337,19 @@ def run_training(model, config, dataset: WindowDataset, settings: LoopSettings, 
     return result
 
 
+@dataclass(frozen=True)
+class Predictions:
+    """Softmax outputs over a dataset in order, and its labels (-1 unlabelled)."""
+
+    response: np.ndarray         # (n, 2) float
+    intention: np.ndarray        # (n, C) float
+    response_label: np.ndarray   # (n,) int64
+    intention_label: np.ndarray  # (n,) int64
+
+
 @torch.no_grad()
 def predict(model, dataset: WindowDataset, *, device: str, batch_size: int, num_workers: int = 0,
-            amp: bool = True) -> dict[str, np.ndarray]:
+            amp: bool = True) -> Predictions:
     """Softmax outputs over `dataset` in order: response (n, 2), intention (n, C), labels."""
     model.eval()
     autocast, _ = _amp(device, amp)
@@ -355,10 +365,9 @@ def predict(model, dataset: WindowDataset, *, device: str, batch_size: int, num_
         y_r.append(batch.response)
         y_i.append(batch.intention)
     if not resp:
-        return {"response": np.zeros((0, 2)), "intention": np.zeros((0, 12)),
-                "response_label": np.zeros(0, np.int64), "intention_label": np.zeros(0, np.int64)}
-    return {"response": torch.cat(resp).numpy(), "intention": torch.cat(intent).numpy(),
-            "response_label": torch.cat(y_r).numpy(), "intention_label": torch.cat(y_i).numpy()}
+        return Predictions(np.zeros((0, 2)), np.zeros((0, 12)), np.zeros(0, np.int64), np.zeros(0, np.int64))
+    return Predictions(torch.cat(resp).numpy(), torch.cat(intent).numpy(), torch.cat(y_r).numpy(),
+                       torch.cat(y_i).numpy())
 
 
 def response_counts(refs: Sequence) -> tuple[int, int]:

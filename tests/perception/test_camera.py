@@ -68,11 +68,11 @@ def test_calibration_file_is_read_and_rescaled(tmp_path):
     k = [[900.0, 0, 640.0], [0, 900.0, 360.0], [0, 0, 1]]
     path = tmp_path / "calibration.json"
     path.write_text(json.dumps({"K": k, "width": 1280, "height": 720, "camera_height_m": 1.4, "pitch_rad": 0.02}))
-    c = cam.camera_for_clip({"calibration": str(path)}, (640, 360))
+    c = cam.camera_for_clip(str(path), (640, 360))
     assert c.size == (640, 360) and c.fx == 450.0 and c.cx == 320.0
     assert (c.camera_height_m, c.pitch_rad) == (1.4, 0.02)
     # no calibration: HDD default, overridable
-    d = cam.camera_for_clip({}, (640, 360), cam.DefaultCamera(hfov_deg=90.0, camera_height_m=1.2))
+    d = cam.camera_for_clip(None, (640, 360), cam.DefaultCamera(hfov_deg=90.0, camera_height_m=1.2))
     assert d.fx == pytest.approx(320.0) and d.camera_height_m == 1.2
 
 

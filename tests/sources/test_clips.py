@@ -6,6 +6,7 @@ import pytest
 
 from stages.sources import clips as C
 from stages.sources.errors import ClipError
+from stages.sources.meta import ClipMeta
 
 
 @pytest.mark.parametrize("n", [1, 19, 20, 21, 360, 361, 379, 380, 1000, 8100])
@@ -47,7 +48,8 @@ def test_session_clips_ids_bounds_and_identity():
     sampled = np.arange(0, 1200, 10)  # 120 samples of a 30 fps video
     ms = sampled * 1000.0 / 30
     kw = dict(source="s", session="201706061647", split="train", sampled=sampled, sampled_ms=ms,
-              clip_seconds=10, sample_fps=3.0, window=20, base_meta={}, identity_parts={"v": "x"})
+              clip_seconds=10, sample_fps=3.0, window=20, base_meta=ClipMeta(kind="test", session="201706061647"),
+              identity_parts={"v": "x"})
     clips = C.session_clips(**kw)
     assert [c.clip_id for c in clips] == ["201706061647_000000", "201706061647_000110",
                                          "201706061647_000220", "201706061647_000330",
@@ -55,9 +57,10 @@ def test_session_clips_ids_bounds_and_identity():
                                          "201706061647_000660", "201706061647_000770",
                                          "201706061647_000880", "201706061647_000990"]
     m = clips[1].meta
-    assert m["start_frame"] == 110 and m["end_frame"] == 401 and m["first_sampled_index"] == 11
-    assert m["lookahead_source_frames"][0] == 410 and len(m["lookahead_source_frames"]) == 20
-    assert clips[-1].meta["last_clip"] and not clips[0].meta["last_clip"]
+    assert m.start_frame == 110 and m.end_frame == 401 and m.first_sampled_index == 11
+    assert m.lookahead_source_frames[0] == 410 and len(m.lookahead_source_frames) == 20
+    assert m.sampled_source_frames == tuple(range(110, 401, 10)) and m.kind == "test"
+    assert clips[-1].meta.last_clip and not clips[0].meta.last_clip
     assert len({c.identity for c in clips}) == len(clips)
     again = C.session_clips(**kw)
     assert [c.identity for c in again] == [c.identity for c in clips]
@@ -70,7 +73,8 @@ def test_label_parts_change_only_the_labels_facet():
     from stages.sources import clips as C
     kw = dict(source="s", session="201706061647", split="train", sampled=np.arange(0, 600, 10),
               sampled_ms=np.arange(0, 600, 10) * 100 / 3, clip_seconds=10, sample_fps=3.0, window=20,
-              base_meta={}, identity_parts={"v": "x"}, label_parts={"events": "e1"})
+              base_meta=ClipMeta(kind="test", session="201706061647"), identity_parts={"v": "x"},
+              label_parts={"events": "e1"})
     a = C.session_clips(**kw)
     b = C.session_clips(**{**kw, "label_parts": {"events": "e2"}})
     c = C.session_clips(**{**kw, "split": "test"})

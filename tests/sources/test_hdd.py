@@ -9,6 +9,7 @@ import pytest
 from stages.sources import hdd as H
 from stages.sources import video as V
 from stages.sources.errors import CatalogError
+from stages.sources.meta import ReleaseClipMeta
 from tests.sources.hddfix import FOLDER_A, SESSION_A, SESSION_B, build_release
 from tests.sources.localctx import make_env
 
@@ -29,12 +30,13 @@ def test_lists_sessions_clips_and_splits(hdd_release, tmp_path):
     a = by_session[SESSION_A]
     assert [c.clip_id for c in a] == [f"{SESSION_A}_{f:06d}" for f in (0, 110, 220, 330)]
     m = a[0].meta
-    assert m["video"].endswith(os.path.join(FOLDER_A, "camera", "center", "video.mp4"))
-    assert m["source_fps"] == 30.0 and m["source_size"] == [320, 180]
-    assert m["sampled_source_frames"] == list(range(0, 300, 10))
-    assert m["annotations"]["events"].endswith("events.csv") and m["annotations"]["eaf"] is None
-    assert by_session[SESSION_B][0].meta["annotations"]["eaf"].endswith(f"{SESSION_B}.eaf")
-    assert m["timestamps"] is None and m["ground_truth_dir"] is None
+    assert isinstance(m, ReleaseClipMeta) and m.kind == "hdd" and m.session == SESSION_A
+    assert m.video.endswith(os.path.join(FOLDER_A, "camera", "center", "video.mp4"))
+    assert m.source_fps == 30.0 and m.source_size == (320, 180)
+    assert m.sampled_source_frames == tuple(range(0, 300, 10))
+    assert m.events.endswith("events.csv") and m.eaf is None
+    assert by_session[SESSION_B][0].meta.eaf.endswith(f"{SESSION_B}.eaf")
+    assert m.timestamps is None and m.ground_truth_dir is None
 
 
 def test_probe_is_cached_by_file_identity(hdd_release, tmp_path, monkeypatch):
@@ -84,5 +86,5 @@ def test_a_bad_video_fails_only_its_own_clip(tmp_path):
     clips = listing(root, tmp_path)
     bad = [c for c in clips if c.session == SESSION_A]
     good = [c for c in clips if c.session == SESSION_B]
-    assert len(bad) == 1 and "empty (0 bytes)" in bad[0].meta["error"] and video in bad[0].meta["error"]
-    assert good and all("error" not in c.meta for c in good)
+    assert len(bad) == 1 and "empty (0 bytes)" in bad[0].meta.error and video in bad[0].meta.error
+    assert good and all(c.meta.error is None for c in good)

@@ -102,8 +102,8 @@ def test_can_table_is_in_the_meta_and_the_labels_facet(release, tmp_path):
     pd.DataFrame({"frame": [0, 1], "timestamp_ms": [0, 33], "speed_mps": [5.0, 5.5],
                   "accel_mps2": [0.0, 0.1]}).to_parquet(can)
     clips = listing(release, tmp_path)
-    assert {c.meta["can"] for c in clips if c.session == SESSION_A} == {str(can)}
-    assert {c.meta["can"] for c in clips if c.session == SESSION_B} == {None}
+    assert {c.meta.can for c in clips if c.session == SESSION_A} == {str(can)}
+    assert {c.meta.can for c in clips if c.session == SESSION_B} == {None}
     pd.DataFrame({"frame": [0, 1], "timestamp_ms": [0, 33], "speed_mps": [5.0, 0.5],
                   "accel_mps2": [0.0, -9.0]}).to_parquet(can)
     edited = {c.clip_id: c for c in listing(release, tmp_path)}

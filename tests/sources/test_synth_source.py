@@ -34,8 +34,8 @@ def test_complete_release_is_listed_through_the_hdd_reader(hdd_release, tmp_path
     os.makedirs(os.path.join(src.root, "ground_truth", SESSION_B))
     open(os.path.join(src.root, SY.SUCCESS_MARKER), "w").close()
     clips = src.clips()
-    assert {c.source for c in clips} == {"demo"} and all(c.meta["kind"] == "synth" for c in clips)
-    gt = {c.session: c.meta["ground_truth_dir"] for c in clips}
+    assert {c.source for c in clips} == {"demo"} and all(c.meta.kind == "synth" for c in clips)
+    gt = {c.session: c.meta.ground_truth_dir for c in clips}
     assert gt[SESSION_B] == os.path.join(src.root, "ground_truth", SESSION_B)
     assert sum(v is None for v in gt.values()) == 1
 
@@ -53,12 +53,12 @@ def test_generated_release_end_to_end_labels(tmp_path):
     clips = src.clips()
     assert os.path.isfile(os.path.join(src.root, SY.SUCCESS_MARKER))
     assert {c.split for c in clips} == {"train", "test"}
-    assert all(c.meta["ground_truth_dir"] and os.path.isdir(c.meta["ground_truth_dir"]) for c in clips)
+    assert all(c.meta.ground_truth_dir and os.path.isdir(c.meta.ground_truth_dir) for c in clips)
     assert [c.identity for c in synth_source.SynthSource(params, env).clips()] == [c.identity for c in clips]  # reused
     for c in clips:
         _, reader, _ = run_stage(labels_stage.STAGE, c, labels_stage.LabelsParams(), tmp_path / c.clip_id)
         frames = reader.table(LB.FRAMES_TABLE).to_pandas()
-        assert len(frames) == c.meta["n_sampled"]
+        assert len(frames) == c.meta.n_sampled
         assert set(frames[LB.COL_RESPONSE]) <= {0, 1}
 
 

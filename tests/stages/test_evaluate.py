@@ -250,7 +250,7 @@ def test_e2e_protocol_tables_on_synthhdd(synth_e2e):
     windows = collect_windows(project)[0]["demo"]
     table = stats_frame(windows)
     clip = project.clips()[0]
-    release = table1(os.path.dirname(os.path.dirname(clip.meta["ground_truth_dir"])))
+    release = table1(os.path.dirname(os.path.dirname(clip.meta.ground_truth_dir)))
     for cause in TEST2_CAUSES:
         n = int(main.loc[(SC.METHOD_CAUSATION, cause), EV.COL_WINDOWS])
         assert n == table.loc[("Test2", cause.title()), "STP"] == int(release["test2"][cause]), cause

@@ -31,16 +31,16 @@ def test_frames_content_chunks_and_index(hdd_clips, tmp_path):
     summary, reader, warnings = run_stage(frames_stage.STAGE, clip, frames_stage.FramesParams(), tmp_path / "out")
     assert warnings == [] and summary["lost_frames"] == 0
     rgb_p, rgb_m = reader.array(FR.RGB_PERCEPTION), reader.array(FR.RGB_MODEL)
-    n = clip.meta["n_sampled"]
+    n = clip.meta.n_sampled
     assert rgb_p.shape == (n, 360, 640, 3) and rgb_p.chunks == (FR.WINDOW_CHUNK, 360, 640, 3)
     assert rgb_m.shape == (n, 224, 224, 3) and rgb_m.chunks == (FR.WINDOW_CHUNK, 224, 224, 3)
-    want = clip.meta["sampled_source_frames"]
+    want = list(clip.meta.sampled_source_frames)
     assert [read_number(x) for x in rgb_p[:]] == want  # round trip through Zarr
     assert [read_number(x) for x in rgb_m[:]] == want
     index = reader.table(FR.INDEX_TABLE).to_pydict()
     assert index[FR.COL_SOURCE_FRAME] == want
     assert index[FR.COL_SAMPLED_IDX] == list(range(n))
-    assert index[FR.COL_SESSION_IDX][0] == clip.meta["first_sampled_index"]
+    assert index[FR.COL_SESSION_IDX][0] == clip.meta.first_sampled_index
     assert index[FR.COL_TIMESTAMP_MS] == [round(f * 1000 / 30) for f in want]
     attrs = reader.attrs()
     assert attrs[FR.ATTR_PERCEPTION_SIZE] == [640, 360] and attrs[FR.ATTR_SOURCE_SIZE] == [320, 180]
@@ -50,7 +50,7 @@ def test_frames_content_chunks_and_index(hdd_clips, tmp_path):
 def test_tracking_series_holds_the_model_frames_and_evenly_spread_frames_between(hdd_clips, tmp_path):
     clip = [c for c in hdd_clips if c.session == SESSION_A][1]
     summary, reader, _ = run_stage(frames_stage.STAGE, clip, frames_stage.FramesParams(track_fps=10), tmp_path / "out")
-    want = clip.meta["sampled_source_frames"]
+    want = list(clip.meta.sampled_source_frames)
     n = len(want)
     assert [read_number(x) for x in reader.array(FR.RGB_PERCEPTION)[:]] == want  # model frames unchanged
     assert [read_number(x) for x in reader.array(FR.RGB_MODEL)[:]] == want  # model size converted there only
@@ -78,7 +78,7 @@ def test_aspect_is_kept_when_it_differs(tmp_path):
     assert reader.attrs()[FR.ATTR_PERCEPTION_SIZE] == [480, 360]
     assert reader.array(FR.RGB_PERCEPTION).shape[1:] == (360, 480, 3)
     got = [read_number(x, 320, 240) for x in reader.array(FR.RGB_PERCEPTION)[:]]
-    assert got == clip.meta["sampled_source_frames"]
+    assert got == list(clip.meta.sampled_source_frames)
 
 
 def test_short_video_warns(tmp_path):
@@ -100,7 +100,7 @@ def test_truncated_file_keeps_frames_and_reports_loss(tmp_path):
     (clip,) = videos_clips(folder, tmp_path)
     summary, reader, warnings = run_stage(frames_stage.STAGE, clip, frames_stage.FramesParams(), tmp_path / "out")
     attrs = reader.attrs()
-    assert attrs[FR.ATTR_TRUNCATED_FRAMES] == 300 - clip.meta["n_frames"] > 0
+    assert attrs[FR.ATTR_TRUNCATED_FRAMES] == 300 - clip.meta.n_frames > 0
     assert any("cut.mp4" in w and "truncated" in w for w in warnings)
     index = reader.table(FR.INDEX_TABLE).to_pydict()
     ok = [k for k, d in enumerate(index[FR.COL_DECODED]) if d]

@@ -36,7 +36,7 @@ def test_run_frames_and_labels_then_stats(catalog):
         frames = project.reader("frames", clip.clip_id)
         rgb = frames.array(FR.RGB_PERCEPTION)
         assert rgb.shape[1:] == (180, 320, 3)
-        assert [read_number(x) for x in rgb[:]] == clip.meta["sampled_source_frames"]
+        assert [read_number(x) for x in rgb[:]] == list(clip.meta.sampled_source_frames)
         windows = project.reader("labels", clip.clip_id).table(LB.WINDOWS_TABLE).to_pandas()
         assert (windows[LB.COL_WINDOW_END_IDX] < rgb.shape[0]).all()
     again = project.run(only=("frames", "labels"), scheduler="sync")

@@ -226,7 +226,7 @@ def synth_run(tmp_path_factory):
 def _truth(clip):
     from stages.synth.truth import SessionTruth
 
-    return SessionTruth.load(clip.meta["ground_truth_dir"])
+    return SessionTruth.load(clip.meta.ground_truth_dir)
 
 
 def _matched_positions(project, clip):

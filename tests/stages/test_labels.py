@@ -129,7 +129,7 @@ def test_counterfactual_table_for_ground_truth_sessions(tmp_path):
     env = make_env(tmp_path / "wd", root)
     clips = ReleaseReader(HddParams(root=root, clip_seconds=10, sessions=(SESSION_B,)), env, "synth", root,
                           ground_truth=True).clips()
-    assert clips[0].meta["ground_truth_dir"] == gt
+    assert clips[0].meta.ground_truth_dir == gt
     rows = []
     for c in clips:
         _, reader, _ = run_stage(labels_stage.STAGE, c, labels_stage.LabelsParams(), tmp_path / c.clip_id)

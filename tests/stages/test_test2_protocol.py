@@ -27,7 +27,7 @@ def _labels(tmp, clip_seconds):
     clips = project.clips()
     windows = pd.concat([project.reader("labels", c.clip_id).table(LB.WINDOWS_TABLE).to_pandas() for c in clips],
                         ignore_index=True)
-    root = os.path.dirname(os.path.dirname(clips[0].meta["ground_truth_dir"]))
+    root = os.path.dirname(os.path.dirname(clips[0].meta.ground_truth_dir))
     return clips, windows, root
 
 

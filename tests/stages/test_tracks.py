@@ -203,7 +203,7 @@ def _truth_per_frame(project, clip):
     """Ground-truth boxes (perception px) of every sampled frame, and the sim detector that made them."""
     from stages.synth.truth import SessionTruth
 
-    truth = SessionTruth.load(clip.meta["ground_truth_dir"])
+    truth = SessionTruth.load(clip.meta.ground_truth_dir)
     frames = project.reader("frames", clip.clip_id)
     index = frames.table(FR.INDEX_TABLE).to_pandas()
     attrs = frames.attrs()

@@ -194,7 +194,7 @@ def test_execution_knobs_do_not_change_the_model(tmp_path, reference_run, knob):
     data = WindowDataset({cid: clip}, refs, T=config.frames)
     one, many = (predict(model, data, device="cpu", batch_size=b) for b in (1, 16))
     for key in ("response", "intention"):
-        np.testing.assert_allclose(one[key], many[key], atol=TOLERANCE, rtol=0)
+        np.testing.assert_allclose(getattr(one, key), getattr(many, key), atol=TOLERANCE, rtol=0)
 
 
 # ---------------------------------------------------------------------------------------

@@ -195,8 +195,8 @@ def test_label_frames_sample_like_the_hdd_reader(tiny_release, tmp_path):
     assert {c.session for c in clips} == set(lf[LB.COL_SESSION])
     for c in clips:  # 22 s sessions: one clip each
         mine = lf[lf[LB.COL_SESSION] == c.session]
-        assert mine["frame"].tolist() == c.meta["sampled_source_frames"]
-        assert mine[LB.COL_TIMESTAMP_MS].tolist() == c.meta["sampled_timestamps_ms"]
+        assert mine["frame"].tolist() == list(c.meta.sampled_source_frames)
+        assert mine[LB.COL_TIMESTAMP_MS].tolist() == list(c.meta.sampled_timestamps_ms)
         assert set(mine[LB.COL_SPLIT]) == {c.split}
 
 
