@@ -133,41 +133,42 @@ def connected_pair_fraction(adj: np.ndarray, valid: np.ndarray) -> tuple[float, 
     return (linked / pairs if pairs else 0.0), pairs
 
 
-def run(ctx: StageContext) -> dict:
-    p: GraphsParams = ctx.params
-    if p.top_k < 0:
-        raise ValueError(f"graphs: top_k must be >= 0, got {p.top_k}")
-    clip_id = ctx.clip.clip_id if ctx.clip else "?"
-    un, frames = ctx.inputs["unproject"], ctx.inputs["frames"]
-    uattrs, fattrs = un.attrs(), frames.attrs()
-    kind = uattrs[UP.ATTR_DEPTH_KIND]
-    mu_t, mu_s = thresholds(p, kind)
-    n = frames.table(FR.INDEX_TABLE).num_rows
-    perception = [int(x) for x in fattrs[FR.ATTR_PERCEPTION_SIZE]]
-    model_size = [int(x) for x in fattrs.get(FR.ATTR_MODEL_SIZE, (224, 224))]
-    sx, sy = model_size[0] / perception[0], model_size[1] / perception[1]
+def merge_things(things: pd.DataFrame, tracks: pd.DataFrame, n_frames: int, clip_id: str) -> pd.DataFrame:
+    """unproject's Thing rows with their tracker boxes and object ids (TK.BOX_COLUMNS, TK.COL_OBJECT_ID).
 
-    # Thing rows come from unproject (one per tracks row, with 3D position); the
-    # tracks table is an input so that node boxes are the tracker's own boxes.
-    things = un.table(UP.THINGS_TABLE).to_pandas()
-    tracks = ctx.inputs["tracks"].table(TK.TRACKS_TABLE, columns=[TK.COL_FRAME, TK.COL_TRACK_ID, TK.COL_OBJECT_ID,
-                                                                 *TK.BOX_COLUMNS])
-    tracks = tracks.to_pandas().rename(columns={TK.COL_FRAME: UP.COL_FRAME, TK.COL_TRACK_ID: UP.COL_TRACK_ID})
-    # the object (stitched tracklets) of each track: the unit an intervention removes
-    object_of_track = dict(zip(tracks[UP.COL_TRACK_ID].to_numpy(np.int64), tracks[TK.COL_OBJECT_ID].to_numpy(np.int64)))
+    ``tracks`` has the unproject frame / track-id column names; every Thing row must have
+    exactly one tracks row and a frame below ``n_frames``.
+    """
     try:
         things = things.merge(tracks, on=[UP.COL_FRAME, UP.COL_TRACK_ID], how="left", validate="one_to_one")
     except pd.errors.MergeError:
         raise ValueError(f"clip {clip_id}: the tracks table has a track twice in one frame") from None
     if len(things) and things[list(TK.BOX_COLUMNS)].isna().any().any():
         raise ValueError(f"clip {clip_id}: unproject rows without a tracks row; the artifacts are inconsistent")
-    if len(things) and (things[UP.COL_FRAME].max() >= n):
-        raise ValueError(f"clip {clip_id}: unproject has frame {things[UP.COL_FRAME].max()} but frames has {n}")
+    if len(things) and (things[UP.COL_FRAME].max() >= n_frames):
+        raise ValueError(f"clip {clip_id}: unproject has frame {things[UP.COL_FRAME].max()} but frames has {n_frames}")
+    return things
 
+
+@dataclass(frozen=True)
+class ClipGraphs:
+    """Every array of a `graphs` artifact except the Stuff masks (copied from unproject as they are),
+    keyed by its schemas/graphs.py name, and the Thing rows' frames (for the summary)."""
+
+    arrays: dict[str, np.ndarray]
+    thing_frames: np.ndarray  # (R,) int64
+
+
+def build_graphs(things: pd.DataFrame, object_of_track: dict, ego_pos: np.ndarray, stuff_present: np.ndarray,
+                 stuff_dist: np.ndarray, n: int, model_size: list[int], perception: list[int], top_k: int,
+                 mu_t: float, mu_s: float) -> ClipGraphs:
+    """The graphs of a clip's n frames from its merged Thing rows (merge_things), the ego's
+    position (n, 3) and the Stuff presence / distance (n, S) of unproject: pure compute."""
+    sx, sy = model_size[0] / perception[0], model_size[1] / perception[1]
     frame = things[UP.COL_FRAME].to_numpy(np.int64)
     tid = things[UP.COL_TRACK_ID].to_numpy(np.int64)
     score = things[UP.COL_SCORE].to_numpy(np.float32)
-    k = int(p.top_k)
+    k = int(top_k)
     slots = select_top_k(frame, tid, score, n, k)  # (F, K)
     filled = slots >= 0
     rows = np.where(filled, slots, 0)
@@ -184,7 +185,7 @@ def run(ctx: StageContext) -> dict:
     node_valid[:, 0] = True
     node_score[:, 0] = 1.0
     node_box[:, 0] = [0.0, 0.0, model_size[0], model_size[1]]
-    node_pos[:, 0] = np.asarray(un.array(UP.EGO_POS)[:], dtype=np.float32)
+    node_pos[:, 0] = np.asarray(ego_pos, dtype=np.float32)
     box = np.zeros((0, 4))
     if len(things):
         box = things[list(TK.BOX_COLUMNS)].to_numpy(np.float64) * np.array([sx, sy, sx, sy])
@@ -199,41 +200,80 @@ def run(ctx: StageContext) -> dict:
         node_score[:, 1:] = np.where(filled, score[rows], 0.0)
         node_box[:, 1:] = np.where(filled[..., None], box[rows], 0.0)
         node_pos[:, 1:] = np.where(filled[..., None], pos[rows], 0.0)  # NaN: detected, depth invalid
-    thing_adj = adjacency(node_pos, node_valid, mu_t)  # (F, N, N)
     object_tid, object_box = object_slots(frame, tid, score, box, n)
-    object_id = _objects_of(object_tid, object_of_track)
     node_object_id = node_tid.copy()
     node_object_id[:, 1:] = _objects_of(node_tid[:, 1:], object_of_track)
+    stuff_present = np.asarray(stuff_present, dtype=np.uint8)
+    stuff_dist = np.asarray(stuff_dist, dtype=np.float32)
+    return ClipGraphs(arrays={
+        GR.NODE_TRACK_ID: node_tid, GR.NODE_VALID: node_valid.astype(np.uint8), GR.NODE_CLASS: node_class,
+        GR.NODE_SCORE: node_score, GR.NODE_BOX: node_box, GR.NODE_POS: node_pos,
+        GR.THING_ADJ: adjacency(node_pos, node_valid, mu_t),  # (F, N, N)
+        GR.NODE_OBJECT_ID: node_object_id, GR.OBJECT_ID: _objects_of(object_tid, object_of_track),
+        GR.OBJECT_TRACK_ID: object_tid, GR.OBJECT_BOX: object_box,
+        GR.STUFF_PRESENT: stuff_present, GR.STUFF_DIST: stuff_dist,
+        GR.STUFF_ADJ: ((stuff_dist <= mu_s) & stuff_present.astype(bool)).astype(np.uint8),
+    }, thing_frames=frame)
 
-    stuff_present = np.asarray(un.array(UP.STUFF_PRESENT)[:], dtype=np.uint8)
-    stuff_dist = np.asarray(un.array(UP.STUFF_DIST)[:], dtype=np.float32)
-    stuff_adj = ((stuff_dist <= mu_s) & stuff_present.astype(bool)).astype(np.uint8)
 
+def graphs_summary(graphs: ClipGraphs, n: int, top_k: int) -> dict:
+    """What a threshold does: connected node pairs, Ego-Thing and Ego-Stuff connections, nodes per frame."""
+    a = graphs.arrays
+    thing_adj, node_valid = a[GR.THING_ADJ], a[GR.NODE_VALID].astype(bool)
+    frac, pairs = connected_pair_fraction(thing_adj, node_valid)
+    n_things = node_valid[:, 1:].sum()
+    frame = graphs.thing_frames
+    per_frame = np.bincount(frame, minlength=n) if len(frame) else np.zeros(n, dtype=np.int64)
+    present = a[GR.STUFF_PRESENT].astype(bool)
+    return {
+        "connected_pair_fraction": round(frac, 4),
+        "node_pairs": pairs,
+        "ego_thing_connected_fraction": round(float(thing_adj[:, 0, 1:].sum() / n_things), 4) if n_things else 0.0,
+        "stuff_connected_fraction": round(float(a[GR.STUFF_ADJ][present].mean()), 4) if present.any() else 0.0,
+        "mean_thing_nodes": round(float(n_things / n), 3) if n else 0.0,
+        "frames_over_top_k": int((per_frame > top_k).sum()),
+    }
+
+
+def write_graphs(out, graphs: ClipGraphs, stuff_mask, n: int, attrs: dict) -> None:
+    """Write the arrays chunked by window, copy unproject's Stuff masks chunk by chunk, set the attrs."""
     chunk = max(1, min(n, FR.WINDOW_CHUNK))
-    out = ctx.out
-    out.write_array(GR.NODE_TRACK_ID, node_tid, chunks=(chunk, nn))
-    out.write_array(GR.NODE_VALID, node_valid.astype(np.uint8), chunks=(chunk, nn))
-    out.write_array(GR.NODE_CLASS, node_class, chunks=(chunk, nn))
-    out.write_array(GR.NODE_SCORE, node_score, chunks=(chunk, nn))
-    out.write_array(GR.NODE_BOX, node_box, chunks=(chunk, nn, 4))
-    out.write_array(GR.NODE_POS, node_pos, chunks=(chunk, nn, 3))
-    out.write_array(GR.THING_ADJ, thing_adj, chunks=(chunk, nn, nn))
-    m = object_tid.shape[1]
-    out.write_array(GR.NODE_OBJECT_ID, node_object_id, chunks=(chunk, nn))
-    out.write_array(GR.OBJECT_ID, object_id, chunks=(chunk, m))
-    out.write_array(GR.OBJECT_TRACK_ID, object_tid, chunks=(chunk, m))
-    out.write_array(GR.OBJECT_BOX, object_box, chunks=(chunk, m, 4))
+    for name, array in graphs.arrays.items():
+        out.write_array(name, array, chunks=(chunk, *array.shape[1:]))
     s = len(STUFF_CLASSES)
     masks = out.create_array(GR.STUFF_MASK, shape=(n, s, GR.MASK_SIZE, GR.MASK_SIZE), dtype="uint8",
                              chunks=(chunk, s, GR.MASK_SIZE, GR.MASK_SIZE))
-    src = un.array(UP.STUFF_MASK)
     for start in range(0, n, FR.WINDOW_CHUNK):
-        masks[start:start + FR.WINDOW_CHUNK] = np.asarray(src[start:start + FR.WINDOW_CHUNK])
-    out.write_array(GR.STUFF_PRESENT, stuff_present, chunks=(chunk, s))
-    out.write_array(GR.STUFF_DIST, stuff_dist, chunks=(chunk, s))
-    out.write_array(GR.STUFF_ADJ, stuff_adj, chunks=(chunk, s))
-    out.set_attrs(**{
-        GR.ATTR_TOP_K: k,
+        masks[start:start + FR.WINDOW_CHUNK] = np.asarray(stuff_mask[start:start + FR.WINDOW_CHUNK])
+    out.set_attrs(**attrs)
+
+
+def run(ctx: StageContext) -> dict:
+    p: GraphsParams = ctx.params
+    if p.top_k < 0:
+        raise ValueError(f"graphs: top_k must be >= 0, got {p.top_k}")
+    clip_id = ctx.clip.clip_id if ctx.clip else "?"
+    un, frames = ctx.inputs["unproject"], ctx.inputs["frames"]
+    uattrs, fattrs = un.attrs(), frames.attrs()
+    kind = uattrs[UP.ATTR_DEPTH_KIND]
+    mu_t, mu_s = thresholds(p, kind)
+    n = frames.table(FR.INDEX_TABLE).num_rows
+    perception = [int(x) for x in fattrs[FR.ATTR_PERCEPTION_SIZE]]
+    model_size = [int(x) for x in fattrs.get(FR.ATTR_MODEL_SIZE, (224, 224))]
+
+    # Thing rows come from unproject (one per tracks row, with 3D position); the
+    # tracks table is an input so that node boxes are the tracker's own boxes.
+    tracks = ctx.inputs["tracks"].table(TK.TRACKS_TABLE, columns=[TK.COL_FRAME, TK.COL_TRACK_ID, TK.COL_OBJECT_ID,
+                                                                 *TK.BOX_COLUMNS])
+    tracks = tracks.to_pandas().rename(columns={TK.COL_FRAME: UP.COL_FRAME, TK.COL_TRACK_ID: UP.COL_TRACK_ID})
+    # the object (stitched tracklets) of each track: the unit an intervention removes
+    object_of_track = dict(zip(tracks[UP.COL_TRACK_ID].to_numpy(np.int64), tracks[TK.COL_OBJECT_ID].to_numpy(np.int64)))
+    things = merge_things(un.table(UP.THINGS_TABLE).to_pandas(), tracks, n, clip_id)
+
+    graphs = build_graphs(things, object_of_track, un.array(UP.EGO_POS)[:], un.array(UP.STUFF_PRESENT)[:],
+                          un.array(UP.STUFF_DIST)[:], n, model_size, perception, p.top_k, mu_t, mu_s)
+    write_graphs(ctx.out, graphs, un.array(UP.STUFF_MASK), n, {
+        GR.ATTR_TOP_K: int(p.top_k),
         GR.ATTR_MU_THING: mu_t,
         GR.ATTR_MU_STUFF: mu_s,
         GR.ATTR_DEPTH_KIND: kind,
@@ -241,23 +281,8 @@ def run(ctx: StageContext) -> dict:
         GR.ATTR_PERCEPTION_SIZE: perception,
         GR.ATTR_STUFF_CLASSES: list(STUFF_CLASSES),
     })
-
-    frac, pairs = connected_pair_fraction(thing_adj, node_valid)
-    n_things = node_valid[:, 1:].sum()
-    per_frame = np.bincount(frame, minlength=n) if len(frame) else np.zeros(n, dtype=np.int64)
-    present = stuff_present.astype(bool)
-    return {
-        "frames": n,
-        "depth_kind": kind,
-        "mu_thing": mu_t,
-        "mu_stuff": mu_s,
-        "connected_pair_fraction": round(frac, 4),
-        "node_pairs": pairs,
-        "ego_thing_connected_fraction": round(float(thing_adj[:, 0, 1:].sum() / n_things), 4) if n_things else 0.0,
-        "stuff_connected_fraction": round(float(stuff_adj[present].mean()), 4) if present.any() else 0.0,
-        "mean_thing_nodes": round(float(n_things / n), 3) if n else 0.0,
-        "frames_over_top_k": int((per_frame > k).sum()),
-    }
+    return {"frames": n, "depth_kind": kind, "mu_thing": mu_t, "mu_stuff": mu_s,
+            **graphs_summary(graphs, n, int(p.top_k))}
 
 
 STAGE = Stage(

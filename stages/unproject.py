@@ -198,8 +198,77 @@ def _tracks_frame(tracks) -> dict:
     return cols
 
 
-def run(ctx: StageContext) -> dict:
+@dataclass(frozen=True)
+class FrameUnprojection:
+    """One frame in 3D: the ego, the Stuff masks and distances, and each given box's position."""
+
+    ego: np.ndarray            # (3,)
+    stuff_mask: np.ndarray     # (S, 28, 28) uint8
+    stuff_present: np.ndarray  # (S,) uint8
+    stuff_dist: np.ndarray     # (S,) float32, inf where absent
+    u: np.ndarray              # (r,) the unprojected pixel of each box (depth-map px)
+    v: np.ndarray
+    z: np.ndarray              # (r,) its depth (NaN / <= 0: invalid)
+    xyz: np.ndarray            # (r, 3), NaN where the depth is invalid
+
+
+def unproject_frame(dmap: np.ndarray, labels: np.ndarray, boxes: np.ndarray, class_names: np.ndarray,
+                    camera: Camera, grid: StuffGrid, quantity: str, position: str,
+                    p: UnprojectParams) -> FrameUnprojection:
+    """Unproject one frame: ``dmap`` (H, W) as the depth artifact stores it, ``labels`` the
+    segmentation (resized to (H, W) here), ``boxes`` (r, 4) at depth-map px with their classes."""
     import cv2  # only where the task runs: declaring the stage stays light
+
+    h, w = dmap.shape
+    if quantity == DP.QUANTITY_INVERSE_DEPTH:
+        dmap = relative_depth(dmap, p.relative_patch)
+    if labels.shape != (h, w):
+        labels = cv2.resize(labels, (w, h), interpolation=cv2.INTER_NEAREST)
+    ego_u, ego_v = ego_pixel((w, h))
+    ego = camera.unproject(ego_u, ego_v, dmap[int(ego_v), int(ego_u)])  # (3,)
+    masks, present, dist = grid.stuff(labels, dmap, camera, ego, p.mask_threshold)
+    if not len(boxes):
+        empty = np.zeros(0, np.float32)
+        return FrameUnprojection(ego, masks, present, dist, empty, empty, empty, np.zeros((0, 3), np.float32))
+    u, v, z = thing_depths(dmap, labels, boxes, class_names, position, p.median_min_pixels)
+    ok = np.isfinite(z) & (z > 0)
+    return FrameUnprojection(ego, masks, present, dist, u, v, z, camera.unproject(u, v, np.where(ok, z, np.nan)))
+
+
+def _read_camera(depth_attrs: dict, seg_attrs: dict, map_size: tuple[int, int],
+                 clip_id: str) -> tuple[Camera, tuple[int, int]]:
+    """The depth stage's camera at the depth map's size and the perception size the boxes are in."""
+    if not depth_attrs.get(DP.ATTR_CAMERA):
+        raise ValueError(f"clip {clip_id}: depth artifact has no '{DP.ATTR_CAMERA}' attr; rebuild it")
+    camera = camera_from_dict(depth_attrs[DP.ATTR_CAMERA], where=f"depth artifact of clip {clip_id}")
+    if tuple(camera.size) != tuple(map_size):
+        camera = camera.scaled(map_size)
+    perception = depth_attrs.get(DP.ATTR_PERCEPTION_SIZE, seg_attrs.get(SG.ATTR_PERCEPTION_SIZE))
+    return camera, tuple(int(x) for x in perception)
+
+
+def _things_table(cols: dict, order: np.ndarray, u: np.ndarray, v: np.ndarray, z: np.ndarray,
+                  xyz: np.ndarray) -> pa.Table:
+    """THINGS_TABLE: the tracks rows in frame order with their unprojection."""
+    return pa.table(
+        {
+            UP.COL_FRAME: pa.array(cols[TK.COL_FRAME][order].astype(np.int32)),
+            UP.COL_TRACK_ID: pa.array(cols[TK.COL_TRACK_ID][order]),
+            UP.COL_CLASS_ID: pa.array(cols[TK.COL_CLASS_ID][order].astype(np.int8)),
+            UP.COL_SCORE: pa.array(cols[TK.COL_SCORE][order]),
+            UP.COL_U: pa.array(u),
+            UP.COL_V: pa.array(v),
+            UP.COL_DEPTH: pa.array(z.astype(np.float32)),
+            UP.COL_X: pa.array(xyz[:, 0]),
+            UP.COL_Y: pa.array(xyz[:, 1]),
+            UP.COL_Z: pa.array(xyz[:, 2]),
+            UP.COL_VALID: pa.array(np.isfinite(xyz).all(axis=1)),
+        },
+        schema=UP.THINGS_SCHEMA,
+    )
+
+
+def run(ctx: StageContext) -> dict:
     p: UnprojectParams = ctx.params
     clip_id = ctx.clip.clip_id if ctx.clip else "?"
     depth_r, seg_r, tracks_r = ctx.inputs["depth"], ctx.inputs["segmentation"], ctx.inputs["tracks"]
@@ -207,16 +276,11 @@ def run(ctx: StageContext) -> dict:
     kind = dattrs[DP.ATTR_KIND]
     quantity = dattrs.get(DP.ATTR_QUANTITY, DP.QUANTITY_DEPTH if kind == DP.KIND_METRIC else DP.QUANTITY_INVERSE_DEPTH)
     position = _resolve_position(p.position, dattrs.get(DP.ATTR_BACKEND, ""))
-    if not dattrs.get(DP.ATTR_CAMERA):
-        raise ValueError(f"clip {clip_id}: depth artifact has no '{DP.ATTR_CAMERA}' attr; rebuild it")
-    camera = camera_from_dict(dattrs[DP.ATTR_CAMERA], where=f"depth artifact of clip {clip_id}")
     depth_arr, label_arr = depth_r.array(DP.DEPTH), seg_r.array(SG.LABEL_MAP)
     n, h, w = depth_arr.shape
     if label_arr.shape[0] != n:
         raise ValueError(f"clip {clip_id}: depth has {n} frames but segmentation has {label_arr.shape[0]}")
-    if tuple(camera.size) != (w, h):
-        camera = camera.scaled((w, h))
-    perception = tuple(int(x) for x in dattrs.get(DP.ATTR_PERCEPTION_SIZE, sattrs.get(SG.ATTR_PERCEPTION_SIZE)))
+    camera, perception = _read_camera(dattrs, sattrs, (w, h), clip_id)
     sx, sy = w / perception[0], h / perception[1]
 
     cols = _tracks_frame(tracks_r.table(TK.TRACKS_TABLE))
@@ -225,70 +289,39 @@ def run(ctx: StageContext) -> dict:
         raise ValueError(f"clip {clip_id}: tracks reference frames {track_frames.min()}..{track_frames.max()} "
                          f"outside the clip's {n} sampled frames")
     order = np.argsort(track_frames, kind="stable")
-    frame_sorted = track_frames[order]
-    bounds = np.searchsorted(frame_sorted, np.arange(n + 1))
+    bounds = np.searchsorted(track_frames[order], np.arange(n + 1))
+    class_names = np.asarray([THING_CLASSES[c] if 0 <= c < len(THING_CLASSES) else "" for c in cols[TK.COL_CLASS_ID]])
 
     grid = StuffGrid((w, h))
-    n_stuff = len(STUFF_CLASSES)
+    n_stuff, chunk = len(STUFF_CLASSES), max(1, min(n, FR.WINDOW_CHUNK))
     ego_pos = np.zeros((n, 3), dtype=np.float32)
     stuff_mask = ctx.out.create_array(UP.STUFF_MASK, shape=(n, n_stuff, UP.MASK_SIZE, UP.MASK_SIZE), dtype="uint8",
-                                      chunks=(max(1, min(n, FR.WINDOW_CHUNK)), n_stuff, UP.MASK_SIZE, UP.MASK_SIZE))
+                                      chunks=(chunk, n_stuff, UP.MASK_SIZE, UP.MASK_SIZE))
     stuff_present = np.zeros((n, n_stuff), dtype=np.uint8)
     stuff_dist = np.full((n, n_stuff), np.inf, dtype=np.float32)
     m = len(order)
     out_u, out_v, out_z = np.zeros(m, np.float32), np.zeros(m, np.float32), np.zeros(m, np.float32)
     out_xyz = np.full((m, 3), np.nan, dtype=np.float32)
-    ego_u, ego_v = ego_pixel((w, h))
-    eu, ev = int(ego_u), int(ego_v)
-    class_names = np.asarray([THING_CLASSES[c] if 0 <= c < len(THING_CLASSES) else "" for c in cols[TK.COL_CLASS_ID]])
-
-    for start in range(0, n, FR.WINDOW_CHUNK):
+    for start in range(0, n, FR.WINDOW_CHUNK):  # a window-sized block of maps in memory at a time
         stop = min(n, start + FR.WINDOW_CHUNK)
         dblock = np.asarray(depth_arr[start:stop], dtype=np.float32)  # (b, H, W)
         lblock = np.asarray(label_arr[start:stop])  # (b, Hs, Ws) uint8
         masks = np.zeros((stop - start, n_stuff, UP.MASK_SIZE, UP.MASK_SIZE), dtype=np.uint8)
         for j, f in enumerate(range(start, stop)):
-            dmap = dblock[j]
-            if quantity == DP.QUANTITY_INVERSE_DEPTH:
-                dmap = relative_depth(dmap, p.relative_patch)
-            labels = lblock[j]
-            if labels.shape != (h, w):
-                labels = cv2.resize(labels, (w, h), interpolation=cv2.INTER_NEAREST)
-            ego = camera.unproject(ego_u, ego_v, dmap[ev, eu])  # (3,)
-            ego_pos[f] = ego
-            masks[j], stuff_present[f], stuff_dist[f] = grid.stuff(labels, dmap, camera, ego, p.mask_threshold)
             rows = order[bounds[f]:bounds[f + 1]]
-            if rows.size:
-                boxes = cols["box"][rows] * np.array([sx, sy, sx, sy])
-                u, v, z = thing_depths(dmap, labels, boxes, class_names[rows], position, p.median_min_pixels)
-                sel = slice(bounds[f], bounds[f + 1])
-                out_u[sel], out_v[sel], out_z[sel] = u / sx, v / sy, z
-                ok = np.isfinite(z) & (z > 0)
-                xyz = camera.unproject(u, v, np.where(ok, z, np.nan))
-                out_xyz[sel] = xyz
+            one = unproject_frame(dblock[j], lblock[j], cols["box"][rows] * np.array([sx, sy, sx, sy]),
+                                  class_names[rows], camera, grid, quantity, position, p)
+            ego_pos[f], masks[j], stuff_present[f], stuff_dist[f] = one.ego, one.stuff_mask, one.stuff_present, \
+                one.stuff_dist
+            sel = slice(bounds[f], bounds[f + 1])
+            out_u[sel], out_v[sel], out_z[sel], out_xyz[sel] = one.u / sx, one.v / sy, one.z, one.xyz
         stuff_mask[start:stop] = masks
 
-    valid = np.isfinite(out_xyz).all(axis=1)
-    table = pa.table(
-        {
-            UP.COL_FRAME: pa.array(frame_sorted.astype(np.int32)),
-            UP.COL_TRACK_ID: pa.array(cols[TK.COL_TRACK_ID][order]),
-            UP.COL_CLASS_ID: pa.array(cols[TK.COL_CLASS_ID][order].astype(np.int8)),
-            UP.COL_SCORE: pa.array(cols[TK.COL_SCORE][order]),
-            UP.COL_U: pa.array(out_u),
-            UP.COL_V: pa.array(out_v),
-            UP.COL_DEPTH: pa.array(out_z.astype(np.float32)),
-            UP.COL_X: pa.array(out_xyz[:, 0]),
-            UP.COL_Y: pa.array(out_xyz[:, 1]),
-            UP.COL_Z: pa.array(out_xyz[:, 2]),
-            UP.COL_VALID: pa.array(valid),
-        },
-        schema=UP.THINGS_SCHEMA,
-    )
+    table = _things_table(cols, order, out_u, out_v, out_z, out_xyz)
     ctx.out.write_table(UP.THINGS_TABLE, table, schema=UP.THINGS_SCHEMA)
-    ctx.out.write_array(UP.EGO_POS, ego_pos, chunks=(max(1, min(n, FR.WINDOW_CHUNK)), 3))
-    ctx.out.write_array(UP.STUFF_PRESENT, stuff_present, chunks=(max(1, min(n, FR.WINDOW_CHUNK)), n_stuff))
-    ctx.out.write_array(UP.STUFF_DIST, stuff_dist, chunks=(max(1, min(n, FR.WINDOW_CHUNK)), n_stuff))
+    ctx.out.write_array(UP.EGO_POS, ego_pos, chunks=(chunk, 3))
+    ctx.out.write_array(UP.STUFF_PRESENT, stuff_present, chunks=(chunk, n_stuff))
+    ctx.out.write_array(UP.STUFF_DIST, stuff_dist, chunks=(chunk, n_stuff))
     unit = ("metres" if kind == DP.KIND_METRIC else
             "relative: inverse depth normalised so the ego patch (middle-bottom) has depth 1")
     ctx.out.set_attrs(**{
@@ -303,7 +336,7 @@ def run(ctx: StageContext) -> dict:
     return {
         "frames": n,
         "things": int(m),
-        "valid_things": int(valid.sum()),
+        "valid_things": int(table[UP.COL_VALID].to_numpy().sum()),
         "depth_kind": kind,
         "position": position,
         "stuff_present_fraction": {c: round(float(stuff_present[:, i].mean()), 4) if n else 0.0

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pyarrow as pa
 import pytest
 
@@ -459,3 +460,35 @@ def test_object_ids_come_from_the_stitched_tracks(tmp_path):
     node_oid = np.asarray(g.array(GR.NODE_OBJECT_ID)[:])
     np.testing.assert_array_equal(node_oid, np.where(np.isin(node_tid, [30, 7]), 100, node_tid))
     assert node_oid[0, 0] == GR.EGO_TRACK_ID and (oid[1] == GR.EMPTY_TRACK_ID).all()
+
+
+def test_the_in_memory_core_builds_graphs_from_arrays():
+    """build_graphs without a store: two frames, three tracks (two fragments of one object)."""
+    things = pd.DataFrame({
+        UP.COL_FRAME: [0, 0, 0, 1], UP.COL_TRACK_ID: [5, 7, 9, 7], UP.COL_CLASS_ID: [0, 1, 0, 1],
+        UP.COL_SCORE: np.array([0.6, 0.9, 0.3, 0.8], np.float32),
+        UP.COL_X: [0.0, 4.0, 0.0, 4.0], UP.COL_Y: [0.0, 0.0, 0.0, 0.0], UP.COL_Z: [5.0, 5.0, 30.0, 5.0],
+        UP.COL_VALID: [True, True, True, True],
+        # perception px (320 x 180) -> model px (160 x 90): halved
+        TK.COL_X1: [0.0, 100.0, 300.0, 100.0], TK.COL_Y1: [0.0, 20.0, 0.0, 20.0],
+        TK.COL_X2: [40.0, 140.0, 400.0, 140.0], TK.COL_Y2: [60.0, 80.0, 30.0, 80.0],
+    })
+    ego = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]], np.float32)
+    present = np.array([[1] + [0] * (S - 1), [0] * S], np.uint8)
+    dist = np.full((2, S), 1.5, np.float32)
+    g = graphs_stage.build_graphs(things, {5: 0, 7: 1, 9: 0}, ego, present, dist, n=2, model_size=[160, 90],
+                                  perception=[320, 180], top_k=2, mu_t=6.0, mu_s=2.0)
+    a = g.arrays
+    # slot 0 the ego, then by descending score; track 9 (lowest score) is beyond top_k = 2
+    assert a[GR.NODE_TRACK_ID].tolist() == [[GR.EGO_TRACK_ID, 7, 5], [GR.EGO_TRACK_ID, 7, GR.EMPTY_TRACK_ID]]
+    assert a[GR.NODE_VALID].tolist() == [[1, 1, 1], [1, 1, 0]]
+    assert a[GR.NODE_OBJECT_ID].tolist() == [[GR.EGO_TRACK_ID, 1, 0], [GR.EGO_TRACK_ID, 1, GR.EMPTY_TRACK_ID]]
+    assert a[GR.NODE_BOX][0].tolist() == [[0, 0, 160, 90], [50, 10, 70, 40], [0, 0, 20, 30]]
+    # the object arrays keep every box, also beyond top_k; track 9's box is clipped to the model frame
+    assert a[GR.OBJECT_TRACK_ID][0].tolist() == [7, 5, 9] and a[GR.OBJECT_ID][0].tolist() == [1, 0, 0]
+    assert a[GR.OBJECT_BOX][0, 2].tolist() == [150, 0, 160, 15]
+    # ego at the origin: track 5 is 5 m away (connected at 6 m), track 7 sqrt(41) = 6.4 m (not); 5-7 4 m apart
+    assert a[GR.THING_ADJ][0].tolist() == [[1, 0, 1], [0, 1, 1], [1, 1, 1]]
+    assert a[GR.STUFF_ADJ].tolist() == [[1] + [0] * (S - 1), [0] * S]
+    summary = graphs_stage.graphs_summary(g, n=2, top_k=2)
+    assert summary["frames_over_top_k"] == 1 and summary["mean_thing_nodes"] == 1.5

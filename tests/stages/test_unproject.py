@@ -235,3 +235,28 @@ def test_bad_params_and_inconsistent_tracks_are_clear_errors(artifacts):
     inputs = {"tracks": bad, "depth": artifacts["metric"], "segmentation": artifacts["segmentation"]}
     with pytest.raises(ValueError, match="clip_bad.*frames 5"):
         run_stage(store, unproject_stage, inputs, unproject_stage.UnprojectParams(), clip_id="clip_bad")
+
+
+def test_the_in_memory_core_unprojects_one_frame_from_arrays():
+    """unproject_frame without a store: a wall at 10 m with a road strip, one box, labels at half size."""
+    camera = default_camera((W, H))
+    dmap = np.full((H, W), 10.0, np.float32)
+    dmap[70:75, 100:110] = 4.0  # the box's centre pixel (105, 72) sees 4 m
+    labels = np.zeros((H // 2, W // 2), np.uint8)
+    labels[40:, :] = LABEL_INDEX["road"]  # rows 80.. at map size: the ego pixel's row is on the road
+    grid = unproject_stage.StuffGrid((W, H))
+    one = unproject_stage.unproject_frame(dmap, labels, np.array([[100.0, 60.0, 110.0, 84.0]]), np.array(["car"]),
+                                          camera, grid, DP.QUANTITY_DEPTH, "center",
+                                          unproject_stage.UnprojectParams())
+    f, cx, cy = W / 2 / np.tan(np.radians(40)), W / 2, H / 2  # 80 deg HFOV, principal point at the centre
+    assert one.u.tolist() == [105.0] and one.v.tolist() == [72.0] and one.z.tolist() == [4.0]
+    np.testing.assert_allclose(one.xyz[0], [4.0 * (105 - cx) / f, 4.0 * (72 - cy) / f, 4.0], rtol=1e-6)
+    # the ego is the middle-bottom pixel at 10 m
+    np.testing.assert_allclose(one.ego, [10.0 * (W // 2 - cx) / f, 10.0 * (H - 1 - cy) / f, 10.0], rtol=1e-6)
+    road = STUFF_CLASSES.index("road")
+    assert one.stuff_present.tolist() == [int(i == road) for i in range(len(STUFF_CLASSES))]
+    assert one.stuff_mask[road].sum() > 0 and np.isfinite(one.stuff_dist[road])
+    assert np.isinf(np.delete(one.stuff_dist, road)).all()
+    empty = unproject_stage.unproject_frame(dmap, labels, np.zeros((0, 4)), np.array([], str), camera, grid,
+                                            DP.QUANTITY_DEPTH, "center", unproject_stage.UnprojectParams())
+    assert empty.xyz.shape == (0, 3) and np.array_equal(empty.ego, one.ego)
