@@ -27,16 +27,10 @@ def regenerate_report(project, out_dir: str, samples: int = 6) -> str:
     report = render(project.reader("evaluate"), project.readers("score"), project.readers("labels"),
                     project.readers("frames"), samples)
     os.makedirs(out_dir, exist_ok=True)
-    path = os.path.join(out_dir, RP.REPORT_FILE)
-    with open(path, "w", encoding="utf-8") as f:
-        f.write(report.html)
-    for name, png in report.figures.items():
-        with open(os.path.join(out_dir, f"{RP.FIGURE_PREFIX}{name}.png"), "wb") as f:
-            f.write(png)
-    for name, page in report.pages.items():
-        with open(os.path.join(out_dir, name), "w", encoding="utf-8") as f:
-            f.write(page)
-    return path
+    for name, data in report.files().items():
+        with open(os.path.join(out_dir, name), "wb") as f:
+            f.write(data)
+    return os.path.join(out_dir, RP.REPORT_FILE)
 
 
 CATALOG = click.option("--catalog", "catalog_path", default="data_catalog.yaml", show_default=True,

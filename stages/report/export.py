@@ -9,11 +9,13 @@ read such an export.
 
 An export never writes over data it did not write: a destination that is not
 empty must hold an earlier export (the first line of its _README.md) and ``overwrite``
-must be given; the earlier export is then removed first.
+must be given.  The new export is then written beside it first and replaces it only once
+complete, so a failed export leaves the earlier one as it was.
 """
 from __future__ import annotations
 
 import json
+import uuid
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -55,10 +57,9 @@ def described_schema(schema: pa.Schema) -> pa.Schema:
     return pa.schema(fields, metadata=schema.metadata)
 
 
-def collect_risk_scores(project: Project) -> tuple[pa.Table, dict[str, str]]:
-    """Every current score artifact's risk_scores, concatenated in clip order, and clip -> score
-    fingerprint.  An artifact written under another schema version is an error naming the clip."""
-    readers = project.readers("score")
+def collect_risk_scores(readers: Mapping[str, Any]) -> tuple[pa.Table, dict[str, str]]:
+    """The risk_scores of score artifacts (clip -> reader), concatenated in clip order, and clip ->
+    score fingerprint.  An artifact written under another schema version is an error naming the clip."""
     if not readers:
         raise PipelineError("no current `score` artifacts to export: run `pipeline run --until score` first")
     tables, fingerprints = [], {}
@@ -79,14 +80,15 @@ def _destination(dest: str, storage_options: Mapping[str, Any] | None) -> tuple[
     return fs, path.rstrip("/")
 
 
-def _prepare(fs: fsspec.AbstractFileSystem, path: str, dest: str, overwrite: bool) -> None:
+def _prepare(fs: fsspec.AbstractFileSystem, path: str, dest: str, overwrite: bool) -> bool:
+    """Check the destination; True when it holds an earlier export that the new one will replace."""
     if not fs.exists(path):
         fs.makedirs(path, exist_ok=True)
-        return
+        return False
     if not fs.isdir(path):
         raise PipelineError(f"{dest}: exists and is not a directory")
     if not fs.ls(path):
-        return
+        return False
     readme = f"{path}/{README_NAME}"
     is_export = fs.exists(readme) and fs.cat_file(readme).decode(errors="replace").startswith(README_TITLE)
     if not is_export:
@@ -94,8 +96,7 @@ def _prepare(fs: fsspec.AbstractFileSystem, path: str, dest: str, overwrite: boo
                             "command); choose an empty or new destination")
     if not overwrite:
         raise PipelineError(f"{dest}: holds an earlier export; pass --overwrite to replace it")
-    fs.rm(path, recursive=True)
-    fs.makedirs(path, exist_ok=True)
+    return True
 
 
 def readme_text(schema: pa.Schema, summary: ExportSummary, store_url: str,
@@ -128,7 +129,7 @@ def readme_text(schema: pa.Schema, summary: ExportSummary, store_url: str,
 def export_risk_scores(project: Project, dest: str, *, storage_options: Mapping[str, Any] | None = None,
                        overwrite: bool = False) -> ExportSummary:
     """Write the project's current risk scores to `dest` (a path or an fsspec URL); see the module note."""
-    table, fingerprints = collect_risk_scores(project)
+    table, fingerprints = collect_risk_scores(project.readers("score"))
     return write_export(table, fingerprints, dest, store_url=project.store.url, storage_options=storage_options,
                         overwrite=overwrite)
 
@@ -146,8 +147,34 @@ def write_export(table: pa.Table, fingerprints: Mapping[str, str], dest: str, *,
     sessions = set(table.column(SC.COL_SESSION).to_pylist())
     summary = ExportSummary(destination=dest, rows=table.num_rows, clips=len(fingerprints),
                             sessions=len(sessions), methods=methods, model_fingerprints=models)
+    readme = readme_text(schema, summary, store_url, fingerprints)
     fs, path = _destination(dest, storage_options)
-    _prepare(fs, path, dest, overwrite)
+    if not _prepare(fs, path, dest, overwrite):
+        _write_dataset(fs, path, table, readme, store_url, fingerprints)
+        return summary
+    incoming = f"{path}.incoming-{uuid.uuid4().hex[:8]}"  # beside the earlier export, on the same filesystem
+    try:
+        _write_dataset(fs, incoming, table, readme, store_url, fingerprints)
+    except BaseException:
+        if fs.exists(incoming):
+            fs.rm(incoming, recursive=True)
+        raise
+    fs.rm(path, recursive=True)
+    # file by file (a recursive move on object stores trips over their pseudo-directories), the
+    # _README.md last so that an interrupted move is never taken for a complete export
+    files = sorted(fs.find(incoming), key=lambda f: f.endswith(f"/{README_NAME}"))
+    for file in files:
+        target = path + file[len(incoming):]
+        fs.makedirs(target.rsplit("/", 1)[0], exist_ok=True)
+        fs.mv(file, target)
+    if fs.exists(incoming):
+        fs.rm(incoming, recursive=True)
+    return summary
+
+
+def _write_dataset(fs: fsspec.AbstractFileSystem, path: str, table: pa.Table, readme: str, store_url: str,
+                   fingerprints: Mapping[str, str]) -> None:
+    """The partitioned dataset, then its _README.md."""
     export_meta = {"store": store_url, "schema_version": SC.SCHEMA_VERSION, "score": dict(fingerprints)}
     table = table.replace_schema_metadata({SCHEMA_META_EXPORT: json.dumps(export_meta, sort_keys=True).encode()})
     partitioning = ds.partitioning(pa.schema([table.schema.field(SC.COL_SESSION)]), flavor="hive")
@@ -156,8 +183,7 @@ def write_export(table: pa.Table, fingerprints: Mapping[str, str], dest: str, *,
                      existing_data_behavior="overwrite_or_ignore")
     # written last: a destination without it is an interrupted export, which the next one may not replace
     with fs.open(f"{path}/{README_NAME}", "w") as f:
-        f.write(readme_text(schema, summary, store_url, fingerprints))
-    return summary
+        f.write(readme)
 
 
 @click.group("export")

@@ -34,6 +34,7 @@ import pandas as pd
 
 from schemas import evaluation as EV
 from schemas import labels as LB
+from schemas import report as RP
 from schemas import scores as SC
 from schemas.hdd_layout import INTENTION_CLASSES, RESPONSE_CLASSES
 from stages.report import paper_tables as PT
@@ -57,6 +58,12 @@ class Report:
     html: str
     figures: dict[str, bytes] = field(default_factory=dict)  # name -> PNG
     pages: dict[str, str] = field(default_factory=dict)      # file name -> html: a page per session
+
+    def files(self) -> dict[str, bytes]:
+        """Every file of the report by its name in the report's folder: the page, figures, session pages."""
+        return {RP.REPORT_FILE: self.html.encode(),
+                **{f"{RP.FIGURE_PREFIX}{name}.png": png for name, png in self.figures.items()},
+                **{name: page.encode() for name, page in self.pages.items()}}
 
 
 def _fmt(value) -> str:

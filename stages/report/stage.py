@@ -47,11 +47,8 @@ def run(ctx: StageContext) -> dict:
         raise ValueError("report: no score artifact among the val/test clips (is any clip in those splits?)")
     report = render(ctx.inputs["evaluate"], scores, ctx.inputs.get("labels", {}), ctx.inputs.get("frames"),
                     ctx.params.samples)
-    ctx.out.write_bytes(RP.REPORT_FILE, report.html.encode())
-    for name, png in report.figures.items():
-        ctx.out.write_bytes(f"{RP.FIGURE_PREFIX}{name}.png", png)
-    for name, page in report.pages.items():
-        ctx.out.write_bytes(name, page.encode())
+    for name, data in report.files().items():
+        ctx.out.write_bytes(name, data)
     return {"figures": len(report.figures), "session_pages": len(report.pages), "html_bytes": len(report.html)}
 
 

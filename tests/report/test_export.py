@@ -8,9 +8,11 @@ import pyarrow.parquet as pq
 import pytest
 
 from pipeline.errors import PipelineError
+from pipeline.store import Store
 from schemas import scores as SC
 from schemas import scores_dictionary as SD
-from stages.report.export import README_NAME, README_TITLE, write_export
+from stages.report import export as export_module
+from stages.report.export import README_NAME, README_TITLE, collect_risk_scores, write_export
 
 
 def risk_table(rows_per_clip: dict[tuple[str, str], int]) -> pa.Table:
@@ -78,6 +80,50 @@ def test_an_earlier_export_is_replaced_only_with_overwrite(tmp_path):
     assert read_back(dest).num_rows == 2
 
 
+def test_a_failed_replacement_leaves_the_earlier_export_as_it_was(tmp_path, monkeypatch):
+    dest = tmp_path / "export"
+    write_export(risk_table({("s1", "s1_a"): 3}), {"s1_a": "f"}, str(dest), store_url="/store")
+    before = {p.relative_to(dest): p.read_bytes() for p in dest.rglob("*") if p.is_file()}
+    real_write = export_module.ds.write_dataset
+
+    def write_then_fail(*args, **kwargs):  # the disk fills up after the data files are written
+        real_write(*args, **kwargs)
+        raise OSError("No space left on device")
+
+    monkeypatch.setattr(export_module.ds, "write_dataset", write_then_fail)
+    with pytest.raises(OSError, match="No space left"):
+        write_export(risk_table({("s2", "s2_a"): 2}), {"s2_a": "g"}, str(dest), store_url="/store", overwrite=True)
+    assert {p.relative_to(dest): p.read_bytes() for p in dest.rglob("*") if p.is_file()} == before
+    assert [p.name for p in tmp_path.iterdir()] == ["export"]  # nothing half-written left beside it
+
+
+def score_readers(tmp_path, tables: dict[str, pa.Table], schema_version: str = SC.SCHEMA_VERSION) -> dict:
+    """Committed score artifacts in a real store: clip -> reader."""
+    store = Store(str(tmp_path / "store"))
+    readers = {}
+    for clip_id, table in tables.items():
+        writer = store.writer("score", clip_id, f"fp-{clip_id}", schema_version)
+        writer.write_table(SC.RISK_SCORES_TABLE, table)
+        files, arrays = writer.describe()
+        writer.commit({"files": files, "arrays": arrays, "attrs": True})
+        readers[clip_id] = store.reader("score", clip_id, f"fp-{clip_id}")
+    return readers
+
+
+def test_artifacts_are_collected_in_clip_order_and_an_old_schema_is_refused(tmp_path):
+    readers = score_readers(tmp_path, {"s2_a": risk_table({("s2", "s2_a"): 1}),
+                                       "s1_a": risk_table({("s1", "s1_a"): 2})})
+    table, fingerprints = collect_risk_scores(readers)
+    assert table.column(SC.COL_CLIP_ID).to_pylist() == ["s1_a", "s1_a", "s2_a"]
+    assert fingerprints == {"s1_a": "fp-s1_a", "s2_a": "fp-s2_a"}
+    readers = score_readers(tmp_path / "old", {"s3_a": risk_table({("s3", "s3_a"): 1})}, schema_version="2")
+    with pytest.raises(PipelineError, match=f"score/s3_a: risk_scores has schema version 2, this code exports "
+                                            f"version {SC.SCHEMA_VERSION}"):
+        collect_risk_scores(readers)
+    with pytest.raises(PipelineError, match="no current `score` artifacts to export"):
+        collect_risk_scores({})
+
+
 def test_a_directory_the_export_did_not_write_is_never_touched(tmp_path):
     dest = tmp_path / "analysis"
     dest.mkdir()
@@ -116,3 +162,12 @@ def test_export_to_s3(s3):
     assert back.schema.field(SC.COL_GO_REMOVED).metadata[SD.FIELD_DESCRIPTION].decode() == \
         SD.RISK_SCORES_DESCRIPTIONS[SC.COL_GO_REMOVED]
     assert fs.cat_file(f"droid/exports/run1/{README_NAME}").decode().startswith(README_TITLE)
+    # replaced with --overwrite: written beside it, then moved into place
+    write_export(risk_table({("s3", "s3_a"): 4}), {"s3_a": "h"}, "s3://droid/exports/run1", store_url="/store",
+                 storage_options=options, overwrite=True)
+    fs.invalidate_cache()
+    assert sorted(p.rsplit("/", 1)[-1] for p in fs.ls("droid/exports/run1")) == [README_NAME, "session=s3"]
+    assert [p.rsplit("/", 1)[-1] for p in fs.ls("droid/exports")] == ["run1"]
+    assert ds.dataset("droid/exports/run1", format="parquet", partitioning="hive",
+                      filesystem=pa.fs.PyFileSystem(pa.fs.FSSpecHandler(fs))).to_table().num_rows == 4
+    assert "- `s3_a`: `h`" in fs.cat_file(f"droid/exports/run1/{README_NAME}").decode()
