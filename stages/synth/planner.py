@@ -177,114 +177,158 @@ def _idm(v, gap, v_lead, v0):
     return A_MAX * (1 - (v / max(v0, 0.5)) ** 4 - (s_star / gap) ** 2)
 
 
-def simulate(route: Route, ag: AgentArrays, world, n: int, removed: frozenset = frozenset(),
-             k0: int = 0, s_init: float = 0.0, v_init: float = 8.0, k1: int | None = None,
-             sign_state: dict | None = None) -> EgoTrace:
-    """Simulate the ego from step k0 (state s_init, v_init) to k1 (exclusive)."""
-    k1 = n if k1 is None else k1
+@dataclass
+class _SimSetup:
+    """What stays fixed over a simulation: the path with its deviation offset (N,), allowed speeds (N,),
+    headings (N,), left normals (N, 2) and deviated points (N, 2); the corridor stride (path points per
+    ~1 m); and the AgentArrays fields (but parked) of the agents that are not removed."""
+
+    path: Path
+    offset: np.ndarray
+    v_allow: np.ndarray
+    yaw_path: np.ndarray
+    nrm: np.ndarray
+    pts: np.ndarray
+    stride: int
+    iid: np.ndarray
+    xy: np.ndarray
+    yaw: np.ndarray
+    speed: np.ndarray
+    present: np.ndarray
+    half: np.ndarray
+    is_person: np.ndarray
+
+
+def _sim_setup(route: Route, ag: AgentArrays, removed: frozenset) -> tuple[_SimSetup, dict]:
+    """The fixed state of a simulation without the removed agents, and its deviation causes."""
     path = route.path
     offset, deviations = deviation_offsets(path, ag, set(removed))
     v_allow = route.v_allow(offset)
     keep = np.array([int(i) not in removed for i in ag.iid], bool)
-    A = ag.iid[keep]
-    xy, yaw_a, spd, pres = ag.xy[keep], ag.yaw[keep], ag.speed[keep], ag.present[keep]
-    half, is_person = ag.half[keep], ag.is_person[keep]
     yaw_path = path.heading(path.s)
     nrm = np.stack([-np.sin(yaw_path), np.cos(yaw_path)], -1)  # left normals (N, 2)
     pts = path.pts + nrm * offset[:, None]                      # deviated path (N, 2)
     step = float(path.s[1] - path.s[0])
     stride = max(int(round(1.0 / step)), 1)                      # corridor sampled every ~1 m
-    ss, vs, acs = np.zeros(n), np.zeros(n), np.zeros(n)
-    kind = np.zeros(n, np.int8)
-    agent = np.full(n, -1, np.int64)
-    s, v = s_init, v_init
-    signs = dict(sign_state or {})  # s_line -> seconds stood at the line
-    yielding: set = set()           # agents the ego has decided to yield to (hysteresis)
+    return _SimSetup(path=path, offset=offset, v_allow=v_allow, yaw_path=yaw_path, nrm=nrm, pts=pts,
+                     stride=stride, iid=ag.iid[keep], xy=ag.xy[keep], yaw=ag.yaw[keep], speed=ag.speed[keep],
+                     present=ag.present[keep], half=ag.half[keep], is_person=ag.is_person[keep]), deviations
+
+
+def _control_constraints(route: Route, world, s: float, v: float, t: float, signs: dict) -> list:
+    """Constraints (gap, v_lead, kind code, -1) of the lights and stop signs ahead; counts stood time into signs."""
+    cons = []
+    for c in route.controls:
+        gap = c.s_line - (s + EGO_LENGTH / 2)
+        if gap < -0.5 or gap > LOOKAHEAD:
+            continue
+        if c.kind == "signal":
+            st = world.light_state(c.i, c.j, c.approach, t)
+            if st == "red" or (st == "yellow" and gap > v * v / (2 * 3.0) + 1.0):
+                cons.append((gap + S0 * 0.5, 0.0, 3, -1))
+        elif c.kind == "stop":
+            waited = signs.get(c.s_line, 0.0)
+            if waited < STOP_SIGN_WAIT:
+                cons.append((gap + S0 * 0.5, 0.0, 4, -1))
+                if v < 0.6 and gap < 4.0:
+                    signs[c.s_line] = waited + DT
+    return cons
+
+
+def _corridor(su: _SimSetup, front: float) -> np.ndarray:
+    """Indices of the path points sampled along the next LOOKAHEAD m from the ego front."""
+    j0 = min(int(np.searchsorted(su.path.s, front)), len(su.path.s) - 1)
+    j1 = min(int(np.searchsorted(su.path.s, front + LOOKAHEAD)), len(su.path.s))
+    return np.arange(j0, max(j1, j0 + 1), su.stride)
+
+
+def _predicted_overlaps(su: _SimSetup, ia: np.ndarray, k: int, cidx: np.ndarray) -> tuple:
+    """For agents ia at constant velocity over HORIZON: nearest corridor point jm, heading difference
+    dpsi, half extent along the path e_along, inside the corridor (all (a, T)), and speed (a,)."""
+    C = su.pts[cidx]                                     # (Nc, 2) corridor centre
+    Ch = su.yaw_path[cidx]
+    P = su.xy[ia, k]                                     # (a, 2)
+    yaw = su.yaw[ia, k]
+    sp = su.speed[ia, k]
+    V = np.stack([np.cos(yaw), np.sin(yaw)], -1) * sp[:, None]
+    Pt = P[:, None, :] + V[:, None, :] * HORIZON[None, :, None]   # (a, T, 2)
+    d = np.hypot(Pt[..., None, 0] - C[None, None, :, 0], Pt[..., None, 1] - C[None, None, :, 1])
+    jm = d.argmin(-1)                                  # (a, T)
+    dmin = np.take_along_axis(d, jm[..., None], -1)[..., 0]
+    dpsi = yaw[:, None] - Ch[jm]
+    hl, hwa = su.half[ia, 0][:, None], su.half[ia, 1][:, None]
+    e_perp = np.abs(hl * np.sin(dpsi)) + np.abs(hwa * np.cos(dpsi))
+    e_along = np.abs(hl * np.cos(dpsi)) + np.abs(hwa * np.sin(dpsi))
+    margin = np.where(su.is_person[ia], 0.9, 0.4)[:, None]
     hw = EGO_WIDTH / 2
-    for k in range(k0, k1):
-        t = k * DT
-        i_s = int(np.searchsorted(path.s, s))
-        v0 = float(np.interp(s, path.s, v_allow))
-        a_free = A_MAX * (1 - (v / max(v0, 0.5)) ** 4)
-        best_a, best_kind, best_agent = a_free, 0, -1
-        front = s + EGO_LENGTH / 2
-        cons = []  # (gap, v_lead, kind code, agent iid)
-        # --- controls
-        for c in route.controls:
-            gap = c.s_line - (s + EGO_LENGTH / 2)
-            if gap < -0.5 or gap > LOOKAHEAD:
-                continue
-            if c.kind == "signal":
-                st = world.light_state(c.i, c.j, c.approach, t)
-                if st == "red" or (st == "yellow" and gap > v * v / (2 * 3.0) + 1.0):
-                    cons.append((gap + S0 * 0.5, 0.0, 3, -1))
-            elif c.kind == "stop":
-                waited = signs.get(c.s_line, 0.0)
-                if waited < STOP_SIGN_WAIT:
-                    cons.append((gap + S0 * 0.5, 0.0, 4, -1))
-                    if v < 0.6 and gap < 4.0:
-                        signs[c.s_line] = waited + DT
-        # --- agents
-        if len(A):
-            j0 = min(int(np.searchsorted(path.s, front)), len(path.s) - 1)
-            j1 = min(int(np.searchsorted(path.s, front + LOOKAHEAD)), len(path.s))
-            cidx = np.arange(j0, max(j1, j0 + 1), stride)
-            C = pts[cidx]                                        # (Nc, 2) corridor centre
-            Cs, Ch = path.s[cidx], yaw_path[cidx]
-            act = pres[:, k]
-            if act.any():
-                ia = np.nonzero(act)[0]
-                P = xy[ia, k]                                    # (a, 2)
-                yaw = yaw_a[ia, k]
-                sp = spd[ia, k]
-                V = np.stack([np.cos(yaw), np.sin(yaw)], -1) * sp[:, None]
-                Pt = P[:, None, :] + V[:, None, :] * HORIZON[None, :, None]   # (a, T, 2)
-                d = np.hypot(Pt[..., None, 0] - C[None, None, :, 0], Pt[..., None, 1] - C[None, None, :, 1])
-                jm = d.argmin(-1)                                  # (a, T)
-                dmin = np.take_along_axis(d, jm[..., None], -1)[..., 0]
-                dpsi = yaw[:, None] - Ch[jm]
-                hl, hwa = half[ia, 0][:, None], half[ia, 1][:, None]
-                e_perp = np.abs(hl * np.sin(dpsi)) + np.abs(hwa * np.cos(dpsi))
-                e_along = np.abs(hl * np.cos(dpsi)) + np.abs(hwa * np.sin(dpsi))
-                margin = np.where(is_person[ia], 0.9, 0.4)[:, None]
-                inside = dmin < hw + e_perp + margin               # (a, T)
-                # the first corridor point is the ego front: things beside or behind the ego
-                # are not on its path ahead
-                inside &= ~((jm == 0) & (dmin > hw + e_perp))
-                now_yield = set()
-                for r in np.nonzero(inside.any(1))[0]:
-                    aid = int(A[ia[r]])
-                    tin = int(np.argmax(inside[r]))
-                    gap = Cs[jm[r, tin]] - front - e_along[r, tin]
-                    cosd = np.cos(dpsi[r, tin])
-                    if cosd > 0.7:   # same direction: a leader (or one cutting in)
-                        cons.append((gap, sp[r] * cosd, 1, aid))
-                        continue
-                    t_arrive = max(gap, 0.0) / max(v, 0.5)
-                    after = inside[r, tin:]
-                    t_out = HORIZON[tin + int(np.argmin(after))] if not after.all() else np.inf
-                    slack = 1.2 if is_person[ia[r]] else 0.6
-                    if t_out < t_arrive - slack and aid not in yielding:
-                        continue   # it will be gone before the ego gets there
-                    if tin > 0 and aid not in yielding:
-                        t_clear = (max(gap, 0.0) + 2 * e_along[r, tin] + EGO_LENGTH + 1.0) / max(v, 0.5)
-                        if t_clear < HORIZON[tin] - 0.5:
-                            continue   # the ego passes before it arrives
-                    now_yield.add(aid)
-                    cons.append((gap, 0.0, 2, aid))
-                yielding = now_yield
-        for gap, vl, kc, aid in cons:
-            acc = _idm(v, gap, vl, v0)
-            if acc < best_a:
-                best_a, best_kind, best_agent = acc, kc, aid
-        acc = float(np.clip(best_a, -7.0, A_MAX))
-        if best_a < a_free - BIND_MARGIN:
-            kind[k], agent[k] = best_kind, best_agent
-        ss[k], vs[k], acs[k] = s, v, acc
-        v_new = max(v + acc * DT, 0.0)
-        s = min(s + 0.5 * (v + v_new) * DT, path.length - 0.01)
-        v = v_new
-    sl = slice(k0, k1)
+    inside = dmin < hw + e_perp + margin               # (a, T)
+    # the first corridor point is the ego front: things beside or behind the ego
+    # are not on its path ahead
+    inside &= ~((jm == 0) & (dmin > hw + e_perp))
+    return jm, dpsi, e_along, inside, sp
+
+
+def _agent_constraints(su: _SimSetup, k: int, s: float, v: float, yielding: set) -> tuple[list, set]:
+    """Constraints (gap, v_lead, kind code, iid) of the agents on or entering the corridor at step k, and
+    the agents now yielded to."""
+    ia = np.nonzero(su.present[:, k])[0]
+    if not len(ia):
+        return [], yielding  # nobody around: the yield decisions carry over
+    front = s + EGO_LENGTH / 2
+    cidx = _corridor(su, front)
+    jm, dpsi, e_along, inside, sp = _predicted_overlaps(su, ia, k, cidx)
+    Cs = su.path.s[cidx]
+    cons, now_yield = [], set()
+    for r in np.nonzero(inside.any(1))[0]:
+        aid = int(su.iid[ia[r]])
+        tin = int(np.argmax(inside[r]))
+        gap = Cs[jm[r, tin]] - front - e_along[r, tin]
+        cosd = np.cos(dpsi[r, tin])
+        if cosd > 0.7:   # same direction: a leader (or one cutting in)
+            cons.append((gap, sp[r] * cosd, 1, aid))
+            continue
+        t_arrive = max(gap, 0.0) / max(v, 0.5)
+        after = inside[r, tin:]
+        t_out = HORIZON[tin + int(np.argmin(after))] if not after.all() else np.inf
+        slack = 1.2 if su.is_person[ia[r]] else 0.6
+        if t_out < t_arrive - slack and aid not in yielding:
+            continue   # it will be gone before the ego gets there
+        if tin > 0 and aid not in yielding:
+            t_clear = (max(gap, 0.0) + 2 * e_along[r, tin] + EGO_LENGTH + 1.0) / max(v, 0.5)
+            if t_clear < HORIZON[tin] - 0.5:
+                continue   # the ego passes before it arrives
+        now_yield.add(aid)
+        cons.append((gap, 0.0, 2, aid))
+    return cons, now_yield
+
+
+def _step_decision(route: Route, world, su: _SimSetup, k: int, s: float, v: float, signs: dict,
+                   yielding: set) -> tuple[float, int, int, set]:
+    """Step k's acceleration, binding kind code and agent (0, -1 if none binds), and the agents yielded to."""
+    v0 = float(np.interp(s, su.path.s, su.v_allow))
+    a_free = A_MAX * (1 - (v / max(v0, 0.5)) ** 4)
+    cons = _control_constraints(route, world, s, v, k * DT, signs)
+    agent_cons, yielding = _agent_constraints(su, k, s, v, yielding)
+    best_a, best_kind, best_agent = a_free, 0, -1
+    for gap, vl, kc, aid in cons + agent_cons:
+        acc = _idm(v, gap, vl, v0)
+        if acc < best_a:
+            best_a, best_kind, best_agent = acc, kc, aid
+    acc = float(np.clip(best_a, -7.0, A_MAX))
+    if best_a < a_free - BIND_MARGIN:
+        return acc, best_kind, best_agent, yielding
+    return acc, 0, -1, yielding
+
+
+def _integrate(s: float, v: float, acc: float, s_max: float) -> tuple[float, float]:
+    """Arc length and speed one step DT later under acceleration acc (speed >= 0, s <= s_max)."""
+    v_new = max(v + acc * DT, 0.0)
+    return min(s + 0.5 * (v + v_new) * DT, s_max), v_new
+
+
+def _trace_pose(su: _SimSetup, ss: np.ndarray, sl: slice, n: int) -> tuple[np.ndarray, ...]:
+    """(n,) x, y, yaw and left offset on the deviated path at the arc lengths ss[sl] (0 outside sl)."""
+    path, offset, nrm = su.path, su.offset, su.nrm
     pos = path.pos(ss[sl]) + np.stack([np.interp(ss[sl], path.s, nrm[:, 0]),
                                        np.interp(ss[sl], path.s, nrm[:, 1])], -1) * \
         np.interp(ss[sl], path.s, offset)[:, None]
@@ -293,6 +337,26 @@ def simulate(route: Route, ag: AgentArrays, world, n: int, removed: frozenset = 
     dof = np.gradient(offset, path.s)
     yw[sl] = path.heading(ss[sl]) + np.arctan(np.interp(ss[sl], path.s, dof))
     off[sl] = np.interp(ss[sl], path.s, offset)
+    return x, y, yw, off
+
+
+def simulate(route: Route, ag: AgentArrays, world, n: int, removed: frozenset = frozenset(),
+             k0: int = 0, s_init: float = 0.0, v_init: float = 8.0, k1: int | None = None,
+             sign_state: dict | None = None) -> EgoTrace:
+    """Simulate the ego from step k0 (state s_init, v_init) to k1 (exclusive)."""
+    k1 = n if k1 is None else k1
+    su, deviations = _sim_setup(route, ag, removed)
+    ss, vs, acs = np.zeros(n), np.zeros(n), np.zeros(n)
+    kind = np.zeros(n, np.int8)
+    agent = np.full(n, -1, np.int64)
+    s, v = s_init, v_init
+    signs = dict(sign_state or {})  # s_line -> seconds stood at the line
+    yielding: set = set()           # agents the ego has decided to yield to (hysteresis)
+    for k in range(k0, k1):
+        acc, kind[k], agent[k], yielding = _step_decision(route, world, su, k, s, v, signs, yielding)
+        ss[k], vs[k], acs[k] = s, v, acc
+        s, v = _integrate(s, v, acc, su.path.length - 0.01)
+    x, y, yw, off = _trace_pose(su, ss, slice(k0, k1), n)
     return EgoTrace(s=ss, v=vs, a=acs, x=x, y=y, yaw=yw, offset=off, kind=kind, agent=agent,
                     deviations=deviations)
 

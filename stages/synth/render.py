@@ -150,7 +150,6 @@ def render(K: np.ndarray, size: tuple[int, int], pose: Pose, boxes: BoxSet, lamp
     mapy = ((np.float32(pose.C[1] - oy) + t * ry) * inv_res - np.float32(0.5))
     mapx = cv2.resize(mapx, (width, height), interpolation=cv2.INTER_LINEAR)
     mapy = cv2.resize(mapy, (width, height), interpolation=cv2.INTER_LINEAR)
-    out: dict = {}
     img = None
     if colour:
         img = cv2.remap(tile_col, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
@@ -166,116 +165,187 @@ def render(K: np.ndarray, size: tuple[int, int], pose: Pose, boxes: BoxSet, lamp
     return _draw_boxes(K, size, pose, boxes, lamp_bgr, lighting, truth, colour, invz, img, sem, inst, roi)
 
 
-def _draw_boxes(K, size, pose, boxes, lamp_bgr, lighting, truth, colour, invz, img, sem, inst, roi=None) -> dict:
-    """Draw the boxes over the given buffers (see render)."""
+@dataclass
+class _Projection:
+    """The boxes worth drawing, projected.  Over all M boxes: camera-frame corners cc (M, 8, 3),
+    allfront (M,) every corner beyond NEAR, pixel corners u, v (M, 8).  Over the K kept ones:
+    keep (K,) their indices, cos_yaw, sin_yaw (K,), uv (K, 8, 2) pixel corners, nw (K, 6, 3)
+    world face normals, facing (K, 6) faces that look towards the camera."""
+
+    cc: np.ndarray
+    allfront: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+    keep: np.ndarray
+    cos_yaw: np.ndarray
+    sin_yaw: np.ndarray
+    uv: np.ndarray
+    nw: np.ndarray
+    facing: np.ndarray
+
+
+def _project_boxes(K, size, pose, boxes: BoxSet) -> _Projection | None:
+    """Project the box corners; keep the boxes in view that are not sub-pixel static ones (None if no box is left)."""
     width, height = size
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    cw = boxes.corners()                     # (M, 8, 3) world
+    cc = pose.to_cam(cw)                     # (M, 8, 3) camera
+    z = cc[..., 2]
+    front = z > NEAR
+    zc = np.maximum(z, NEAR)
+    u = cc[..., 0] / zc * fx + cx
+    v = cc[..., 1] / zc * fy + cy
+    anyfront = front.any(1)
+    allfront = front.all(1)
+    off = (u.max(1) < -1) | (u.min(1) > width) | (v.max(1) < -1) | (v.min(1) > height)
+    # sub-pixel static boxes (far trees, poles) cost a Python iteration each and change
+    # nothing visible; agents (inst > 0) are always drawn
+    tiny = allfront & ((u.max(1) - u.min(1)) * (v.max(1) - v.min(1)) < 0.5) & (boxes.inst == 0)
+    keep = np.nonzero(anyfront & ~(allfront & off) & ~tiny)[0]
+    if not len(keep):
+        return None
+    kc, ks = np.cos(boxes.yaw[keep]), np.sin(boxes.yaw[keep])
+    # world normals (K, 6, 3)
+    nw = np.stack([kc[:, None] * _NORMALS[None, :, 0] - ks[:, None] * _NORMALS[None, :, 1],
+                   ks[:, None] * _NORMALS[None, :, 0] + kc[:, None] * _NORMALS[None, :, 1],
+                   np.broadcast_to(_NORMALS[None, :, 2], (len(keep), 6))], -1)
+    fc = cw[keep][:, _FACES].mean(2)                              # (K, 6, 3) face centres
+    facing = ((fc - pose.C) * nw).sum(-1) < 0                    # (K, 6)
+    uv = np.stack([u[keep], v[keep]], -1)                        # (K, 8, 2)
+    return _Projection(cc=cc, allfront=allfront, u=u, v=v, keep=keep, cos_yaw=kc, sin_yaw=ks, uv=uv, nw=nw,
+                       facing=facing)
+
+
+def _face_pixels(K, poly: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates (u, v) of a camera-frame polygon in front of the near plane."""
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    return poly[:, 0] / poly[:, 2] * fx + cx, poly[:, 1] / poly[:, 2] * fy + cy
+
+
+def _face_colours(boxes: BoxSet, p: _Projection, lighting: Lighting, lamp_bgr) -> np.ndarray:
+    """(K, 6, 3) uint8 sun-shaded face colours of the kept boxes; lamps glow unshaded in their lamp colour."""
+    sun = np.array(lighting.sun)
+    shades = lighting.ambient + lighting.diffuse * np.clip(p.nw @ sun, 0, 1)  # (K, 6)
+    lamp = boxes.lamp[p.keep]
+    base = boxes.colour[p.keep].astype(np.float64)
+    if len(lamp_bgr):
+        base[lamp >= 0] = lamp_bgr[lamp[lamp >= 0]]
+    shades[lamp >= 0] = 1.0
+    return np.clip(base[:, None, :] * shades[..., None], 0, 255).astype(np.uint8)
+
+
+def _paint_order(pose, boxes: BoxSet, p: _Projection) -> np.ndarray:
+    """Kept-box positions far to near by the distance to each box's nearest point (painter's algorithm)."""
+    kc, ks = p.cos_yaw, p.sin_yaw
+    rel = pose.C[None, :2] - boxes.center[p.keep, :2]
+    lx = np.abs(kc * rel[:, 0] + ks * rel[:, 1]) - boxes.half[p.keep, 0]
+    ly = np.abs(-ks * rel[:, 0] + kc * rel[:, 1]) - boxes.half[p.keep, 1]
+    dist = np.hypot(np.maximum(lx, 0), np.maximum(ly, 0))
+    return np.argsort(-dist, kind="stable")
+
+
+def _paint_faces(img: np.ndarray, K, pose, boxes: BoxSet, p: _Projection, fcol: np.ndarray) -> None:
+    """Fill the camera-facing faces into the colour image, far to near."""
+    order = _paint_order(pose, boxes, p)
+    fpts = np.ascontiguousarray(np.round(p.uv * 16).astype(np.int32)[:, _FACES])       # (K, 6, 4, 2)
+    cols = fcol.tolist()
+    ko, fo = np.nonzero(p.facing[order])
+    for k, f in zip(order[ko].tolist(), fo.tolist()):
+        m = p.keep[k]
+        if p.allfront[m]:
+            pts = fpts[k, f]
+        else:
+            poly = _clip_near(p.cc[m][_FACES[f]])
+            if len(poly) < 3:
+                continue
+            pts = np.round(np.stack(_face_pixels(K, poly), -1) * 16).astype(np.int32)
+        cv2.fillConvexPoly(img, pts, cols[k][f], lineType=cv2.LINE_8, shift=4)
+
+
+def _truth_boxes(p: _Projection, roi) -> list[int]:
+    """Kept-box positions to draw into the truth maps: those that meet an ROI (all without ROIs)."""
+    tk = np.arange(len(p.keep))
+    if roi is not None:
+        # whole boxes outside every ROI are skipped before the per-face loop
+        bu0, bu1 = p.u[p.keep].min(1), p.u[p.keep].max(1)
+        bv0, bv1 = p.v[p.keep].min(1), p.v[p.keep].max(1)
+        hit_roi = ((roi[None, :, 0] < bu1[:, None]) & (roi[None, :, 2] > bu0[:, None]) &
+                   (roi[None, :, 1] < bv1[:, None]) & (roi[None, :, 3] > bv0[:, None])).any(1)
+        tk = tk[hit_roi | ~p.allfront[p.keep]]  # boxes crossing the near plane have no reliable bounds
+    return tk.tolist()
+
+
+def _face_rect(pu, pv, size, roi) -> tuple[int, int, int, int] | None:
+    """Pixel rectangle (x0, x1, y0, y1), ends exclusive, of a face in the image; None if empty or outside the ROIs."""
+    width, height = size
+    x0, x1 = max(int(np.floor(pu.min())), 0), min(int(np.ceil(pu.max())) + 1, width)
+    y0, y1 = max(int(np.floor(pv.min())), 0), min(int(np.ceil(pv.max())) + 1, height)
+    if x1 <= x0 or y1 <= y0:
+        return None
+    if roi is not None and not ((roi[:, 0] < x1) & (roi[:, 2] > x0) & (roi[:, 1] < y1) & (roi[:, 3] > y0)).any():
+        return None
+    return x0, x1, y0, y1
+
+
+def _face_inverse_depth(K, n_c: np.ndarray, poly: np.ndarray, rect) -> np.ndarray | None:
+    """(h, w) float32 1/z of a face's plane over its rectangle, clamped to the face's depth range; None if edge-on."""
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    x0, x1, y0, y1 = rect
+    # face plane n.X = d (camera coords): 1/z is affine in (u, v)
+    d = float(n_c @ poly[0])
+    if abs(d) < 1e-9:
+        return None
+    a = n_c[0] / (fx * d)
+    b = n_c[1] / (fy * d)
+    c0 = (n_c[2] - n_c[0] * cx / fx - n_c[1] * cy / fy) / d
+    iz = (np.arange(x0, x1, dtype=np.float32) * np.float32(a))[None, :] + \
+         (np.arange(y0, y1, dtype=np.float32) * np.float32(b) + np.float32(c0))[:, None]
+    # boundary pixels of thin or edge-on faces extrapolate the plane: clamp
+    # to the face's own depth range
+    izv = 1.0 / poly[:, 2]
+    np.clip(iz, np.float32(izv.min()), np.float32(izv.max()), out=iz)
+    return iz
+
+
+def _zbuffer_faces(K, size, pose, boxes: BoxSet, p: _Projection, roi, invz, sem, inst) -> None:
+    """Merge the camera-facing faces into the inverse-depth buffer and the semantic / instance maps."""
+    nc = p.nw @ pose.R.T                                            # (K, 6, 3) camera normals
+    for k in _truth_boxes(p, roi):
+        m = p.keep[k]
+        for f in np.nonzero(p.facing[k])[0]:
+            poly = p.cc[m][_FACES[f]]
+            if p.allfront[m]:
+                pu, pv = p.uv[k, _FACES[f], 0], p.uv[k, _FACES[f], 1]
+            else:
+                poly = _clip_near(poly)
+                if len(poly) < 3:
+                    continue
+                pu, pv = _face_pixels(K, poly)
+            rect = _face_rect(pu, pv, size, roi)
+            if rect is None:
+                continue
+            iz = _face_inverse_depth(K, nc[k, f], poly, rect)
+            if iz is None:
+                continue
+            x0, x1, y0, y1 = rect
+            mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+            pts = np.round(np.stack([pu - x0, pv - y0], -1) * 16).astype(np.int32)
+            cv2.fillConvexPoly(mask, pts, 1, lineType=cv2.LINE_8, shift=4)
+            zb = invz[y0:y1, x0:x1]
+            hit = (mask != 0) & (iz > zb)
+            zb[hit] = iz[hit]
+            sem[y0:y1, x0:x1][hit] = boxes.label[m]
+            inst[y0:y1, x0:x1][hit] = boxes.inst[m]
+
+
+def _draw_boxes(K, size, pose, boxes, lamp_bgr, lighting, truth, colour, invz, img, sem, inst, roi=None) -> dict:
+    """Draw the boxes over the given buffers (see render)."""
+    p = _project_boxes(K, size, pose, boxes) if len(boxes.center) else None
+    if p is not None and colour:
+        _paint_faces(img, K, pose, boxes, p, _face_colours(boxes, p, lighting, lamp_bgr))
+    if p is not None and truth:
+        _zbuffer_faces(K, size, pose, boxes, p, roi, invz, sem, inst)
     out: dict = {}
-    # ------------------------------------------------------------------ boxes
-    if len(boxes.center):
-        cw = boxes.corners()                     # (M, 8, 3) world
-        cc = pose.to_cam(cw)                     # (M, 8, 3) camera
-        z = cc[..., 2]
-        front = z > NEAR
-        zc = np.maximum(z, NEAR)
-        u = cc[..., 0] / zc * fx + cx
-        v = cc[..., 1] / zc * fy + cy
-        anyfront = front.any(1)
-        allfront = front.all(1)
-        off = (u.max(1) < -1) | (u.min(1) > width) | (v.max(1) < -1) | (v.min(1) > height)
-        # sub-pixel static boxes (far trees, poles) cost a Python iteration each and change
-        # nothing visible; agents (inst > 0) are always drawn
-        tiny = allfront & ((u.max(1) - u.min(1)) * (v.max(1) - v.min(1)) < 0.5) & (boxes.inst == 0)
-        keep = np.nonzero(anyfront & ~(allfront & off) & ~tiny)[0]
-        if len(keep):
-            kc, ks = np.cos(boxes.yaw[keep]), np.sin(boxes.yaw[keep])
-            # world normals (K, 6, 3)
-            nw = np.stack([kc[:, None] * _NORMALS[None, :, 0] - ks[:, None] * _NORMALS[None, :, 1],
-                           ks[:, None] * _NORMALS[None, :, 0] + kc[:, None] * _NORMALS[None, :, 1],
-                           np.broadcast_to(_NORMALS[None, :, 2], (len(keep), 6))], -1)
-            fc = cw[keep][:, _FACES].mean(2)                              # (K, 6, 3) face centres
-            facing = ((fc - pose.C) * nw).sum(-1) < 0                    # (K, 6)
-            sun = np.array(lighting.sun)
-            shades = lighting.ambient + lighting.diffuse * np.clip(nw @ sun, 0, 1)  # (K, 6)
-            lamp = boxes.lamp[keep]
-            base = boxes.colour[keep].astype(np.float64)
-            if len(lamp_bgr):
-                base[lamp >= 0] = lamp_bgr[lamp[lamp >= 0]]
-            shades[lamp >= 0] = 1.0
-            fcol = np.clip(base[:, None, :] * shades[..., None], 0, 255).astype(np.uint8)  # (K, 6, 3)
-            uv = np.stack([u[keep], v[keep]], -1)                        # (K, 8, 2)
-            if colour:
-                # painter's algorithm, far to near by distance to the box's nearest point
-                rel = pose.C[None, :2] - boxes.center[keep, :2]
-                lx = np.abs(kc * rel[:, 0] + ks * rel[:, 1]) - boxes.half[keep, 0]
-                ly = np.abs(-ks * rel[:, 0] + kc * rel[:, 1]) - boxes.half[keep, 1]
-                dist = np.hypot(np.maximum(lx, 0), np.maximum(ly, 0))
-                order = np.argsort(-dist, kind="stable")
-                fpts = np.ascontiguousarray(np.round(uv * 16).astype(np.int32)[:, _FACES])       # (K, 6, 4, 2)
-                cols = fcol.tolist()
-                ko, fo = np.nonzero(facing[order])
-                for k, f in zip(order[ko].tolist(), fo.tolist()):
-                    m = keep[k]
-                    if allfront[m]:
-                        pts = fpts[k, f]
-                    else:
-                        poly = _clip_near(cc[m][_FACES[f]])
-                        if len(poly) < 3:
-                            continue
-                        pts = np.round(np.stack([poly[:, 0] / poly[:, 2] * fx + cx,
-                                                 poly[:, 1] / poly[:, 2] * fy + cy], -1) * 16).astype(np.int32)
-                    cv2.fillConvexPoly(img, pts, cols[k][f], lineType=cv2.LINE_8, shift=4)
-            if truth:
-                nc = nw @ pose.R.T                                            # (K, 6, 3) camera normals
-                tk = np.arange(len(keep))
-                if roi is not None:
-                    # whole boxes outside every ROI are skipped before the per-face loop
-                    bu0, bu1 = u[keep].min(1), u[keep].max(1)
-                    bv0, bv1 = v[keep].min(1), v[keep].max(1)
-                    hit_roi = ((roi[None, :, 0] < bu1[:, None]) & (roi[None, :, 2] > bu0[:, None]) &
-                               (roi[None, :, 1] < bv1[:, None]) & (roi[None, :, 3] > bv0[:, None])).any(1)
-                    tk = tk[hit_roi | ~allfront[keep]]
-                for k in tk.tolist():
-                    m = keep[k]
-                    for f in np.nonzero(facing[k])[0]:
-                        poly = cc[m][_FACES[f]]
-                        if allfront[m]:
-                            pu, pv = uv[k, _FACES[f], 0], uv[k, _FACES[f], 1]
-                        else:
-                            poly = _clip_near(poly)
-                            if len(poly) < 3:
-                                continue
-                            pu = poly[:, 0] / poly[:, 2] * fx + cx
-                            pv = poly[:, 1] / poly[:, 2] * fy + cy
-                        x0, x1 = max(int(np.floor(pu.min())), 0), min(int(np.ceil(pu.max())) + 1, width)
-                        y0, y1 = max(int(np.floor(pv.min())), 0), min(int(np.ceil(pv.max())) + 1, height)
-                        if x1 <= x0 or y1 <= y0:
-                            continue
-                        if roi is not None and not ((roi[:, 0] < x1) & (roi[:, 2] > x0) & (roi[:, 1] < y1) &
-                                                    (roi[:, 3] > y0)).any():
-                            continue
-                        mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
-                        pts = np.round(np.stack([pu - x0, pv - y0], -1) * 16).astype(np.int32)
-                        cv2.fillConvexPoly(mask, pts, 1, lineType=cv2.LINE_8, shift=4)
-                        # face plane n.X = d (camera coords): 1/z is affine in (u, v)
-                        n_c = nc[k, f]
-                        d = float(n_c @ poly[0])
-                        if abs(d) < 1e-9:
-                            continue
-                        a = n_c[0] / (fx * d)
-                        b = n_c[1] / (fy * d)
-                        c0 = (n_c[2] - n_c[0] * cx / fx - n_c[1] * cy / fy) / d
-                        iz = (np.arange(x0, x1, dtype=np.float32) * np.float32(a))[None, :] + \
-                             (np.arange(y0, y1, dtype=np.float32) * np.float32(b) + np.float32(c0))[:, None]
-                        # boundary pixels of thin or edge-on faces extrapolate the plane: clamp
-                        # to the face's own depth range
-                        izv = 1.0 / poly[:, 2]
-                        np.clip(iz, np.float32(izv.min()), np.float32(izv.max()), out=iz)
-                        zb = invz[y0:y1, x0:x1]
-                        hit = (mask != 0) & (iz > zb)
-                        zb[hit] = iz[hit]
-                        sem[y0:y1, x0:x1][hit] = boxes.label[m]
-                        inst[y0:y1, x0:x1][hit] = boxes.inst[m]
     if colour:
         out["image"] = img
     if truth:

@@ -2,12 +2,13 @@
 
 Design note
 -----------
-Order of work for a session: build the plan (route, agents, final ego trace),
-resample everything from the 0.1 s simulation to the video frame times, write
-the ground-truth tables, then render the video through the same Scene the
-truth reader uses, then derive events, risk boxes and the counterfactual
-table.  Label rows (events, risk boxes) are returned to the release writer,
-which concatenates sessions into the release-wide annotation tables.
+Order of work for a session: session_tables builds it in memory -- the plan
+(route, agents, final ego trace), everything resampled from the 0.1 s
+simulation to the video frame times, the Scene the truth reader also uses,
+events, risk boxes and the counterfactual table -- and write_session_tables
+writes the tables and renders the video through that Scene.  Label rows
+(events, risk boxes) are returned to the release writer, which concatenates
+sessions into the release-wide annotation tables.
 """
 from __future__ import annotations
 
@@ -156,50 +157,61 @@ def write_video(scene: Scene, path: str, fps: float, noise_sigma: float, seed: i
     return n
 
 
-def write_session(root: str, info: SessionInfo, params) -> dict:
-    """Write one session under root; return its label rows and counts."""
-    fps = float(params.fps)
-    width, height = params.size
-    n_frames = int(math.floor(params.duration * fps + 1e-9))
-    plan = SCN.build_session(seed=info.seed, session_index=info.index, duration=params.duration + 1.0,
-                            world_seed=info.seed % 100000, recipe=params.recipe)
-    rng = np.random.default_rng(info.seed + 7)
-    ego, agents = frame_tables(plan, fps, n_frames, rng, math.radians(params.pitch_deg), params.vibration)
-    app = appearance_table(plan)
-    K = intrinsics(width, height, params.hfov_deg)
-    cam = Camera(K=K, width=width, height=height, camera_height_m=params.camera_height_m,
-                 pitch_rad=math.radians(params.pitch_deg), fps=fps, hfov_deg=params.hfov_deg, cam_forward_m=1.0)
-    scene = Scene(cam, plan.world, params.seed, plan.lighting, ego, agents, app)
-    sdir = os.path.join(root, info.folder)
-    gdir = os.path.join(root, HL.GROUND_TRUTH_DIR, info.session_id)
-    vdir = os.path.join(sdir, os.path.dirname(HL.TIMESTAMPS_FILE))
-    for d in (vdir, os.path.join(sdir, os.path.dirname(HL.CAN_FILE)), gdir):
-        os.makedirs(d, exist_ok=True)
-    # ---------------------------------------------------------------- camera + tables
-    camera_json = {SY.CAMERA_K: K.tolist(), SY.CAMERA_WIDTH: width, SY.CAMERA_HEIGHT: height,
-                   "camera_height_m": params.camera_height_m, "pitch_rad": cam.pitch_rad, "fps": fps,
-                   "hfov_deg": params.hfov_deg, "cam_forward_m": cam.cam_forward_m, "lighting": plan.lighting,
-                   "tile_seed": params.seed, "world": plan.world.to_json(), "session_id": info.session_id,
-                   "extrinsics": {"frame": "ego", "translation_m": [cam.cam_forward_m, 0.0, params.camera_height_m],
-                                  "pitch_rad": cam.pitch_rad, "roll_rad": 0.0, "yaw_rad": 0.0}}
-    for p in (os.path.join(gdir, SY.CAMERA_FILE), os.path.join(sdir, HL.CALIBRATION_FILE)):
-        with open(p, "w") as fh:
-            json.dump(camera_json, fh, indent=1, sort_keys=True)
-    write_parquet(ego[list(SY.EGO_COLUMNS)], os.path.join(gdir, SY.EGO_TABLE))
-    write_parquet(ego[list(SY.CAN_COLUMNS)], os.path.join(sdir, HL.CAN_FILE))
-    write_parquet(agents, os.path.join(gdir, SY.AGENTS_TABLE))
-    write_parquet(app[list(SY.APPEARANCE_COLUMNS)], os.path.join(gdir, SY.APPEARANCE_TABLE))
+@dataclass
+class SessionTables:
+    """One session built in memory by session_tables; write_session_tables puts it on disk."""
+
+    camera: dict                  # camera.json, also the session's HDD calibration file
+    ego: pd.DataFrame             # SY.EGO_COLUMNS
+    can: pd.DataFrame             # SY.CAN_COLUMNS
+    timestamps: pd.DataFrame      # HL.TIMESTAMPS_COLUMNS
+    agents: pd.DataFrame          # SY.AGENT_COLUMNS
+    appearance: pd.DataFrame      # SY.APPEARANCE_COLUMNS
+    route: pd.DataFrame           # SY.ROUTE_COLUMNS
+    constraints: pd.DataFrame     # SY.CONSTRAINT_COLUMNS
+    lights: pd.DataFrame          # SY.LIGHTS_COLUMNS
+    counterfactual: pd.DataFrame
+    scene: Scene                  # what the video is rendered from
+    events: list                  # label rows, HL.EVENT_COLUMNS
+    risk_boxes: list              # label rows, HL.RISK_BOX_COLUMNS
+    n_frames: int
+    n_stimuli: int
+
+
+def camera_json(plan: SCN.SessionPlan, cam: Camera, info: SessionInfo, params) -> dict:
+    """The camera / calibration record: intrinsics, mounting, lighting, world spec."""
+    return {SY.CAMERA_K: cam.K.tolist(), SY.CAMERA_WIDTH: cam.width, SY.CAMERA_HEIGHT: cam.height,
+            "camera_height_m": params.camera_height_m, "pitch_rad": cam.pitch_rad, "fps": cam.fps,
+            "hfov_deg": params.hfov_deg, "cam_forward_m": cam.cam_forward_m, "lighting": plan.lighting,
+            "tile_seed": params.seed, "world": plan.world.to_json(), "session_id": info.session_id,
+            "extrinsics": {"frame": "ego", "translation_m": [cam.cam_forward_m, 0.0, params.camera_height_m],
+                           "pitch_rad": cam.pitch_rad, "roll_rad": 0.0, "yaw_rad": 0.0}}
+
+
+def route_table(plan: SCN.SessionPlan) -> pd.DataFrame:
+    """The planned path every ~1 m (ROUTE_COLUMNS), with the deviation offset of the full scene."""
     path = plan.route.path
     sub = np.arange(0, len(path.s), max(int(round(1.0 / (path.s[1] - path.s[0]))), 1))
     off, _ = deviation_offsets(path, AgentArrays.build(plan.agents, plan.n_steps), set())
-    write_parquet(pd.DataFrame({SY.COL_ARC_LENGTH: path.s[sub], SY.COL_X: path.pts[sub, 0], SY.COL_Y: path.pts[sub, 1],
-                                SY.COL_OFFSET: off[sub]}), os.path.join(gdir, SY.ROUTE_TABLE))
-    ego[list(HL.TIMESTAMPS_COLUMNS)].to_csv(os.path.join(sdir, HL.TIMESTAMPS_FILE), index=False)
+    return pd.DataFrame({SY.COL_ARC_LENGTH: path.s[sub], SY.COL_X: path.pts[sub, 0], SY.COL_Y: path.pts[sub, 1],
+                         SY.COL_OFFSET: off[sub]})
+
+
+def frame_steps(plan: SCN.SessionPlan, ego: pd.DataFrame) -> np.ndarray:
+    """(n_frames,) the simulation step nearest each video frame's time."""
     tr = plan.trace
-    kf = np.clip(np.round(ego[SY.COL_TIMESTAMP_MS].to_numpy() / 1000.0 / DT).astype(int), 0, len(tr.s) - 1)
-    write_parquet(pd.DataFrame({SY.COL_FRAME: ego[SY.COL_FRAME], SY.COL_KIND: [KIND_CODES[k] for k in tr.kind[kf]],
-                                SY.COL_AGENT_ID: tr.agent[kf].astype(np.int64)}),
-                  os.path.join(gdir, SY.CONSTRAINTS_TABLE))
+    return np.clip(np.round(ego[SY.COL_TIMESTAMP_MS].to_numpy() / 1000.0 / DT).astype(int), 0, len(tr.s) - 1)
+
+
+def constraints_table(plan: SCN.SessionPlan, ego: pd.DataFrame, step_of_frame: np.ndarray) -> pd.DataFrame:
+    """Per frame, the kind and agent of the constraint that bound the ego (CONSTRAINT_COLUMNS)."""
+    tr = plan.trace
+    return pd.DataFrame({SY.COL_FRAME: ego[SY.COL_FRAME], SY.COL_KIND: [KIND_CODES[k] for k in tr.kind[step_of_frame]],
+                         SY.COL_AGENT_ID: tr.agent[step_of_frame].astype(np.int64)})
+
+
+def lights_table(plan: SCN.SessionPlan, ego: pd.DataFrame) -> pd.DataFrame:
+    """Per frame, the light state of every signalized approach on the route (LIGHTS_COLUMNS)."""
     lights = []
     for leg in plan.legs:
         if plan.world.control(leg.i, leg.j) != "signal":
@@ -208,61 +220,126 @@ def write_session(root: str, info: SessionInfo, params) -> dict:
             lights.append((int(f), leg.i, leg.j, leg.heading, plan.world.light_state(leg.i, leg.j, leg.heading,
                                                                                       tms / 1000.0)))
     types = {SY.COL_FRAME: np.int64, SY.COL_INTERSECTION_I: np.int64, SY.COL_INTERSECTION_J: np.int64}
-    write_parquet(pd.DataFrame(lights, columns=list(SY.LIGHTS_COLUMNS)).astype(types),
-                  os.path.join(gdir, SY.LIGHTS_TABLE))
-    # ---------------------------------------------------------------- video
-    video = os.path.join(vdir, f"{info.session_id}.mp4")
-    write_video(scene, video, fps, params.noise_sigma, info.seed + 11)
-    # ---------------------------------------------------------------- events
-    cls_of = {a.iid: a.cls for a in plan.agents}
-    stim = EVT.stimulus_events(tr, cls_of)
-    goals = EVT.goal_events(plan.legs, tr)
-    dur_ms = int(round(n_frames * 1000 / fps))
-    ev_rows = []
-    ms = lambda k: int(round(k * DT * 1000))  # noqa: E731
-    for name, t0, t1 in goals:
-        if t0 * 1000 < dur_ms:
-            ev_rows.append((info.session_id, HL.LAYER_GOAL, GOAL_IDS[name], int(round(t0 * 1000)),
-                            min(int(round(t1 * 1000)), dur_ms)))
-    risk_rows = []
-    step_of_frame = kf
-    box_cache: dict = {}
+    return pd.DataFrame(lights, columns=list(SY.LIGHTS_COLUMNS)).astype(types)
+
+
+def _ms(k) -> int:
+    """Milliseconds at simulation step k."""
+    return int(round(k * DT * 1000))
+
+
+def _goal_rows(session_id: str, goals, dur_ms: int) -> list:
+    """Goal-layer event rows of the goals that start within the video."""
+    return [(session_id, HL.LAYER_GOAL, GOAL_IDS[name], int(round(t0 * 1000)), min(int(round(t1 * 1000)), dur_ms))
+            for name, t0, t1 in goals if t0 * 1000 < dur_ms]
+
+
+def _cause_rows(session_id: str, e, dur_ms: int) -> list:
+    """Cause-layer event rows of a stimulus event: one per run of steps with the same cause."""
+    rows = []
+    seg_start = 0
+    for q in range(1, len(e.cause) + 1):
+        if q == len(e.cause) or e.cause[q] != e.cause[seg_start]:
+            rows.append((session_id, HL.LAYER_CAUSE, CAUSE_IDS[e.cause[seg_start]],
+                         _ms(e.k0 + seg_start), min(_ms(e.k0 + q), dur_ms)))
+            seg_start = q
+    return rows
+
+
+def _risk_rows(session_id: str, e, step_of_frame: np.ndarray, boxes_at) -> list:
+    """Risk-box rows on every frame of a stimulus event whose TEST2-cause risk object is visible enough."""
+    rows = []
+    for f in np.nonzero((step_of_frame >= e.k0) & (step_of_frame <= e.k1))[0]:
+        q = int(step_of_frame[f] - e.k0)
+        cause, rid = e.cause[q], int(e.risk[q])
+        if cause not in HL.TEST2_CAUSES or rid < 0:
+            continue
+        bx = boxes_at(int(f))
+        hit = bx[bx[SY.COL_INSTANCE_ID] == rid]
+        if not len(hit):
+            continue
+        h = hit.iloc[0]
+        if h.visible_fraction < RISK_MIN_VISIBLE or (h.x2 - h.x1) * (h.y2 - h.y1) < RISK_MIN_AREA:
+            continue
+        rows.append((session_id, int(f), float(h.x1), float(h.y1), float(h.x2), float(h.y2), cause, rid))
+    return rows
+
+
+def label_rows(session_id: str, stim, goals, step_of_frame: np.ndarray, boxes_at, dur_ms: int) -> tuple[list, list]:
+    """Event rows (goals, then each stimulus followed by its causes) and risk-box rows within the video."""
+    events = _goal_rows(session_id, goals, dur_ms)
+    risk = []
+    for e in stim:
+        if _ms(e.k0) >= dur_ms:
+            continue
+        events.append((session_id, HL.LAYER_STIMULUS, STIMULUS_IDS[e.response], _ms(e.k0), min(_ms(e.k1 + 1), dur_ms)))
+        events += _cause_rows(session_id, e, dur_ms)
+        risk += _risk_rows(session_id, e, step_of_frame, boxes_at)
+    return events, risk
+
+
+def _cached_boxes(scene: Scene, vis_size: tuple[int, int]):
+    """scene.boxes(frame) memoised: the risk boxes and the counterfactual ask for the same frames."""
+    cache: dict = {}
 
     def boxes_at(f):
-        if f not in box_cache:
-            box_cache[f] = scene.boxes(f, vis_size=(max(width // 2, 1), max(height // 2, 1)))
-        return box_cache[f]
+        if f not in cache:
+            cache[f] = scene.boxes(f, vis_size=vis_size)
+        return cache[f]
+    return boxes_at
 
-    for e in stim:
-        if ms(e.k0) >= dur_ms:
-            continue
-        ev_rows.append((info.session_id, HL.LAYER_STIMULUS, STIMULUS_IDS[e.response], ms(e.k0),
-                        min(ms(e.k1 + 1), dur_ms)))
-        # cause sub-events
-        seg_start = 0
-        for q in range(1, len(e.cause) + 1):
-            if q == len(e.cause) or e.cause[q] != e.cause[seg_start]:
-                ev_rows.append((info.session_id, HL.LAYER_CAUSE, CAUSE_IDS[e.cause[seg_start]],
-                                ms(e.k0 + seg_start), min(ms(e.k0 + q), dur_ms)))
-                seg_start = q
-        # risk boxes on every frame of the event with a visible risk object
-        frames = np.nonzero((step_of_frame >= e.k0) & (step_of_frame <= e.k1))[0]
-        for f in frames:
-            q = int(step_of_frame[f] - e.k0)
-            cause, rid = e.cause[q], int(e.risk[q])
-            if cause not in HL.TEST2_CAUSES or rid < 0:
-                continue
-            bx = boxes_at(int(f))
-            hit = bx[bx[SY.COL_INSTANCE_ID] == rid]
-            if not len(hit):
-                continue
-            h = hit.iloc[0]
-            if h.visible_fraction < RISK_MIN_VISIBLE or (h.x2 - h.x1) * (h.y2 - h.y1) < RISK_MIN_AREA:
-                continue
-            risk_rows.append((info.session_id, int(f), float(h.x1), float(h.y1), float(h.x2), float(h.y2), cause,
-                              rid))
-    # ---------------------------------------------------------------- counterfactual
-    cf = CF.counterfactual_table(plan, stim, ego, boxes_at, fps) if params.counterfactual else \
-        CF.empty_table()
-    write_parquet(cf, os.path.join(gdir, SY.COUNTERFACTUAL_TABLE))
-    return {"events": ev_rows, "risk_boxes": risk_rows, "frames": n_frames, "stim": len(stim)}
+
+def session_tables(info: SessionInfo, params) -> SessionTables:
+    """Build one session in memory: plan, frame-time tables, scene, labels and counterfactual."""
+    fps = float(params.fps)
+    width, height = params.size
+    n_frames = int(math.floor(params.duration * fps + 1e-9))
+    plan = SCN.build_session(seed=info.seed, session_index=info.index, duration=params.duration + 1.0,
+                             world_seed=info.seed % 100000, recipe=params.recipe)
+    rng = np.random.default_rng(info.seed + 7)
+    ego, agents = frame_tables(plan, fps, n_frames, rng, math.radians(params.pitch_deg), params.vibration)
+    app = appearance_table(plan)
+    cam = Camera(K=intrinsics(width, height, params.hfov_deg), width=width, height=height,
+                 camera_height_m=params.camera_height_m, pitch_rad=math.radians(params.pitch_deg), fps=fps,
+                 hfov_deg=params.hfov_deg, cam_forward_m=1.0)
+    scene = Scene(cam, plan.world, params.seed, plan.lighting, ego, agents, app)
+    step_of_frame = frame_steps(plan, ego)
+    boxes_at = _cached_boxes(scene, (max(width // 2, 1), max(height // 2, 1)))
+    stim = EVT.stimulus_events(plan.trace, {a.iid: a.cls for a in plan.agents})
+    goals = EVT.goal_events(plan.legs, plan.trace)
+    events, risk = label_rows(info.session_id, stim, goals, step_of_frame, boxes_at, int(round(n_frames * 1000 / fps)))
+    cf = CF.counterfactual_table(plan, stim, ego, boxes_at, fps) if params.counterfactual else CF.empty_table()
+    return SessionTables(camera=camera_json(plan, cam, info, params), ego=ego[list(SY.EGO_COLUMNS)],
+                         can=ego[list(SY.CAN_COLUMNS)], timestamps=ego[list(HL.TIMESTAMPS_COLUMNS)], agents=agents,
+                         appearance=app[list(SY.APPEARANCE_COLUMNS)], route=route_table(plan),
+                         constraints=constraints_table(plan, ego, step_of_frame), lights=lights_table(plan, ego),
+                         counterfactual=cf, scene=scene, events=events, risk_boxes=risk, n_frames=n_frames,
+                         n_stimuli=len(stim))
+
+
+def write_session_tables(root: str, info: SessionInfo, params, t: SessionTables) -> None:
+    """Write a built session under root: calibration, CAN, timestamps and video, and its ground truth."""
+    sdir = os.path.join(root, info.folder)
+    gdir = os.path.join(root, HL.GROUND_TRUTH_DIR, info.session_id)
+    vdir = os.path.join(sdir, os.path.dirname(HL.TIMESTAMPS_FILE))
+    for d in (vdir, os.path.join(sdir, os.path.dirname(HL.CAN_FILE)), gdir):
+        os.makedirs(d, exist_ok=True)
+    for p in (os.path.join(gdir, SY.CAMERA_FILE), os.path.join(sdir, HL.CALIBRATION_FILE)):
+        with open(p, "w") as fh:
+            json.dump(t.camera, fh, indent=1, sort_keys=True)
+    write_parquet(t.can, os.path.join(sdir, HL.CAN_FILE))
+    t.timestamps.to_csv(os.path.join(sdir, HL.TIMESTAMPS_FILE), index=False)
+    for name, table in ((SY.EGO_TABLE, t.ego), (SY.AGENTS_TABLE, t.agents), (SY.APPEARANCE_TABLE, t.appearance),
+                        (SY.ROUTE_TABLE, t.route), (SY.CONSTRAINTS_TABLE, t.constraints),
+                        (SY.LIGHTS_TABLE, t.lights), (SY.COUNTERFACTUAL_TABLE, t.counterfactual)):
+        write_parquet(table, os.path.join(gdir, name))
+    write_video(t.scene, os.path.join(vdir, f"{info.session_id}.mp4"), float(params.fps), params.noise_sigma,
+                info.seed + 11)
+
+
+def write_session(root: str, info: SessionInfo, params) -> dict:
+    """Write one session under root; return its label rows and counts."""
+    tables = session_tables(info, params)
+    write_session_tables(root, info, params, tables)
+    return {"events": tables.events, "risk_boxes": tables.risk_boxes, "frames": tables.n_frames,
+            "stim": tables.n_stimuli}
