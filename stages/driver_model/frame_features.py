@@ -28,6 +28,7 @@ only the batch a frame is computed in differs, which changes float32 results by 
 from __future__ import annotations
 
 import hashlib
+import math
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -131,11 +132,15 @@ class FrameFeatureCache:
         arrays = [getattr(batch, name).detach().cpu() for name in FRAME_INPUTS]
         tag = f"{batch.frames.shape[2:]}/{box_scale!r}/{self.model.intention_fc.weight.dtype}".encode()
         b, t = batch.frames.shape[:2]
+        as_row0 = torch.ones(max(b - 1, 0), t, dtype=torch.bool)  # (B-1, T): frame equal to row 0's
+        for a in arrays:  # NaN != NaN, as torch.equal
+            equal = a[1:] == a[:1]
+            as_row0 &= equal.reshape(max(b - 1, 0), t, math.prod(equal.shape[2:])).all(-1)
         keys: list[list[bytes]] = []
         for i in range(b):
             row = []
             for j in range(t):
-                if i and all(torch.equal(a[i, j], a[0, j]) for a in arrays):
+                if i and as_row0[i - 1, j]:
                     row.append(keys[0][j])
                     continue
                 h = hashlib.blake2b(tag, digest_size=16)
