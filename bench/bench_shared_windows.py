@@ -67,10 +67,7 @@ def clip_windows(cfg: ModelConfig, n_frames: int, size: int = 224, n_tracks: int
         tid[0, start:start + span, free[0]] = 100 + j
         valid[0, start:start + span, free[0]] = True
     clip = replace(clip, node_box=box, node_track_id=tid, node_valid=valid)
-    t = cfg.frames
-    per_frame = ("frames", "mask", "node_box", "node_valid", "node_track_id", "thing_adj", "stuff_mask", "stuff_adj")
-    return [replace(clip, **{f: getattr(clip, f)[:, end - t + 1:end + 1] for f in per_frame})
-            for end in range(t - 1, n_frames)]
+    return clip.sliding_windows(cfg.frames)
 
 
 @torch.inference_mode()

@@ -25,6 +25,7 @@ import torch.nn.functional as F
 
 # fields whose dim 2 (M, object slots per frame) differs between clips: padded when batched
 _OBJECT_SLOT_FIELDS = {"object_id": -1, "object_box": 0.0}
+PER_WINDOW_FIELDS = ("intention", "response", "cause")  # (B,); every other field has a frame axis
 
 
 @dataclass
@@ -65,6 +66,12 @@ class WindowBatch:
     def select(self, index) -> "WindowBatch":
         """Rows `index` (a slice, list or tensor of indices) as a new batch."""
         return self._map(lambda _, v: v[index])
+
+    def sliding_windows(self, length: int) -> list["WindowBatch"]:
+        """Every ``length``-frame window of a batch over a longer clip, in order (a clip of F frames
+        gives F - length + 1); the per-window labels are kept as they are."""
+        return [self._map(lambda name, v: v if name in PER_WINDOW_FIELDS else v[:, start:start + length])
+                for start in range(self.frames.shape[1] - length + 1)]
 
     def repeat(self, n: int) -> "WindowBatch":
         """A batch of one window repeated n times (for 1+N interventions)."""

@@ -74,9 +74,7 @@ def _clip_windows(model, n_frames: int, seed: int):
     """Every window of one clip: a window of n_frames built by _window, cut into FRAMES-long windows."""
     cfg = ModelConfig.mobile(input_size=SIZE, frames=n_frames)
     clip = _window(cfg, np.random.default_rng(seed))
-    t = model.config.frames
-    return [WindowBatch(**{f: (v[:, s:s + t] if f not in ("intention", "response") and v is not None else v)
-                           for f, v in vars(clip).items()}) for s in range(n_frames - t + 1)]
+    return clip.sliding_windows(model.config.frames)
 
 
 def test_overlapping_windows_compute_each_frame_once_and_score_as_alone():

@@ -100,3 +100,18 @@ def test_future_labels_are_the_next_frames_responses_masked_at_clip_ends(clip):
     first = ds[by_end[19]].future_response[0]                              # frames 1 .. 18 have no window
     assert first[0].tolist() == [-1, -1, -1] and first[17].tolist() == [-1, 1, 0]   # frames 18, 19, 20
     assert WindowDataset({refs[0].clip_id: (frames, graphs)}, refs, T=T)[0].future_response is None
+
+
+def test_sliding_windows_cut_every_frame_field_and_keep_the_labels():
+    from tests.driver_model.conftest import build_batch
+
+    clip = build_batch(b=1, t=7, k=4, size=32, n_tracks=2, seed=3)
+    windows = clip.sliding_windows(5)
+    assert len(windows) == 3  # ends at frames 4, 5, 6
+    for start, w in enumerate(windows):
+        assert w.frames.shape[1] == 5
+        assert torch.equal(w.frames, clip.frames[:, start:start + 5])
+        assert torch.equal(w.node_track_id, clip.node_track_id[:, start:start + 5])
+        assert torch.equal(w.stuff_mask, clip.stuff_mask[:, start:start + 5])
+        assert torch.equal(w.intention, clip.intention) and torch.equal(w.response, clip.response)
+    assert clip.sliding_windows(8) == []
