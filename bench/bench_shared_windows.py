@@ -41,7 +41,7 @@ from stages.driver_model.batch import WindowBatch  # noqa: E402
 from stages.driver_model.config import ModelConfig  # noqa: E402
 from stages.driver_model.frame_features import FrameFeatureCache  # noqa: E402
 from stages.driver_model.i3d import Unit3D  # noqa: E402
-from stages.driver_model.incremental import I3D_LAYOUT  # noqa: E402
+from stages.driver_model.i3d import I3D_LAYOUT  # noqa: E402
 from bench_score import make_window  # noqa: E402
 from stages.driver_model.model import build_model  # noqa: E402
 from stages.driver_model.partial_conv import same_pads  # noqa: E402

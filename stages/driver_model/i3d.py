@@ -90,6 +90,19 @@ class InceptionBlock(nn.Module):
         return torch.cat([y0, y1, y2, y3], dim=1), mask
 
 
+# The backbone's ops in order, as data: I3DBackbone.forward runs it and stages/driver_model/incremental.py
+# recomputes parts of it.  ("unit", name) | ("pool", kernel, stride) | ("block", name) | ("tap", output).
+I3D_LAYOUT: tuple = (
+    ("unit", "Conv3d_1a_7x7"), ("pool", (1, 3, 3), (1, 2, 2)), ("unit", "Conv3d_2b_1x1"),
+    ("unit", "Conv3d_2c_3x3"), ("pool", (1, 3, 3), (1, 2, 2)), ("block", "Mixed_3b"),
+    ("block", "Mixed_3c"), ("tap", "mixed_3c"), ("pool", (3, 3, 3), (2, 2, 2)),
+    ("block", "Mixed_4b"), ("block", "Mixed_4c"), ("block", "Mixed_4d"), ("block", "Mixed_4e"),
+    ("block", "Mixed_4f"), ("pool", (2, 2, 2), (2, 2, 2)), ("block", "Mixed_5b"),
+    ("block", "Mixed_5c"), ("tap", "mixed_5c"),
+)
+TAP_MASKS = {"mixed_3c": "mask_3c", "mixed_5c": "mask_5c"}
+
+
 class I3DBackbone(nn.Module):
     """forward(x (B,3,T,H,W) in [-1,1], mask (B,1,T,H,W)) -> dict of features and masks:
     mixed_3c (B,C3,T3,H/8,W/8), mask_3c (B,1,T3,H/8,W/8), mixed_5c (B,C5,T5,H/32,W/32), mask_5c.
@@ -118,23 +131,16 @@ class I3DBackbone(nn.Module):
         # allow_fast=False forces the masked path (its tests compare the two).
         fast = allow_fast and self.border != "zeros" and bool(mask.min() >= 1)
         m: Optional[torch.Tensor] = None if fast else mask
-        x, m = self.Conv3d_1a_7x7(x, m)
-        x, m = masked_max_pool3d(x, m, (1, 3, 3), (1, 2, 2))     # MaxPool3d_2a_3x3
-        x, m = self.Conv3d_2b_1x1(x, m)
-        x, m = self.Conv3d_2c_3x3(x, m)
-        x, m = masked_max_pool3d(x, m, (1, 3, 3), (1, 2, 2))     # MaxPool3d_3a_3x3
-        x, m = self.Mixed_3b(x, m)
-        x3, m3 = self.Mixed_3c(x, m)
-        x, m = masked_max_pool3d(x3, m3, (3, 3, 3), (2, 2, 2))   # MaxPool3d_4a_3x3
-        for name in ("Mixed_4b", "Mixed_4c", "Mixed_4d", "Mixed_4e", "Mixed_4f"):
-            x, m = getattr(self, name)(x, m)
-        x, m = masked_max_pool3d(x, m, (2, 2, 2), (2, 2, 2))     # MaxPool3d_5a_2x2
-        x, m = self.Mixed_5b(x, m)
-        x5, m5 = self.Mixed_5c(x, m)
-        if fast:
-            m3 = x3.new_ones(x3.shape[0], 1, *x3.shape[2:])
-            m5 = x5.new_ones(x5.shape[0], 1, *x5.shape[2:])
-        return {"mixed_3c": x3, "mask_3c": m3, "mixed_5c": x5, "mask_5c": m5}
+        out: dict[str, torch.Tensor] = {}
+        for op in I3D_LAYOUT:
+            if op[0] == "tap":
+                out[op[1]] = x
+                out[TAP_MASKS[op[1]]] = x.new_ones(x.shape[0], 1, *x.shape[2:]) if fast else m
+            elif op[0] == "pool":
+                x, m = masked_max_pool3d(x, m, op[1], op[2])
+            else:
+                x, m = getattr(self, op[1])(x, m)
+        return out
 
 
 def load_pytorch_i3d(backbone: I3DBackbone, path: Union[str, Path]) -> list[str]:

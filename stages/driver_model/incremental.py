@@ -38,23 +38,12 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from .i3d import I3DBackbone, InceptionBlock, Unit3D
+from .i3d import I3D_LAYOUT, TAP_MASKS, I3DBackbone, InceptionBlock, Unit3D
 from .partial_conv import masked_max_pool3d, max_pool3d, same_pads
 
 Range = tuple[int, int]
 Box = tuple[Range, Range, Range]          # (t, h, w), half-open, in one layer's coordinates
 
-# I3DBackbone.forward as data (the test checks both give the same features):
-# ("unit", name) | ("pool", kernel, stride) | ("block", name); "tap" marks a returned output.
-I3D_LAYOUT: tuple = (
-    ("unit", "Conv3d_1a_7x7"), ("pool", (1, 3, 3), (1, 2, 2)), ("unit", "Conv3d_2b_1x1"),
-    ("unit", "Conv3d_2c_3x3"), ("pool", (1, 3, 3), (1, 2, 2)), ("block", "Mixed_3b"),
-    ("block", "Mixed_3c"), ("tap", "mixed_3c"), ("pool", (3, 3, 3), (2, 2, 2)),
-    ("block", "Mixed_4b"), ("block", "Mixed_4c"), ("block", "Mixed_4d"), ("block", "Mixed_4e"),
-    ("block", "Mixed_4f"), ("pool", (2, 2, 2), (2, 2, 2)), ("block", "Mixed_5b"),
-    ("block", "Mixed_5c"), ("tap", "mixed_5c"),
-)
-TAP_MASKS = {"mixed_3c": "mask_3c", "mixed_5c": "mask_5c"}
 
 
 @dataclass
