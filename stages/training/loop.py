@@ -202,6 +202,177 @@ def _new_log() -> dict[str, list]:
     return {c: [] for c in TR.TRAIN_LOG_COLUMNS}
 
 
+def _global_step(settings: LoopSettings, stage: int, step: int) -> int:
+    """The step counted across both stages (stage 2 continues after stage 1's iterations)."""
+    return step + (settings.stage1_iters if stage == 2 else 0)
+
+
+def _checkpoint_due(step: int, iters: int, every: int) -> bool:
+    """Whether a checkpoint is written after `step`: every `every` steps and at the stage's last."""
+    return step % every == 0 or step == iters
+
+
+@dataclass(frozen=True)
+class StepContext:
+    """What every step of a run shares: its settings, device, mixed precision and response weights."""
+
+    settings: LoopSettings
+    device: str
+    autocast: Callable[[], Any] = contextlib.nullcontext
+    scaler: Any = None                           # GradScaler (float16 AMP), else None
+    response_weight: torch.Tensor | None = None  # class weights of the response CE; None = plain CE
+    joint_intention: bool = True                 # stage 2 also fits the intention (ModelConfig)
+
+    @classmethod
+    def build(cls, config, settings: LoopSettings, device: str) -> "StepContext":
+        """The context of a run of `settings` on `device` for a model of `config`."""
+        autocast, scaler = _amp(device, settings.amp)
+        weight = (torch.tensor(settings.response_class_weights, dtype=torch.float32, device=device)
+                  if settings.response_class_weights is not None else None)
+        return cls(settings, device, autocast, scaler, weight, bool(getattr(config, "joint_intention", True)))
+
+
+def _resume(model, scratch: str, settings: LoopSettings, result: LoopResult,
+            progress: Callable[[int], Any] | None) -> tuple[dict | None, int, int]:
+    """Load this fingerprint's checkpoint into `model` and `result`: (state or None, stage, step)."""
+    state = load_state(scratch, settings.fingerprint)
+    if state is None:
+        return None, 1, 0
+    model.load_state_dict(state["model"])
+    stage, step = int(state["stage"]), int(state["step"])  # not a column: checkpoint keys
+    result.log_rows = {c: list(state["log"].get(c, [])) for c in TR.TRAIN_LOG_COLUMNS}
+    result.resumed_from = (stage, step)
+    log.info("resuming training from stage %d step %d", stage, step)
+    if progress:
+        progress(_global_step(settings, stage, step))
+    return state, stage, step
+
+
+def _stage_optimizer(model, lr: float, state: dict | None, scaler) -> torch.optim.Optimizer:
+    """Adam over all parameters for one stage; with `state`, its optimizer, scaler and torch RNG restored."""
+    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+    if state is not None:
+        optimizer.load_state_dict(state["optimizer"])
+        if scaler is not None and state.get("scaler"):
+            scaler.load_state_dict(state["scaler"])
+        torch.set_rng_state(state["torch_rng"])
+    return optimizer
+
+
+def augment_batch(batch: WindowBatch, settings: LoopSettings, stage: int,
+                  step: int) -> tuple[WindowBatch, int, int, int]:
+    """Intervention augmentation of a step's batch: (batch, augmented rows, holed rows, decoy rows)."""
+    rng = step_rng(settings.seed, stage, step)
+    track_ids = choose_interventions(batch, rng, settings.augment_prob)
+    holes, n_holes, n_decoys = None, 0, 0
+    if settings.placebo:  # chosen on the batch before any removal (augment.py)
+        from stages.training.augment import choose_placebo_holes
+        holes, n_holes = choose_placebo_holes(batch, rng, settings.augment_prob, settings.placebo_prob)
+    removals = None
+    if settings.category:  # also chosen on the untouched batch
+        from stages.training.augment import choose_category_interventions, decoy_holes
+        removals, new_response, decoy_of = choose_category_interventions(
+            batch, rng, settings.category_prob, decoys=settings.category_decoys)
+        if any(decoy_of):
+            decoys, n_decoys = decoy_holes(batch, decoy_of, rng)
+            placebo = torch.full(decoys.shape[:2] + (1, 4), float("nan")) if holes is None \
+                else holes[:, :, None]
+            holes = torch.cat([placebo, decoys], dim=2)          # (B, T, 1 + J, 4)
+            n_holes = int(torch.isfinite(holes).all(-1).any(-1).any(-1).sum())
+    n_aug = int((track_ids >= 0).sum())
+    if n_aug:
+        from stages.driver_model.intervention import remove_tracklet
+        batch = remove_tracklet(batch, track_ids)
+    if removals is not None and any(removals):
+        from stages.training.augment import apply_category_interventions
+        batch = apply_category_interventions(batch, removals, new_response)
+        n_aug += sum(1 for r in removals if r)
+    if n_holes:
+        from stages.driver_model.intervention import remove_boxes
+        batch = remove_boxes(batch, holes)
+    return batch, n_aug, n_holes, n_decoys
+
+
+def _losses(model, batch: WindowBatch, stage: int, ctx: StepContext):
+    """Forward pass and the stage's objective: (loss, response, intention, future loss), NaN where unused."""
+    s = ctx.settings
+    future_loss = torch.tensor(float("nan"))
+    with ctx.autocast():
+        if stage == 1:
+            intention_loss = masked_cross_entropy(model.forward_backbone_intention(batch), batch.intention)
+            return intention_loss, torch.tensor(float("nan")), intention_loss, future_loss
+        out = model(batch)
+        response_loss = masked_cross_entropy(out.response_logits, batch.response, ctx.response_weight)
+        loss = response_loss
+        if ctx.joint_intention and s.intention_loss_weight:
+            intention_loss = masked_cross_entropy(out.intention_logits, batch.intention)
+            loss = loss + s.intention_loss_weight * intention_loss
+        else:
+            intention_loss = torch.tensor(float("nan"))
+        if s.future_loss_weight and out.future_logits is not None and batch.future_response is not None:
+            future_loss = future_cross_entropy(out.future_logits, batch.future_response, ctx.response_weight)
+            loss = loss + s.future_loss_weight * future_loss
+    return loss, response_loss, intention_loss, future_loss
+
+
+def _optimise(loss: torch.Tensor, optimizer, scaler) -> None:
+    """Backward pass and one optimizer step, through the GradScaler when float16 AMP has one."""
+    if scaler is None:
+        loss.backward()
+        optimizer.step()
+        return
+    scaler.scale(loss).backward()
+    scaler.step(optimizer)
+    scaler.update()
+
+
+def train_step(model, optimizer, batch: WindowBatch, ctx: StepContext, *, stage: int, step: int, lr: float,
+               t0: float) -> tuple[dict[str, Any], float]:
+    """Optimise on `batch` as 1-based `step` of `stage`, begun at `t0`: (its log row, when it ended)."""
+    s = ctx.settings
+    torch.manual_seed(torch_seed(s.seed, stage, step))
+    n_aug = n_holes = n_decoys = 0
+    if stage == 2 and s.augment:
+        batch, n_aug, n_holes, n_decoys = augment_batch(batch, s, stage, step)
+    batch = batch.to(ctx.device, non_blocking=True)
+    optimizer.zero_grad(set_to_none=True)
+    loss, response_loss, intention_loss, future_loss = _losses(model, batch, stage, ctx)
+    if not torch.isfinite(loss.detach()):
+        raise FloatingPointError(f"training stage {stage} step {step}: loss is {loss.item()}")
+    _optimise(loss, optimizer, ctx.scaler)
+    now = time.perf_counter()
+    row = {TR.COL_STEP: step, TR.COL_GLOBAL_STEP: _global_step(s, stage, step), TR.COL_STAGE: stage,
+           TR.COL_LOSS: loss.item(), TR.COL_RESPONSE_LOSS: response_loss.item(),
+           TR.COL_INTENTION_LOSS: intention_loss.item(), TR.COL_FUTURE_LOSS: future_loss.item(), TR.COL_LR: lr,
+           TR.COL_WINDOWS_PER_S: batch.batch_size / max(now - t0, 1e-9), TR.COL_AUGMENTED: n_aug,
+           TR.COL_BATCH_SIZE: batch.batch_size, TR.COL_PLACEBO_HOLES: n_holes, TR.COL_DECOY_HOLES: n_decoys}
+    return row, now
+
+
+def _run_stage(model, dataset: WindowDataset, optimizer, ctx: StepContext, result: LoopResult, *, stage: int,
+               iters: int, lr: float, first: int, scratch: str, workers: int,
+               progress: Callable[[int], Any] | None) -> int:
+    """Steps first+1 .. iters of `stage`, logged into `result` and checkpointed: the last step done."""
+    s = ctx.settings
+    sampler = StepBatchSampler(len(dataset), s.batch_size, s.seed, stage, first, iters)
+    loader = DataLoader(dataset, batch_sampler=sampler, collate_fn=collate, num_workers=workers,
+                        pin_memory=ctx.device.startswith("cuda"))
+    model.train()
+    step = first
+    t0 = time.perf_counter()
+    for batch in loader:
+        step += 1  # 1-based step that this batch completes
+        row, t0 = train_step(model, optimizer, batch, ctx, stage=stage, step=step, lr=lr, t0=t0)
+        for c in TR.TRAIN_LOG_COLUMNS:
+            result.log_rows[c].append(row[c])
+        if progress:
+            progress(1)
+        if _checkpoint_due(step, iters, s.checkpoint_every):
+            save_state(scratch, model=model, optimizer=optimizer, scaler=ctx.scaler, stage=stage, step=step,
+                       log_rows=result.log_rows, fingerprint=s.fingerprint)
+    return step
+
+
 def run_training(model, config, dataset: WindowDataset, settings: LoopSettings, *, device: str,
                  scratch: str, progress: Callable[[int], Any] | None = None) -> LoopResult:
     """Train `model` in place through both stages; see module doc.
@@ -209,131 +380,24 @@ def run_training(model, config, dataset: WindowDataset, settings: LoopSettings, 
     `progress(n)` is called with the number of steps done after each step.
     """
     result = LoopResult(log_rows=_new_log())
-    state = load_state(scratch, settings.fingerprint)
-    start_stage, start_step = 1, 0
-    if state is not None:
-        model.load_state_dict(state["model"])
-        start_stage, start_step = int(state["stage"]), int(state["step"])  # not a column: checkpoint keys
-        result.log_rows = {c: list(state["log"].get(c, [])) for c in TR.TRAIN_LOG_COLUMNS}
-        result.resumed_from = (start_stage, start_step)
-        log.info("resuming training from stage %d step %d", start_stage, start_step)
-        if progress:
-            progress(start_step + (settings.stage1_iters if start_stage == 2 else 0))
+    state, start_stage, start_step = _resume(model, scratch, settings, result, progress)
     model.to(device)
-    autocast, scaler = _amp(device, settings.amp)
-    weight = (torch.tensor(settings.response_class_weights, dtype=torch.float32, device=device)
-              if settings.response_class_weights is not None else None)
-    joint_intention = bool(getattr(config, "joint_intention", True))
+    ctx = StepContext.build(config, settings, device)
     workers = _workers(settings.num_workers)
-
     stages = ((1, settings.stage1_iters, settings.stage1_lr), (2, settings.stage2_iters, settings.stage2_lr))
     with _deterministic(not device.startswith("cuda")):
         for stage, iters, lr in stages:
             if stage < start_stage:
                 continue
-            first = start_step if stage == start_stage else 0
-            optimizer = torch.optim.Adam(model.parameters(), lr=lr)
-            if state is not None and stage == start_stage:
-                optimizer.load_state_dict(state["optimizer"])
-                if scaler is not None and state.get("scaler"):
-                    scaler.load_state_dict(state["scaler"])
-                torch.set_rng_state(state["torch_rng"])
+            resumed = stage == start_stage  # only the stage resumed into continues; the next starts fresh
+            first = start_step if resumed else 0
+            # restored even when no step is left, so that the torch RNG is the checkpoint's
+            optimizer = _stage_optimizer(model, lr, state if resumed else None, ctx.scaler)
             if first >= iters:
                 continue
-            sampler = StepBatchSampler(len(dataset), settings.batch_size, settings.seed, stage, first, iters)
-            loader = DataLoader(dataset, batch_sampler=sampler, collate_fn=collate, num_workers=workers,
-                                pin_memory=device.startswith("cuda"))
-            model.train()
-            step = first
-            t0 = time.perf_counter()
-            for batch in loader:
-                step += 1  # 1-based step that this batch completes
-                torch.manual_seed(torch_seed(settings.seed, stage, step))
-                n_aug = n_holes = n_decoys = 0
-                if stage == 2 and settings.augment:
-                    rng = step_rng(settings.seed, stage, step)
-                    track_ids = choose_interventions(batch, rng, settings.augment_prob)
-                    holes = None
-                    if settings.placebo:  # chosen on the batch before any removal (augment.py)
-                        from stages.training.augment import choose_placebo_holes
-                        holes, n_holes = choose_placebo_holes(batch, rng, settings.augment_prob,
-                                                              settings.placebo_prob)
-                    removals = None
-                    if settings.category:  # also chosen on the untouched batch
-                        from stages.training.augment import choose_category_interventions, decoy_holes
-                        removals, new_response, decoy_of = choose_category_interventions(
-                            batch, rng, settings.category_prob, decoys=settings.category_decoys)
-                        if any(decoy_of):
-                            decoys, n_decoys = decoy_holes(batch, decoy_of, rng)
-                            placebo = torch.full(decoys.shape[:2] + (1, 4), float("nan")) if holes is None \
-                                else holes[:, :, None]
-                            holes = torch.cat([placebo, decoys], dim=2)          # (B, T, 1 + J, 4)
-                            n_holes = int(torch.isfinite(holes).all(-1).any(-1).any(-1).sum())
-                    n_aug = int((track_ids >= 0).sum())
-                    if n_aug:
-                        from stages.driver_model.intervention import remove_tracklet
-                        batch = remove_tracklet(batch, track_ids)
-                    if removals is not None and any(removals):
-                        from stages.training.augment import apply_category_interventions
-                        batch = apply_category_interventions(batch, removals, new_response)
-                        n_aug += sum(1 for r in removals if r)
-                    if n_holes:
-                        from stages.driver_model.intervention import remove_boxes
-                        batch = remove_boxes(batch, holes)
-                batch = batch.to(device, non_blocking=True)
-                optimizer.zero_grad(set_to_none=True)
-                future_loss = torch.tensor(float("nan"))
-                with autocast():
-                    if stage == 1:
-                        intention_loss = masked_cross_entropy(model.forward_backbone_intention(batch),
-                                                              batch.intention)
-                        response_loss = torch.tensor(float("nan"))
-                        loss = intention_loss
-                    else:
-                        out = model(batch)
-                        response_loss = masked_cross_entropy(out.response_logits, batch.response, weight)
-                        loss = response_loss
-                        if joint_intention and settings.intention_loss_weight:
-                            intention_loss = masked_cross_entropy(out.intention_logits, batch.intention)
-                            loss = loss + settings.intention_loss_weight * intention_loss
-                        else:
-                            intention_loss = torch.tensor(float("nan"))
-                        if (settings.future_loss_weight and out.future_logits is not None
-                                and batch.future_response is not None):
-                            future_loss = future_cross_entropy(out.future_logits, batch.future_response, weight)
-                            loss = loss + settings.future_loss_weight * future_loss
-                if not torch.isfinite(loss.detach()):
-                    raise FloatingPointError(f"training stage {stage} step {step}: loss is {loss.item()}")
-                if scaler is not None:
-                    scaler.scale(loss).backward()
-                    scaler.step(optimizer)
-                    scaler.update()
-                else:
-                    loss.backward()
-                    optimizer.step()
-                now = time.perf_counter()
-                rows = result.log_rows
-                rows[TR.COL_STEP].append(step)
-                rows[TR.COL_GLOBAL_STEP].append(step + (settings.stage1_iters if stage == 2 else 0))
-                rows[TR.COL_STAGE].append(stage)
-                rows[TR.COL_LOSS].append(loss.item())
-                rows[TR.COL_RESPONSE_LOSS].append(response_loss.item())
-                rows[TR.COL_INTENTION_LOSS].append(intention_loss.item())
-                rows[TR.COL_FUTURE_LOSS].append(future_loss.item())
-                rows[TR.COL_LR].append(lr)
-                rows[TR.COL_WINDOWS_PER_S].append(batch.batch_size / max(now - t0, 1e-9))
-                rows[TR.COL_AUGMENTED].append(n_aug)
-                rows[TR.COL_BATCH_SIZE].append(batch.batch_size)
-                rows[TR.COL_PLACEBO_HOLES].append(n_holes)
-                rows[TR.COL_DECOY_HOLES].append(n_decoys)
-                t0 = now
-                if progress:
-                    progress(1)
-                if step % settings.checkpoint_every == 0 or step == iters:
-                    save_state(scratch, model=model, optimizer=optimizer, scaler=scaler, stage=stage,
-                               step=step, log_rows=rows, fingerprint=settings.fingerprint)
-            result.steps[f"stage{stage}"] = step
-            state = None  # the next stage starts fresh
+            result.steps[f"stage{stage}"] = _run_stage(
+                model, dataset, optimizer, ctx, result, stage=stage, iters=iters, lr=lr, first=first,
+                scratch=scratch, workers=workers, progress=progress)
     return result
 
 
