@@ -22,11 +22,6 @@ import numpy as np
 
 from schemas import hdd_layout as HL
 
-# how the labels stage finds a clip's labels
-LABELS_EVENTS = "events"  # an events table and/or ELAN files (HDD-style release)
-LABELS_TABLE = "table"    # a per-frame labels table (videos source)
-LABELS_NONE = "none"      # unlabelled: every window is scored, none is evaluated
-
 EventMap = tuple[tuple[int, str], ...]  # raw event id -> name, in id order
 
 
@@ -63,10 +58,7 @@ class ClipMeta:
     clip_index: int = 0
     last_clip: bool = True
     start_pts: int | None = None
-
     ground_truth_dir: str | None = None         # SynthHDD ground_truth/<session>/ (schemas/synth.py)
-
-    label_kind = LABELS_NONE  # not a field: fixed by the kind
 
     def sampled_arrays(self) -> tuple[np.ndarray, np.ndarray]:
         """(F,) int64 source frames and (F,) int64 timestamps ms of the clip's sampled frames."""
@@ -92,8 +84,6 @@ class ReleaseClipMeta(ClipMeta):
     stimulus_events: EventMap = ()
     event_fps: float = 30.0                     # the frame rate of the events' frame numbers
 
-    label_kind = LABELS_EVENTS
-
     def event_maps(self) -> dict[str, dict[int, str]]:
         """{layer (hdd_layout.LAYER_*): {raw event id: name}}."""
         return {HL.LAYER_GOAL: dict(self.goal_events), HL.LAYER_CAUSE: dict(self.cause_events),
@@ -106,10 +96,6 @@ class VideosClipMeta(ClipMeta):
 
     labels: str | None = None                   # the labels table, if it labels this video
     label_keys: tuple[str, ...] = ()            # the names the table may use for this video
-
-    @property
-    def label_kind(self) -> str:  # type: ignore[override]
-        return LABELS_TABLE if self.labels else LABELS_NONE
 
 
 def event_map(mapping: Mapping[int, str]) -> EventMap:
