@@ -76,7 +76,7 @@ def seed_row(project: Project, seed: int, wall_s: float, test2_set: str = EV.SET
             row[f"macc_{method}{suffix}"] = float(overall[EV.COL_MACC + suffix].get(method, np.nan))
     for other in (SC.METHOD_CORRELATION, SC.METHOD_NEAREST, SC.METHOD_LARGEST_BOX):
         for suffix in ("", EV.LO, EV.HI):
-            row[f"causation_minus_{other}{suffix}"] = float(paired["diff_macc" + suffix].get(other, np.nan))
+            row[f"causation_minus_{other}{suffix}"] = float(paired[EV.COL_DIFF_MACC + suffix].get(other, np.nan))
     return row
 
 
