@@ -66,6 +66,10 @@ class TrainParams:
     placebo_prob: float = 0.25                 # augment: placebo / category, chance of a placebo hole in any window
     category_prob: float = 0.5                 # augment: category, chance of a removal in an eligible Stop window
     category_decoys: bool = False              # augment: category, keep the cause's kind beside decoys of it
+    # which object an intervention removes (and a placebo hole copies): "uniform" = paper Algorithm 1,
+    # "balanced" = each kind present (vehicles, persons) alike, or {class: weight} (paper 7.3.3's
+    # category-aware intervention, beyond the paper; stages/training/augment.py)
+    removal_sampling: str | Mapping[str, float] = "uniform"
     intention_loss_weight: float = 1.0         # stage 2, variants with joint intention
     future_loss_weight: float = 1.0            # stage 2, TRN head: decoder vs labels of frames t+1..t+dec
     response_weighting: str = "none"           # "none" | "balanced" (see module doc)
@@ -123,8 +127,9 @@ def _check_params(p: TrainParams) -> None:
     if not all(0.0 <= v <= 1.0 for v in (p.augment_prob, p.placebo_prob, p.category_prob)):
         raise ValueError(f"train.params.augment_prob={p.augment_prob}, placebo_prob={p.placebo_prob}, "
                          f"category_prob={p.category_prob}: must be in [0, 1]")
-    from stages.training.augment import augment_mode
+    from stages.training.augment import RemovalSampling, augment_mode
     augment_mode(p.augment)  # a clear error for an unknown mode
+    RemovalSampling.from_param(p.removal_sampling)
 
 
 def _load_initial_weights(model, config, path: str) -> None:
@@ -212,7 +217,7 @@ def run(ctx: StageContext) -> dict:
     from stages.driver_model.checkpoint import save_checkpoint
     from stages.driver_model.model import build_model
     from stages.driver_model.windows import WindowDataset
-    from stages.training.augment import augment_mode
+    from stages.training.augment import RemovalSampling, augment_mode
     from stages.training.loop import LoopSettings, predict, response_counts, run_training
 
     p: TrainParams = ctx.params
@@ -253,7 +258,7 @@ def run(ctx: StageContext) -> dict:
         seed=p.seed, augment=augment_mode(p.augment) is not None, augment_prob=p.augment_prob,
         placebo=augment_mode(p.augment) in ("placebo", "category"), placebo_prob=p.placebo_prob,
         category=augment_mode(p.augment) == "category", category_prob=p.category_prob,
-        category_decoys=p.category_decoys,
+        category_decoys=p.category_decoys, removal_sampling=RemovalSampling.from_param(p.removal_sampling),
         intention_loss_weight=p.intention_loss_weight, future_loss_weight=p.future_loss_weight,
         response_class_weights=class_weights,
         num_workers=p.num_workers, checkpoint_every=p.checkpoint_every, amp=p.amp,

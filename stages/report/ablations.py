@@ -17,7 +17,9 @@ The rows follow the paper exactly:
 * Table 4 (risk object identification, mAcc per scenario): Random, driver attention
   (the user's saliency maps, score.params.saliency_dir), object- and pixel-level
   attention (their variants' read-outs), GCN, GCN + TRN, GCN + TRN + augmentation
-  (causal inference), then this project's proximity baselines, marked as beyond the paper.
+  (causal inference), then this project's proximity baselines and the category-aware
+  intervention (`category_balanced`: row 8 with `removal_sampling: balanced`), marked as
+  beyond the paper.
 * Table 5 (causation vs correlation per variant): Acc@0.5, Acc@0.75, mAcc per scenario.
 
 Every number is on the test sessions, Test2 = the `test2` set (one frame per event and
@@ -62,6 +64,8 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "ego_thing_only": {"variant": "gcn_trn", **NO_AUG, "model_overrides": {"use_stuff": False}},
     "no_spatial": {"variant": "gcn_trn", **NO_AUG, "model_overrides": {"use_spatial": False}},
     "no_augmentation": {"variant": "gcn_trn", **NO_AUG},   # = gcn_trn: the same training
+    # beyond the paper (section 7.3.3's proposal): Table 2 row 8 with class-balanced removals
+    "category_balanced": {"variant": "droid", "augment": True, "removal_sampling": "balanced"},
 }
 
 # what every ablation scores: Tables 2-5 read the Test1 predictions and the test2 / test2_mid
@@ -92,7 +96,9 @@ TABLE4_ROWS = (("Random Selection", None, SC.METHOD_RANDOM),
                ("GCN + TRN Head", "gcn_trn", SC.METHOD_CAUSATION),
                ("GCN + TRN Head + Data Augmentation", "droid", SC.METHOD_CAUSATION),
                ("nearest (beyond the paper)", None, SC.METHOD_NEAREST),
-               ("largest_box (beyond the paper)", None, SC.METHOD_LARGEST_BOX))
+               ("largest_box (beyond the paper)", None, SC.METHOD_LARGEST_BOX),
+               ("GCN + TRN Head + Category-aware Augmentation (beyond the paper)", "category_balanced",
+                SC.METHOD_CAUSATION))
 # (row label, augmentation, causal inference, ablation, method)
 TABLE5_ROWS = (("I3D + LSTM", False, True, "i3d_lstm", SC.METHOD_CAUSATION),
                ("GCN", False, True, "gcn", SC.METHOD_CAUSATION),

@@ -53,10 +53,23 @@ decoy is the scoring placebo of that object (its boxes translated, same image ro
 to where they overlap no tracked box nor an earlier decoy).  Both branches then cut the
 same number of holes of the same sizes at the same distances ahead; only whether the
 objects are still there tells the label.  A decoy with no clear place is left out.
+
+Which object a removal takes (`train.params.removal_sampling`, beyond the paper)
+---------------------------------------------------------------------------------
+Algorithm 1 draws the removed object uniformly among a window's objects, so removals follow the
+objects' own mix (vehicles outnumber pedestrians 17:1 on HDD, paper section 7.3.3).  The
+category-aware intervention the paper proposes draws it with class-aware probabilities
+(RemovalSampling): ``balanced`` gives each kind of object present in the window (vehicles,
+persons: the kinds of CAUSE_THING_CLASSES) the same chance, then an object of that kind
+uniformly; a mapping ``{class: weight}`` (labelspace.THING_CLASSES names; a class not named
+weighs 1, 0 = never removed) draws an object with probability proportional to its class's
+weight.  Placebo holes copy the object drawn the same way, so holes keep the size distribution
+of the removals.  An object's class is the class of its first valid node in the window.
 """
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
+from typing import Mapping
 
 import numpy as np
 import torch
@@ -87,6 +100,91 @@ CAUSE_THING_CLASSES = {
 }
 
 
+REMOVAL_SAMPLINGS = ("uniform", "balanced")
+
+
+@dataclass(frozen=True)
+class RemovalSampling:
+    """A non-uniform draw of the object an intervention removes (module note); None stands for
+    Algorithm 1's uniform draw, whose rng use is left exactly as it was."""
+
+    class_weights: tuple[float, ...] | None = None   # per THING_CLASSES index; None = balanced by kind
+
+    @classmethod
+    def from_param(cls, value) -> "RemovalSampling | None":
+        """`train.params.removal_sampling` ("uniform", "balanced" or {class: weight}), checked."""
+        if value is None or value == "uniform":
+            return None
+        if value == "balanced":
+            return cls()
+        if not isinstance(value, Mapping):
+            raise ValueError(f"train.params.removal_sampling={value!r}: expected one of {REMOVAL_SAMPLINGS} "
+                             f"or a mapping {{class: weight}} over {list(LSP.THING_CLASSES)}")
+        unknown = sorted(str(c) for c in value if c not in LSP.THING_INDEX)
+        if unknown:
+            raise ValueError(f"train.params.removal_sampling: unknown classes {unknown}; "
+                             f"the classes are {list(LSP.THING_CLASSES)}")
+        weights = [1.0] * len(LSP.THING_CLASSES)
+        for name, weight in value.items():
+            try:
+                weight = float(weight)
+            except (TypeError, ValueError):
+                weight = float("nan")
+            if not (np.isfinite(weight) and weight >= 0):
+                raise ValueError(f"train.params.removal_sampling: the weight of {name!r} must be a finite "
+                                 f"number >= 0, got {value[name]!r}")
+            weights[LSP.THING_INDEX[name]] = weight
+        return cls(tuple(weights))
+
+    def probabilities(self, classes: np.ndarray) -> np.ndarray | None:
+        """(n,) the chance of each of a window's n objects, from their THING_CLASSES indices
+        (-1: unknown, weight 1 / a group of its own); None when every weight is 0."""
+        classes = np.asarray(classes, np.int64)
+        if self.class_weights is None:
+            kinds, _ = _kinds()
+            group = np.array([next((i for i, kind in enumerate(kinds) if c in kind), len(kinds) + c + 1)
+                              for c in classes], np.int64)
+            _, inverse, counts = np.unique(group, return_inverse=True, return_counts=True)
+            weights = 1.0 / counts[inverse]
+        else:
+            table = np.asarray(self.class_weights, np.float64)
+            weights = np.where(classes >= 0, table[np.clip(classes, 0, len(table) - 1)], 1.0)
+        total = float(weights.sum())
+        return weights / total if total > 0 else None
+
+
+def draw_object(objects: np.ndarray, classes: np.ndarray | None, rng: np.random.Generator,
+                sampling: RemovalSampling | None):
+    """One of ``objects`` (a window's distinct object ids) drawn as ``sampling`` says, or None
+    when its weights leave none; uniform (Algorithm 1: one ``rng.integers``) without sampling."""
+    if sampling is None:
+        return objects[int(rng.integers(len(objects)))]
+    p = sampling.probabilities(classes)
+    return None if p is None else objects[int(rng.choice(len(objects), p=p))]
+
+
+def object_classes(node_object: np.ndarray, node_valid: np.ndarray, node_class: np.ndarray | None,
+                   objects: np.ndarray) -> np.ndarray | None:
+    """(n,) THING_CLASSES index of each object of one row (its first valid node's; -1 none);
+    None without node classes."""
+    if node_class is None:
+        return None
+    valid = node_valid & (node_object >= 0)
+    ids, first = np.unique(node_object[valid], return_index=True)
+    cls_of = dict(zip(ids.tolist(), node_class[valid][first].tolist()))
+    return np.array([cls_of.get(int(k), -1) for k in objects], np.int64)
+
+
+def require_node_classes(batch: WindowBatch, sampling: RemovalSampling | None) -> np.ndarray | None:
+    """The batch's (B, T, N) node classes as numpy where ``sampling`` needs them."""
+    if sampling is None:
+        return None
+    if batch.node_class is None:
+        raise ValueError("train.params.removal_sampling: a class-aware draw needs the windows' node classes "
+                         "(a graphs artifact with node_class)")
+    return batch.node_class.detach().cpu().numpy()
+
+
 def augment_mode(value) -> str | None:
     """`train.params.augment` as a mode: True / "paper" -> "paper", "placebo", False / "none" -> None."""
     if value is True or value == "paper":
@@ -99,16 +197,18 @@ def augment_mode(value) -> str | None:
 
 
 def choose_placebo_holes(batch: WindowBatch, rng: np.random.Generator, stop_prob: float,
-                         any_prob: float) -> tuple[torch.Tensor, int]:
+                         any_prob: float, sampling: RemovalSampling | None = None) -> tuple[torch.Tensor, int]:
     """(B, T, 4) float32 hole boxes (model px, NaN = none) and the number of rows with a hole.
 
     Draw order is fixed per row (two uniforms, then the object and the placement) so the
-    holes are a function of the step's rng and the batch alone.
+    holes are a function of the step's rng and the batch alone.  The object copied is drawn
+    as removals draw theirs (``sampling``; module note).
     """
     B, T = batch.node_valid.shape[:2]
     holes = np.full((B, T, 4), np.nan, np.float32)
     h, w = batch.frames.shape[2:4]
     rows = RowBoxes(batch)
+    node_class = require_node_classes(batch, sampling)
     made = 0
     for b in range(B):
         objects = np.unique(rows.node_object[b][rows.thing_nodes(b)])
@@ -116,7 +216,12 @@ def choose_placebo_holes(batch: WindowBatch, rng: np.random.Generator, stop_prob
         is_stop = int(batch.response[b]) == LB.RESPONSE_STOP
         if not ((is_stop and len(objects) > 1 and u_stop < stop_prob) or (len(objects) and u_any < any_prob)):
             continue
-        k = int(objects[int(rng.integers(len(objects)))])
+        classes = None if node_class is None else object_classes(
+            rows.node_object[b], rows.node_valid[b], node_class[b], objects)
+        k = draw_object(objects, classes, rng, sampling)
+        if k is None:
+            continue
+        k = int(k)
         others, ok = rows.tracked(b)
         placebo = placebo_boxes(rows.own(b, k), others, ok, w, h, rng)
         if placebo is None or not placebo.clear:

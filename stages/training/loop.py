@@ -72,6 +72,7 @@ class LoopSettings:
     category: bool = False            # also category-aware removals in Stop windows (augment.py)
     category_prob: float = 0.5
     category_decoys: bool = False     # the cause's kind kept beside decoys of it (augment.py)
+    removal_sampling: Any = None      # augment.RemovalSampling; None = Algorithm 1's uniform draw
     intention_loss_weight: float = 1.0
     future_loss_weight: float = 1.0   # TRN decoder forecasts vs the labels of frames t+1..t+dec
     response_class_weights: tuple[float, float] | None = None  # (go, stop); None = plain CE
@@ -107,16 +108,22 @@ def future_cross_entropy(future_logits: torch.Tensor, future_response: torch.Ten
                                 future_response.reshape(-1).to(future_logits.device), weight)
 
 
-def choose_interventions(batch: WindowBatch, rng: np.random.Generator, prob: float = 1.0) -> torch.Tensor:
+def choose_interventions(batch: WindowBatch, rng: np.random.Generator, prob: float = 1.0,
+                         sampling=None) -> torch.Tensor:
     """Track id to remove per row (B,) int64, -1 = none (paper Algorithm 1).
 
     A row qualifies when its response is Go and more than one distinct
     tracklet appears among its valid Thing nodes (ego and empty slots excluded).
     The draw order is fixed (rows in order, one uniform then one choice per
-    qualifying row) so the choice is a function of the step's rng alone.
+    qualifying row) so the choice is a function of the step's rng alone.  The
+    choice is uniform (Algorithm 1) unless ``sampling`` (augment.RemovalSampling,
+    `train.params.removal_sampling`) weighs the objects by class.
     """
+    from stages.training.augment import draw_object, object_classes, require_node_classes
+
     B = batch.batch_size
     chosen = torch.full((B,), -1, dtype=torch.int64)
+    node_class = require_node_classes(batch, sampling)
     for b in range(B):
         if int(batch.response[b]) != LB.RESPONSE_GO:
             continue
@@ -126,7 +133,13 @@ def choose_interventions(batch: WindowBatch, rng: np.random.Generator, prob: flo
             continue
         if rng.random() >= prob:
             continue
-        chosen[b] = tracks[int(rng.integers(tracks.numel()))]
+        objects = tracks.detach().cpu().numpy()
+        classes = None if node_class is None else object_classes(
+            batch.node_object[b].detach().cpu().numpy(), batch.node_valid[b].detach().cpu().numpy(),
+            node_class[b], objects)
+        k = draw_object(objects, classes, rng, sampling)
+        if k is not None:
+            chosen[b] = int(k)
     return chosen
 
 
@@ -263,11 +276,12 @@ def augment_batch(batch: WindowBatch, settings: LoopSettings, stage: int,
                   step: int) -> tuple[WindowBatch, int, int, int]:
     """Intervention augmentation of a step's batch: (batch, augmented rows, holed rows, decoy rows)."""
     rng = step_rng(settings.seed, stage, step)
-    track_ids = choose_interventions(batch, rng, settings.augment_prob)
+    track_ids = choose_interventions(batch, rng, settings.augment_prob, settings.removal_sampling)
     holes, n_holes, n_decoys = None, 0, 0
     if settings.placebo:  # chosen on the batch before any removal (augment.py)
         from stages.training.augment import choose_placebo_holes
-        holes, n_holes = choose_placebo_holes(batch, rng, settings.augment_prob, settings.placebo_prob)
+        holes, n_holes = choose_placebo_holes(batch, rng, settings.augment_prob, settings.placebo_prob,
+                                              settings.removal_sampling)
     removals = None
     if settings.category:  # also chosen on the untouched batch
         from stages.training.augment import choose_category_interventions, decoy_holes

@@ -4,7 +4,7 @@ import pytest
 
 from stages.driver_model.config import ModelConfig
 from stages.report.cli import ABLATIONS, COMMANDS, merge_train_params, run_ablations
-from stages.train import TrainParams, model_config
+from stages.train import TrainParams, _check_params, model_config
 
 
 def test_commands_are_report_and_ablate():
@@ -32,8 +32,11 @@ def test_every_ablation_builds_a_valid_model_config(name):
         assert not cfg.graph_thing and cfg.graph_stuff
     if name == "no_spatial":
         assert not cfg.use_spatial and cfg.variant == "gcn_trn"
-    # Table 3's reference row is Table 2 row 7: only the full model trains with augmentation
-    assert params["augment"] is (name == "droid")
+    # Table 3's reference row is Table 2 row 7: only the full model (and, beyond the paper, its
+    # category-aware twin) trains with augmentation
+    assert params["augment"] is (name in ("droid", "category_balanced"))
+    _check_params(TrainParams(**params))
+    assert params.get("removal_sampling", "uniform") == ("balanced" if name == "category_balanced" else "uniform")
 
 
 def test_unknown_ablation_is_a_clear_error(tmp_path):
