@@ -34,8 +34,12 @@ browser:
 	  { $$SUDO apt-get update -qq && $$SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(BROWSER) >/dev/null; } \
 	  || echo "warning: could not install $(BROWSER): the browser test will fail (apt-get install $(BROWSER))"; }
 
+# pytest-xdist workers: one builds the shared end-to-end run (tests/stages/conftest.py) while the
+# other runs the rest; 0 = everything in one process
+PYTEST_WORKERS ?= 2
+
 test: $(VENV)/.test browser
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadgroup
 
 bench: $(VENV)/.test
 	for b in bench/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done

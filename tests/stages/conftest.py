@@ -3,8 +3,10 @@
 synth -> frames .. graphs (sim perception backends) -> labels -> train (the `mobile`
 config on a shorter schedule than its preset) -> score -> evaluate -> report, through
 `Project.from_dict(...).run(scheduler="sync")`, then train -> score -> evaluate again for the
-second training seed on the same perception.  Built once per test session (about 13 minutes
-on a quiet 2-core machine), so the expensive part of CI is paid once.
+second training seed on the same perception.  Built once per test session (about 10 minutes
+on a quiet 2-core machine: perception 170 s, each training 165-190 s at 128 px), so the
+expensive part of CI is paid once; under `make test` (pytest-xdist, `--dist loadgroup`) one
+worker builds it and runs the tests that read it while the other runs the rest of the suite.
 
 A test that uses it waits for the whole build, which beside another job (`make test` next to
 `make demo`) took over 40 minutes; so those tests get E2E_TIMEOUT_S instead of the suite's
@@ -12,8 +14,8 @@ per-test timeout, which is there to catch hangs only.
 
 Why the two seeds run one after the other in this process rather than side by side as two
 `pipeline run` processes pinned to one core each: tried, it was no faster (each training took
-720 s side by side; one `mobile` training alone on both cores takes about 300 s, and scoring
-slowed the same way).
+720 s side by side; one `mobile` training alone on both cores took about 300 s at 160 px, and
+scoring slowed the same way).
 
 Why 26 sessions of 20 s rather than fewer, longer ones: held-out accuracy needs
 many different scenes to train on.  On 8 sessions of 30 s the tiny model fits
@@ -32,8 +34,11 @@ import pytest
 E2E_SYNTH = {"kind": "synth", "sessions": 26, "seed": 0, "size": [320, 180], "fps": 10, "duration": 20,
              "test_fraction": 0.25, "val_fraction": 0.08}
 # the demo's `mobile` + placebo (README "A pretrained backbone") on 40 + 90 steps of 8 windows
-# instead of its 60 + 150, to keep the suite under 20 minutes; one DataLoader worker process
-E2E_TRAIN = {"config": "mobile", "augment": "placebo", "num_workers": 1, "stage1_iters": 40, "stage2_iters": 90}
+# instead of its 60 + 150, and at 128 px instead of 160 (training is 60 % of the suite's time;
+# a 128 px frame costs 0.64 of a 160 px one), to keep the suite under 20 minutes; one
+# DataLoader worker process
+E2E_TRAIN = {"config": "mobile", "augment": "placebo", "num_workers": 1, "stage1_iters": 40, "stage2_iters": 90,
+             "model_overrides": {"input_size": 128}}
 # learned properties are asserted for every one of these training seeds (synth_e2e is the first)
 E2E_SEEDS = (0, 1)
 # every seed scores what its tests read: Test1 predictions (every window, one forward each) and
@@ -42,6 +47,8 @@ E2E_SEEDS = (0, 1)
 # feeds no e2e assertion, so no seed scores it here (the demo does: data_catalog.yaml).
 E2E_FIRST_SEED_SCORE = {"chunk_size": 8, "windows": "test2", "frame_stride": 18}
 E2E_LATER_SEED_SCORE = {"windows": "test2", "frame_stride": 0}
+# the perception stages run on this many local Dask workers (synth_e2e); 2 = this machine's cores
+PERCEPTION_WORKERS = 2
 E2E_TIMEOUT_S = 5400   # CI's own limit: a loaded machine is slow, and only a hang should fail
 E2E_FIXTURES = ("synth_e2e", "synth_e2e_seeds")
 
@@ -50,6 +57,9 @@ def pytest_collection_modifyitems(items):
     for item in items:
         if any(name in getattr(item, "fixturenames", ()) for name in E2E_FIXTURES):
             item.add_marker(pytest.mark.timeout(E2E_TIMEOUT_S))
+            # under `pytest -n N --dist loadgroup` (make test) one worker builds the e2e run
+            # once and runs every test that reads it, while the others run the rest
+            item.add_marker(pytest.mark.xdist_group("synth_e2e"))
 
 
 def e2e_catalog(root: Path) -> dict:
@@ -91,6 +101,11 @@ def synth_e2e(tmp_path_factory) -> E2ERun:
         raw = e2e_catalog(root)
         (root / "catalog.yaml").write_text(yaml.safe_dump(raw))
         project = Project.from_dict(raw, base_dir=str(root))
+        # perception clip by clip on a two-worker Dask cluster on loopback (its sim backends are
+        # numpy-bound, one core each: 140 s in this process, see PERCEPTION_WORKERS); train,
+        # score, evaluate and report then in this process, where torch has both cores
+        report = project.run(until="graphs", scheduler="local", workers=PERCEPTION_WORKERS)
+        assert report.ok, report.failures
         report = project.run(until="report", scheduler="sync")
         assert report.ok, report.failures
     finally:

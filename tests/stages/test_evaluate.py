@@ -350,21 +350,22 @@ def test_e2e_ablate_trains_and_evaluates_variants_into_one_table(synth_e2e, tmp_
     project, root = synth_e2e.project, synth_e2e.root
     graphs_before = {c: r.fingerprint for c, r in project.readers("graphs").items()}
     catalog = synth_e2e.catalog_copy()
-    # a short schedule: this checks the plumbing, not what the variants learn
-    catalog["stages"]["train"]["params"].update(stage1_iters=3, stage2_iters=6, max_val_windows=32)
+    # a short schedule: this checks the plumbing, not what the variants learn (two graph variants:
+    # their per-frame scoring path is the cheap one; a few steps draw few frames to compute)
+    catalog["stages"]["train"]["params"].update(stage1_iters=1, stage2_iters=2, max_val_windows=16)
     # and only the one-frame-per-event sets are scored (conftest.E2E_LATER_SEED_SCORE): the dense
     # set and the strided windows are ten times the interventions and no other table
     catalog["stages"]["score"]["params"].update(windows="test2", frame_stride=0)
-    table = run_ablations(catalog, str(root), ["i3d_lstm", "no_augmentation"], str(tmp_path),
+    table = run_ablations(catalog, str(root), ["gcn", "no_augmentation"], str(tmp_path),
                           echo=lambda *_: None)
-    assert list(table[EV.COL_ABLATION]) == ["i3d_lstm", "no_augmentation"]
-    assert list(table[EV.COL_VARIANT]) == ["i3d_lstm", "gcn_trn"]
+    assert list(table[EV.COL_ABLATION]) == ["gcn", "no_augmentation"]
+    assert list(table[EV.COL_VARIANT]) == ["gcn", "gcn_trn"]
     assert (table[EV.COL_WINDOWS] > 0).all()
     assert table[f"{SC.METHOD_CAUSATION}/{EV.SCENARIO_ALL}/{EV.COL_MACC}"].notna().all()
     written = pq.read_table(tmp_path / f"{EV.ABLATION_TABLE}.parquet").to_pandas()
     assert len(written) == 2 and (written[EV.COL_TRAIN_SECONDS] > 0).all()
     text = (tmp_path / "paper_tables.md").read_text()
-    assert "1. I3D + LSTM" in text and "7. GCN + TRN Head" in text        # Table 2 rows of the two runs
+    assert "5. GCN" in text and "7. GCN + TRN Head" in text        # Table 2 rows of the two runs
     assert {c: r.fingerprint for c, r in project.readers("graphs").items()} == graphs_before
 
 
