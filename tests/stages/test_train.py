@@ -266,7 +266,11 @@ def test_train_on_synthhdd_through_project(synth_e2e):
     stage1 = log[log[TR.COL_STAGE] == 1][TR.COL_INTENTION_LOSS].to_numpy()
     assert stage1[-15:].mean() < 0.8 * stage1[:10].mean(), stage1
     model, config, extra = load_checkpoint(reader.local_path(TR.CHECKPOINT_FILE))
-    assert config == train_stage.model_config(train_stage.TrainParams(config=trained))
+    # the named config with the catalog's overrides (conftest.E2E_TRAIN: 128 px), and nothing else
+    assert config == train_stage.model_config(train_stage.TrainParams(
+        config=trained, model_overrides=params.get("model_overrides", {})))
+    preset = train_stage.model_config(train_stage.TrainParams(config=trained))
+    assert config.input_size == params["model_overrides"]["input_size"] != preset.input_size
     assert extra[TR.EXTRA_TRAIN_WINDOWS] == len(train)
 
 
