@@ -270,9 +270,8 @@ def choose_category_interventions(batch: WindowBatch, rng: np.random.Generator, 
             continue
         if rng.random() >= prob:
             continue
-        valid = node_valid[b] & (node_object[b] >= 0)
-        objects, first = np.unique(node_object[b][valid], return_index=True)
-        classes = node_class[b][valid][first]
+        objects = np.unique(node_object[b][node_valid[b] & (node_object[b] >= 0)])
+        classes = object_classes(node_object[b], node_valid[b], node_class[b], objects)
         of_kind = [objects[np.isin(classes, sorted(kind))] for kind in kinds]
         causal = cause_kind[cause]
         others = [i for i in range(len(kinds)) if i != causal and len(of_kind[i])]
