@@ -74,10 +74,42 @@ def seed_row(project: Project, seed: int, wall_s: float, test2_set: str = EV.SET
     for method in SC.METHODS:
         for suffix in ("", EV.LO, EV.HI):
             row[f"macc_{method}{suffix}"] = float(overall[EV.COL_MACC + suffix].get(method, np.nan))
+    for method in SC.OPTIONAL_METHODS:   # only where the risk table holds them (a variant's read-out)
+        if method in overall.index:
+            for suffix in ("", EV.LO, EV.HI):
+                row[f"macc_{method}{suffix}"] = float(overall[EV.COL_MACC + suffix].get(method, np.nan))
     for other in (SC.METHOD_CORRELATION, SC.METHOD_NEAREST, SC.METHOD_LARGEST_BOX):
         for suffix in ("", EV.LO, EV.HI):
             row[f"causation_minus_{other}{suffix}"] = float(paired[EV.COL_DIFF_MACC + suffix].get(other, np.nan))
+    if SC.METHOD_SINGLE_SHOT in overall.index:
+        row.update(single_shot_agreement(project, evaluation, test2_set))
     return row
+
+
+def single_shot_agreement(project: Project, evaluation, test2_set: str) -> dict:
+    """Top-1 agreement and Kendall tau of the single-shot head with causal inference on the test
+    sessions' `test2_set` windows, and what its training stage says it cost."""
+    from schemas import train as TR
+    from stages.driver_model.checkpoint import read_metadata
+    from stages.metrics.rank_agreement import rank_agreement
+
+    risk = evaluation.table(EV.RISK_SCORES_ALL_TABLE).to_pandas()
+    labels = project.readers("labels")
+    windows, _ = load_label_tables(labels, labels.keys())
+    flag = LB.TEST2_SETS[test2_set]
+    keep = windows.loc[(windows[LB.COL_SPLIT] == LB.SPLIT_TEST1) & windows[flag].astype(bool),
+                       [LB.COL_CLIP_ID, LB.COL_WINDOW_END_FRAME]]
+    risk = risk.merge(keep.drop_duplicates(), left_on=[SC.COL_CLIP_ID, SC.COL_WINDOW_END_FRAME],
+                      right_on=[LB.COL_CLIP_ID, LB.COL_WINDOW_END_FRAME])
+    a = rank_agreement(risk, SC.METHOD_SINGLE_SHOT, SC.METHOD_CAUSATION)
+    _, extra = read_metadata(project.reader("train").local_path(TR.CHECKPOINT_FILE))
+    facts = extra.get(TR.EXTRA_SINGLE_SHOT, {})
+    return {"single_shot_windows": a.windows, "single_shot_top1": a.top1, "single_shot_top1_lo": a.top1_lo,
+            "single_shot_top1_hi": a.top1_hi, "single_shot_kendall_tau": a.kendall_tau,
+            "single_shot_kendall_tau_lo": a.kendall_tau_lo, "single_shot_kendall_tau_hi": a.kendall_tau_hi,
+            "single_shot_distil_windows": facts.get("windows", np.nan),
+            "single_shot_teacher_s": facts.get("teacher_seconds", np.nan),
+            "single_shot_fit_s": facts.get("fit_seconds", np.nan)}
 
 
 def main() -> None:

@@ -32,6 +32,10 @@ docs/DATA_MODEL.md columns first, then documented extras:
           at the last frame;
       driver_attention (score param saliency_dir only): the mean of the user's
           driver-attention map inside the box at the box's frame (stages/scoring/saliency.py),
+      single_shot (models with ModelConfig.single_shot only, beyond the paper): the
+          single-shot risk head's prediction of delta for the object's node at the last
+          frame, one forward pass (stages/driver_model/single_shot.py); 0 for a tracklet
+          that is not a node there,
   delta float32 — go_removed − go_baseline,
   rank int32 — 1 = most risky within (window, method): candidates first by
       descending score, then the other tracklets; ties broken by track id,
@@ -124,11 +128,12 @@ METHOD_HOLE_VOLUME = "hole_volume"
 METHOD_PIXEL_ATTENTION = "pixel_attention"
 METHOD_OBJECT_ATTENTION = "object_attention"
 METHOD_DRIVER_ATTENTION = "driver_attention"
+METHOD_SINGLE_SHOT = "single_shot"   # the single-shot risk head's predicted Δ P(go) (beyond the paper)
 # every scored window has these
 METHODS = (METHOD_CAUSATION, METHOD_CAUSATION_PLACEBO, METHOD_CORRELATION, METHOD_CORRELATION_MEAN,
            METHOD_RANDOM, METHOD_NEAREST, METHOD_LARGEST_BOX, METHOD_HOLE_VOLUME)
 # only where they exist: a variant's attention read-out, the user's driver-attention maps
-OPTIONAL_METHODS = (METHOD_PIXEL_ATTENTION, METHOD_OBJECT_ATTENTION, METHOD_DRIVER_ATTENTION)
+OPTIONAL_METHODS = (METHOD_PIXEL_ATTENTION, METHOD_OBJECT_ATTENTION, METHOD_DRIVER_ATTENTION, METHOD_SINGLE_SHOT)
 ALL_METHODS = METHODS + OPTIONAL_METHODS
 # methods that read the driver model's outputs (the rest need only perception)
 MODEL_METHODS = (METHOD_CAUSATION, METHOD_CAUSATION_PLACEBO, METHOD_CORRELATION, METHOD_CORRELATION_MEAN)

@@ -63,6 +63,7 @@ EXTRA_PARAMS = "train_params"     # the TrainParams as a dict
 EXTRA_STEPS = "steps"             # {"stage1": n, "stage2": n}
 EXTRA_TRAIN_WINDOWS = "train_windows"
 EXTRA_FINGERPRINT = "fingerprint"
+EXTRA_SINGLE_SHOT = "single_shot"  # stage 3's distillation facts (stages/training/distill.py), if it ran
 
 ATTR_VARIANT = "variant"
 ATTR_CONFIG = "config"            # ModelConfig.to_dict()

@@ -20,6 +20,11 @@ perplexity and micro accuracy, which reward calibrated probabilities, so the
 default is plain cross-entropy (`response_weighting="none"`);
 `"balanced"` weights Go/Stop by inverse train frequency (n / (2 n_c)).
 
+A model with the single-shot risk head (`model_overrides: {single_shot: true}`, beyond the
+paper) gets a third stage after the two: the head alone distilled from the model's own causal
+inference on train Stop windows (stages/training/distill.py; `single_shot_*` params, its
+rows in the training log with stage 3, its facts in the checkpoint's extra).
+
 Outputs: CHECKPOINT_FILE via `checkpoint.save_checkpoint`, TRAIN_LOG_TABLE,
 VALIDATION_TABLE (schemas/train.py).  Resumable from ctx.scratch after a kill.
 """
@@ -88,8 +93,14 @@ class TrainParams:
     mobilenet_weights: str | None = content_path()
     # start from the weights of a saved model (a train artifact's model file, same model config);
     # with stage1_iters = stage2_iters = 0 that model is used as it is, e.g. to score a fixed model
-    # on new perception
+    # on new perception.  A model without the single-shot risk head may start one with it: only
+    # its head then starts fresh, and stage 3 distils it onto the saved model
     init_checkpoint: str | None = content_path()
+    # stage 3, models with model_overrides.single_shot (stages/training/distill.py, beyond the paper):
+    # the risk head fitted on the causal inference of `single_shot_windows` train Stop windows
+    single_shot_iters: int = 300
+    single_shot_lr: float = 1e-3
+    single_shot_windows: int = 128
 
     def content_paths(self, backend: str | None) -> dict[str, str]:
         """The wheel's ImageNet MobileNetV2 file, when the model starts from it."""
@@ -120,6 +131,10 @@ def _check_params(p: TrainParams) -> None:
     s1, s2, bs = p.resolved()
     if p.response_weighting not in WEIGHTINGS:
         raise ValueError(f"train.params.response_weighting={p.response_weighting!r}: expected one of {WEIGHTINGS}")
+    if p.single_shot_iters < 0 or p.single_shot_windows < 1 or not p.single_shot_lr > 0:
+        raise ValueError(f"train.params: single_shot_iters must be >= 0, single_shot_windows >= 1 and "
+                         f"single_shot_lr > 0 (got {p.single_shot_iters}, {p.single_shot_windows}, "
+                         f"{p.single_shot_lr})")
     if s1 < 0 or s2 < 0 or bs < 1 or p.checkpoint_every < 1:
         raise ValueError(f"train.params: iterations must be >= 0, batch_size and checkpoint_every >= 1 "
                          f"(got stage1_iters={s1}, stage2_iters={s2}, batch_size={bs}, "
@@ -139,11 +154,43 @@ def _load_initial_weights(model, config, path: str) -> None:
     if not os.path.isfile(path):
         raise FileNotFoundError(f"train.params.init_checkpoint: {path} does not exist")
     saved, saved_config, _ = load_checkpoint(path)
-    if saved_config.to_dict() != config.to_dict():
-        diff = sorted(k for k, v in config.to_dict().items() if saved_config.to_dict().get(k) != v)
+    diff = sorted(k for k, v in config.to_dict().items() if saved_config.to_dict().get(k) != v)
+    adds_head = config.single_shot and not saved_config.single_shot and set(diff) <= HEAD_FIELDS
+    if diff and not adds_head:
         raise ValueError(f"train.params.init_checkpoint: {path} holds a model of another config "
                          f"(differs in {diff[:6]}); set train.params config / model_overrides to match it")
-    model.load_state_dict(saved.state_dict())
+    missing, unexpected = model.load_state_dict(saved.state_dict(), strict=not adds_head)
+    if adds_head and (unexpected or any(not k.startswith(HEAD_PREFIX) for k in missing)):
+        raise ValueError(f"train.params.init_checkpoint: {path} does not fit the model beside its risk head "
+                         f"(missing {sorted(missing)[:5]}, unexpected {sorted(unexpected)[:5]})")
+
+
+# the ModelConfig fields and state-dict prefix of the single-shot risk head (model.py)
+HEAD_FIELDS = {"single_shot", "single_shot_hidden"}
+HEAD_PREFIX = "risk_head."
+
+
+def _distil(model, config, p: TrainParams, train_clips, train_refs, ctx: StageContext, first_global_step: int,
+            progress) -> dict | None:
+    """Stage 3 for a model with the single-shot risk head: its log rows and facts (None: not run)."""
+    if not config.single_shot or not p.single_shot_iters:
+        return None
+    from stages.driver_model.windows import WindowDataset, collate
+    from stages.training.distill import DistillSettings, distil_single_shot, distillation_windows
+
+    picked = [train_refs[i] for i in distillation_windows(train_refs, p.single_shot_windows)]
+    dataset = WindowDataset(train_clips, picked, T=config.frames)
+    settings = DistillSettings(iters=p.single_shot_iters, lr=p.single_shot_lr, windows=p.single_shot_windows,
+                               seed=p.seed)
+    out = distil_single_shot(model, lambda: (collate([dataset[i]]) for i in range(len(dataset))), settings,
+                             device=ctx.device, first_global_step=first_global_step, progress=progress)
+    facts = {"windows": out.windows, "candidates": out.candidates, "tau": out.tau,
+             "teacher_seconds": round(out.teacher_seconds, 1), "fit_seconds": round(out.fit_seconds, 1),
+             "top1_agreement_fitted": out.top1_agreement}
+    ctx.log.info("train: single-shot risk head distilled on %d Stop windows (%d candidates, tau %.4f): teacher "
+                 "%.0f s, fit %.1f s, top-1 agreement on them %.3f", out.windows, out.candidates, out.tau,
+                 out.teacher_seconds, out.fit_seconds, out.top1_agreement)
+    return {"log": out.log_rows, "facts": facts}
 
 
 def _collect(ctx: StageContext, split: str):
@@ -271,9 +318,15 @@ def run(ctx: StageContext) -> dict:
     threads_before = torch.get_num_threads()
     torch.set_num_threads(max(1, int(getattr(ctx, "threads", threads_before) or threads_before)))
     try:
-        with tqdm(total=s1 + s2, desc="train", unit="step", disable=not ctx.show_progress) as bar:
+        s3 = p.single_shot_iters if config.single_shot else 0
+        with tqdm(total=s1 + s2 + s3, desc="train", unit="step", disable=not ctx.show_progress) as bar:
             result = run_training(model, config, dataset, settings, device=ctx.device, scratch=ctx.scratch,
                                   progress=bar.update)
+            distilled = _distil(model, config, p, train_clips, train_refs, ctx, s1 + s2, bar.update)
+        if distilled is not None:
+            for c in TR.TRAIN_LOG_COLUMNS:
+                result.log_rows[c].extend(distilled["log"][c])
+            result.steps["stage3"] = p.single_shot_iters
         pred = None
         if val_refs:
             pred = predict(model, WindowDataset(val_clips, val_refs, T=config.frames), device=ctx.device,
@@ -294,6 +347,8 @@ def run(ctx: StageContext) -> dict:
         TR.EXTRA_TRAIN_WINDOWS: len(train_refs),
         TR.EXTRA_FINGERPRINT: ctx.fingerprint,
     }
+    if distilled is not None:
+        extra[TR.EXTRA_SINGLE_SHOT] = distilled["facts"]
     save_checkpoint(ckpt, model.cpu(), config, extra)
     ctx.out.write_file(TR.CHECKPOINT_FILE, ckpt)
     ctx.out.write_table(TR.TRAIN_LOG_TABLE, pa.table(result.log_rows))
@@ -304,6 +359,7 @@ def run(ctx: StageContext) -> dict:
     return {
         "train_windows": len(train_refs), "val_windows": len(val_refs), "go": go, "stop": stop,
         "steps": result.steps, "resumed_from": list(result.resumed_from) if result.resumed_from else None,
+        **({"single_shot": distilled["facts"]} if distilled is not None else {}),
         **{k: metrics.get(k, float("nan"))  # NaN: no validation windows
            for k in (TR.METRIC_PERPLEXITY, TR.METRIC_MICRO_ACCURACY, TR.METRIC_MACRO_ACCURACY,
                      TR.METRIC_RESPONSE_MAP, TR.METRIC_INTENTION_MAP, TR.METRIC_MAJORITY_ACCURACY,

@@ -45,6 +45,13 @@ Backbones, `backbone`:
 A third named config, `mobile`, is `tiny`'s graph on the frozen pretrained MobileNetV2 at
 160 px (see bench/bench_mask_survival.py and README "A pretrained backbone").
 
+`single_shot` adds the single-shot risk head (single_shot.py, beyond the paper: §7.4 / §8 ask
+for one) to a graph variant: a risk score per node in one forward pass, distilled from the
+model's own causal inference in a third training stage (stages/training/distill.py).  The
+head reads the graphs' node features and changes nothing else: it is built after every other
+module and draws no random numbers in the forward, so the rest of the model trains exactly
+as without it.
+
 `use_thing` / `use_stuff` pick the graphs (Ego-Thing only, Ego-Stuff only), `use_spatial`
 = False drops the spatial indicator (f_s = 1 between valid nodes).
 """
@@ -54,11 +61,14 @@ import dataclasses
 from dataclasses import dataclass, fields
 from typing import Any, Mapping
 
+from schemas import scores as SC
+
 VARIANTS = ("i3d_lstm", "i3d_lstm_multihead", "pixel_attention", "object_attention",
             "gcn", "gcn_multihead", "gcn_trn", "droid")
 GRAPH_VARIANTS = ("gcn", "gcn_multihead", "gcn_trn", "droid")
 # variant -> the risk_scores method its attention read-out is (schemas/scores.py)
 READOUT_METHODS = {"pixel_attention": "pixel_attention", "object_attention": "object_attention"}
+SINGLE_SHOT_METHOD = SC.METHOD_SINGLE_SHOT   # the read-out of the single-shot risk head
 BORDERS = ("ones", "zeros", "replicate")   # see partial_conv.py
 BACKBONES = ("i3d", "mobilenet_v2")
 
@@ -99,6 +109,8 @@ class ModelConfig:
     num_intentions: int = 12           # HDD goal classes incl. background (0)
     num_responses: int = 2             # 0 go, 1 stop
     dropout: float = 0.1               # TRN default; the paper states none
+    single_shot: bool = False          # graph variants: + the single-shot risk head (module note)
+    single_shot_hidden: int = 128      # its MLP's hidden width
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str) -> None:
@@ -140,6 +152,11 @@ class ModelConfig:
             bad("num_responses", "the response head is Go/Stop (2 classes)")
         if self.gcn_thing_layers < 1 or self.gcn_stuff_layers < 1:
             bad("gcn_thing_layers", "each graph needs >= 1 GCN layer")
+        if self.single_shot and not self.uses_graphs:
+            bad("single_shot", f"the single-shot risk head reads graph node features: use a graph variant "
+                f"{GRAPH_VARIANTS}, not {self.variant!r}")
+        if self.single_shot_hidden < 1:
+            bad("single_shot_hidden", "must be >= 1")
         if not 0.0 <= self.dropout < 1.0:
             bad("dropout", "must be in [0, 1)")
         if not 0.0 < self.bn_momentum <= 1.0:
@@ -172,8 +189,9 @@ class ModelConfig:
 
     @property
     def readout_method(self) -> str | None:
-        """The risk_scores method of this variant's attention read-out (None: no read-out)."""
-        return READOUT_METHODS.get(self.variant)
+        """The risk_scores method of this model's per-node read-out: its attention variant's, or
+        the single-shot risk head's (None: no read-out)."""
+        return SINGLE_SHOT_METHOD if self.single_shot else READOUT_METHODS.get(self.variant)
 
     @property
     def joint_intention(self) -> bool:

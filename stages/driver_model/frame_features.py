@@ -57,11 +57,13 @@ class FrameValues:
     attention: torch.Tensor        # (N,) G(ego, j)
     intention_sum: torch.Tensor    # (I,) intention conv of the pooled top layer x its valid share
     valid_share: torch.Tensor      # () the share of the top layer's cells that are valid
+    nodes: torch.Tensor | None = None   # (N, D) RoI node features: models with the single-shot risk head
 
     @property
     def nbytes(self) -> int:
-        return sum(v.numel() * v.element_size() for v in (self.ego, self.attention, self.intention_sum,
-                                                           self.valid_share))
+        held = (self.ego, self.attention, self.intention_sum, self.valid_share) + \
+            (() if self.nodes is None else (self.nodes,))
+        return sum(v.numel() * v.element_size() for v in held)
 
 
 class FrameFeatureCache:
@@ -96,7 +98,7 @@ class FrameFeatureCache:
     @torch.inference_mode()
     def outputs(self, batch: WindowBatch) -> ModelOutput:
         """model(batch), from the per-frame values."""
-        return self._head(self.frame_values(batch))
+        return self._head(self.frame_values(batch), batch)
 
     @torch.inference_mode()
     def frame_values(self, batch: WindowBatch) -> list[list[FrameValues]]:
@@ -170,22 +172,27 @@ class FrameFeatureCache:
         thing_map = frame_maps(model.thing_proj(x3) * m3)
         stuff_map = frame_maps(model.stuff_proj(x3) * m3) if model.stuff_graph is not None else None
         boxes = pick("node_box").to(thing_map.dtype) * box_scale
-        ego, attention = model.frame_graphs(thing_map, stuff_map, boxes, pick("node_valid"), pick("thing_adj"),
+        ego, attention, nodes = model.frame_graphs(thing_map, stuff_map, boxes, pick("node_valid"), pick("thing_adj"),
                                             pick("stuff_mask"), pick("stuff_adj"))
         z = model.intention_conv(feats["mixed_5c"])                        # (1,I,F,1,1)
         share = feats["mask_5c"]                                          # (1,1,F,1,1)
         intention_sum = (z * share).sum(dim=(3, 4))[0].T                  # (F,I)
         share = share.sum(dim=(3, 4))[0, 0]                               # (F,)
-        return [FrameValues(ego[f].clone(), attention[f].clone(), intention_sum[f].clone(), share[f].clone())
+        keep_nodes = model.risk_head is not None     # only the single-shot risk head reads them
+        return [FrameValues(ego[f].clone(), attention[f].clone(), intention_sum[f].clone(), share[f].clone(),
+                            nodes[f].clone() if keep_nodes else None)
                 for f in range(len(cells))]
 
     # -- per window ----------------------------------------------------------------------
-    def _head(self, values: list[list[FrameValues]]) -> ModelOutput:
-        """The temporal and intention heads over each row's frames (model.forward_features)."""
+    def _head(self, values: list[list[FrameValues]], batch: WindowBatch) -> ModelOutput:
+        """The temporal and intention heads (and the single-shot risk head) over each row's frames
+        (model.forward_features)."""
         stack = lambda name: torch.stack([torch.stack([getattr(v, name) for v in row]) for row in values])  # noqa: E731
         intention = stack("intention_sum").sum(dim=1) / stack("valid_share").sum(dim=1, keepdim=True).clamp_min(1e-6)
         model = self.model
-        return model.graph_head(stack("ego"), stack("attention"), intention, model.intention_fc(model.drop(intention)))
+        nodes = stack("nodes") if model.risk_head is not None else None
+        return model.graph_head(stack("ego"), stack("attention"), intention, model.intention_fc(model.drop(intention)),
+                                nodes, batch)
 
     def _recall(self, key: bytes) -> FrameValues:
         self._values.move_to_end(key)

@@ -40,6 +40,7 @@ from .config import ModelConfig
 from .attention import ObjectAttentionHead, PixelAttentionHead, box_mass
 from .graphs import EgoStuffGraph, EgoThingGraph, mask_align, roi_max_features
 from .i3d import I3DBackbone
+from .single_shot import SingleShotRiskHead
 from .trn import LSTMHead, TRNHead
 
 
@@ -53,8 +54,9 @@ class ModelOutput:
     intention_logits: torch.Tensor                 # (B, num_intentions)
     ego_attention: torch.Tensor                    # (B, T, N) G(ego, j), 0 on invalid nodes
     future_logits: Optional[torch.Tensor] = None   # (B, T, dec_steps, 2) TRN decoder per step, else None
-    readout: Optional[torch.Tensor] = None         # (B, T, N) attention read-out per node (attention
-    #                                                variants), 0 on the ego and invalid nodes, else None
+    readout: Optional[torch.Tensor] = None         # (B, T', N) read-out per node, 0 on the ego and invalid
+    #                                                nodes: the attention variants' per frame (T' = T), the
+    #                                                single-shot risk head's at the last frame (T' = 1); else None
 
     @property
     def go_score(self) -> torch.Tensor:
@@ -131,6 +133,8 @@ class DriverModel(nn.Module):
         else:
             self.head = LSTMHead(d, cfg.lstm_hidden, cfg.num_responses,
                                  cfg.intention_dim if cfg.head == "multihead" else None, cfg.dropout)
+        # built last, so that every module above is initialised as in a model without it
+        self.risk_head = SingleShotRiskHead(d, cfg.single_shot_hidden) if cfg.single_shot else None
 
     def train(self, mode: bool = True) -> "DriverModel":
         super().train(mode)
@@ -187,8 +191,9 @@ class DriverModel(nn.Module):
         return self.intention_fc(self.drop(rep))
 
     def _ego_features(self, batch: WindowBatch, feats: dict[str, torch.Tensor],
-                      box_scale: float) -> tuple[torch.Tensor, torch.Tensor]:
-        """-> ego (B, T, D), ego_attention (B, T, N): one graph per frame, on its own boxes."""
+                      box_scale: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """-> ego (B, T, D), ego_attention (B, T, N), node features (B, T, N, D): one graph per
+        frame, on its own boxes."""
         cfg = self.config
         x3, m3 = feats["mixed_3c"], feats["mask_3c"]
         b, _, t3, fh, fw = x3.shape
@@ -205,19 +210,20 @@ class DriverModel(nn.Module):
         thing_map = per_frame(self.thing_proj(x3) * m3)                # holes stay 0
         stuff_map = per_frame(self.stuff_proj(x3) * m3) if self.stuff_graph is not None else None
         n = batch.node_box.shape[2]
-        ego, attention = self.frame_graphs(
+        ego, attention, nodes = self.frame_graphs(
             thing_map, stuff_map, batch.node_box.to(thing_map.dtype).reshape(b * t, n, 4) * box_scale,
             batch.node_valid.reshape(b * t, n), batch.thing_adj.reshape(b * t, n, n),
             batch.stuff_mask.reshape(b * t, *batch.stuff_mask.shape[2:]), batch.stuff_adj.reshape(b * t, -1))
-        return ego.view(b, t, -1), attention.view(b, t, n)
+        return ego.view(b, t, -1), attention.view(b, t, n), nodes.view(b, t, n, -1)
 
     def frame_graphs(self, thing_map: torch.Tensor, stuff_map: Optional[torch.Tensor], boxes: torch.Tensor,
                      node_valid: torch.Tensor, thing_adj: torch.Tensor, stuff_mask: torch.Tensor,
-                     stuff_adj: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+                     stuff_adj: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """One graph per frame, each on its own inputs: the projected maps (F,D,h,w) (holes 0;
         `stuff_map` None without the Ego-Stuff graph), node boxes (F,N,4) in model px, node
         validity (F,N), Thing adjacency (F,N,N), stuff masks (F,S,28,28) and adjacency (F,S)
-        -> ego (F,D), G(ego, j) (F,N) (zeros without the Ego-Thing graph)."""
+        -> ego (F,D), G(ego, j) (F,N) (zeros without the Ego-Thing graph), and the RoI node
+        features (F,N,D) the graphs start from (what the single-shot risk head reads)."""
         cfg = self.config
         size = (cfg.input_size, cfg.input_size)
         f, n = node_valid.shape
@@ -236,7 +242,7 @@ class DriverModel(nn.Module):
             if cfg.use_spatial:
                 edge = edge & (stuff_adj > 0.5)
             ego = ego + self.stuff_graph(nodes[:, 0], stuff, edge)
-        return ego, attention
+        return ego, attention, nodes
 
     def _mixed_5c_steps(self, feats: dict[str, torch.Tensor]) -> torch.Tensor:
         """(B, T5, C5): the masked spatial mean of each Mixed_5c step (I3D + LSTM's input)."""
@@ -298,19 +304,38 @@ class DriverModel(nn.Module):
             return ModelOutput(response, intention_logits, no_attention, None, readout)
         if cfg.reads_mixed_5c:
             return ModelOutput(self.head(self._mixed_5c_steps(feats), intention), intention_logits, no_attention)
-        ego, attention = self._ego_features(batch, feats, box_scale)         # (B,T,D), (B,T,N)
-        return self.graph_head(ego, attention, intention, intention_logits)
+        ego, attention, nodes = self._ego_features(batch, feats, box_scale)  # (B,T,D), (B,T,N), (B,T,N,D)
+        return self.graph_head(ego, attention, intention, intention_logits, nodes, batch)
 
     def graph_head(self, ego: torch.Tensor, attention: torch.Tensor, intention: torch.Tensor,
-                   intention_logits: torch.Tensor) -> ModelOutput:
+                   intention_logits: torch.Tensor, nodes: Optional[torch.Tensor] = None,
+                   batch: Optional[WindowBatch] = None) -> ModelOutput:
         """A graph variant's outputs from its per-frame ego features (B,T,D), ego attention
-        (B,T,N), intention representation (B,I) and intention logits: the temporal head's."""
+        (B,T,N), intention representation (B,I) and intention logits: the temporal head's; with
+        the single-shot risk head also its read-out (B, 1, N) at the last frame, from the node
+        features (B,T,N,D) and the batch's node objects."""
         future = None
         if isinstance(self.head, TRNHead):
             response, future = self.head(ego, intention)
         else:
             response = self.head(ego, intention)
-        return ModelOutput(response, intention_logits, attention, future)
+        readout = None
+        if self.risk_head is not None:
+            if nodes is None or batch is None:
+                raise ValueError("graph_head: the single-shot risk head needs the node features and the batch")
+            readout = self.risk_head(nodes, attention, ego, batch.node_object.to(nodes.device),
+                                     batch.node_valid.to(nodes.device))[:, None, :]
+        return ModelOutput(response, intention_logits, attention, future, readout)
+
+    @torch.no_grad()
+    def risk_head_inputs(self, batch: WindowBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(node features (B,T,N,D), ego attention (B,T,N), ego (B,T,D)) of a graph variant: what the
+        single-shot risk head reads besides the batch's node objects (stages/training/distill.py)."""
+        if not self.config.uses_graphs:
+            raise ValueError(f"risk_head_inputs: variant {self.config.variant!r} has no graphs")
+        x, m, box_scale = self._inputs(batch)
+        ego, attention, nodes = self._ego_features(batch, self.backbone(x, m), box_scale)
+        return nodes, attention, ego
 
 
 def build_model(config: ModelConfig) -> DriverModel:

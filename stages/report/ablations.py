@@ -18,8 +18,9 @@ The rows follow the paper exactly:
   (the user's saliency maps, score.params.saliency_dir), object- and pixel-level
   attention (their variants' read-outs), GCN, GCN + TRN, GCN + TRN + augmentation
   (causal inference), then this project's proximity baselines and the category-aware
-  intervention (`category_balanced`: row 8 with `removal_sampling: balanced`), marked as
-  beyond the paper.
+  intervention (`category_balanced`: row 8 with `removal_sampling: balanced`) and the
+  single-shot risk head (`single_shot`: row 8 plus the head, stage 3 of
+  stages/training/distill.py), marked as beyond the paper.
 * Table 5 (causation vs correlation per variant): Acc@0.5, Acc@0.75, mAcc per scenario.
 
 Every number is on the test sessions, Test2 = the `test2` set (one frame per event and
@@ -66,6 +67,9 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "no_augmentation": {"variant": "gcn_trn", **NO_AUG},   # = gcn_trn: the same training
     # beyond the paper (section 7.3.3's proposal): Table 2 row 8 with class-balanced removals
     "category_balanced": {"variant": "droid", "augment": True, "removal_sampling": "balanced"},
+    # beyond the paper (sections 7.4 / 8): row 8 plus the single-shot risk head distilled from its causal
+    # inference (stage 3); its causation rows equal row 8's, the head does not change the rest of the model
+    "single_shot": {"variant": "droid", "augment": True, "model_overrides": {"single_shot": True}},
 }
 
 # what every ablation scores: Tables 2-5 read the Test1 predictions and the test2 / test2_mid
@@ -98,7 +102,9 @@ TABLE4_ROWS = (("Random Selection", None, SC.METHOD_RANDOM),
                ("nearest (beyond the paper)", None, SC.METHOD_NEAREST),
                ("largest_box (beyond the paper)", None, SC.METHOD_LARGEST_BOX),
                ("GCN + TRN Head + Category-aware Augmentation (beyond the paper)", "category_balanced",
-                SC.METHOD_CAUSATION))
+                SC.METHOD_CAUSATION),
+               ("Single-shot Risk Head, distilled from row 8's causal inference (beyond the paper)", "single_shot",
+                SC.METHOD_SINGLE_SHOT))
 # (row label, augmentation, causal inference, ablation, method)
 TABLE5_ROWS = (("I3D + LSTM", False, True, "i3d_lstm", SC.METHOD_CAUSATION),
                ("GCN", False, True, "gcn", SC.METHOD_CAUSATION),

@@ -150,7 +150,7 @@ def test_a_change_to_any_one_per_frame_input_is_seen():
     batch = WindowBatch.cat([window] + [_changed(window, field, 2) for field in PER_FRAME_FIELDS])
     with torch.inference_mode():
         x, m, box_scale = model.backbone_inputs(batch)
-        ego, attention = model._ego_features(batch, model.backbone(x, m), box_scale)   # (B,T,D), (B,T,N)
+        ego, attention, _ = model._ego_features(batch, model.backbone(x, m), box_scale)   # (B,T,D), (B,T,N)
         full = model(batch)
     values = FrameFeatureCache(model).frame_values(batch)
     got_ego = torch.stack([torch.stack([v.ego for v in row]) for row in values])

@@ -33,10 +33,14 @@ def test_every_ablation_builds_a_valid_model_config(name):
     if name == "no_spatial":
         assert not cfg.use_spatial and cfg.variant == "gcn_trn"
     # Table 3's reference row is Table 2 row 7: only the full model (and, beyond the paper, its
-    # category-aware twin) trains with augmentation
-    assert params["augment"] is (name in ("droid", "category_balanced"))
+    # category-aware and single-shot twins) trains with augmentation
+    assert params["augment"] is (name in ("droid", "category_balanced", "single_shot"))
     _check_params(TrainParams(**params))
     assert params.get("removal_sampling", "uniform") == ("balanced" if name == "category_balanced" else "uniform")
+    # the single-shot head rides on row 8 alone
+    assert cfg.single_shot is (name == "single_shot")
+    if name == "single_shot":
+        assert cfg.variant == "droid" and cfg.readout_method == "single_shot"
 
 
 def test_unknown_ablation_is_a_clear_error(tmp_path):

@@ -471,6 +471,27 @@ def test_attention_variants_write_their_read_out_as_a_method(tmp_path, variant):
         assert cand[SC.COL_RISK_SCORE].sum() == pytest.approx(1.0, abs=1e-5)
 
 
+@pytest.mark.parametrize("path", ["auto", "batched"])
+def test_the_single_shot_head_writes_its_read_out_as_a_method(tmp_path, path):
+    """A model with the single-shot risk head: its last-frame read-out of each candidate is the
+    `single_shot` score, on the per-frame path (auto) as on the batched one."""
+    torch.manual_seed(6)
+    cfg = ModelConfig.mobile(frames=T, input_size=SIZE, top_k=K, single_shot=True)
+    m = build_model(cfg).eval()
+    summary, out, inputs, g = run_stage(tmp_path, (m, cfg), chunk_size=4, intervention_path=path)
+    assert summary["intervention_path"] == ("incremental" if path == "auto" else path)
+    risk = out.table(SC.RISK_SCORES_TABLE).to_pandas()
+    assert set(risk[SC.COL_METHOD]) == set(SC.METHODS) | {SC.METHOD_SINGLE_SHOT}
+    mine = risk[(risk[SC.COL_METHOD] == SC.METHOD_SINGLE_SHOT) & (risk[SC.COL_WINDOW_END_IDX] == 15)]
+    with torch.inference_mode():
+        readout = m(load_window(inputs["frames"], inputs["graphs"], 15, T)).readout[0, -1].numpy()
+    for tid, score, cand in zip(mine[SC.COL_TRACK_ID], mine[SC.COL_RISK_SCORE], mine[SC.COL_CANDIDATE]):
+        slot = np.flatnonzero(g[GR.NODE_TRACK_ID][15] == tid)
+        want = float(readout[slot[0]]) if cand else 0.0
+        assert score == pytest.approx(want, abs=1e-6)
+    assert (mine[mine[SC.COL_CANDIDATE]][SC.COL_RISK_SCORE] != 0).all()
+
+
 def test_driver_attention_reads_the_users_maps(tmp_path, model):
     """Maps written here: 2.0 on a block that holds tracklet 7's label-frame box, 0 elsewhere, so its
     mean is 2.0 and it is driver attention's pick; a clip without a map is a clear error."""

@@ -380,6 +380,32 @@ def test_init_checkpoint_with_no_steps_keeps_the_saved_model(tmp_path, reference
     assert proc.returncode != 0 and "init_checkpoint" in proc.stderr and "another config" in proc.stderr
 
 
+def test_single_shot_stage_distils_a_head_onto_a_saved_model(tmp_path, reference_run):
+    """Stage 3 on a saved model without the head: every saved weight is kept, the head is fitted
+    (its own log rows, stage 3) on the causal inference of train Stop windows, and the
+    checkpoint says what the distillation used."""
+    from stages.driver_model.checkpoint import read_metadata
+
+    _, out_ref = reference_run
+    saved = str(out_ref / TR.CHECKPOINT_FILE)
+    summary, out = _run_script(tmp_path, "single_shot", tmp_path / "scratch_ss", {
+        "init_checkpoint": saved, "stage1_iters": 0, "stage2_iters": 0, "single_shot_iters": 12,
+        "single_shot_windows": 5, "model_overrides": {"top_k": 4, "single_shot": True}})
+    ref, got = load_file(saved), load_file(str(out / TR.CHECKPOINT_FILE))
+    for name in ref:
+        assert torch.equal(ref[name], got[name]), name
+    head = sorted(set(got) - set(ref))
+    assert head and all(k.startswith("risk_head.") for k in head)
+    log = pq.read_table(out / f"{TR.TRAIN_LOG_TABLE}.parquet").to_pandas()
+    assert log[TR.COL_STAGE].tolist() == [3] * 12 and log[TR.COL_STEP].tolist() == list(range(1, 13))
+    config, extra = read_metadata(out / TR.CHECKPOINT_FILE)
+    facts = extra[TR.EXTRA_SINGLE_SHOT]
+    # the two fabricated train clips hold 2 x 9 windows, Stop every other one: 5 picked, all with objects
+    assert config.single_shot and facts["windows"] == summary["single_shot"]["windows"] == 5
+    assert float(got["risk_head.output_scale"]) == pytest.approx(facts["tau"])
+    assert summary["steps"] == {"stage3": 12}
+
+
 def test_placebo_augmentation_cuts_holes_in_training_and_paper_mode_none(tmp_path, reference_run):
     _, out_ref = reference_run
     ref_log = pq.read_table(out_ref / f"{TR.TRAIN_LOG_TABLE}.parquet").to_pandas()
