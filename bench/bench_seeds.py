@@ -83,6 +83,13 @@ def seed_row(project: Project, seed: int, wall_s: float, test2_set: str = EV.SET
             row[f"causation_minus_{other}{suffix}"] = float(paired[EV.COL_DIFF_MACC + suffix].get(other, np.nan))
     if SC.METHOD_SINGLE_SHOT in overall.index:
         row.update(single_shot_agreement(project, evaluation, test2_set))
+        mine = evaluation.table(EV.PAIRED_TABLE).to_pandas()
+        mine = mine[(mine[EV.COL_SPLIT] == EV.SPLIT_TEST) & (mine[EV.COL_SET] == test2_set)
+                    & (mine[EV.COL_SUBSET] == EV.SUBSET_ALL) & (mine[EV.COL_SCENARIO] == EV.SCENARIO_ALL)
+                    & (mine[EV.COL_METHOD] == SC.METHOD_SINGLE_SHOT)].set_index(EV.COL_BASELINE)
+        for other in (SC.METHOD_CAUSATION, SC.METHOD_NEAREST, SC.METHOD_LARGEST_BOX):
+            for suffix in ("", EV.LO, EV.HI):
+                row[f"single_shot_minus_{other}{suffix}"] = float(mine[EV.COL_DIFF_MACC + suffix].get(other, np.nan))
     return row
 
 

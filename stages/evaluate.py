@@ -59,7 +59,9 @@ from stages.metrics.droid import (
 )
 
 SPLIT_WINDOWS = {EV.SPLIT_VAL: LB.SPLIT_VAL, EV.SPLIT_TEST: LB.SPLIT_TEST1}  # table split -> window split
-PAIRED_METHODS = (SC.METHOD_CAUSATION, SC.METHOD_CAUSATION_PLACEBO)
+# the methods compared with every other on the same frames (PAIRED_TABLE): the paper's and, where
+# the model has one, the single-shot head (against causal inference and the proximity rules)
+PAIRED_METHODS = (SC.METHOD_CAUSATION, SC.METHOD_CAUSATION_PLACEBO, SC.METHOD_SINGLE_SHOT)
 I50, I75 = IOU_THRESHOLDS.index(0.5), IOU_THRESHOLDS.index(0.75)
 
 
