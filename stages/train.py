@@ -182,7 +182,7 @@ def _distil(model, config, p: TrainParams, train_clips, train_refs, ctx: StageCo
     dataset = WindowDataset(train_clips, picked, T=config.frames)
     settings = DistillSettings(iters=p.single_shot_iters, lr=p.single_shot_lr, windows=p.single_shot_windows,
                                seed=p.seed)
-    out = distil_single_shot(model, lambda: (collate([dataset[i]]) for i in range(len(dataset))), settings,
+    out = distil_single_shot(model, (collate([dataset[i]]) for i in range(len(dataset))), settings,
                              device=ctx.device, first_global_step=first_global_step, progress=progress)
     facts = {"windows": out.windows, "candidates": out.candidates, "tau": out.tau,
              "teacher_seconds": round(out.teacher_seconds, 1), "fit_seconds": round(out.fit_seconds, 1),

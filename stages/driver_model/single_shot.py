@@ -35,8 +35,7 @@ from torch import nn
 
 def last_frame_objects(node_object: torch.Tensor, node_valid: torch.Tensor) -> torch.Tensor:
     """(B, N) bool: the slots of the last frame that hold an object (valid, object id >= 0, not the ego)."""
-    out = node_valid[:, -1] & (node_object[:, -1] >= 0)
-    out = out.clone()
+    out = node_valid[:, -1] & (node_object[:, -1] >= 0)   # a new tensor: the batch is not written
     out[:, 0] = False
     return out
 

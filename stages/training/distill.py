@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
 import torch
@@ -94,15 +94,10 @@ def window_teacher(model, scorer, window: WindowBatch, device: str) -> tuple[np.
     return teacher_targets(scores, window)
 
 
-def _stack(parts: list[torch.Tensor]) -> torch.Tensor:
-    return torch.cat(parts, dim=0)
-
-
-def distil_single_shot(model, windows: Callable[[], "list[WindowBatch] | Sequence[WindowBatch]"],
-                       settings: DistillSettings, *, device: str, first_global_step: int = 0,
-                       progress: Callable[[int], object] | None = None) -> DistillResult:
-    """Fit `model.risk_head` in place on the teacher of each B=1 window `windows()` yields (module
-    note); its log rows count global steps on from `first_global_step` (stages 1 and 2)."""
+def distil_single_shot(model, windows: Iterable[WindowBatch], settings: DistillSettings, *, device: str,
+                       first_global_step: int = 0, progress: Callable[[int], object] | None = None) -> DistillResult:
+    """Fit `model.risk_head` in place on the teacher of each B=1 window of `windows` (module note);
+    its log rows count global steps on from `first_global_step` (stages 1 and 2)."""
     from stages.scoring.droid import intervention_scorer
 
     if model.risk_head is None:
@@ -113,11 +108,12 @@ def distil_single_shot(model, windows: Callable[[], "list[WindowBatch] | Sequenc
     scorer = intervention_scorer(model, "auto", device, chunk_size=8)
     inputs, targets, masks, objects, valids = [], [], [], [], []
     t0 = time.perf_counter()
-    for window in windows():
+    for window in windows:
+        window = window.to(device)
         delta, cand = window_teacher(model, scorer, window, device)
         if not cand.any():
             continue
-        nodes, attention, ego = model.risk_head_inputs(window.to(device))
+        nodes, attention, ego = model.risk_head_inputs(window)
         inputs.append((nodes.cpu(), attention.cpu(), ego.cpu()))
         targets.append(torch.from_numpy(delta)[None])
         masks.append(torch.from_numpy(cand)[None])
@@ -128,11 +124,9 @@ def distil_single_shot(model, windows: Callable[[], "list[WindowBatch] | Sequenc
     if not targets:
         model.train(was_training)
         return result
-    nodes = _stack([i[0] for i in inputs]).to(device)
-    attention = _stack([i[1] for i in inputs]).to(device)
-    ego = _stack([i[2] for i in inputs]).to(device)
-    teacher, cand = _stack(targets).to(device), _stack(masks).to(device)
-    node_object, node_valid = _stack(objects).to(device), _stack(valids).to(device)
+    nodes, attention, ego = (torch.cat([i[k] for i in inputs]).to(device) for k in range(3))
+    teacher, cand = torch.cat(targets).to(device), torch.cat(masks).to(device)
+    node_object, node_valid = torch.cat(objects).to(device), torch.cat(valids).to(device)
     result.candidates = int(cand.sum())
     result.tau = max(float(teacher[cand].std(unbiased=False)) if result.candidates > 1 else 0.0, TAU_FLOOR)
 

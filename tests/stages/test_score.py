@@ -449,6 +449,19 @@ def test_bad_params_are_rejected():
         score_stage.ScoreParams(chunk_size=0)
 
 
+def assert_last_frame_read_out(risk, method: str, m, inputs, g, end: int = 15):
+    """Window `end`'s rows of `method`: a candidate's score is the model's read-out of its node at the
+    last frame (one forward of the window here), any other tracklet's 0."""
+    mine = risk[(risk[SC.COL_METHOD] == method) & (risk[SC.COL_WINDOW_END_IDX] == end)]
+    with torch.inference_mode():
+        readout = m(load_window(inputs["frames"], inputs["graphs"], end, T)).readout[0, -1].numpy()
+    for tid, score, cand in zip(mine[SC.COL_TRACK_ID], mine[SC.COL_RISK_SCORE], mine[SC.COL_CANDIDATE]):
+        slot = np.flatnonzero(g[GR.NODE_TRACK_ID][end] == tid)
+        want = float(readout[slot[0]]) if cand else 0.0
+        assert score == pytest.approx(want, abs=1e-6)
+    return mine
+
+
 @pytest.mark.parametrize("variant", ["pixel_attention", "object_attention"])
 def test_attention_variants_write_their_read_out_as_a_method(tmp_path, variant):
     """The variant's attention at the last frame is its risk score; the core methods are still there."""
@@ -458,13 +471,7 @@ def test_attention_variants_write_their_read_out_as_a_method(tmp_path, variant):
     _, out, inputs, g = run_stage(tmp_path, (m, cfg), chunk_size=8)
     risk = out.table(SC.RISK_SCORES_TABLE).to_pandas()
     assert set(risk[SC.COL_METHOD]) == set(SC.METHODS) | {variant}
-    mine = risk[(risk[SC.COL_METHOD] == variant) & (risk[SC.COL_WINDOW_END_IDX] == 15)]
-    with torch.inference_mode():
-        readout = m(load_window(inputs["frames"], inputs["graphs"], 15, T)).readout[0, -1].numpy()
-    for tid, score, cand in zip(mine[SC.COL_TRACK_ID], mine[SC.COL_RISK_SCORE], mine[SC.COL_CANDIDATE]):
-        slot = np.flatnonzero(g[GR.NODE_TRACK_ID][15] == tid)
-        want = float(readout[slot[0]]) if cand else 0.0
-        assert score == pytest.approx(want, abs=1e-6)
+    mine = assert_last_frame_read_out(risk, variant, m, inputs, g)
     cand = mine[mine[SC.COL_CANDIDATE]]
     assert (cand[SC.COL_RISK_SCORE] > 0).all()
     if variant == "object_attention":   # weights over the last frame's Thing nodes sum to 1
@@ -482,13 +489,7 @@ def test_the_single_shot_head_writes_its_read_out_as_a_method(tmp_path, path):
     assert summary["intervention_path"] == ("incremental" if path == "auto" else path)
     risk = out.table(SC.RISK_SCORES_TABLE).to_pandas()
     assert set(risk[SC.COL_METHOD]) == set(SC.METHODS) | {SC.METHOD_SINGLE_SHOT}
-    mine = risk[(risk[SC.COL_METHOD] == SC.METHOD_SINGLE_SHOT) & (risk[SC.COL_WINDOW_END_IDX] == 15)]
-    with torch.inference_mode():
-        readout = m(load_window(inputs["frames"], inputs["graphs"], 15, T)).readout[0, -1].numpy()
-    for tid, score, cand in zip(mine[SC.COL_TRACK_ID], mine[SC.COL_RISK_SCORE], mine[SC.COL_CANDIDATE]):
-        slot = np.flatnonzero(g[GR.NODE_TRACK_ID][15] == tid)
-        want = float(readout[slot[0]]) if cand else 0.0
-        assert score == pytest.approx(want, abs=1e-6)
+    mine = assert_last_frame_read_out(risk, SC.METHOD_SINGLE_SHOT, m, inputs, g)
     assert (mine[mine[SC.COL_CANDIDATE]][SC.COL_RISK_SCORE] != 0).all()
 
 

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from schemas import scores as SC
+from schemas import train as TR
 from stages.driver_model.config import ModelConfig, ModelConfigError
 from stages.driver_model.frame_features import FrameFeatureCache
 from stages.driver_model.intervention import intervention_batch, remove_tracklet
@@ -94,16 +95,16 @@ def test_a_distilled_head_ranks_like_its_teacher(seed):
     model = _mobile(10 + seed)
     rng = np.random.default_rng(100 + seed)
     windows = [_window(model.config, rng) for _ in range(16)]
-    before = distil_single_shot(model, lambda: windows, DistillSettings(iters=0, seed=seed), device="cpu")
-    after = distil_single_shot(model, lambda: windows, DistillSettings(iters=200, lr=3e-3, batch_size=8, seed=seed),
+    before = distil_single_shot(model, windows, DistillSettings(iters=0, seed=seed), device="cpu")
+    after = distil_single_shot(model, windows, DistillSettings(iters=200, lr=3e-3, batch_size=8, seed=seed),
                                device="cpu")
     assert after.windows == before.windows == 16
     assert after.top1_agreement >= 0.8
     assert after.top1_agreement > before.top1_agreement + 0.2
     assert not model.training
     log = pd.DataFrame(after.log_rows)
-    assert len(log) == 200 and (log["stage"] == 3).all()
-    assert log["loss"].iloc[-40:].mean() < log["loss"].iloc[:40].mean()
+    assert len(log) == 200 and (log[TR.COL_STAGE] == 3).all()
+    assert log[TR.COL_LOSS].iloc[-40:].mean() < log[TR.COL_LOSS].iloc[:40].mean()
 
 
 def test_distillation_windows_are_stop_windows_evenly_spaced():
