@@ -114,9 +114,9 @@ def single_shot_agreement(project: Project, evaluation, test2_set: str) -> dict:
     return {"single_shot_windows": a.windows, "single_shot_top1": a.top1, "single_shot_top1_lo": a.top1_lo,
             "single_shot_top1_hi": a.top1_hi, "single_shot_kendall_tau": a.kendall_tau,
             "single_shot_kendall_tau_lo": a.kendall_tau_lo, "single_shot_kendall_tau_hi": a.kendall_tau_hi,
-            "single_shot_distil_windows": facts.get("windows", np.nan),
-            "single_shot_teacher_s": facts.get("teacher_seconds", np.nan),
-            "single_shot_fit_s": facts.get("fit_seconds", np.nan)}
+            "single_shot_distil_windows": facts.get(TR.SINGLE_SHOT_WINDOWS, np.nan),
+            "single_shot_teacher_s": facts.get(TR.SINGLE_SHOT_TEACHER_SECONDS, np.nan),
+            "single_shot_fit_s": facts.get(TR.SINGLE_SHOT_FIT_SECONDS, np.nan)}
 
 
 def main() -> None:

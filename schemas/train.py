@@ -63,7 +63,13 @@ EXTRA_PARAMS = "train_params"     # the TrainParams as a dict
 EXTRA_STEPS = "steps"             # {"stage1": n, "stage2": n}
 EXTRA_TRAIN_WINDOWS = "train_windows"
 EXTRA_FINGERPRINT = "fingerprint"
-EXTRA_SINGLE_SHOT = "single_shot"  # stage 3's distillation facts (stages/training/distill.py), if it ran
+EXTRA_SINGLE_SHOT = "single_shot"  # stage 3's distillation facts (stages/training/distill.py), if it ran:
+SINGLE_SHOT_WINDOWS = "windows"                  # train Stop windows with a candidate, fitted
+SINGLE_SHOT_CANDIDATES = "candidates"
+SINGLE_SHOT_TAU = "tau"                          # the teacher's spread, the head's output scale
+SINGLE_SHOT_TEACHER_SECONDS = "teacher_seconds"  # causal inference on those windows
+SINGLE_SHOT_FIT_SECONDS = "fit_seconds"
+SINGLE_SHOT_TOP1_FITTED = "top1_agreement_fitted"  # head vs teacher on the fitted windows
 
 ATTR_VARIANT = "variant"
 ATTR_CONFIG = "config"            # ModelConfig.to_dict()

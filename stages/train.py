@@ -184,9 +184,9 @@ def _distil(model, config, p: TrainParams, train_clips, train_refs, ctx: StageCo
                                seed=p.seed)
     out = distil_single_shot(model, (collate([dataset[i]]) for i in range(len(dataset))), settings,
                              device=ctx.device, first_global_step=first_global_step, progress=progress)
-    facts = {"windows": out.windows, "candidates": out.candidates, "tau": out.tau,
-             "teacher_seconds": round(out.teacher_seconds, 1), "fit_seconds": round(out.fit_seconds, 1),
-             "top1_agreement_fitted": out.top1_agreement}
+    facts = {TR.SINGLE_SHOT_WINDOWS: out.windows, TR.SINGLE_SHOT_CANDIDATES: out.candidates,
+             TR.SINGLE_SHOT_TAU: out.tau, TR.SINGLE_SHOT_TEACHER_SECONDS: round(out.teacher_seconds, 1),
+             TR.SINGLE_SHOT_FIT_SECONDS: round(out.fit_seconds, 1), TR.SINGLE_SHOT_TOP1_FITTED: out.top1_agreement}
     ctx.log.info("train: single-shot risk head distilled on %d Stop windows (%d candidates, tau %.4f): teacher "
                  "%.0f s, fit %.1f s, top-1 agreement on them %.3f", out.windows, out.candidates, out.tau,
                  out.teacher_seconds, out.fit_seconds, out.top1_agreement)
@@ -359,7 +359,7 @@ def run(ctx: StageContext) -> dict:
     return {
         "train_windows": len(train_refs), "val_windows": len(val_refs), "go": go, "stop": stop,
         "steps": result.steps, "resumed_from": list(result.resumed_from) if result.resumed_from else None,
-        **({"single_shot": distilled["facts"]} if distilled is not None else {}),
+        **({TR.EXTRA_SINGLE_SHOT: distilled["facts"]} if distilled is not None else {}),
         **{k: metrics.get(k, float("nan"))  # NaN: no validation windows
            for k in (TR.METRIC_PERPLEXITY, TR.METRIC_MICRO_ACCURACY, TR.METRIC_MACRO_ACCURACY,
                      TR.METRIC_RESPONSE_MAP, TR.METRIC_INTENTION_MAP, TR.METRIC_MAJORITY_ACCURACY,

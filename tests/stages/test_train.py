@@ -401,8 +401,9 @@ def test_single_shot_stage_distils_a_head_onto_a_saved_model(tmp_path, reference
     config, extra = read_metadata(out / TR.CHECKPOINT_FILE)
     facts = extra[TR.EXTRA_SINGLE_SHOT]
     # the two fabricated train clips hold 2 x 9 windows, Stop every other one: 5 picked, all with objects
-    assert config.single_shot and facts["windows"] == summary["single_shot"]["windows"] == 5
-    assert float(got["risk_head.output_scale"]) == pytest.approx(facts["tau"])
+    assert config.single_shot and facts[TR.SINGLE_SHOT_WINDOWS] == 5
+    assert summary[TR.EXTRA_SINGLE_SHOT][TR.SINGLE_SHOT_WINDOWS] == 5
+    assert float(got["risk_head.output_scale"]) == pytest.approx(facts[TR.SINGLE_SHOT_TAU])
     assert summary["steps"] == {"stage3": 12}
 
 
