@@ -80,7 +80,9 @@ INTENTION_CLASSES = (
     "u-turn",
 )
 
-RESPONSE_CLASSES = ("go", "stop")  # Deviate is mapped to Stop (paper, HDDS)
+RESPONSE_GO = "go"
+RESPONSE_STOP = "stop"
+RESPONSE_CLASSES = (RESPONSE_GO, RESPONSE_STOP)  # Deviate is mapped to Stop (paper, HDDS)
 
 CAUSE_CLASSES = (
     "none",

@@ -146,6 +146,11 @@ CF_TOLERANCE_S = 0.5
 CF_SAME_PLACE_M = 15.0  # a counterfactual stop farther than this from the factual ego is another stop
 CF_SAMPLE_FPS = 3.0
 
+# rendered counterfactual windows (stages/synth/counterfactual_video.py): object k taken out of the world
+CF_VIDEO_REMOVED = "removed"          # factual camera path, k not drawn
+CF_VIDEO_RESIMULATED = "resimulated"  # ego re-simulated without k from the window's first frame
+CF_VIDEO_KINDS = (CF_VIDEO_REMOVED, CF_VIDEO_RESIMULATED)
+
 # dense maps returned by SessionTruth.render
 SEMANTIC = "semantic"   # (H, W) uint8 labelspace index
 DEPTH = "depth"         # (H, W) float32 metres, camera z; sky = SKY_DEPTH_M

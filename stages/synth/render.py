@@ -383,9 +383,14 @@ class Photometric:
         self.neg = np.clip(-bank, 0, 255).astype(np.uint8)
         self.gains = 1.0 + rng.uniform(-0.06, 0.06, 3)
 
-    def apply(self, img: np.ndarray, exposure: float) -> np.ndarray:
+    def next_bank(self) -> int:
+        """The noise frame of the next video frame (one draw per frame, in frame order)."""
+        return int(self.rng.integers(0, len(self.pos)))
+
+    def apply(self, img: np.ndarray, exposure: float, bank: int | None = None) -> np.ndarray:
+        """Photometric effects of one frame; ``bank`` from next_bank, drawn here when None."""
         g = self.gains * exposure
         img = cv2.transform(img, np.diag(g))
-        k = int(self.rng.integers(0, len(self.pos)))
+        k = self.next_bank() if bank is None else int(bank)
         img = cv2.add(img, self.pos[k])
         return cv2.subtract(img, self.neg[(k + 1) % len(self.neg)])

@@ -334,7 +334,12 @@ def write_session_tables(root: str, info: SessionInfo, params, t: SessionTables)
                         (SY.LIGHTS_TABLE, t.lights), (SY.COUNTERFACTUAL_TABLE, t.counterfactual)):
         write_parquet(table, os.path.join(gdir, name))
     write_video(t.scene, os.path.join(vdir, f"{info.session_id}.mp4"), float(params.fps), params.noise_sigma,
-                info.seed + 11)
+                video_noise_seed(info))
+
+
+def video_noise_seed(info: SessionInfo) -> int:
+    """Seed of a session video's photometric effects (rendered counterfactuals draw the same)."""
+    return info.seed + 11
 
 
 def write_session(root: str, info: SessionInfo, params) -> dict:
