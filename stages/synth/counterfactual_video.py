@@ -80,6 +80,29 @@ def session_world(info, params) -> SessionWorld:
     return SessionWorld(info, params, plan, cam, ego[list(SY.EGO_COLUMNS)], agents, appearance_table(plan), n_frames)
 
 
+def release_world(release_root: str, session_id: str) -> SessionWorld:
+    """session_world of one session of a SynthHDD release on disk (its params from the summary)."""
+    import json
+    import os
+
+    from stages.synth import SynthParams, session_infos
+
+    summary_path = os.path.join(release_root, SY.SUMMARY_FILE)
+    if not os.path.isfile(os.path.join(release_root, SY.SUCCESS_MARKER)) or not os.path.isfile(summary_path):
+        raise ValueError(f"{release_root}: not a complete SynthHDD release (no {SY.SUCCESS_MARKER} or "
+                         f"{SY.SUMMARY_FILE})")
+    with open(summary_path) as fh:
+        stored = json.load(fh).get("params")
+    try:
+        params = SynthParams(**{**stored, "size": tuple(stored["size"])})
+    except (TypeError, KeyError, ValueError) as exc:
+        raise ValueError(f"{summary_path}: params this generator cannot rebuild: {exc}") from exc
+    infos = {i.session_id: i for i in session_infos(params)}
+    if session_id not in infos:
+        raise ValueError(f"{release_root}: no session {session_id!r}; it has {sorted(infos)}")
+    return session_world(infos[session_id], params)
+
+
 def _frame_tables(plan, info, params, n_frames: int) -> tuple[pd.DataFrame, pd.DataFrame]:
     from stages.synth.session import frame_tables
 

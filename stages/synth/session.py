@@ -128,26 +128,20 @@ def appearance_table(plan: SCN.SessionPlan) -> pd.DataFrame:
     })
 
 
-def write_video(scene: Scene, path: str, fps: float, noise_sigma: float, seed: int, crf: int = 23) -> int:
-    """Render every frame and encode H.264 (PyAV libx264).  Returns the frame count."""
+def encode_video(images, path: str, fps: float, size: tuple[int, int], crf: int = 23) -> int:
+    """Encode BGR uint8 frames of ``size`` (W, H) as H.264 (PyAV libx264).  Returns the frame count."""
     import av
 
-    cam = scene.camera
-    photo = Photometric((cam.width, cam.height), seed, sigma=noise_sigma)
     container = av.open(path, mode="w")
     try:
         stream = container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1001))
-        stream.width, stream.height = cam.width, cam.height
+        stream.width, stream.height = size
         stream.pix_fmt = "yuv420p"
         stream.thread_count = 1
         stream.options = {"crf": str(crf), "preset": "ultrafast"}
         n = 0
-        exposure = scene.ego[SY.COL_EXPOSURE].to_numpy()
-        for f in range(scene.n_frames()):
-            img = scene.render(f)["image"]
-            img = photo.apply(img, float(exposure[f]))
-            frame = av.VideoFrame.from_ndarray(img, format="bgr24")
-            for packet in stream.encode(frame):
+        for img in images:
+            for packet in stream.encode(av.VideoFrame.from_ndarray(img, format="bgr24")):
                 container.mux(packet)
             n += 1
         for packet in stream.encode():
@@ -155,6 +149,15 @@ def write_video(scene: Scene, path: str, fps: float, noise_sigma: float, seed: i
     finally:
         container.close()
     return n
+
+
+def write_video(scene: Scene, path: str, fps: float, noise_sigma: float, seed: int, crf: int = 23) -> int:
+    """Render every frame and encode H.264.  Returns the frame count."""
+    cam = scene.camera
+    photo = Photometric((cam.width, cam.height), seed, sigma=noise_sigma)
+    exposure = scene.ego[SY.COL_EXPOSURE].to_numpy()
+    frames = (photo.apply(scene.render(f)["image"], float(exposure[f])) for f in range(scene.n_frames()))
+    return encode_video(frames, path, fps, (cam.width, cam.height), crf)
 
 
 @dataclass
