@@ -151,6 +151,28 @@ CF_VIDEO_REMOVED = "removed"          # factual camera path, k not drawn
 CF_VIDEO_RESIMULATED = "resimulated"  # ego re-simulated without k from the window's first frame
 CF_VIDEO_KINDS = (CF_VIDEO_REMOVED, CF_VIDEO_RESIMULATED)
 
+# A counterfactual release (stages/synth/counterfactual_release.py): one short session per
+# (Test2 frame, object, kind), each in the HDD layout of a release session under
+# <root>/<cf session id>/ with its ground truth under <root>/ground_truth/<cf session id>/.
+CF_SPLIT = "counterfactual"               # the clips' split: no train / score / evaluate stage takes them
+CF_WINDOWS_TABLE = "counterfactual_windows.parquet"   # release root: one row per counterfactual session
+CF_WINDOW_FILE = "counterfactual_window.json"         # in its ground-truth folder: that row
+COL_CF_SESSION_ID = "cf_session_id"       # the counterfactual session (and clip) name
+COL_SESSION_ID = HL.COL_SESSION_ID         # the factual session
+COL_START_FRAME = "start_frame"           # factual source frame of the counterfactual session's frame 0
+COL_CF_KIND = "cf_kind"                   # CF_VIDEO_KINDS
+CF_WINDOW_COLUMNS = (
+    COL_CF_SESSION_ID,      # str
+    COL_SESSION_ID,         # str
+    COL_FRAME,              # int64: the Test2 frame (factual source frame), the last window's last frame
+    COL_START_FRAME,        # int64
+    COL_INSTANCE_ID,        # int64: the object taken out
+    COL_CLASS,              # str
+    COL_CF_KIND,            # str
+    COL_IS_RISK,            # bool: the labelled risk object of the frame
+    COL_RESPONSE,           # str go / stop: the re-simulated ego's response at the frame (either kind)
+)
+
 # dense maps returned by SessionTruth.render
 SEMANTIC = "semantic"   # (H, W) uint8 labelspace index
 DEPTH = "depth"         # (H, W) float32 metres, camera z; sky = SKY_DEPTH_M

@@ -27,6 +27,7 @@ import typing
 from pipeline.fingerprint import execution_fields
 from pipeline.source import SourceEnv
 from pipeline.stage import Clip
+from schemas import hdd_layout as HL
 from schemas import synth as SY
 from stages.sources import clips as C
 from stages.sources.errors import SourceError
@@ -44,6 +45,10 @@ _OWN_FIELDS = (
     ("sample_fps", float, C.DEFAULT_SAMPLE_FPS),
     ("window", int, C.DEFAULT_WINDOW),
     ("clip_seconds", float, C.DEFAULT_CLIP_SECONDS),
+    # rendered counterfactual windows (stages/synth/counterfactual_release.py): the kinds to render
+    # (none: no counterfactual clips) for `counterfactual_frames` evenly spread Test2 frames
+    ("counterfactual_video", tuple[str, ...], ()),
+    ("counterfactual_frames", int, 24),
 )
 
 
@@ -127,7 +132,64 @@ class SynthSource:
         p = self.params
         hdd = HddParams(root=root, sample_fps=p.sample_fps, window=p.window, clip_seconds=p.clip_seconds)
         extra = {"synth": content_params(p)}
-        return ReleaseReader(hdd, self.env, self.kind, root, extra_identity=extra, ground_truth=True).clips()
+        clips = ReleaseReader(hdd, self.env, self.kind, root, extra_identity=extra, ground_truth=True).clips()
+        if p.counterfactual_video:
+            clips += self.counterfactual_clips(root)
+        return clips
+
+    # -- rendered counterfactual windows -------------------------------
+    def counterfactual_request(self) -> dict:
+        p = self.params
+        return {"kinds": sorted(set(p.counterfactual_video)), "frames": int(p.counterfactual_frames),
+                "sample_fps": float(p.sample_fps), "window": int(p.window)}
+
+    def ensure_counterfactual_release(self, root: str) -> str:
+        """The counterfactual release beside the release, built once (under the same kind of lock)."""
+        from stages.synth.counterfactual_release import VERSION, build_counterfactual_release
+
+        req = self.counterfactual_request()
+        blob = json.dumps({**req, "version": VERSION}, sort_keys=True, separators=(",", ":"))
+        out = f"{root}-cf-{hashlib.sha256(blob.encode()).hexdigest()[:12]}"
+        bad = [k for k in req["kinds"] if k not in SY.CF_VIDEO_KINDS]
+        if bad or req["frames"] < 1:
+            raise SourceError(f"source {self.env.name!r}: counterfactual_video takes kinds from {SY.CF_VIDEO_KINDS} "
+                              f"and counterfactual_frames >= 1; got {list(self.params.counterfactual_video)}, "
+                              f"{req['frames']}")
+        with open(f"{out}.lock", "a+") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            try:
+                build_counterfactual_release(root, out, tuple(req["kinds"]), req["frames"], req["sample_fps"],
+                                             req["window"])
+            finally:
+                fcntl.flock(lock, fcntl.LOCK_UN)
+        return out
+
+    def counterfactual_clips(self, root: str) -> list[Clip]:
+        """One clip per counterfactual session, in split SY.CF_SPLIT (only perception stages take them)."""
+        import pandas as pd
+
+        from stages.sources.hdd import list_video
+        from stages.sources.meta import ReleaseClipMeta
+
+        cf_root = self.ensure_counterfactual_release(root)
+        p, env = self.params, self.env
+        index = pd.read_parquet(os.path.join(cf_root, SY.CF_WINDOWS_TABLE))
+        extra = {"synth": content_params(p), "counterfactual": self.counterfactual_request()}
+        out: list[Clip] = []
+        for cf_id in index[SY.COL_CF_SESSION_ID]:
+            folder = os.path.join(cf_root, cf_id)
+            ts_file = os.path.join(folder, HL.TIMESTAMPS_FILE)
+            video = os.path.join(folder, os.path.dirname(HL.TIMESTAMPS_FILE), f"{cf_id}.mp4")
+            base = ReleaseClipMeta(kind=self.kind, session=cf_id, session_dir=folder, timestamps=ts_file,
+                                   calibration=os.path.join(folder, HL.CALIBRATION_FILE),
+                                   can=os.path.join(folder, HL.CAN_FILE),
+                                   ground_truth_dir=os.path.join(cf_root, HL.GROUND_TRUTH_DIR, cf_id))
+            ident = {"kind": self.kind, **extra, "session": cf_id,
+                     "params": {"sample_fps": p.sample_fps, "window": p.window, "clip_seconds": p.clip_seconds},
+                     "timestamps": env.file_identity(ts_file)}
+            out += list_video(env, cf_id, SY.CF_SPLIT, video, ts_file, base, ident, None,
+                              clip_seconds=p.clip_seconds, sample_fps=p.sample_fps, window=p.window)
+        return out
 
 
 SOURCE = SynthSource
