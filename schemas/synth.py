@@ -152,8 +152,10 @@ CF_VIDEO_RESIMULATED = "resimulated"  # ego re-simulated without k from the wind
 CF_VIDEO_KINDS = (CF_VIDEO_REMOVED, CF_VIDEO_RESIMULATED)
 
 # A counterfactual release (stages/synth/counterfactual_release.py): one short session per
-# (Test2 frame, object, kind), each in the HDD layout of a release session under
+# (Test2 frame, object, kind) and one CF_FACTUAL per frame, each in the HDD layout of a release session under
 # <root>/<cf session id>/ with its ground truth under <root>/ground_truth/<cf session id>/.
+CF_FACTUAL = "factual"                    # the reference session of a frame: its window as filmed
+CF_NO_OBJECT = -1                         # instance_id of a CF_FACTUAL row
 CF_SPLIT = "counterfactual"               # the clips' split: no train / score / evaluate stage takes them
 CF_WINDOWS_TABLE = "counterfactual_windows.parquet"   # release root: one row per counterfactual session
 CF_WINDOW_FILE = "counterfactual_window.json"         # in its ground-truth folder: that row
@@ -166,12 +168,12 @@ CF_WINDOW_COLUMNS = (
     COL_SESSION_ID,         # str
     COL_FRAME,              # int64: the Test2 frame (factual source frame), the last window's last frame
     COL_START_FRAME,        # int64
-    COL_INSTANCE_ID,        # int64: the object taken out
-    COL_CLASS,              # str
-    COL_CF_KIND,            # str
+    COL_INSTANCE_ID,        # int64: the object taken out (CF_NO_OBJECT for CF_FACTUAL)
+    COL_CLASS,              # str ("" for CF_FACTUAL)
+    COL_CF_KIND,            # str: CF_FACTUAL or one of CF_VIDEO_KINDS
     COL_IS_RISK,            # bool: the labelled risk object of the frame
-    COL_RESPONSE,           # str go / stop: the re-simulated ego's response at the frame (either kind)
-)
+    COL_RESPONSE,           # str go / stop: the re-simulated ego's response at the frame (either kind;
+)                           # CF_FACTUAL: the filmed ego's, stop)
 
 # dense maps returned by SessionTruth.render
 SEMANTIC = "semantic"   # (H, W) uint8 labelspace index

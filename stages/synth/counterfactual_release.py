@@ -6,7 +6,9 @@ For evenly spread Test2 frames of a SynthHDD release's test sessions (frames
 the model samples that carry a risk box) and every object visible there, each
 counterfactual kind (stages/synth/counterfactual_video.py) is written as one
 short session in the HDD layout: video, timestamps, CAN, calibration and the
-ground truth the `sim` perception backends read.  The pipeline then runs
+ground truth the `sim` perception backends read; so is the frame's window as
+filmed (kind CF_FACTUAL), the reference whose perception starts at the same
+frame, so that the reference and a counterfactual differ by the object alone.  The pipeline then runs
 perception on them like on any clip, so a model sees a counterfactual window
 through exactly the inputs it sees a factual one through.
 
@@ -144,6 +146,13 @@ def build_counterfactual_release(release_root: str, out_dir: str, kinds: tuple[s
             first, last = aligned_start(ts, end, sample_fps, window)
             risk_ids = set(risk[(risk[HL.COL_SESSION_ID] == sid) & (risk[SY.COL_FRAME] == end)]
                            [CM.COL_TRACK_ID].astype(int))
+            cf_id = f"cf-{sid}-{end:06d}-{SY.CF_FACTUAL}"
+            record = {SY.COL_CF_SESSION_ID: cf_id, SY.COL_SESSION_ID: sid, SY.COL_FRAME: end,
+                      SY.COL_START_FRAME: first, SY.COL_INSTANCE_ID: SY.CF_NO_OBJECT, SY.COL_CLASS: "",
+                      SY.COL_CF_KIND: SY.CF_FACTUAL, SY.COL_IS_RISK: False, SY.COL_RESPONSE: HL.RESPONSE_STOP}
+            # the reference: perception starts where the counterfactuals' starts, so the two differ by k alone
+            write_counterfactual_session(tmp, cf_id, world, world.scene(), first, last, record)
+            rows.append(record)
             for obj in _visible_objects(world, end).itertuples(index=False):
                 k = int(obj.instance_id)
                 resim = CV.resimulated(world, k, first, end)

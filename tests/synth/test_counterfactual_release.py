@@ -60,11 +60,13 @@ def test_one_session_per_frame_object_and_kind(tiny_release, cf_release):
         visible = set(visible[visible[SY.COL_VISIBLE_FRACTION] > 0][SY.COL_INSTANCE_ID])
         for kind in SY.CF_VIDEO_KINDS:
             assert set(g[g[SY.COL_CF_KIND] == kind][SY.COL_INSTANCE_ID]) == visible
+        reference = g[g[SY.COL_CF_KIND] == SY.CF_FACTUAL]
+        assert len(reference) == 1 and reference[SY.COL_INSTANCE_ID].iloc[0] == SY.CF_NO_OBJECT
         labelled = risk[(risk[HL.COL_SESSION_ID] == sid) & (risk[SY.COL_FRAME] == end)]["track_id"]
         assert set(g[g[SY.COL_IS_RISK]][SY.COL_INSTANCE_ID]) == set(labelled)
     # without the labelled cause the re-simulated ego goes; without a bystander it still stops
     assert (index[index[SY.COL_IS_RISK]][SY.COL_RESPONSE] == HL.RESPONSE_GO).all()
-    bystanders = index[~index[SY.COL_IS_RISK]]
+    bystanders = index[~index[SY.COL_IS_RISK] & (index[SY.COL_CF_KIND] != SY.CF_FACTUAL)]
     assert len(bystanders) and (bystanders[SY.COL_RESPONSE] == HL.RESPONSE_STOP).mean() >= 0.8
     assert CR.build_counterfactual_release(tiny_release, root, SY.CF_VIDEO_KINDS, 6, SAMPLE_FPS, WINDOW) == summary
 
@@ -88,7 +90,7 @@ def test_each_session_is_its_window_without_the_object(tiny_release, cf_release)
         # its own sampling picks the factual window's frames, the last one the Test2 frame
         np.testing.assert_array_equal(own[-WINDOW:], sampled[at - WINDOW + 1: at + 1])
         rows = factual[factual[SY.COL_FRAME].between(row.start_frame, row.start_frame + len(ego) - 1)]
-        if row.cf_kind == SY.CF_VIDEO_REMOVED:
+        if row.cf_kind in (SY.CF_VIDEO_REMOVED, SY.CF_FACTUAL):
             # the factual camera path, frame for frame
             np.testing.assert_allclose(ego[SY.COL_X].to_numpy(), rows[SY.COL_X].to_numpy())
             np.testing.assert_allclose(ego[SY.COL_YAW].to_numpy(), rows[SY.COL_YAW].to_numpy())
@@ -151,11 +153,16 @@ def test_counterfactual_clips_through_the_pipeline(tmp_path):
     assert len(cf) >= 2 and all(c.meta.n_sampled >= 20 for c in cf)
     report = with_cf.run(until="tracks", scheduler="sync")
     assert report.ok, report.failures
-    test_clip = next(c for c in clips if c.split == "test")
-    factual_ids = set(with_cf.reader("tracks", test_clip.clip_id).table(TK.TRACKS_TABLE).to_pandas()[TK.COL_INSTANCE_ID])
+    seen = {}
     for c in cf:
         with open(os.path.join(c.meta.ground_truth_dir, SY.CF_WINDOW_FILE)) as fh:
-            k = json.load(fh)[SY.COL_INSTANCE_ID]
-        tracked = set(with_cf.reader("tracks", c.clip_id).table(TK.TRACKS_TABLE).to_pandas()[TK.COL_INSTANCE_ID])
-        # the tracker never sees the object taken out, and sees others of the factual clip
-        assert k in factual_ids and k not in tracked and tracked & factual_ids
+            record = json.load(fh)
+        tracks = with_cf.reader("tracks", c.clip_id).table(TK.TRACKS_TABLE).to_pandas()
+        seen[(record[SY.COL_FRAME], record[SY.COL_CF_KIND], record[SY.COL_INSTANCE_ID])] = set(tracks[TK.COL_INSTANCE_ID])
+    removed = [key for key in seen if key[1] == SY.CF_VIDEO_REMOVED]
+    assert removed
+    for frame, _, k in removed:
+        reference = seen[(frame, SY.CF_FACTUAL, SY.CF_NO_OBJECT)]
+        # the tracker sees k in the window as filmed, never in the window without it, and the others in both
+        assert k in reference and k not in seen[(frame, SY.CF_VIDEO_REMOVED, k)]
+        assert (reference - {k, -1}) & seen[(frame, SY.CF_VIDEO_REMOVED, k)]
