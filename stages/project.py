@@ -23,6 +23,7 @@ STAGE_MODULES = (
     "stages.train",
     "stages.score",
     "stages.evaluate",
+    "stages.fidelity",
     "stages.report.stage",
 )
 SOURCE_MODULES = (
