@@ -159,7 +159,7 @@ class SynthSource:
             fcntl.flock(lock, fcntl.LOCK_EX)
             try:
                 build_counterfactual_release(root, out, tuple(req["kinds"]), req["frames"], req["sample_fps"],
-                                             req["window"])
+                                             req["window"], workers=self.params.workers)
             finally:
                 fcntl.flock(lock, fcntl.LOCK_UN)
         return out

@@ -119,9 +119,41 @@ def _visible_objects(world: CV.SessionWorld, frame: int) -> pd.DataFrame:
     return boxes[boxes[SY.COL_VISIBLE_FRACTION] > 0].sort_values(SY.COL_INSTANCE_ID)
 
 
+def _record(cf_id: str, sid: str, end: int, first: int, kind: str, instance_id: int = SY.CF_NO_OBJECT,
+            cls: str = "", is_risk: bool = False, response: str = HL.RESPONSE_STOP) -> dict:
+    return {SY.COL_CF_SESSION_ID: cf_id, SY.COL_SESSION_ID: sid, SY.COL_FRAME: int(end), SY.COL_START_FRAME: int(first),
+            SY.COL_INSTANCE_ID: int(instance_id), SY.COL_CLASS: cls, SY.COL_CF_KIND: kind, SY.COL_IS_RISK: bool(is_risk),
+            SY.COL_RESPONSE: response}
+
+
+def write_session_windows(args) -> list[dict]:
+    """Every short session of one factual session's picked frames, under tmp; their index rows."""
+    release_root, tmp, sid, ends, risk_ids_at, kinds, sample_fps, window = args
+    world = CV.release_world(release_root, sid)
+    ts = world.ego[SY.COL_TIMESTAMP_MS].to_numpy(float)
+    rows = []
+    for end in ends:
+        first, last = aligned_start(ts, end, sample_fps, window)
+        # the reference: its perception starts where the counterfactuals' starts, so the two differ by k alone
+        record = _record(f"cf-{sid}-{end:06d}-{SY.CF_FACTUAL}", sid, end, first, SY.CF_FACTUAL)
+        write_counterfactual_session(tmp, record[SY.COL_CF_SESSION_ID], world, world.scene(), first, last, record)
+        rows.append(record)
+        for obj in _visible_objects(world, end).itertuples(index=False):
+            k = int(obj.instance_id)
+            resim = CV.resimulated(world, k, first, end)
+            for kind in kinds:
+                scene = resim.scene if kind == SY.CF_VIDEO_RESIMULATED else CV.removed_scene(world, k)
+                record = _record(f"cf-{sid}-{end:06d}-{k}-{kind}", sid, end, first, kind, k, str(obj._1),
+                                 k in risk_ids_at[end], resim.response)
+                write_counterfactual_session(tmp, record[SY.COL_CF_SESSION_ID], world, scene, first, last, record)
+                rows.append(record)
+    return rows
+
+
 def build_counterfactual_release(release_root: str, out_dir: str, kinds: tuple[str, ...], frames: int,
-                                 sample_fps: float, window: int) -> dict:
-    """Write (or reuse) the counterfactual release of ``release_root`` into out_dir; its summary."""
+                                 sample_fps: float, window: int, workers: int = 0) -> dict:
+    """Write (or reuse) the counterfactual release of ``release_root`` into out_dir; its summary.
+    ``workers`` processes write the factual sessions' windows (0 = min(2, cpus), 1 = in-process)."""
     unknown = [k for k in kinds if k not in SY.CF_VIDEO_KINDS]
     if unknown or not kinds:
         raise ValueError(f"counterfactual kinds must be some of {SY.CF_VIDEO_KINDS}, got {list(kinds)}")
@@ -136,34 +168,27 @@ def build_counterfactual_release(release_root: str, out_dir: str, kinds: tuple[s
     tmp = f"{out_dir}.tmp-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     os.makedirs(tmp)
-    rows = []
     picks = test2_frames(release_root, sample_fps, frames)
     risk = pd.read_parquet(os.path.join(release_root, HL.RISK_BOXES_FILE))
+    jobs = []
     for sid, group in picks.groupby(SY.COL_SESSION_ID, sort=True):
-        world = CV.release_world(release_root, sid)
-        ts = world.ego[SY.COL_TIMESTAMP_MS].to_numpy(float)
-        for end in group[SY.COL_FRAME].astype(int):
-            first, last = aligned_start(ts, end, sample_fps, window)
-            risk_ids = set(risk[(risk[HL.COL_SESSION_ID] == sid) & (risk[SY.COL_FRAME] == end)]
-                           [CM.COL_TRACK_ID].astype(int))
-            cf_id = f"cf-{sid}-{end:06d}-{SY.CF_FACTUAL}"
-            record = {SY.COL_CF_SESSION_ID: cf_id, SY.COL_SESSION_ID: sid, SY.COL_FRAME: end,
-                      SY.COL_START_FRAME: first, SY.COL_INSTANCE_ID: SY.CF_NO_OBJECT, SY.COL_CLASS: "",
-                      SY.COL_CF_KIND: SY.CF_FACTUAL, SY.COL_IS_RISK: False, SY.COL_RESPONSE: HL.RESPONSE_STOP}
-            # the reference: perception starts where the counterfactuals' starts, so the two differ by k alone
-            write_counterfactual_session(tmp, cf_id, world, world.scene(), first, last, record)
-            rows.append(record)
-            for obj in _visible_objects(world, end).itertuples(index=False):
-                k = int(obj.instance_id)
-                resim = CV.resimulated(world, k, first, end)
-                for kind in kinds:
-                    scene = resim.scene if kind == SY.CF_VIDEO_RESIMULATED else CV.removed_scene(world, k)
-                    cf_id = f"cf-{sid}-{end:06d}-{k}-{kind}"
-                    record = {SY.COL_CF_SESSION_ID: cf_id, SY.COL_SESSION_ID: sid, SY.COL_FRAME: end,
-                              SY.COL_START_FRAME: first, SY.COL_INSTANCE_ID: k, SY.COL_CLASS: str(obj._1),
-                              SY.COL_CF_KIND: kind, SY.COL_IS_RISK: k in risk_ids, SY.COL_RESPONSE: resim.response}
-                    write_counterfactual_session(tmp, cf_id, world, scene, first, last, record)
-                    rows.append(record)
+        ends = [int(e) for e in group[SY.COL_FRAME]]
+        mine = risk[risk[HL.COL_SESSION_ID] == sid]
+        risk_ids_at = {e: {int(t) for t in mine[mine[SY.COL_FRAME] == e][CM.COL_TRACK_ID]} for e in ends}
+        jobs.append((release_root, tmp, sid, ends, risk_ids_at, tuple(kinds), float(sample_fps), int(window)))
+    results = None
+    workers = workers or min(2, os.cpu_count() or 1)
+    if workers > 1 and len(jobs) > 1:
+        import multiprocessing as mp
+
+        if not mp.current_process().daemon:
+            from concurrent.futures import ProcessPoolExecutor
+
+            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
+                results = list(ex.map(write_session_windows, jobs))
+    if results is None:
+        results = [write_session_windows(j) for j in jobs]
+    rows = [r for res in results for r in res]
     table = pd.DataFrame(rows, columns=list(SY.CF_WINDOW_COLUMNS)).astype(
         {SY.COL_FRAME: np.int64, SY.COL_START_FRAME: np.int64, SY.COL_INSTANCE_ID: np.int64, SY.COL_IS_RISK: bool})
     write_parquet(table, os.path.join(tmp, SY.CF_WINDOWS_TABLE))
