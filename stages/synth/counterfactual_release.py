@@ -25,6 +25,7 @@ summary matches the request is reused.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -97,8 +98,7 @@ def write_counterfactual_session(root: str, cf_id: str, world: CV.SessionWorld, 
         os.makedirs(d, exist_ok=True)
     ts0 = int(scene.ego[SY.COL_TIMESTAMP_MS].iloc[first])
     ego = _rebased(scene.ego.reset_index(drop=True)[list(SY.EGO_COLUMNS)], first, last, ts0)
-    cam = camera_json(world.plan, world.camera, world.info, world.params)
-    cam["session_id"] = cf_id
+    cam = camera_json(world.plan, world.camera, dataclasses.replace(world.info, session_id=cf_id), world.params)
     for p in (os.path.join(gdir, SY.CAMERA_FILE), os.path.join(sdir, HL.CALIBRATION_FILE)):
         with open(p, "w") as fh:
             json.dump(cam, fh, indent=1, sort_keys=True)
@@ -121,9 +121,9 @@ def _visible_objects(world: CV.SessionWorld, frame: int) -> pd.DataFrame:
 
 def _record(cf_id: str, sid: str, end: int, first: int, kind: str, instance_id: int = SY.CF_NO_OBJECT,
             cls: str = "", is_risk: bool = False, response: str = HL.RESPONSE_STOP) -> dict:
-    return {SY.COL_CF_SESSION_ID: cf_id, SY.COL_SESSION_ID: sid, SY.COL_FRAME: int(end), SY.COL_START_FRAME: int(first),
-            SY.COL_INSTANCE_ID: int(instance_id), SY.COL_CLASS: cls, SY.COL_CF_KIND: kind, SY.COL_IS_RISK: bool(is_risk),
-            SY.COL_RESPONSE: response}
+    return {SY.COL_CF_SESSION_ID: cf_id, SY.COL_SESSION_ID: sid, SY.COL_FRAME: int(end),
+            SY.COL_START_FRAME: int(first), SY.COL_INSTANCE_ID: int(instance_id), SY.COL_CLASS: cls,
+            SY.COL_CF_KIND: kind, SY.COL_IS_RISK: bool(is_risk), SY.COL_RESPONSE: response}
 
 
 def write_session_windows(args) -> list[dict]:

@@ -158,7 +158,8 @@ def test_counterfactual_clips_through_the_pipeline(tmp_path):
         with open(os.path.join(c.meta.ground_truth_dir, SY.CF_WINDOW_FILE)) as fh:
             record = json.load(fh)
         tracks = with_cf.reader("tracks", c.clip_id).table(TK.TRACKS_TABLE).to_pandas()
-        seen[(record[SY.COL_FRAME], record[SY.COL_CF_KIND], record[SY.COL_INSTANCE_ID])] = set(tracks[TK.COL_INSTANCE_ID])
+        key = (record[SY.COL_FRAME], record[SY.COL_CF_KIND], record[SY.COL_INSTANCE_ID])
+        seen[key] = set(tracks[TK.COL_INSTANCE_ID])
     removed = [key for key in seen if key[1] == SY.CF_VIDEO_REMOVED]
     assert removed
     for frame, _, k in removed:
