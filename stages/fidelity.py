@@ -26,13 +26,11 @@ import json
 import os
 from dataclasses import dataclass
 
-import numpy as np
 import pandas as pd
 import pyarrow as pa
 
 from pipeline.stage import Stage, StageContext, content_path, execution_knob
 from schemas import fidelity as FI
-from schemas import frames as FR
 from schemas import synth as SY
 from schemas import tracks as TK
 from schemas import train as TR
@@ -89,31 +87,13 @@ def instance_objects(tracks: pd.DataFrame, end: int, T: int) -> dict[int, int]:
     return dict(zip(latest[TK.COL_INSTANCE_ID].astype(int), latest[TK.COL_OBJECT_ID].astype(int)))
 
 
-class _ClipWindows:
-    """Opens a clip's model inputs once and builds its windows."""
-
-    def __init__(self, ctx: StageContext, clip_id: str, T: int):
-        from stages.driver_model.windows import GRAPH_ARRAYS, optional_object_arrays
-
-        graphs = ctx.inputs["graphs"][clip_id]
-        self.frames = np.asarray(ctx.inputs["frames"][clip_id].array(FR.RGB_MODEL)[:])
-        self.graphs = {name: np.asarray(graphs.array(name)[:]) for name in GRAPH_ARRAYS}
-        self.graphs.update({name: np.asarray(arr[:]) for name, arr in
-                            optional_object_arrays(graphs, f"clip {clip_id}").items()})
-        self.clip_id, self.T = clip_id, T
-
-    def window(self, end: int):
-        from stages.driver_model.windows import assemble_window
-
-        return assemble_window(self.frames, self.graphs, end, self.T, None, f"clip {self.clip_id}")
-
-
 def run(ctx: StageContext) -> dict:
     import torch
 
     from stages.driver_model.checkpoint import load_checkpoint
+    from stages.driver_model.windows import load_window
     from stages.metrics.fidelity import fidelity_summary
-    from stages.scoring.droid import intervention_scorer
+    from stages.scoring.droid import intervention_scorer, score_baseline
 
     params: FidelityParams = ctx.params
     if params.checkpoint:
@@ -131,6 +111,12 @@ def run(ctx: StageContext) -> dict:
         record = window_record(clip)
         key = (record[SY.COL_SESSION_ID], int(record[SY.COL_FRAME]))
         groups.setdefault(key, {})[(record[SY.COL_CF_KIND], int(record[SY.COL_INSTANCE_ID]))] = (clip, record)
+
+    def window_of(clip, record):
+        """The window of a counterfactual clip that ends at its record's Test2 frame."""
+        return load_window(ctx.inputs["frames"][clip.clip_id], ctx.inputs["graphs"][clip.clip_id],
+                           end_index(clip, record, T), T)
+
     rows = []
     for (session, frame), members in sorted(groups.items()):
         reference = members.get((SY.CF_FACTUAL, SY.CF_NO_OBJECT))
@@ -139,9 +125,8 @@ def run(ctx: StageContext) -> dict:
                              f"{SY.CF_FACTUAL} reference clip")
         clip, record = reference
         end = end_index(clip, record, T)
-        windows = _ClipWindows(ctx, clip.clip_id, T)
+        window = window_of(clip, record)
         scorer = intervention_scorer(model, params.intervention_path, ctx.device, params.chunk_size)
-        window = windows.window(end)
         with torch.inference_mode():
             base = scorer.predict(model, [window], ctx.device)[0]
             scores = scorer.score_window(model, window, ctx.device, baseline=base, placebo=False,
@@ -153,10 +138,7 @@ def run(ctx: StageContext) -> dict:
         for (kind, k), (cf_clip, cf_record) in sorted(members.items()):
             if kind == SY.CF_FACTUAL:
                 continue
-            cf_windows = _ClipWindows(ctx, cf_clip.clip_id, T)
-            cf_scorer = intervention_scorer(model, params.intervention_path, ctx.device, params.chunk_size)
-            with torch.inference_mode():
-                p = cf_scorer.predict(model, [cf_windows.window(end_index(cf_clip, cf_record, T))], ctx.device)[0][0]
+            p = score_baseline(model, window_of(cf_clip, cf_record), ctx.device)[0]   # one forward, no removal
             go_of[(kind, k)] = float(p[0])
         described = {k: r for (kind, k), (_, r) in members.items() if kind != SY.CF_FACTUAL}
         for k, r in sorted(described.items()):

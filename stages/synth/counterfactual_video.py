@@ -26,7 +26,6 @@ release on disk needs nothing beyond its SynthParams and session index.
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import numpy as np
 import pandas as pd
@@ -36,7 +35,6 @@ from schemas import synth as SY
 from stages.synth import counterfactual as CF
 from stages.synth import scenarios as SCN
 from stages.synth.agents import DT
-from stages.synth.camera import intrinsics
 from stages.synth.render import Photometric
 from stages.synth.scene import Camera, Scene
 
@@ -66,18 +64,13 @@ class SessionWorld:
 
 def session_world(info, params) -> SessionWorld:
     """Rebuild session ``info`` of a release written with ``params`` (as session_tables does)."""
-    from stages.synth.session import appearance_table
+    from stages.synth.session import (appearance_table, session_camera, session_frame_tables, session_n_frames,
+                                      session_plan)
 
-    fps = float(params.fps)
-    width, height = params.size
-    n_frames = int(math.floor(params.duration * fps + 1e-9))
-    plan = SCN.build_session(seed=info.seed, session_index=info.index, duration=params.duration + 1.0,
-                             world_seed=info.seed % 100000, recipe=params.recipe)
-    ego, agents = _frame_tables(plan, info, params, n_frames)
-    cam = Camera(K=intrinsics(width, height, params.hfov_deg), width=width, height=height,
-                 camera_height_m=params.camera_height_m, pitch_rad=math.radians(params.pitch_deg), fps=fps,
-                 hfov_deg=params.hfov_deg, cam_forward_m=1.0)
-    return SessionWorld(info, params, plan, cam, ego[list(SY.EGO_COLUMNS)], agents, appearance_table(plan), n_frames)
+    plan = session_plan(info, params)
+    ego, agents = session_frame_tables(plan, info, params)
+    return SessionWorld(info, params, plan, session_camera(params), ego[list(SY.EGO_COLUMNS)], agents,
+                        appearance_table(plan), session_n_frames(params))
 
 
 def release_world(release_root: str, session_id: str) -> SessionWorld:
@@ -101,14 +94,6 @@ def release_world(release_root: str, session_id: str) -> SessionWorld:
     if session_id not in infos:
         raise ValueError(f"{release_root}: no session {session_id!r}; it has {sorted(infos)}")
     return session_world(infos[session_id], params)
-
-
-def _frame_tables(plan, info, params, n_frames: int) -> tuple[pd.DataFrame, pd.DataFrame]:
-    from stages.synth.session import frame_tables
-
-    # the jitter's generator is seeded as session_tables seeds it, so a re-simulated ego shakes the same way
-    rng = np.random.default_rng(info.seed + 7)
-    return frame_tables(plan, float(params.fps), n_frames, rng, math.radians(params.pitch_deg), params.vibration)
 
 
 def _without(agents: pd.DataFrame, instance_id: int) -> pd.DataFrame:
@@ -138,7 +123,9 @@ def resimulated(world: SessionWorld, instance_id: int, start_frame: int, end_fra
     k0, k_end = world.step_of_frame(start_frame), world.step_of_frame(end_frame)
     k1 = min(k_end + int(round(CF.CF_TAIL_S / DT)), world.plan.n_steps)
     trace, responding = CF.resimulate(world.plan, int(instance_id), k0, k1)
-    ego, _ = _frame_tables(dataclasses.replace(world.plan, trace=trace), world.info, world.params, world.n_frames)
+    from stages.synth.session import session_frame_tables
+
+    ego, _ = session_frame_tables(dataclasses.replace(world.plan, trace=trace), world.info, world.params)
     ego = ego[list(SY.EGO_COLUMNS)]
     stops = CF.stops_without(world.plan, trace, responding, k_end)
     return Resimulation(world.scene(ego=ego, agents=_without(world.agents, instance_id)), ego, stops,

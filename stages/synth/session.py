@@ -292,19 +292,41 @@ def _cached_boxes(scene: Scene, vis_size: tuple[int, int]):
     return boxes_at
 
 
+def session_n_frames(params) -> int:
+    """Video frames of a session: duration x fps, floored."""
+    return int(math.floor(params.duration * float(params.fps) + 1e-9))
+
+
+def session_plan(info: SessionInfo, params) -> SCN.SessionPlan:
+    """The session's plan (route, agents, ego trace), a function of its seed and the params."""
+    return SCN.build_session(seed=info.seed, session_index=info.index, duration=params.duration + 1.0,
+                             world_seed=info.seed % 100000, recipe=params.recipe)
+
+
+def session_frame_tables(plan: SCN.SessionPlan, info: SessionInfo, params) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """frame_tables with the session's own jitter generator: the same plan gives the same tables,
+    and a re-simulated trace (stages/synth/counterfactual_video.py) shakes the same way."""
+    rng = np.random.default_rng(info.seed + 7)
+    return frame_tables(plan, float(params.fps), session_n_frames(params), rng, math.radians(params.pitch_deg),
+                        params.vibration)
+
+
+def session_camera(params) -> Camera:
+    width, height = params.size
+    return Camera(K=intrinsics(width, height, params.hfov_deg), width=width, height=height,
+                  camera_height_m=params.camera_height_m, pitch_rad=math.radians(params.pitch_deg),
+                  fps=float(params.fps), hfov_deg=params.hfov_deg, cam_forward_m=1.0)
+
+
 def session_tables(info: SessionInfo, params) -> SessionTables:
     """Build one session in memory: plan, frame-time tables, scene, labels and counterfactual."""
     fps = float(params.fps)
     width, height = params.size
-    n_frames = int(math.floor(params.duration * fps + 1e-9))
-    plan = SCN.build_session(seed=info.seed, session_index=info.index, duration=params.duration + 1.0,
-                             world_seed=info.seed % 100000, recipe=params.recipe)
-    rng = np.random.default_rng(info.seed + 7)
-    ego, agents = frame_tables(plan, fps, n_frames, rng, math.radians(params.pitch_deg), params.vibration)
+    n_frames = session_n_frames(params)
+    plan = session_plan(info, params)
+    ego, agents = session_frame_tables(plan, info, params)
     app = appearance_table(plan)
-    cam = Camera(K=intrinsics(width, height, params.hfov_deg), width=width, height=height,
-                 camera_height_m=params.camera_height_m, pitch_rad=math.radians(params.pitch_deg), fps=fps,
-                 hfov_deg=params.hfov_deg, cam_forward_m=1.0)
+    cam = session_camera(params)
     scene = Scene(cam, plan.world, params.seed, plan.lighting, ego, agents, app)
     step_of_frame = frame_steps(plan, ego)
     boxes_at = _cached_boxes(scene, (max(width // 2, 1), max(height // 2, 1)))
