@@ -60,8 +60,12 @@ def test_two_concurrent_runs_build_each_artifact_once(toy, start_run):
     results = json.loads(out1.strip().splitlines()[-1]) + json.loads(out2.strip().splitlines()[-1])
     done = [(s, c) for s, c, status in results if status == "done"]
     reused = [(s, c) for s, c, status in results if status == "reused"]
-    assert sorted(done + reused) == sorted([(s, c) for s in ("parse", "slowwrite") for c in ("a", "b", "c_test")] * 2)
-    assert len(done) == len(set(done)) == 6  # every artifact built exactly once
+    every = sorted((s, c) for s in ("parse", "slowwrite") for c in ("a", "b", "c_test"))
+    assert sorted(done) == every  # every artifact built exactly once, by one run or the other
+    # the other run waited for it and reused it, or (started late on a busy machine) found it
+    # fresh when it planned, so it was no task of its own; nothing else happened
+    assert set(reused) <= set(done) and len(reused) == len(set(reused))
+    assert len(done) + len(reused) == len(results)
     project = toy.project(catalog)
     assert project.status()["slowwrite"][FRESH] == 3
     for clip in ("a", "b", "c_test"):
