@@ -33,7 +33,7 @@ from schemas import common as CM
 from schemas import hdd_layout as HL
 from schemas import synth as SY
 
-__all__ = ["SynthParams", "generate", "session_infos"]
+__all__ = ["SynthParams", "generate", "process_map", "session_infos"]
 
 
 @dataclass(frozen=True)
@@ -123,6 +123,21 @@ def _params_json(params: SynthParams) -> dict:
     return d
 
 
+def process_map(fn, jobs: list, workers: int = 0) -> list:
+    """[fn(job) for job in jobs] in ``workers`` spawned processes (0 = min(2, cpus)); in this
+    process with one worker, one job, or inside a daemon (a Dask worker cannot have children)."""
+    workers = workers or min(2, os.cpu_count() or 1)
+    if workers > 1 and len(jobs) > 1:
+        import multiprocessing as mp
+
+        if not mp.current_process().daemon:
+            from concurrent.futures import ProcessPoolExecutor
+
+            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
+                return list(ex.map(fn, jobs))
+    return [fn(j) for j in jobs]
+
+
 def _one(args):
     root, info, params = args
     from stages.synth.session import write_session
@@ -149,19 +164,7 @@ def generate(out_dir: str, params: SynthParams) -> dict:
     shutil.rmtree(tmp, ignore_errors=True)
     os.makedirs(tmp)
     infos = session_infos(params)
-    jobs = [(tmp, info, params) for info in infos]
-    workers = params.workers or min(2, os.cpu_count() or 1)
-    results = None
-    if workers > 1 and len(jobs) > 1:
-        import multiprocessing as mp
-
-        if not mp.current_process().daemon:
-            from concurrent.futures import ProcessPoolExecutor
-
-            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
-                results = list(ex.map(_one, jobs))
-    if results is None:
-        results = [_one(j) for j in jobs]
+    results = process_map(_one, [(tmp, info, params) for info in infos], params.workers)
     import pandas as pd  # here, not at import: `pipeline status` declares this source without pandas
 
     rows = [r for res in results for r in res["events"]]  # not a column: write_session's result key

@@ -176,19 +176,9 @@ def build_counterfactual_release(release_root: str, out_dir: str, kinds: tuple[s
         mine = risk[risk[HL.COL_SESSION_ID] == sid]
         risk_ids_at = {e: {int(t) for t in mine[mine[SY.COL_FRAME] == e][CM.COL_TRACK_ID]} for e in ends}
         jobs.append((release_root, tmp, sid, ends, risk_ids_at, tuple(kinds), float(sample_fps), int(window)))
-    results = None
-    workers = workers or min(2, os.cpu_count() or 1)
-    if workers > 1 and len(jobs) > 1:
-        import multiprocessing as mp
+    from stages.synth import process_map
 
-        if not mp.current_process().daemon:
-            from concurrent.futures import ProcessPoolExecutor
-
-            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
-                results = list(ex.map(write_session_windows, jobs))
-    if results is None:
-        results = [write_session_windows(j) for j in jobs]
-    rows = [r for res in results for r in res]
+    rows = [r for res in process_map(write_session_windows, jobs, workers) for r in res]
     table = pd.DataFrame(rows, columns=list(SY.CF_WINDOW_COLUMNS)).astype(
         {SY.COL_FRAME: np.int64, SY.COL_START_FRAME: np.int64, SY.COL_INSTANCE_ID: np.int64, SY.COL_IS_RISK: bool})
     write_parquet(table, os.path.join(tmp, SY.CF_WINDOWS_TABLE))
