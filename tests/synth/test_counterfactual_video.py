@@ -26,9 +26,9 @@ def _truth_table(release: str, session_id: str, name: str) -> pd.DataFrame:
     return pd.read_parquet(os.path.join(release, HL.GROUND_TRUTH_DIR, session_id, name))
 
 
-def _risk_rows(release: str, worlds) -> pd.DataFrame:
-    cf = pd.concat([_truth_table(release, s, SY.COUNTERFACTUAL_TABLE).assign(session_id=s) for s in worlds])
-    return cf
+def _counterfactual_rows(release: str, worlds) -> pd.DataFrame:
+    """Every session's counterfactual table, with its session id."""
+    return pd.concat([_truth_table(release, s, SY.COUNTERFACTUAL_TABLE).assign(session_id=s) for s in worlds])
 
 
 def test_session_world_rebuilds_the_written_session(tiny_release, worlds):
@@ -39,7 +39,7 @@ def test_session_world_rebuilds_the_written_session(tiny_release, worlds):
 
 
 def test_removed_has_no_pixel_of_the_object_and_every_other_object_where_it_was(tiny_release, worlds):
-    cf = _risk_rows(tiny_release, worlds)
+    cf = _counterfactual_rows(tiny_release, worlds)
     rows = cf[cf[SY.COL_IS_RISK]].groupby("session_id").head(1)
     assert len(rows) >= 2
     checked = 0
@@ -89,7 +89,7 @@ def test_rendered_frames_carry_the_videos_own_noise(tiny_release, worlds):
 
 
 def test_resimulated_response_agrees_with_the_counterfactual_table(tiny_release, worlds):
-    cf = _risk_rows(tiny_release, worlds)
+    cf = _counterfactual_rows(tiny_release, worlds)
     agree, total, moved = 0, 0, 0
     for r in cf.groupby(["session_id", SY.COL_FRAME]).head(3).itertuples(index=False):
         w, k, end = worlds[r.session_id], int(r.instance_id), int(r.frame)
