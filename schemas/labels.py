@@ -32,7 +32,8 @@ val/test windows):
               set evaluated before the paper protocol landed).
 
 COUNTERFACTUAL_TABLE (SynthHDD only; absent otherwise), one row per
-(window in any Test2 set, ground-truth object visible at its last frame):
+(window in any Test2 set or whose label is Stop, ground-truth object visible at
+its label frame):
   window_end_frame int64, instance_id int64, class string,
   x1,y1,x2,y2 float32 (source px), causal bool (removing it makes the ego not stop)
 """

@@ -26,7 +26,8 @@ frames (logged): an event that began in an earlier clip can then be counted
 again here.  Per frame also: the Stop event id, and the ego's speed and
 acceleration from the session's CAN table (the ego-kinematics baseline).
 SynthHDD clips also get the counterfactual table of every window in a Test2
-set.  Unlabelled `videos` sessions get intention = response = -1 on every window.
+set and of every Stop window of any split (what counterfactual-supervised
+training reads, stages/training/augment.py).  Unlabelled `videos` sessions get intention = response = -1 on every window.
 """
 from __future__ import annotations
 
@@ -184,7 +185,7 @@ def response_code(raw: np.ndarray) -> np.ndarray:
 
 
 def counterfactual_rows(path: str, label_frames: np.ndarray, end_frames: np.ndarray, tolerance: int) -> pa.Table:
-    """Counterfactual rows of the test2 windows: the cf sample nearest each window's label frame."""
+    """Counterfactual rows of the given windows: the cf sample nearest each window's label frame."""
     cf = pd.read_parquet(path)
     need = [SY.COL_FRAME, SY.COL_INSTANCE_ID, SY.COL_CLASS, *SY.BOX, SY.COL_CAUSAL]
     missing = [c for c in need if c not in cf.columns]
@@ -265,7 +266,8 @@ def run(ctx: StageContext) -> dict:
     cf_path = meta.counterfactual if isinstance(meta, ReleaseClipMeta) else None
     n_cf = 0
     if cf_path:
-        sel = flags[LB.COL_TEST2] | flags[LB.COL_TEST2_MID] | flags[LB.COL_TEST2_DENSE]
+        sel = (flags[LB.COL_TEST2] | flags[LB.COL_TEST2_MID] | flags[LB.COL_TEST2_DENSE]
+               | (response[lab] == LB.RESPONSE_STOP))
         cf = counterfactual_rows(cf_path, all_frames[lab[sel]], frames[ends[sel]],
                                  box_tolerance(meta.source_fps, meta.sample_fps))
         ctx.out.write_table(LB.COUNTERFACTUAL_TABLE, cf, schema=COUNTERFACTUAL_SCHEMA)
@@ -274,6 +276,6 @@ def run(ctx: StageContext) -> dict:
             "stop_windows": int(np.sum(response[lab] == LB.RESPONSE_STOP)), "counterfactual_rows": n_cf}
 
 
-STAGE = Stage(name="labels", run=run, version="2", inputs=(source_facet(C.LABELS_FACET),), params=LabelsParams,
+STAGE = Stage(name="labels", run=run, version="3", inputs=(source_facet(C.LABELS_FACET),), params=LabelsParams,
               schema_version=LB.SCHEMA_VERSION,
               description="HDDS per-frame labels and windows (train/val/test1, the Test2 sets, ego kinematics)")

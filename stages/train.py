@@ -65,12 +65,14 @@ class TrainParams:
     batch_size: int | None = None              # paper 32
     # intervention augmentation: true / "paper" = paper Algorithm 1; "placebo" = Algorithm 1 plus
     # placebo holes in Stop and Go windows; "category" = placebo plus category-aware removals in Stop
-    # windows, from their cause labels (stages/training/augment.py); false = none
-    augment: bool | Literal["paper", "placebo", "category"] = True
+    # windows, from their cause labels; "counterfactual" = placebo plus removals in Stop windows labelled
+    # by SynthHDD's counterfactual truth (SynthHDD only; stages/training/augment.py); false = none
+    augment: bool | Literal["paper", "placebo", "category", "counterfactual"] = True
     augment_prob: float = 1.0                  # Algorithm 1 removes one from *every* eligible Go window
     placebo_prob: float = 0.25                 # augment: placebo / category, chance of a placebo hole in any window
     category_prob: float = 0.5                 # augment: category, chance of a removal in an eligible Stop window
     category_decoys: bool = False              # augment: category, keep the cause's kind beside decoys of it
+    counterfactual_prob: float = 0.5           # augment: counterfactual, chance of a removal in a Stop window
     # which object an intervention removes (and a placebo hole copies): "uniform" = paper Algorithm 1,
     # "balanced" = each kind present (vehicles, persons) alike, or {class: weight} (paper 7.3.3's
     # category-aware intervention, beyond the paper; stages/training/augment.py)
@@ -139,9 +141,11 @@ def _check_params(p: TrainParams) -> None:
         raise ValueError(f"train.params: iterations must be >= 0, batch_size and checkpoint_every >= 1 "
                          f"(got stage1_iters={s1}, stage2_iters={s2}, batch_size={bs}, "
                          f"checkpoint_every={p.checkpoint_every})")
-    if not all(0.0 <= v <= 1.0 for v in (p.augment_prob, p.placebo_prob, p.category_prob)):
+    if not all(0.0 <= v <= 1.0 for v in (p.augment_prob, p.placebo_prob, p.category_prob,
+                                         p.counterfactual_prob)):
         raise ValueError(f"train.params.augment_prob={p.augment_prob}, placebo_prob={p.placebo_prob}, "
-                         f"category_prob={p.category_prob}: must be in [0, 1]")
+                         f"category_prob={p.category_prob}, counterfactual_prob={p.counterfactual_prob}: "
+                         f"must be in [0, 1]")
     from stages.training.augment import RemovalSampling, augment_mode
     augment_mode(p.augment)  # a clear error for an unknown mode
     RemovalSampling.from_param(p.removal_sampling)
@@ -208,6 +212,23 @@ def _collect(ctx: StageContext, split: str):
             clips[cid] = (ctx.inputs["frames"][cid], ctx.inputs["graphs"][cid])
             refs.extend(clip_refs)
     return clips, refs
+
+
+def _counterfactual_truth(ctx: StageContext, clips: Mapping, refs) -> dict:
+    """clip_id -> its windows' counterfactual truth, for `augment: counterfactual`; a clear error where
+    no train clip has any (not SynthHDD, or labels from before Stop windows got the table)."""
+    from stages.driver_model.windows import counterfactual_truth
+
+    truth = {cid: counterfactual_truth(ctx.inputs["labels"][cid], frames, graphs)
+             for cid, (frames, graphs) in clips.items()}
+    stops = [r for r in refs if r.response == LB.RESPONSE_STOP]
+    covered = sum(1 for r in stops if r.end_idx in truth[r.clip_id])
+    if not covered:
+        raise ValueError(f"train: augment: counterfactual needs SynthHDD counterfactual truth, but none of the "
+                         f"{len(stops)} Stop windows of {len(clips)} train clips has any (their labels have no "
+                         f"counterfactual table: not a synth source?)")
+    ctx.log.info("train: counterfactual truth for %d of %d Stop windows", covered, len(stops))
+    return truth
 
 
 def _check_graphs(clips: Mapping, config) -> None:
@@ -303,8 +324,9 @@ def run(ctx: StageContext) -> dict:
     settings = LoopSettings(
         stage1_iters=s1, stage1_lr=p.stage1_lr, stage2_iters=s2, stage2_lr=p.stage2_lr, batch_size=bs,
         seed=p.seed, augment=augment_mode(p.augment) is not None, augment_prob=p.augment_prob,
-        placebo=augment_mode(p.augment) in ("placebo", "category"), placebo_prob=p.placebo_prob,
+        placebo=augment_mode(p.augment) in ("placebo", "category", "counterfactual"), placebo_prob=p.placebo_prob,
         category=augment_mode(p.augment) == "category", category_prob=p.category_prob,
+        counterfactual=augment_mode(p.augment) == "counterfactual", counterfactual_prob=p.counterfactual_prob,
         category_decoys=p.category_decoys, removal_sampling=RemovalSampling.from_param(p.removal_sampling),
         intention_loss_weight=p.intention_loss_weight, future_loss_weight=p.future_loss_weight,
         response_class_weights=class_weights,
@@ -312,7 +334,8 @@ def run(ctx: StageContext) -> dict:
         fingerprint=ctx.fingerprint)
     # the TRN decoder forecasts frames t+1 .. t+dec_steps of every step: their labels come with the window
     future_steps = config.dec_steps if config.head == "trn" and p.future_loss_weight else 0
-    dataset = WindowDataset(train_clips, train_refs, T=config.frames, future_steps=future_steps)
+    truth = _counterfactual_truth(ctx, train_clips, train_refs) if settings.counterfactual else None
+    dataset = WindowDataset(train_clips, train_refs, T=config.frames, future_steps=future_steps, truth=truth)
 
     from tqdm.auto import tqdm
     threads_before = torch.get_num_threads()

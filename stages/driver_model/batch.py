@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 
 # fields whose dim 2 (M, object slots per frame) differs between clips: padded when batched
-_OBJECT_SLOT_FIELDS = {"object_id": -1, "object_box": 0.0}
+_OBJECT_SLOT_FIELDS = {"object_id": -1, "object_box": 0.0, "object_causal": -1}
 PER_WINDOW_FIELDS = ("intention", "response", "cause")  # (B,); every other field has a frame axis
 
 
@@ -46,6 +46,9 @@ class WindowBatch:
     future_response: Optional[torch.Tensor] = None  # (B, T, D) int64 labels of frames t+1..t+D; -1 unknown
     node_class: Optional[torch.Tensor] = None       # (B, T, N) int64 labelspace.THING_CLASSES index; -1 ego/empty
     cause: Optional[torch.Tensor] = None            # (B,) int64 hdd_layout.CAUSE_CLASSES index of the label; -1 unknown
+    # (B, T, M) int64 per object slot, SynthHDD truth (stages/driver_model/windows.py): 1 = removing the
+    # object makes the ego go, 0 = it does not, -1 = unknown
+    object_causal: Optional[torch.Tensor] = None
 
     @property
     def batch_size(self) -> int:

@@ -12,6 +12,14 @@ earlier one.  The missing leading frames are filled by repeating frame 0 and
 its graph (edge padding), so the model sees a still scene rather than a black
 one; the mask stays 1 there because nothing was removed.
 
+Counterfactual truth (SynthHDD only): ``counterfactual_truth`` reads a clip's
+labels counterfactual table (one row per ground-truth object visible at a Stop
+window's label frame, with whether removing it makes the ego go); assembly
+matches those boxes one-to-one by IoU to the objects at the window's last frame
+(the label frame for label_offset 0) and marks each object slot causal / not /
+unknown (``WindowBatch.object_causal``), what counterfactual-supervised
+augmentation reads (stages/training/augment.py).
+
 `WindowDataset` is what a torch DataLoader iterates: it holds only readers
 and small refs, so it pickles cheaply into worker processes; the opened Zarr
 arrays are cached per clip inside each process and dropped when pickled.
@@ -31,6 +39,8 @@ from schemas import graphs as GR
 from schemas import hdd_layout as HL
 from schemas import labels as LB
 from stages.driver_model.batch import WindowBatch
+
+TRUTH_MATCH_IOU = 0.5  # a ground-truth box labels the object it overlaps by more (the evaluation's match_iou)
 
 GRAPH_ARRAYS = (GR.NODE_TRACK_ID, GR.NODE_VALID, GR.NODE_BOX, GR.THING_ADJ, GR.STUFF_MASK, GR.STUFF_ADJ)
 # the objects an intervention removes (schemas/graphs.py, "Objects"); every graphs artifact
@@ -71,6 +81,65 @@ def window_refs(labels_reader, split: str | None = None) -> list[WindowRef]:
     return refs
 
 
+@dataclass(frozen=True)
+class WindowTruth:
+    """The counterfactual truth of one window: ground-truth boxes at its label frame (C, 4) xyxy in
+    model px and whether removing each makes the ego go (C,) bool."""
+
+    boxes: np.ndarray
+    causal: np.ndarray
+
+
+def counterfactual_truth(labels_reader, frames_reader, graphs_reader=None) -> dict[int, WindowTruth]:
+    """window end_idx -> WindowTruth of one clip, from its labels counterfactual table ({} without one:
+    not a SynthHDD clip).  Boxes are scaled from source to model px with the frames attrs."""
+    if not labels_reader.exists(LB.COUNTERFACTUAL_TABLE):
+        return {}
+    where = f"clip {getattr(labels_reader, 'clip_id', '?')}"
+    cf = labels_reader.table(LB.COUNTERFACTUAL_TABLE, columns=[LB.COL_WINDOW_END_FRAME, *LB.BOX, LB.COL_CAUSAL])
+    if cf.num_rows == 0:
+        return {}
+    attrs = frames_reader.attrs()
+    graph_attrs = graphs_reader.attrs() if graphs_reader is not None else {}
+    try:
+        sw, sh = attrs[FR.ATTR_SOURCE_SIZE]
+        mw, mh = graph_attrs.get(GR.ATTR_MODEL_SIZE) or attrs[FR.ATTR_MODEL_SIZE]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise WindowError(f"{where}: frames attrs lack source_size / model_size ({exc!r})") from exc
+    scale = np.array([mw / sw, mh / sh, mw / sw, mh / sh], np.float32)
+    windows = labels_reader.table(LB.WINDOWS_TABLE, columns=[LB.COL_WINDOW_END_FRAME, LB.COL_WINDOW_END_IDX])
+    end_idx = dict(zip(windows.column(0).to_pylist(), windows.column(1).to_pylist()))
+    cols = cf.to_pydict()
+    boxes = np.stack([np.asarray(cols[c], np.float32) for c in LB.BOX], axis=1) * scale
+    frame = np.asarray(cols[LB.COL_WINDOW_END_FRAME], np.int64)
+    causal = np.asarray(cols[LB.COL_CAUSAL], bool)
+    out = {}
+    for f in np.unique(frame):
+        if int(f) in end_idx:
+            rows = frame == f
+            out[int(end_idx[int(f)])] = WindowTruth(boxes[rows], causal[rows])
+    return out
+
+
+def object_causality(object_id: np.ndarray, object_box: np.ndarray, truth: WindowTruth) -> np.ndarray:
+    """(T, M) int64 for one window's object slots (T, M) / boxes (T, M, 4): 1 = removing the object
+    makes the ego go, 0 = it does not, -1 = unknown (no ground-truth box matched at the last frame)."""
+    from stages.metrics.droid import match_instances
+
+    out = np.full(object_id.shape, -1, np.int64)
+    last = object_id[-1] >= 0
+    if not last.any() or not len(truth.boxes):
+        return out
+    match = match_instances(object_box[-1][last], truth.boxes, TRUTH_MATCH_IOU)
+    for k, m in zip(object_id[-1][last], match):
+        if m >= 0:
+            out[object_id == k] = int(truth.causal[m])
+    return out
+
+
+NO_TRUTH = WindowTruth(np.zeros((0, 4), np.float32), np.zeros(0, bool))
+
+
 def _window_rows(end_idx: int, T: int, n_frames: int, where: str) -> tuple[int, int]:
     """(first row to read, number of padding rows in front) for a window ending at end_idx."""
     if not 0 <= end_idx < n_frames:
@@ -97,11 +166,14 @@ def future_labels(frame_response: np.ndarray, end_idx: int, T: int, steps: int) 
 
 def assemble_window(frames_arr, graph_arrs: Mapping[str, Any], end_idx: int, T: int = LB.WINDOW_LENGTH,
                     labels: tuple[int, int] | None = None, where: str = "window",
-                    future: np.ndarray | None = None, cause: int | None = None) -> WindowBatch:
+                    future: np.ndarray | None = None, cause: int | None = None,
+                    truth: WindowTruth | None = None) -> WindowBatch:
     """Build a B=1 WindowBatch from opened arrays (zarr or numpy); see module doc.
 
     ``future`` (T, D) = `future_labels` of the window, for TRN decoder supervision; ``cause`` its
-    cause label (an index into hdd_layout.CAUSE_CLASSES), for category-aware augmentation."""
+    cause label (an index into hdd_layout.CAUSE_CLASSES), for category-aware augmentation;
+    ``truth`` its counterfactual truth (needs the object arrays), for counterfactual-supervised
+    augmentation: without it ``object_causal`` is unset, with it every slot is set (-1 unknown)."""
     n_frames = frames_arr.shape[0]
     for name, arr in graph_arrs.items():
         if arr.shape[0] != n_frames:
@@ -127,6 +199,11 @@ def assemble_window(frames_arr, graph_arrs: Mapping[str, Any], end_idx: int, T: 
         objects["node_class"] = torch.from_numpy(g[GR.NODE_CLASS].astype(np.int64))[None]           # (1, T, N)
     if cause is not None:
         objects["cause"] = torch.tensor([cause], dtype=torch.int64)  # not a column: a WindowBatch field
+    if truth is not None:
+        if GR.OBJECT_ID not in g:
+            raise WindowError(f"{where}: counterfactual truth needs the graphs artifact's object arrays")
+        causal = object_causality(g[GR.OBJECT_ID].astype(np.int64), g[GR.OBJECT_BOX].astype(np.float32), truth)
+        objects["object_causal"] = torch.from_numpy(causal)[None]                            # (1, T, M)
     return WindowBatch(**objects,
         frames=torch.from_numpy(np.ascontiguousarray(rgb))[None],                        # (1, T, H, W, 3) uint8
         mask=torch.ones(1, T_, H, W, dtype=torch.float32),                                # (1, T, H, W) 1 = keep
@@ -184,11 +261,14 @@ def collate(windows: Sequence[WindowBatch]) -> WindowBatch:
 class WindowDataset(Dataset):
     """Windows of many clips; item i is a B=1 WindowBatch (use `collate` in the loader).
 
-    `clips` maps clip_id -> (frames_reader, graphs_reader).
+    `clips` maps clip_id -> (frames_reader, graphs_reader).  ``truth`` maps clip_id -> its
+    `counterfactual_truth`; given, every item carries ``object_causal`` (all -1 for a window
+    without truth), so that items of different windows batch together.
     """
 
     def __init__(self, clips: Mapping[str, tuple[Any, Any]], refs: Sequence[WindowRef],
-                 T: int = LB.WINDOW_LENGTH, future_steps: int = 0):
+                 T: int = LB.WINDOW_LENGTH, future_steps: int = 0,
+                 truth: Mapping[str, Mapping[int, WindowTruth]] | None = None):
         missing = sorted({r.clip_id for r in refs} - set(clips))
         if missing:
             raise WindowError(f"windows refer to clips without frames/graphs artifacts: {missing[:5]}")
@@ -196,6 +276,7 @@ class WindowDataset(Dataset):
         self.refs = list(refs)
         self.T = T
         self.future_steps = int(future_steps)
+        self.truth = None if truth is None else {c: dict(t) for c, t in truth.items()}
         # response label of each sampled frame = that of the window ending there (the refs' own labels)
         self._frame_response: dict[str, np.ndarray] = {}
         if self.future_steps:
@@ -223,8 +304,11 @@ class WindowDataset(Dataset):
             if len(responses) < n_frames:   # frames after the last labelled window: unknown
                 responses = np.concatenate([responses, np.full(n_frames - len(responses), -1, np.int64)])
             future = future_labels(responses[:n_frames], ref.end_idx, self.T, self.future_steps)
+        truth = None
+        if self.truth is not None:
+            truth = self.truth.get(ref.clip_id, {}).get(ref.end_idx, NO_TRUTH)
         return assemble_window(frames_arr, graph_arrs, ref.end_idx, self.T, (ref.intention, ref.response), where,
-                               future, ref.cause)
+                               future, ref.cause, truth)
 
     def __getstate__(self):
         state = dict(self.__dict__)

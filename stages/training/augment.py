@@ -54,6 +54,18 @@ to where they overlap no tracked box nor an earlier decoy).  Both branches then 
 same number of holes of the same sizes at the same distances ahead; only whether the
 objects are still there tells the label.  A decoy with no clear place is left out.
 
+Counterfactual-supervised removals (`augment: counterfactual`, beyond the paper, SynthHDD only)
+-----------------------------------------------------------------------------------------------
+Uses synthetic truth no real dataset has: for each Stop window, which of its objects the ego
+would not have stopped for were it absent (the labels stage's counterfactual table, matched to
+the window's objects: ``WindowBatch.object_causal``).  On top of placebo holes, with probability
+``counterfactual_prob`` an eligible Stop window (at least one object of known truth) loses one
+object with its pixels and its node: a causal one (label becomes Go) or a non-causal one (label
+stays Stop), 50 / 50 where both exist, else whichever exists; then an object of that group
+uniformly.  Removing one object is exactly the intervention the ground truth answers (the
+re-simulated ego without that object alone), so the label is the world's, not a guess.  The
+TRN decoder's future labels of a relabelled row are masked, as for category removals.
+
 Which object a removal takes (`train.params.removal_sampling`, beyond the paper)
 ---------------------------------------------------------------------------------
 Algorithm 1 draws the removed object uniformly among a window's objects, so removals follow the
@@ -82,7 +94,7 @@ from stages.driver_model.intervention import remove_tracklet
 from stages.scoring.droid import RowBoxes
 from stages.scoring.placebo import placebo_boxes
 
-AUGMENT_MODES = ("paper", "placebo", "category")
+AUGMENT_MODES = ("paper", "placebo", "category", "counterfactual")
 
 # The Thing classes (labelspace.THING_CLASSES) an object must have to be the cause of a Stop
 # with this cause label (hdd_layout.CAUSE_CLASSES); () = the cause is not an object (sign, red
@@ -191,9 +203,9 @@ def augment_mode(value) -> str | None:
         return "paper"
     if value is False or value in (None, "none"):
         return None
-    if value in ("placebo", "category"):
+    if value in AUGMENT_MODES:
         return value
-    raise ValueError(f"train.params.augment={value!r}: expected true, false, 'paper', 'placebo' or 'category'")
+    raise ValueError(f"train.params.augment={value!r}: expected true, false or one of {list(AUGMENT_MODES)}")
 
 
 def choose_placebo_holes(batch: WindowBatch, rng: np.random.Generator, stop_prob: float,
@@ -289,6 +301,35 @@ def choose_category_interventions(batch: WindowBatch, rng: np.random.Generator, 
         elif others:
             removals[b] = [int(k) for k in of_kind[others[int(rng.integers(len(others)))]]]
     return removals, response, decoy_of
+
+
+def choose_counterfactual_interventions(batch: WindowBatch, rng: np.random.Generator, prob: float
+                                        ) -> tuple[list[list[int]], torch.Tensor]:
+    """Per row, the object to remove (a list of at most one; empty = none) and the row's new
+    response (B,), from the rows' counterfactual truth (module note).  Needs
+    ``batch.object_causal``; Go rows and rows without known truth are left alone.  Draw order is
+    fixed per row (one uniform, then the group where there are two, then the object)."""
+    if batch.object_causal is None or batch.object_id is None:
+        raise ValueError("augment: counterfactual needs the windows' counterfactual truth (SynthHDD labels "
+                         "with a counterfactual table, and graphs with object arrays)")
+    response = batch.response.clone()
+    removals: list[list[int]] = [[] for _ in range(batch.batch_size)]
+    object_id = batch.object_id.detach().cpu().numpy()
+    causal = batch.object_causal.detach().cpu().numpy()
+    for b in range(batch.batch_size):
+        if int(batch.response[b]) != LB.RESPONSE_STOP:
+            continue
+        known = (object_id[b] >= 0) & (causal[b] >= 0)
+        groups = [np.unique(object_id[b][known & (causal[b] == c)]) for c in (1, 0)]   # causal, not causal
+        groups = [g for g in groups if len(g)]
+        if not groups or rng.random() >= prob:
+            continue
+        pick = groups[int(rng.integers(len(groups)))] if len(groups) > 1 else groups[0]
+        k = int(pick[int(rng.integers(len(pick)))])
+        removals[b] = [k]
+        was_causal = bool((causal[b][object_id[b] == k] == 1).any())
+        response[b] = LB.RESPONSE_GO if was_causal else LB.RESPONSE_STOP
+    return removals, response
 
 
 def decoy_holes(batch: WindowBatch, decoy_of: list[list[int]], rng: np.random.Generator

@@ -126,8 +126,12 @@ class DirArtifact:
         return (DirArtifact, (self.path, self.stage, self.clip_id, self.fingerprint))
 
 
+TRUTH_OBJECT_BASE = 100   # fabricate_clip(truth=True): node slot j is object TRUTH_OBJECT_BASE + j
+TRUTH_SOURCE_SCALE = 2    # ... and the source video is this many times the model size
+
+
 def fabricate_clip(root: str, clip_id: str, n_frames: int = 40, size: int = 224, top_k: int = 4,
-                   split: str = "train", T: int = LB.WINDOW_LENGTH, seed: int = 0):
+                   split: str = "train", T: int = LB.WINDOW_LENGTH, seed: int = 0, truth: bool = False):
     """Write frames, graphs and labels artifacts of one fake clip under `root`.
 
     Returns (frames, graphs, labels) DirArtifacts.  Content:
@@ -135,6 +139,12 @@ def fabricate_clip(root: str, clip_id: str, n_frames: int = 40, size: int = 224,
       1000*f + j for j >= 1 (ego slot 0 = EGO_TRACK_ID), the last slot empty on
       odd frames, class car on odd slots and person on even ones; boxes derived from j;
       labels alternate by window (Stop causes cycle congestion, crossing pedestrian, sign).
+    With ``truth`` also what SynthHDD clips carry for counterfactual supervision: objects
+    (slot j = object TRUTH_OBJECT_BASE + j in every frame, its node box), source size =
+    TRUTH_SOURCE_SCALE x model size, window end frames (10 x end idx) and a labels
+    counterfactual table: for every Stop window, the objects of slots 1 .. top_k - 1 at the
+    window's last frame in source px, slot 1 causal and the others not (the last slot, empty on
+    odd frames, has no truth).
     """
     rng = np.random.default_rng(seed)
     n = top_k + 1
@@ -174,6 +184,12 @@ def fabricate_clip(root: str, clip_id: str, n_frames: int = 40, size: int = 224,
     graphs.write_array(GR.STUFF_MASK, stuff_mask)
     graphs.write_array(GR.STUFF_ADJ, stuff_adj)
     graphs.set_attrs(**{GR.ATTR_TOP_K: top_k, GR.ATTR_MODEL_SIZE: [size, size]})
+    if truth:
+        obj = np.where(valid.astype(bool) & (slot > 0), TRUTH_OBJECT_BASE + slot, GR.EMPTY_TRACK_ID).astype(np.int64)
+        graphs.write_array(GR.NODE_OBJECT_ID, obj)
+        graphs.write_array(GR.OBJECT_ID, obj[:, 1:])
+        graphs.write_array(GR.OBJECT_BOX, box[:, 1:])
+        frames.set_attrs(**{FR.ATTR_SOURCE_SIZE: [TRUTH_SOURCE_SCALE * size] * 2, FR.ATTR_MODEL_SIZE: [size, size]})
 
     ends = np.arange(T - 1, n_frames)
     windows = pa.table({
@@ -186,5 +202,14 @@ def fabricate_clip(root: str, clip_id: str, n_frames: int = 40, size: int = 224,
         # Stop windows cycle through an object cause of each kind and a sign; Go has none
         LB.COL_CAUSE: [("congestion", "crossing pedestrian", "sign")[(e // 2) % 3] if e % 2 else "none" for e in ends],
     })
+    if truth:
+        windows = windows.append_column(LB.COL_WINDOW_END_FRAME, pa.array(10 * ends.astype(np.int64)))
+        rows = [(10 * int(e), TRUTH_OBJECT_BASE + j, *(TRUTH_SOURCE_SCALE * box[e, j]), j == 1)
+                for e in ends if e % 2 == LB.RESPONSE_STOP for j in range(1, top_k)]
+        cols = list(zip(*rows))
+        labels.write_table(LB.COUNTERFACTUAL_TABLE, pa.table({
+            LB.COL_WINDOW_END_FRAME: pa.array(cols[0], pa.int64()), LB.COL_INSTANCE_ID: pa.array(cols[1], pa.int64()),
+            LB.COL_CLASS: ["car"] * len(rows), **{c: pa.array(cols[2 + i], pa.float32()) for i, c in enumerate(LB.BOX)},
+            LB.COL_CAUSAL: pa.array(cols[6], pa.bool_())}))
     labels.write_table(LB.WINDOWS_TABLE, windows)
     return frames, graphs, labels

@@ -72,6 +72,8 @@ class LoopSettings:
     category: bool = False            # also category-aware removals in Stop windows (augment.py)
     category_prob: float = 0.5
     category_decoys: bool = False     # the cause's kind kept beside decoys of it (augment.py)
+    counterfactual: bool = False      # also removals in Stop windows labelled by SynthHDD truth (augment.py)
+    counterfactual_prob: float = 0.5
     removal_sampling: Any = None      # augment.RemovalSampling; None = Algorithm 1's uniform draw
     intention_loss_weight: float = 1.0
     future_loss_weight: float = 1.0   # TRN decoder forecasts vs the labels of frames t+1..t+dec
@@ -293,6 +295,9 @@ def augment_batch(batch: WindowBatch, settings: LoopSettings, stage: int,
                 else holes[:, :, None]
             holes = torch.cat([placebo, decoys], dim=2)          # (B, T, 1 + J, 4)
             n_holes = int(torch.isfinite(holes).all(-1).any(-1).any(-1).sum())
+    if settings.counterfactual:  # chosen on the untouched batch, like the category removals
+        from stages.training.augment import choose_counterfactual_interventions
+        removals, new_response = choose_counterfactual_interventions(batch, rng, settings.counterfactual_prob)
     n_aug = int((track_ids >= 0).sum())
     if n_aug:
         from stages.driver_model.intervention import remove_tracklet

@@ -140,6 +140,36 @@ def test_counterfactual_table_for_ground_truth_sessions(tmp_path):
     assert cf.set_index(LB.COL_INSTANCE_ID)[LB.COL_CAUSAL].to_dict() == {7: True, 9: False}
 
 
+def test_counterfactual_table_covers_every_stop_window_of_a_train_session(tmp_path):
+    """Train sessions have no Test2 windows; their Stop windows still get the truth (what
+    `augment: counterfactual` trains with), their Go windows none."""
+    root = build_release(tmp_path / "rel")
+    gt = os.path.join(root, "ground_truth", SESSION_A)
+    os.makedirs(gt)
+    # cf samples at 460 (inside A's stop, frames 450..480) and at 300 (a Go frame)
+    pd.DataFrame({"event_id": [0, 0, 1], "response": ["stop"] * 3, "frame": [460, 460, 300],
+                  "timestamp_ms": [15333, 15333, 10000], "instance_id": [3, 4, 3], "class": ["car"] * 3,
+                  "x1": [10.0, 100, 10], "y1": [20.0, 50, 20], "x2": [50.0, 150, 50], "y2": [90.0, 80, 90],
+                  "visible_fraction": [1.0, 1, 1], "is_risk": [True, False, True],
+                  "ego_stops_without": [False, True, False], "causal": [True, False, True]}).to_parquet(
+        os.path.join(gt, "counterfactual.parquet"))
+    env = make_env(tmp_path / "wd", root)
+    clips = ReleaseReader(HddParams(root=root, clip_seconds=10, sessions=(SESSION_A,)), env, "synth", root,
+                          ground_truth=True).clips()
+    cf, windows = [], []
+    for c in clips:
+        _, reader, _ = run_stage(labels_stage.STAGE, c, labels_stage.LabelsParams(), tmp_path / c.clip_id)
+        cf.append(reader.table(LB.COUNTERFACTUAL_TABLE).to_pandas())
+        windows.append(reader.table(LB.WINDOWS_TABLE).to_pandas())
+    cf, windows = pd.concat(cf), pd.concat(windows)
+    assert set(windows[LB.COL_SPLIT]) == {LB.SPLIT_TRAIN} and not windows[LB.COL_TEST2].any()
+    stop_ends = windows[windows[LB.COL_RESPONSE] == LB.RESPONSE_STOP][LB.COL_WINDOW_END_FRAME]
+    assert 460 in set(stop_ends)
+    # the Stop window ending at 460 has both objects; the Go window at 300 none (its sample is not asked for)
+    assert sorted(cf[LB.COL_WINDOW_END_FRAME].tolist()) == [460, 460]
+    assert cf.set_index(LB.COL_INSTANCE_ID)[LB.COL_CAUSAL].to_dict() == {3: True, 4: False}
+
+
 def test_videos_source_labels_table_and_unlabelled(tmp_path):
     folder = tmp_path / "vids"
     folder.mkdir()

@@ -35,10 +35,11 @@ RUN_SCRIPT = textwrap.dedent("""
     from stages import train as T
     root, scratch, out = sys.argv[1:4]
     extra = json.loads(sys.argv[4]) if len(sys.argv) > 4 else {}
+    truth = extra.pop("_truth", False)   # fabricate the clips with SynthHDD-like counterfactual truth
     clips, inputs = [], {"frames": {}, "graphs": {}, "labels": {}}
     for i, split in enumerate(["train", "train", "val"]):
         cid = f"20170606164{i}_000000"
-        f, g, l = fabricate_clip(root, cid, n_frames=28, size=112, top_k=4, split=split, seed=i)
+        f, g, l = fabricate_clip(root, cid, n_frames=28, size=112, top_k=4, split=split, seed=i, truth=truth)
         clips.append(Clip(cid, cid[:12], "fake", split, "id"))
         inputs["frames"][cid], inputs["graphs"][cid], inputs["labels"][cid] = f, g, l
     params = dict(model_overrides={"top_k": 4}, stage1_iters=3, stage2_iters=4, batch_size=2,
