@@ -157,6 +157,9 @@ CF_VIDEO_KINDS = (CF_VIDEO_REMOVED, CF_VIDEO_RESIMULATED)
 CF_FACTUAL = "factual"                    # the reference session of a frame: its window as filmed
 CF_NO_OBJECT = -1                         # instance_id of a CF_FACTUAL row
 CF_SPLIT = "counterfactual"               # the clips' split: no train / score / evaluate stage takes them
+# the split of the rendered counterfactual windows of *train* sessions (no CF_FACTUAL references):
+# only `train` takes them, and fits them where its params ask (stages/train.py counterfactual_windows)
+CF_TRAIN_SPLIT = "counterfactual_train"
 CF_WINDOWS_TABLE = "counterfactual_windows.parquet"   # release root: one row per counterfactual session
 CF_WINDOW_FILE = "counterfactual_window.json"         # in its ground-truth folder: that row
 COL_CF_SESSION_ID = "cf_session_id"       # the counterfactual session (and clip) name
@@ -173,7 +176,7 @@ CF_WINDOW_COLUMNS = (
     COL_CF_KIND,            # str: CF_FACTUAL or one of CF_VIDEO_KINDS
     COL_IS_RISK,            # bool: the labelled risk object of the frame
     COL_RESPONSE,           # str go / stop: the re-simulated ego's response at the frame (either kind;
-)                           # CF_FACTUAL: the filmed ego's, stop)
+)                           # CF_FACTUAL: the filmed ego's, stop; a train release: the counterfactual table's)
 
 # dense maps returned by SessionTruth.render
 SEMANTIC = "semantic"   # (H, W) uint8 labelspace index

@@ -22,8 +22,6 @@ model is the catalog's `train` artifact, or the file of the ``checkpoint`` param
 """
 from __future__ import annotations
 
-import json
-import os
 from dataclasses import dataclass
 
 import pandas as pd
@@ -57,26 +55,14 @@ class FidelityParams:
 
 def window_record(clip) -> dict:
     """The counterfactual session's row of the index (schemas/synth.py CF_WINDOW_COLUMNS)."""
-    gt = getattr(clip.meta, "ground_truth_dir", None)
-    path = os.path.join(gt, SY.CF_WINDOW_FILE) if gt else None
-    if not path or not os.path.isfile(path):
-        raise ValueError(f"fidelity: clip {clip.clip_id} has no {SY.CF_WINDOW_FILE} in its ground truth "
-                         f"({gt}); is it a counterfactual clip of a synth source?")
-    with open(path) as fh:
-        record = json.load(fh)
-    missing = [c for c in SY.CF_WINDOW_COLUMNS if c not in record]
-    if missing:
-        raise ValueError(f"fidelity: {path} lacks {missing}")
-    return record
+    from stages.synth.counterfactual_release import window_record as record_of
+    return record_of(clip, "fidelity")
 
 
 def end_index(clip, record: dict, T: int) -> int:
     """Sampled index, in the clip, of the window ending at the record's Test2 frame."""
-    local = int(record[SY.COL_FRAME]) - int(record[SY.COL_START_FRAME])
-    frames = list(clip.meta.sampled_source_frames)
-    if local not in frames or frames.index(local) < T - 1:
-        raise ValueError(f"fidelity: clip {clip.clip_id} holds no whole window ending at its source frame {local}")
-    return frames.index(local)
+    from stages.synth.counterfactual_release import window_end_index
+    return window_end_index(clip, record, T, "fidelity")
 
 
 def instance_objects(tracks: pd.DataFrame, end: int, T: int) -> dict[int, int]:

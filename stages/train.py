@@ -25,6 +25,15 @@ paper) gets a third stage after the two: the head alone distilled from the model
 inference on train Stop windows (stages/training/distill.py; `single_shot_*` params, its
 rows in the training log with stage 3, its facts in the checkpoint's extra).
 
+Rendered counterfactual windows (`counterfactual_windows: true`, beyond the paper, SynthHDD
+truth).  The stage also takes the clips of split schemas/synth.py CF_TRAIN_SPLIT: the `removed`
+windows of train sessions (object k never drawn, stages/synth/counterfactual_release.py), one per
+(risk-box frame, visible object).  With the param each adds its last window to the train windows,
+labelled with the re-simulated ego's true response without k (Go where k was causal), intention
+and cause unknown; they are drawn like any train window.  Without it they are read by nobody, but
+being among the stage's clips they are part of its fingerprint: a catalog that renders them
+retrains every variant once.
+
 Outputs: CHECKPOINT_FILE via `checkpoint.save_checkpoint`, TRAIN_LOG_TABLE,
 VALIDATION_TABLE (schemas/train.py).  Resumable from ctx.scratch after a kill.
 """
@@ -41,6 +50,7 @@ import pyarrow as pa
 from pipeline.stage import Stage, StageContext, content_path, execution_knob
 from schemas import graphs as GR
 from schemas import hdd_layout as HL
+from schemas import synth as SY
 from schemas import labels as LB
 from schemas import train as TR
 from stages.metrics import response as RM
@@ -73,6 +83,10 @@ class TrainParams:
     category_prob: float = 0.5                 # augment: category, chance of a removal in an eligible Stop window
     category_decoys: bool = False              # augment: category, keep the cause's kind beside decoys of it
     counterfactual_prob: float = 0.5           # augment: counterfactual, chance of a removal in a Stop window
+    # also fit the rendered counterfactual windows of train sessions (clips of split
+    # schemas/synth.py CF_TRAIN_SPLIT: a synth source's `counterfactual_train_frames`), each labelled with
+    # its true response (SynthHDD only, beyond the paper; module note)
+    counterfactual_windows: bool = False
     # which object an intervention removes (and a placebo hole copies): "uniform" = paper Algorithm 1,
     # "balanced" = each kind present (vehicles, persons) alike, or {class: weight} (paper 7.3.3's
     # category-aware intervention, beyond the paper; stages/training/augment.py)
@@ -197,12 +211,37 @@ def _distil(model, config, p: TrainParams, train_clips, train_refs, ctx: StageCo
     return {"log": out.log_rows, "facts": facts}
 
 
+def _rendered_windows(ctx: StageContext, T: int):
+    """(clip readers, window refs) of the rendered counterfactual clips (CF_TRAIN_SPLIT; module note)."""
+    from stages.driver_model.windows import WindowRef
+    from stages.synth.counterfactual_release import window_end_index, window_record
+
+    clips, refs = {}, []
+    for clip in ctx.clips:
+        if clip.split != SY.CF_TRAIN_SPLIT:
+            continue
+        record = window_record(clip, "train")
+        response = {HL.RESPONSE_GO: LB.RESPONSE_GO, HL.RESPONSE_STOP: LB.RESPONSE_STOP}.get(record[SY.COL_RESPONSE])
+        if response is None:
+            raise ValueError(f"train: clip {clip.clip_id}: counterfactual response {record[SY.COL_RESPONSE]!r} "
+                             f"is neither {HL.RESPONSE_GO!r} nor {HL.RESPONSE_STOP!r}")
+        clips[clip.clip_id] = (ctx.inputs["frames"][clip.clip_id], ctx.inputs["graphs"][clip.clip_id])
+        refs.append(WindowRef(clip.clip_id, window_end_index(clip, record, T, "train"), -1, response))
+    if not refs:
+        raise ValueError(f"train: counterfactual_windows needs rendered counterfactual clips of the train sessions "
+                         f"(split {SY.CF_TRAIN_SPLIT!r}: set the synth source's counterfactual_train_frames); "
+                         f"none among the {len(ctx.clips)} clips")
+    return clips, refs
+
+
 def _collect(ctx: StageContext, split: str):
     """(clip readers for clips that hold `split` windows, window refs) over all clips."""
     from stages.driver_model.windows import window_refs
 
     clips, refs = {}, []
     for clip in ctx.clips:
+        if clip.split == SY.CF_TRAIN_SPLIT:
+            continue   # rendered counterfactuals: their windows come from _rendered_windows
         cid = clip.clip_id
         for name in ("labels", "frames", "graphs"):
             if cid not in ctx.inputs[name]:
@@ -222,7 +261,7 @@ def _counterfactual_truth(ctx: StageContext, clips: Mapping, refs) -> dict:
     truth = {cid: counterfactual_truth(ctx.inputs["labels"][cid], frames, graphs)
              for cid, (frames, graphs) in clips.items()}
     stops = [r for r in refs if r.response == LB.RESPONSE_STOP]
-    covered = sum(1 for r in stops if r.end_idx in truth[r.clip_id])
+    covered = sum(1 for r in stops if r.end_idx in truth.get(r.clip_id, {}))
     if not covered:
         raise ValueError(f"train: augment: counterfactual needs SynthHDD counterfactual truth, but none of the "
                          f"{len(stops)} Stop windows of {len(clips)} train clips has any (their labels have no "
@@ -293,9 +332,16 @@ def run(ctx: StageContext) -> dict:
     s1, s2, bs = p.resolved()
     config = model_config(p)
     train_clips, train_refs = _collect(ctx, p.train_split)
+    rendered = _rendered_windows(ctx, config.frames) if p.counterfactual_windows else ({}, [])
+    if p.counterfactual_windows:
+        ctx.log.info("train: %d rendered counterfactual windows (%d Go)", len(rendered[1]),
+                     sum(r.response == LB.RESPONSE_GO for r in rendered[1]))
     if not train_refs:
         raise ValueError(f"train: no windows with split {p.train_split!r} in the labels of "
                          f"{len(ctx.clips)} clips")
+    factual_train_clips = train_clips   # what the counterfactual truth of `augment: counterfactual` is read for
+    if rendered[1]:
+        train_clips, train_refs = {**train_clips, **rendered[0]}, train_refs + rendered[1]
     val_clips, val_refs = _collect(ctx, p.val_split)
     if p.max_val_windows is not None and len(val_refs) > p.max_val_windows:
         keep = np.linspace(0, len(val_refs) - 1, p.max_val_windows).round().astype(int)
@@ -334,7 +380,7 @@ def run(ctx: StageContext) -> dict:
         fingerprint=ctx.fingerprint)
     # the TRN decoder forecasts frames t+1 .. t+dec_steps of every step: their labels come with the window
     future_steps = config.dec_steps if config.head == "trn" and p.future_loss_weight else 0
-    truth = _counterfactual_truth(ctx, train_clips, train_refs) if settings.counterfactual else None
+    truth = _counterfactual_truth(ctx, factual_train_clips, train_refs) if settings.counterfactual else None
     dataset = WindowDataset(train_clips, train_refs, T=config.frames, future_steps=future_steps, truth=truth)
 
     from tqdm.auto import tqdm
@@ -405,7 +451,9 @@ STAGE = Stage(
     inputs=("graphs", "frames", "labels"),
     params=TrainParams,
     fan_in=True,
-    splits=(LB.SPLIT_TRAIN, LB.SPLIT_VAL),  # clip splits: train windows fitted, val windows validated
+    # clip splits: train windows fitted, val windows validated, rendered counterfactuals of train sessions
+    # fitted where the params ask
+    splits=(LB.SPLIT_TRAIN, LB.SPLIT_VAL, SY.CF_TRAIN_SPLIT),
     schema_version=TR.SCHEMA_VERSION,
     gpu=True,
     description="two-stage fit of the driver behavior model on train clips + validation metrics on val clips",

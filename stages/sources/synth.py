@@ -49,6 +49,9 @@ _OWN_FIELDS = (
     # (none: no counterfactual clips) for `counterfactual_frames` evenly spread Test2 frames
     ("counterfactual_video", tuple[str, ...], ()),
     ("counterfactual_frames", int, 24),
+    # the `removed` windows of this many evenly spread risk-box frames of the train sessions, as clips
+    # of split SY.CF_TRAIN_SPLIT (0: none): what training on rendered counterfactuals fits
+    ("counterfactual_train_frames", int, 0),
 )
 
 
@@ -135,46 +138,54 @@ class SynthSource:
         clips = ReleaseReader(hdd, self.env, self.kind, root, extra_identity=extra, ground_truth=True).clips()
         if p.counterfactual_video:
             clips += self.counterfactual_clips(root)
+        if p.counterfactual_train_frames:
+            clips += self.counterfactual_clips(root, "train")
         return clips
 
     # -- rendered counterfactual windows -------------------------------
-    def counterfactual_request(self) -> dict:
+    def counterfactual_request(self, split: str = "test") -> dict:
+        """What the counterfactual release of the test sessions (or the train sessions) renders."""
         p = self.params
+        if split == "train":
+            return {"kinds": [SY.CF_VIDEO_REMOVED], "frames": int(p.counterfactual_train_frames),
+                    "sample_fps": float(p.sample_fps), "window": int(p.window), "split": "train"}
         return {"kinds": sorted(set(p.counterfactual_video)), "frames": int(p.counterfactual_frames),
                 "sample_fps": float(p.sample_fps), "window": int(p.window)}
 
-    def ensure_counterfactual_release(self, root: str) -> str:
+    def ensure_counterfactual_release(self, root: str, split: str = "test") -> str:
         """The counterfactual release beside the release, built once (under the same kind of lock)."""
         from stages.synth.counterfactual_release import VERSION, build_counterfactual_release
 
-        req = self.counterfactual_request()
+        req = self.counterfactual_request(split)
         blob = json.dumps({**req, "version": VERSION}, sort_keys=True, separators=(",", ":"))
         out = f"{root}-cf-{hashlib.sha256(blob.encode()).hexdigest()[:12]}"
         bad = [k for k in req["kinds"] if k not in SY.CF_VIDEO_KINDS]
         if bad or req["frames"] < 1:
             raise SourceError(f"source {self.env.name!r}: counterfactual_video takes kinds from {SY.CF_VIDEO_KINDS} "
-                              f"and counterfactual_frames >= 1; got {list(self.params.counterfactual_video)}, "
-                              f"{req['frames']}")
+                              f"and counterfactual_frames / counterfactual_train_frames >= 1; got "
+                              f"{list(self.params.counterfactual_video)}, {req['frames']}")
         with open(f"{out}.lock", "a+") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)
             try:
                 build_counterfactual_release(root, out, tuple(req["kinds"]), req["frames"], req["sample_fps"],
-                                             req["window"], workers=self.params.workers)
+                                             req["window"], workers=self.params.workers, split=split)
             finally:
                 fcntl.flock(lock, fcntl.LOCK_UN)
         return out
 
-    def counterfactual_clips(self, root: str) -> list[Clip]:
-        """One clip per counterfactual session, in split SY.CF_SPLIT (only perception stages take them)."""
+    def counterfactual_clips(self, root: str, split: str = "test") -> list[Clip]:
+        """One clip per counterfactual session, in split SY.CF_SPLIT (only perception stages and
+        `fidelity` take them), or for the train sessions' release SY.CF_TRAIN_SPLIT (`train`)."""
         import pandas as pd
 
         from stages.sources.hdd import list_video
         from stages.sources.meta import ReleaseClipMeta
 
-        cf_root = self.ensure_counterfactual_release(root)
+        cf_root = self.ensure_counterfactual_release(root, split)
         p, env = self.params, self.env
+        clip_split = SY.CF_TRAIN_SPLIT if split == "train" else SY.CF_SPLIT
         index = pd.read_parquet(os.path.join(cf_root, SY.CF_WINDOWS_TABLE))
-        extra = {"synth": content_params(p), "counterfactual": self.counterfactual_request()}
+        extra = {"synth": content_params(p), "counterfactual": self.counterfactual_request(split)}
         out: list[Clip] = []
         for cf_id in index[SY.COL_CF_SESSION_ID]:
             folder = os.path.join(cf_root, cf_id)
@@ -187,7 +198,7 @@ class SynthSource:
             ident = {"kind": self.kind, **extra, "session": cf_id,
                      "params": {"sample_fps": p.sample_fps, "window": p.window, "clip_seconds": p.clip_seconds},
                      "timestamps": env.file_identity(ts_file)}
-            out += list_video(env, cf_id, SY.CF_SPLIT, video, ts_file, base, ident, None,
+            out += list_video(env, cf_id, clip_split, video, ts_file, base, ident, None,
                               clip_seconds=p.clip_seconds, sample_fps=p.sample_fps, window=p.window)
         return out
 

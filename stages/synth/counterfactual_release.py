@@ -19,6 +19,22 @@ apart from the object.  The index table (schemas/synth.py CF_WINDOW_COLUMNS)
 links every short session to its factual session, frame, object and kind, and
 a copy of its row sits in its ground-truth folder.
 
+A counterfactual release of the *train* sessions (``split="train"``, what
+training on rendered counterfactuals reads: stages/train.py
+``counterfactual_windows``) picks its frames the same way among the train
+sessions' risk-box frames, renders `removed` windows only, and writes no
+CF_FACTUAL references (the factual windows are in the training set already).
+Its windows are labelled with the session's counterfactual table (the truth the
+labels stage hands to masking-based counterfactual training): Go where the
+object is causal at the table's sample nearest the frame (within half a sample
+period), Stop where it is not; an object the table does not list there is not
+rendered.  Both training variants so learn from one and the same truth.  (The
+`resimulated` kind's response differs in where the re-simulation starts: the
+window's first frame, not the event's onset.)
+
+Reading a counterfactual clip back: ``window_record`` (its index row, from its
+ground-truth folder) and ``window_end_index`` (the sampled index of its window).
+
 The release is built in a sibling temp folder and renamed into place with a
 success marker and summary, like ``stages.synth.generate``; a release whose
 summary matches the request is reused.
@@ -44,12 +60,18 @@ VERSION = "1"  # bump when what a counterfactual session holds changes
 ALIGN_SEARCH = 200  # source frames searched back for an aligned start
 
 
-def test2_frames(release_root: str, sample_fps: float, count: int) -> pd.DataFrame:
-    """``count`` evenly spread (session_id, frame) of the test sessions: sampled frames with a risk box."""
-    with open(os.path.join(release_root, HL.SPLIT_FILES["test"])) as fh:
-        test = {line.strip() for line in fh if line.strip()}
+SPLITS = ("test", "train")   # whose sessions a counterfactual release renders
+
+
+def risk_frames(release_root: str, sample_fps: float, count: int, split: str = "test") -> pd.DataFrame:
+    """``count`` evenly spread (session_id, frame) of the ``split`` sessions: sampled frames with a
+    risk box (for the test sessions: Test2 frames)."""
+    if split not in SPLITS:
+        raise ValueError(f"counterfactual release: split must be one of {SPLITS}, got {split!r}")
+    with open(os.path.join(release_root, HL.SPLIT_FILES[split])) as fh:
+        sessions = {line.strip() for line in fh if line.strip()}
     risk = pd.read_parquet(os.path.join(release_root, HL.RISK_BOXES_FILE))
-    risk = risk[risk[HL.COL_SESSION_ID].isin(test)]
+    risk = risk[risk[HL.COL_SESSION_ID].isin(sessions)]
     rows = []
     for sid, g in risk.groupby(HL.COL_SESSION_ID, sort=True):
         ego = pd.read_parquet(os.path.join(release_root, HL.GROUND_TRUTH_DIR, sid, SY.EGO_TABLE))
@@ -59,6 +81,36 @@ def test2_frames(release_root: str, sample_fps: float, count: int) -> pd.DataFra
     if count < len(rows):
         rows = [rows[int((q + 0.5) * len(rows) / count)] for q in range(count)]
     return pd.DataFrame(rows, columns=[SY.COL_SESSION_ID, SY.COL_FRAME])
+
+
+def test2_frames(release_root: str, sample_fps: float, count: int) -> pd.DataFrame:
+    """``count`` evenly spread Test2 frames (session_id, frame) of the test sessions."""
+    return risk_frames(release_root, sample_fps, count, "test")
+
+
+def window_record(clip, stage: str) -> dict:
+    """The counterfactual clip's row of the index (schemas/synth.py CF_WINDOW_COLUMNS), from its
+    ground-truth folder; a clear error naming ``stage`` and the clip where there is none."""
+    gt = getattr(clip.meta, "ground_truth_dir", None)
+    path = os.path.join(gt, SY.CF_WINDOW_FILE) if gt else None
+    if not path or not os.path.isfile(path):
+        raise ValueError(f"{stage}: clip {clip.clip_id} has no {SY.CF_WINDOW_FILE} in its ground truth "
+                         f"({gt}); is it a counterfactual clip of a synth source?")
+    with open(path) as fh:
+        record = json.load(fh)
+    missing = [c for c in SY.CF_WINDOW_COLUMNS if c not in record]
+    if missing:
+        raise ValueError(f"{stage}: {path} lacks {missing}")
+    return record
+
+
+def window_end_index(clip, record: dict, T: int, stage: str) -> int:
+    """Sampled index, in the clip, of the window ending at the record's frame."""
+    local = int(record[SY.COL_FRAME]) - int(record[SY.COL_START_FRAME])
+    frames = list(clip.meta.sampled_source_frames)
+    if local not in frames or frames.index(local) < T - 1:
+        raise ValueError(f"{stage}: clip {clip.clip_id} holds no whole window ending at its source frame {local}")
+    return frames.index(local)
 
 
 def aligned_start(ts_ms: np.ndarray, end: int, sample_fps: float, window: int) -> tuple[int, int]:
@@ -128,37 +180,69 @@ def _record(cf_id: str, sid: str, end: int, first: int, kind: str, instance_id: 
 
 def write_session_windows(args) -> list[dict]:
     """Every short session of one factual session's picked frames, under tmp; their index rows."""
-    release_root, tmp, sid, ends, risk_ids_at, kinds, sample_fps, window = args
+    release_root, tmp, sid, ends, risk_ids_at, kinds, sample_fps, window, labels = args
+    references = labels is None   # a test release: references, responses re-simulated; a train one: labelled
     world = CV.release_world(release_root, sid)
     ts = world.ego[SY.COL_TIMESTAMP_MS].to_numpy(float)
     rows = []
     for end in ends:
         first, last = aligned_start(ts, end, sample_fps, window)
-        # the reference: its perception starts where the counterfactuals' starts, so the two differ by k alone
-        record = _record(f"cf-{sid}-{end:06d}-{SY.CF_FACTUAL}", sid, end, first, SY.CF_FACTUAL)
-        write_counterfactual_session(tmp, record[SY.COL_CF_SESSION_ID], world, world.scene(), first, last, record)
-        rows.append(record)
+        if references:
+            # the reference: its perception starts where the counterfactuals' starts, so the two differ by k alone
+            record = _record(f"cf-{sid}-{end:06d}-{SY.CF_FACTUAL}", sid, end, first, SY.CF_FACTUAL)
+            write_counterfactual_session(tmp, record[SY.COL_CF_SESSION_ID], world, world.scene(), first, last, record)
+            rows.append(record)
         for obj in _visible_objects(world, end).itertuples(index=False):
             k = int(obj.instance_id)
-            resim = CV.resimulated(world, k, first, end)
+            if labels is not None and (end, k) not in labels:
+                continue
+            resim = CV.resimulated(world, k, first, end) if labels is None else None
             for kind in kinds:
                 scene = resim.scene if kind == SY.CF_VIDEO_RESIMULATED else CV.removed_scene(world, k)
                 record = _record(f"cf-{sid}-{end:06d}-{k}-{kind}", sid, end, first, kind, k, str(obj._1),
-                                 k in risk_ids_at[end], resim.response)
+                                 k in risk_ids_at[end], resim.response if labels is None else labels[(end, k)])
                 write_counterfactual_session(tmp, record[SY.COL_CF_SESSION_ID], world, scene, first, last, record)
                 rows.append(record)
     return rows
 
 
+def table_labels(release_root: str, sid: str, ends, sample_fps: float) -> dict[tuple[int, int], str]:
+    """(frame, instance id) -> go / stop of a session's frames, from its counterfactual table: the
+    sample nearest each frame within half a sample period (module note)."""
+    cf = pd.read_parquet(os.path.join(release_root, HL.GROUND_TRUTH_DIR, sid, SY.COUNTERFACTUAL_TABLE))
+    with open(os.path.join(release_root, HL.GROUND_TRUTH_DIR, sid, SY.CAMERA_FILE)) as fh:
+        fps = float(json.load(fh)["fps"])
+    tolerance = max(1, int(round(fps / float(sample_fps) / 2)))
+    samples = np.unique(cf[SY.COL_FRAME].to_numpy(np.int64))
+    out = {}
+    for end in ends:
+        if not len(samples):
+            break
+        nearest = int(samples[np.argmin(np.abs(samples - int(end)))])
+        if abs(nearest - int(end)) > tolerance:
+            continue
+        rows = cf[cf[SY.COL_FRAME] == nearest]
+        for k, causal in zip(rows[SY.COL_INSTANCE_ID].astype(int), rows[SY.COL_CAUSAL].astype(bool)):
+            out[(int(end), int(k))] = HL.RESPONSE_GO if causal else HL.RESPONSE_STOP
+    return out
+
+
 def build_counterfactual_release(release_root: str, out_dir: str, kinds: tuple[str, ...], frames: int,
-                                 sample_fps: float, window: int, workers: int = 0) -> dict:
-    """Write (or reuse) the counterfactual release of ``release_root`` into out_dir; its summary.
-    ``workers`` processes write the factual sessions' windows (0 = min(2, cpus), 1 = in-process)."""
+                                 sample_fps: float, window: int, workers: int = 0, split: str = "test") -> dict:
+    """Write (or reuse) the counterfactual release of ``release_root``'s ``split`` sessions into
+    out_dir; its summary.  ``workers`` processes write the factual sessions' windows (0 = min(2,
+    cpus), 1 = in-process).  A test release holds a CF_FACTUAL reference per frame, a train
+    release none (module note)."""
     unknown = [k for k in kinds if k not in SY.CF_VIDEO_KINDS]
     if unknown or not kinds:
         raise ValueError(f"counterfactual kinds must be some of {SY.CF_VIDEO_KINDS}, got {list(kinds)}")
     request = {"release": os.path.basename(os.path.normpath(release_root)), "kinds": list(kinds), "frames": int(frames),
                "sample_fps": float(sample_fps), "window": int(window), "version": VERSION}
+    if split != "test":   # a test release's request (and so its reuse) is as it was before train releases
+        request["split"] = split
+        if tuple(kinds) != (SY.CF_VIDEO_REMOVED,):
+            raise ValueError(f"a counterfactual release of the {split} sessions renders {SY.CF_VIDEO_REMOVED!r} "
+                             f"windows only, got {list(kinds)}")
     summary_path = os.path.join(out_dir, SY.SUMMARY_FILE)
     if os.path.isfile(os.path.join(out_dir, SY.SUCCESS_MARKER)) and os.path.isfile(summary_path):
         with open(summary_path) as fh:
@@ -168,14 +252,15 @@ def build_counterfactual_release(release_root: str, out_dir: str, kinds: tuple[s
     tmp = f"{out_dir}.tmp-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     os.makedirs(tmp)
-    picks = test2_frames(release_root, sample_fps, frames)
+    picks = risk_frames(release_root, sample_fps, frames, split)
     risk = pd.read_parquet(os.path.join(release_root, HL.RISK_BOXES_FILE))
     jobs = []
     for sid, group in picks.groupby(SY.COL_SESSION_ID, sort=True):
         ends = [int(e) for e in group[SY.COL_FRAME]]
         mine = risk[risk[HL.COL_SESSION_ID] == sid]
         risk_ids_at = {e: {int(t) for t in mine[mine[SY.COL_FRAME] == e][CM.COL_TRACK_ID]} for e in ends}
-        jobs.append((release_root, tmp, sid, ends, risk_ids_at, tuple(kinds), float(sample_fps), int(window)))
+        labels = None if split == "test" else table_labels(release_root, sid, ends, sample_fps)
+        jobs.append((release_root, tmp, sid, ends, risk_ids_at, tuple(kinds), float(sample_fps), int(window), labels))
     from stages.synth import process_map
 
     rows = [r for res in process_map(write_session_windows, jobs, workers) for r in res]

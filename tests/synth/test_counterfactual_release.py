@@ -167,3 +167,32 @@ def test_counterfactual_clips_through_the_pipeline(tmp_path):
         # the tracker sees k in the window as filmed, never in the window without it, and the others in both
         assert k in reference and k not in seen[(frame, SY.CF_VIDEO_REMOVED, k)]
         assert (reference - {k, -1}) & seen[(frame, SY.CF_VIDEO_REMOVED, k)]
+
+
+def test_train_release_renders_removals_of_train_sessions_labelled_by_the_truth(tiny_release, tmp_path):
+    out = str(tmp_path / "release-cf-train")
+    summary = CR.build_counterfactual_release(tiny_release, out, (SY.CF_VIDEO_REMOVED,), 4, SAMPLE_FPS, WINDOW,
+                                              split="train")
+    index = pd.read_parquet(os.path.join(out, SY.CF_WINDOWS_TABLE))
+    with open(os.path.join(tiny_release, HL.SPLIT_FILES["train"])) as fh:
+        train = {x.strip() for x in fh if x.strip()}
+    assert summary["frames"] == 4 and set(index[SY.COL_SESSION_ID]) <= train
+    assert set(index[SY.COL_CF_KIND]) == {SY.CF_VIDEO_REMOVED}   # no factual references
+    # the rendered window's label is the world's, the truth masking-based training reads too: Go
+    # exactly where the session's counterfactual table calls the object causal at the nearest sample
+    # (10 fps video sampled at 3 fps: within 2 frames)
+    for row in index.itertuples(index=False):
+        cf = pd.read_parquet(os.path.join(tiny_release, HL.GROUND_TRUTH_DIR, row.session_id, SY.COUNTERFACTUAL_TABLE))
+        near = cf[(cf[SY.COL_FRAME] - row.frame).abs() <= 2]
+        near = near[near[SY.COL_FRAME] == near[SY.COL_FRAME].iloc[(near[SY.COL_FRAME] - row.frame).abs().argmin()]]
+        at = near[near[SY.COL_INSTANCE_ID] == row.instance_id]
+        assert len(at) == 1 and (row.response == HL.RESPONSE_GO) == bool(at[SY.COL_CAUSAL].iloc[0]), row
+    assert set(index[SY.COL_RESPONSE]) == {HL.RESPONSE_GO, HL.RESPONSE_STOP}
+    # a test release of the same frames count is another release (another request)
+    assert CR.build_counterfactual_release(tiny_release, out, (SY.CF_VIDEO_REMOVED,), 4, SAMPLE_FPS, WINDOW,
+                                           split="train") == summary
+    with pytest.raises(ValueError, match="split"):
+        CR.risk_frames(tiny_release, SAMPLE_FPS, 2, "val")
+    with pytest.raises(ValueError, match="removed"):
+        CR.build_counterfactual_release(tiny_release, str(tmp_path / "y"), SY.CF_VIDEO_KINDS, 1, SAMPLE_FPS, WINDOW,
+                                        split="train")
