@@ -137,11 +137,18 @@ STAGES = {"frames": {"params": {"fps": 3, "perception_size": [320, 180], "model_
           "tracks": {"backend": "sim", "params": {"track_fps": 10}}}
 
 
+@pytest.fixture(scope="module")
+def pipeline_dir(tmp_path_factory):
+    """One store and release for the pipeline tests below: the later reuses the factual clips'
+    perception of the earlier."""
+    return tmp_path_factory.mktemp("cf_pipeline")
+
+
 @pytest.mark.slow
-def test_counterfactual_clips_through_the_pipeline(tmp_path):
+def test_counterfactual_clips_through_the_pipeline(pipeline_dir):
     def project(**extra):
-        raw = {"store": str(tmp_path / "store"), "sources": {"demo": {**SOURCE, **extra}}, "stages": STAGES}
-        return Project.from_dict(raw, base_dir=str(tmp_path))
+        raw = {"store": str(pipeline_dir / "store"), "sources": {"demo": {**SOURCE, **extra}}, "stages": STAGES}
+        return Project.from_dict(raw, base_dir=str(pipeline_dir))
 
     plain = project()
     with_cf = project(counterfactual_video=[SY.CF_VIDEO_REMOVED], counterfactual_frames=1)
@@ -196,3 +203,39 @@ def test_train_release_renders_removals_of_train_sessions_labelled_by_the_truth(
     with pytest.raises(ValueError, match="removed"):
         CR.build_counterfactual_release(tiny_release, str(tmp_path / "y"), SY.CF_VIDEO_KINDS, 1, SAMPLE_FPS, WINDOW,
                                         split="train")
+
+
+TRAIN_STAGES = {**STAGES, "segmentation": {"backend": "sim"}, "depth": {"backend": "sim"},
+                "unproject": {"params": {"position": "center"}}, "graphs": {},
+                "train": {"device": "cpu", "params": {"config": "tiny", "augment": "placebo", "stage1_iters": 1,
+                                                      "stage2_iters": 2, "batch_size": 2, "num_workers": 0,
+                                                      "model_overrides": {"input_size": 64},
+                                                      "counterfactual_windows": True}}}
+
+
+@pytest.mark.slow
+def test_training_fits_the_rendered_counterfactual_windows_of_train_sessions(pipeline_dir):
+    from schemas import train as TR
+    from stages.driver_model.checkpoint import load_checkpoint
+
+    def project(**extra):
+        raw = {"store": str(pipeline_dir / "store"), "sources": {"demo": {**SOURCE, **extra}}, "stages": TRAIN_STAGES}
+        return Project.from_dict(raw, base_dir=str(pipeline_dir))
+
+    plain, rendered = project(), project(counterfactual_train_frames=2)
+    factual = {c.clip_id: c.identity for c in plain.clips()}
+    clips = rendered.clips()
+    cf = [c for c in clips if c.split == SY.CF_TRAIN_SPLIT]
+    assert {c.clip_id: c.identity for c in clips if c.split != SY.CF_TRAIN_SPLIT} == factual
+    assert cf and all(c.session.startswith("cf-") for c in cf)
+    # without rendered clips the param is a clear error naming the source setting
+    report = plain.run(until="train", scheduler="sync")
+    assert not report.ok and "counterfactual_train_frames" in str(report.failures)
+    report = rendered.run(until="train", scheduler="sync")
+    assert report.ok, report.failures
+    _, _, extra = load_checkpoint(rendered.reader("train").local_path(TR.CHECKPOINT_FILE))
+    labels = rendered.readers("labels")
+    factual_windows = sum(int((labels[c.clip_id].table("windows").to_pandas()["split"] == "train").sum())
+                          for c in clips if c.split == "train")
+    # every rendered clip adds its one window to the fitted windows
+    assert extra[TR.EXTRA_TRAIN_WINDOWS] == factual_windows + len(cf)
