@@ -20,7 +20,14 @@ The rows follow the paper exactly:
   (causal inference), then this project's proximity baselines and the category-aware
   intervention (`category_balanced`: row 8 with `removal_sampling: balanced`) and the
   single-shot risk head (`single_shot`: row 8 plus the head, stage 3 of
-  stages/training/distill.py), marked as beyond the paper.
+  stages/training/distill.py), marked as beyond the paper; then, SynthHDD only and marked as
+  using synthetic truth, counterfactual-supervised training beside its reference
+  (`placebo`: row 8 with placebo holes, the catalogs' default): `counterfactual_masking`
+  (`augment: counterfactual`, Stop windows lose an object by masking, labelled by the truth) and
+  `counterfactual_rendered` (placebo plus the rendered `removed` windows of train sessions, the
+  synth source's counterfactual_train_frames set by SOURCE_OVERRIDES).  Without a synth source
+  in the catalog the SynthHDD-only rows are left out of the default set and are a clear error
+  when named.
 * Table 5 (causation vs correlation per variant): Acc@0.5, Acc@0.75, mAcc per scenario.
 
 Every number is on the test sessions, Test2 = the `test2` set (one frame per event and
@@ -70,7 +77,16 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     # beyond the paper (sections 7.4 / 8): row 8 plus the single-shot risk head distilled from its causal
     # inference (stage 3); its causation rows equal row 8's, the head does not change the rest of the model
     "single_shot": {"variant": "droid", "augment": True, "model_overrides": {"single_shot": True}},
+    # beyond the paper, SynthHDD only (its counterfactual truth): row 8 with placebo holes (the catalogs'
+    # default, the reference of the two below), then Stop windows whose object is removed labelled by the
+    # truth, by masking or by rendering the windows without it (stages/training/augment.py, stages/train.py)
+    "placebo": {"variant": "droid", "augment": "placebo"},
+    "counterfactual_masking": {"variant": "droid", "augment": "counterfactual"},
+    "counterfactual_rendered": {"variant": "droid", "augment": "placebo", "counterfactual_windows": True},
 }
+# ablations that need SynthHDD's counterfactual truth, and what each sets on every synth source
+SYNTH_ONLY = ("counterfactual_masking", "counterfactual_rendered")
+SOURCE_OVERRIDES: dict[str, dict[str, Any]] = {"counterfactual_rendered": {"counterfactual_train_frames": 60}}
 
 # what every ablation scores: Tables 2-5 read the Test1 predictions and the test2 / test2_mid
 # interventions, not the dense set, the frame-level windows or the placebos (about a third of
@@ -104,7 +120,12 @@ TABLE4_ROWS = (("Random Selection", None, SC.METHOD_RANDOM),
                ("GCN + TRN Head + Category-aware Augmentation (beyond the paper)", "category_balanced",
                 SC.METHOD_CAUSATION),
                ("Single-shot Risk Head, distilled from row 8's causal inference (beyond the paper)", "single_shot",
-                SC.METHOD_SINGLE_SHOT))
+                SC.METHOD_SINGLE_SHOT),
+               ("GCN + TRN Head + Placebo Augmentation (beyond the paper)", "placebo", SC.METHOD_CAUSATION),
+               ("GCN + TRN Head + Placebo + Counterfactual-supervised Masking (beyond the paper; SynthHDD truth)",
+                "counterfactual_masking", SC.METHOD_CAUSATION),
+               ("GCN + TRN Head + Placebo + Rendered Counterfactual Windows (beyond the paper; SynthHDD truth)",
+                "counterfactual_rendered", SC.METHOD_CAUSATION))
 # (row label, augmentation, causal inference, ablation, method)
 TABLE5_ROWS = (("I3D + LSTM", False, True, "i3d_lstm", SC.METHOD_CAUSATION),
                ("GCN", False, True, "gcn", SC.METHOD_CAUSATION),
@@ -144,6 +165,24 @@ def merge_train_params(raw: Mapping, overrides: Mapping[str, Any], stage: str = 
         else:
             params[key] = value
     train["params"] = params
+    return raw
+
+
+def has_synth_source(raw: Mapping) -> bool:
+    return any((src or {}).get("kind") == "synth" for src in (raw.get("sources") or {}).values())
+
+
+def default_ablations(raw: Mapping) -> list[str]:
+    """Every ablation, less the SynthHDD-only ones where the catalog has no synth source."""
+    return [n for n in ABLATIONS if n not in SYNTH_ONLY or has_synth_source(raw)]
+
+
+def merge_source_params(raw: Mapping, overrides: Mapping[str, Any]) -> dict:
+    """A deep copy of catalog `raw` with `overrides` set on every synth source."""
+    raw = copy.deepcopy(dict(raw))
+    for name, src in (raw.get("sources") or {}).items():
+        if (src or {}).get("kind") == "synth":
+            raw["sources"][name] = {**src, **overrides}
     return raw
 
 
@@ -336,11 +375,15 @@ def run_ablations(raw: Mapping, base_dir: str, names: Sequence[str], out_dir: st
     unknown = [n for n in names if n not in ABLATIONS]
     if unknown:
         raise click.BadParameter(f"unknown ablation(s) {unknown}; known: {', '.join(ABLATIONS)}")
+    synthetic = [n for n in names if n in SYNTH_ONLY]
+    if synthetic and not has_synth_source(raw):
+        raise click.BadParameter(f"ablation(s) {synthetic} train with SynthHDD's counterfactual truth: the catalog "
+                                 f"has no synth source")
     results: dict[str, AblationResult] = {}
     rows = []
     for name in names:
         overrides = ABLATIONS[name]
-        catalog = merge_train_params(raw, overrides)
+        catalog = merge_train_params(merge_source_params(raw, SOURCE_OVERRIDES.get(name, {})), overrides)
         if not catalog_scoring:
             catalog = merge_train_params(catalog, ABLATION_SCORE_PARAMS, stage="score")
         project = Project.from_dict(catalog, base_dir=base_dir)

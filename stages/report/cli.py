@@ -15,7 +15,7 @@ import click
 
 from schemas import evaluation as EV
 from schemas import report as RP
-from stages.report.ablations import ABLATIONS, TEXT_FILE, merge_train_params, run_ablations
+from stages.report.ablations import ABLATIONS, TEXT_FILE, default_ablations, merge_train_params, run_ablations
 
 __all__ = ["ABLATIONS", "COMMANDS", "merge_train_params", "regenerate_report", "run_ablations"]
 
@@ -56,7 +56,8 @@ def report_command(catalog_path: str, out_dir: str, samples: int | None) -> None
 @click.command("ablate")
 @CATALOG
 @click.option("--variants", "-v", multiple=True, type=click.Choice(list(ABLATIONS)),
-              help="Ablations to run (repeatable; default all).")
+              help="Ablations to run (repeatable; default all, less the SynthHDD-only ones without a synth "
+                   "source).")
 @click.option("--out", "out_dir", default="ablation", show_default=True, help="Directory for the table.")
 @click.option("--scheduler", default="sync", show_default=True, help="sync | local | tcp://host:port")
 @click.option("--catalog-scoring", is_flag=True,
@@ -70,7 +71,8 @@ def ablate_command(catalog_path: str, variants: tuple[str, ...], out_dir: str, s
     from pipeline.api import Project
 
     project = Project.load(catalog_path)
-    table = run_ablations(project.catalog.raw, project.catalog.base_dir, list(variants) or list(ABLATIONS), out_dir,
+    names = list(variants) or default_ablations(project.catalog.raw)
+    table = run_ablations(project.catalog.raw, project.catalog.base_dir, names, out_dir,
                           scheduler, echo=click.echo, catalog_scoring=catalog_scoring)
     with pd.option_context("display.max_columns", None, "display.width", 200, "display.precision", 3):
         click.echo(table.drop(columns=[EV.COL_TRAIN_OVERRIDES]).to_string(index=False))

@@ -34,7 +34,11 @@ def test_every_ablation_builds_a_valid_model_config(name):
         assert not cfg.use_spatial and cfg.variant == "gcn_trn"
     # Table 3's reference row is Table 2 row 7: only the full model (and, beyond the paper, its
     # category-aware and single-shot twins) trains with augmentation
-    assert params["augment"] is (name in ("droid", "category_balanced", "single_shot"))
+    if name in ("placebo", "counterfactual_masking", "counterfactual_rendered"):   # beyond the paper
+        assert params["augment"] == ("counterfactual" if name == "counterfactual_masking" else "placebo")
+    else:
+        assert params["augment"] is (name in ("droid", "category_balanced", "single_shot"))
+    assert params.get("counterfactual_windows", False) is (name == "counterfactual_rendered")
     _check_params(TrainParams(**params))
     assert params.get("removal_sampling", "uniform") == ("balanced" if name == "category_balanced" else "uniform")
     # the single-shot head rides on row 8 alone
@@ -46,6 +50,19 @@ def test_every_ablation_builds_a_valid_model_config(name):
 def test_unknown_ablation_is_a_clear_error(tmp_path):
     with pytest.raises(click.BadParameter, match="unknown ablation"):
         run_ablations({}, str(tmp_path), ["gcn", "nope"], str(tmp_path / "out"))
+
+
+def test_synthhdd_only_ablations_need_a_synth_source_and_set_its_rendered_frames(tmp_path):
+    from stages.report.ablations import SYNTH_ONLY, default_ablations, merge_source_params
+
+    hdd = {"sources": {"hdd": {"kind": "hdd", "root": "/data/hdd"}}}
+    synth = {"sources": {"a": {"kind": "synth", "sessions": 4}, "b": {"kind": "hdd", "root": "/x"}}}
+    assert not set(SYNTH_ONLY) & set(default_ablations(hdd)) and default_ablations(synth) == list(ABLATIONS)
+    with pytest.raises(click.BadParameter, match="counterfactual_masking.*no synth source"):
+        run_ablations(hdd, str(tmp_path), ["gcn", "counterfactual_masking"], str(tmp_path / "out"))
+    merged = merge_source_params(synth, {"counterfactual_train_frames": 60})
+    assert merged["sources"]["a"] == {"kind": "synth", "sessions": 4, "counterfactual_train_frames": 60}
+    assert merged["sources"]["b"] == synth["sources"]["b"] and "counterfactual_train_frames" not in synth["sources"]["a"]
 
 
 def _result(name, variant, macc_by_method, perplexity=0.5):
