@@ -222,7 +222,7 @@ def test_training_fits_the_rendered_counterfactual_windows_of_train_sessions(pip
         raw = {"store": str(pipeline_dir / "store"), "sources": {"demo": {**SOURCE, **extra}}, "stages": TRAIN_STAGES}
         return Project.from_dict(raw, base_dir=str(pipeline_dir))
 
-    plain, rendered = project(), project(counterfactual_train_frames=2)
+    plain, rendered = project(), project(counterfactual_train_frames=1)
     factual = {c.clip_id: c.identity for c in plain.clips()}
     clips = rendered.clips()
     cf = [c for c in clips if c.split == SY.CF_TRAIN_SPLIT]
