@@ -168,8 +168,12 @@ def merge_train_params(raw: Mapping, overrides: Mapping[str, Any], stage: str = 
     return raw
 
 
+def _is_synth(source) -> bool:
+    return (source or {}).get("kind") == "synth"   # not a column: a catalog source's key
+
+
 def has_synth_source(raw: Mapping) -> bool:
-    return any((src or {}).get("kind") == "synth" for src in (raw.get("sources") or {}).values())
+    return any(_is_synth(src) for src in (raw.get("sources") or {}).values())
 
 
 def default_ablations(raw: Mapping) -> list[str]:
@@ -181,7 +185,7 @@ def merge_source_params(raw: Mapping, overrides: Mapping[str, Any]) -> dict:
     """A deep copy of catalog `raw` with `overrides` set on every synth source."""
     raw = copy.deepcopy(dict(raw))
     for name, src in (raw.get("sources") or {}).items():
-        if (src or {}).get("kind") == "synth":
+        if _is_synth(src):
             raw["sources"][name] = {**src, **overrides}
     return raw
 

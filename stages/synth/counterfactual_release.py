@@ -239,7 +239,7 @@ def build_counterfactual_release(release_root: str, out_dir: str, kinds: tuple[s
     request = {"release": os.path.basename(os.path.normpath(release_root)), "kinds": list(kinds), "frames": int(frames),
                "sample_fps": float(sample_fps), "window": int(window), "version": VERSION}
     if split != "test":   # a test release's request (and so its reuse) is as it was before train releases
-        request["split"] = split
+        request["split"] = split   # not a column: a key of the release's request
         if tuple(kinds) != (SY.CF_VIDEO_REMOVED,):
             raise ValueError(f"a counterfactual release of the {split} sessions renders {SY.CF_VIDEO_REMOVED!r} "
                              f"windows only, got {list(kinds)}")
