@@ -28,9 +28,10 @@ rows in the training log with stage 3, its facts in the checkpoint's extra).
 Rendered counterfactual windows (`counterfactual_windows: true`, beyond the paper, SynthHDD
 truth).  The stage also takes the clips of split schemas/synth.py CF_TRAIN_SPLIT: the `removed`
 windows of train sessions (object k never drawn, stages/synth/counterfactual_release.py), one per
-(risk-box frame, visible object).  With the param each adds its last window to the train windows,
-labelled with the re-simulated ego's true response without k (Go where k was causal), intention
-and cause unknown; they are drawn like any train window.  Without it they are read by nobody, but
+(risk-box frame, object the session's counterfactual table covers there).  With the param each
+adds its last window to the train windows, labelled with that table's answer for k (Go where k
+was causal: the truth `augment: counterfactual` reads too), intention and cause unknown; they
+are drawn like any train window.  Without it they are read by nobody, but
 being among the stage's clips they are part of its fingerprint: a catalog that renders them
 retrains every variant once.
 
@@ -260,7 +261,7 @@ def _counterfactual_truth(ctx: StageContext, clips: Mapping, refs) -> dict:
 
     truth = {cid: counterfactual_truth(ctx.inputs["labels"][cid], frames, graphs)
              for cid, (frames, graphs) in clips.items()}
-    stops = [r for r in refs if r.response == LB.RESPONSE_STOP]
+    stops = [r for r in refs if r.response == LB.RESPONSE_STOP and r.clip_id in clips]
     covered = sum(1 for r in stops if r.end_idx in truth.get(r.clip_id, {}))
     if not covered:
         raise ValueError(f"train: augment: counterfactual needs SynthHDD counterfactual truth, but none of the "
