@@ -51,6 +51,7 @@ import pandas as pd
 
 from schemas import common as CM
 from schemas import hdd_layout as HL
+from schemas import labels as LB
 from schemas import synth as SY
 from stages.synth import counterfactual_video as CV
 from stages.synth.session import camera_json, encode_video, write_parquet
@@ -208,23 +209,17 @@ def write_session_windows(args) -> list[dict]:
 
 def table_labels(release_root: str, sid: str, ends, sample_fps: float) -> dict[tuple[int, int], str]:
     """(frame, instance id) -> go / stop of a session's frames, from its counterfactual table: the
-    sample nearest each frame within half a sample period (module note)."""
-    cf = pd.read_parquet(os.path.join(release_root, HL.GROUND_TRUTH_DIR, sid, SY.COUNTERFACTUAL_TABLE))
-    with open(os.path.join(release_root, HL.GROUND_TRUTH_DIR, sid, SY.CAMERA_FILE)) as fh:
+    sample nearest each frame within half a sample period, the labels stage's own rule (module note)."""
+    from stages.labels import box_tolerance, counterfactual_rows
+
+    gt = os.path.join(release_root, HL.GROUND_TRUTH_DIR, sid)
+    with open(os.path.join(gt, SY.CAMERA_FILE)) as fh:
         fps = float(json.load(fh)["fps"])
-    tolerance = max(1, int(round(fps / float(sample_fps) / 2)))
-    samples = np.unique(cf[SY.COL_FRAME].to_numpy(np.int64))
-    out = {}
-    for end in ends:
-        if not len(samples):
-            break
-        nearest = int(samples[np.argmin(np.abs(samples - int(end)))])
-        if abs(nearest - int(end)) > tolerance:
-            continue
-        rows = cf[cf[SY.COL_FRAME] == nearest]
-        for k, causal in zip(rows[SY.COL_INSTANCE_ID].astype(int), rows[SY.COL_CAUSAL].astype(bool)):
-            out[(int(end), int(k))] = HL.RESPONSE_GO if causal else HL.RESPONSE_STOP
-    return out
+    ends = np.asarray(ends, np.int64)
+    rows = counterfactual_rows(os.path.join(gt, SY.COUNTERFACTUAL_TABLE), ends, ends,
+                               box_tolerance(fps, sample_fps)).to_pydict()
+    return {(int(f), int(k)): HL.RESPONSE_GO if causal else HL.RESPONSE_STOP
+            for f, k, causal in zip(rows[LB.COL_WINDOW_END_FRAME], rows[LB.COL_INSTANCE_ID], rows[LB.COL_CAUSAL])}
 
 
 def build_counterfactual_release(release_root: str, out_dir: str, kinds: tuple[str, ...], frames: int,
