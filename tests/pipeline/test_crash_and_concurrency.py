@@ -78,18 +78,26 @@ def _race(toy, start_run, catalog, n: int):
     """n processes run parse + slowwrite at once; -> every (stage, clip, status) they report."""
     procs = [start_run(toy, catalog, only=["parse", "slowwrite"], scheduler="sync", lock_wait_s=120)
              for _ in range(n)]
-    results = []
+    per_process = []
     for p in procs:
         out, err = p.communicate(timeout=300)
         assert p.returncode == 0, out[-3000:] + err[-3000:]
-        results += json.loads(out.strip().splitlines()[-1])
-    return results
+        per_process.append(json.loads(out.strip().splitlines()[-1]))
+    return per_process
 
 
-def _built_once(results, n):
+def _built_once(per_process, n):
+    every = {(s, c) for s in ("parse", "slowwrite") for c in ("a", "b", "c_test")}
+    assert len(per_process) == n
+    for results in per_process:
+        # a process that started late on a busy machine finds some artifacts fresh when it plans:
+        # they are no task of its own and it reports nothing for them; it never reports one twice
+        pairs = [(s, c) for s, c, _ in results]
+        assert set(pairs) <= every and len(pairs) == len(set(pairs))
+    results = [r for rs in per_process for r in rs]
+    assert {st for _, _, st in results} <= {"done", "reused"}
     done = [(s, c) for s, c, status in results if status == "done"]
-    assert len(results) == 6 * n and {st for _, _, st in results} <= {"done", "reused"}
-    assert sorted(done) == sorted({(s, c) for s in ("parse", "slowwrite") for c in ("a", "b", "c_test")})
+    assert sorted(done) == sorted(every)  # every artifact built exactly once, by one process
 
 
 @pytest.mark.slow
