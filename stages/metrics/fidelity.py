@@ -94,8 +94,13 @@ def fidelity_summary(df: pd.DataFrame, replicates: int = 1000, seed: int = 0) ->
     return out
 
 
-def format_fidelity(summary: dict) -> str:
-    """The intervention-fidelity table as text (one row per intervention)."""
+SUMMARY_STATISTICS = (FI.SUMMARY_MEAN_GO, FI.SUMMARY_GO_WHEN_CAUSE, FI.SUMMARY_GO_WHEN_NOT_CAUSE, FI.SUMMARY_PICKS_RISK,
+                      FI.SUMMARY_GAP, FI.SUMMARY_DELTA_CORR, FI.SUMMARY_SAME_ARGMAX)
+
+
+def fidelity_rows(summary: dict) -> pd.DataFrame:
+    """The intervention-fidelity table: a row per intervention, its pairs and each statistic as
+    "value [lo, hi]" (an em dash where it has none, e.g. the removed video's gap to itself)."""
     def cell(stats, key):
         v = stats.get(key)
         if v is None:
@@ -103,11 +108,20 @@ def format_fidelity(summary: dict) -> str:
         lo, hi = stats.get(key + FI.SUMMARY_LO), stats.get(key + FI.SUMMARY_HI)
         return f"{v:.3f}" + (f" [{lo:.3f}, {hi:.3f}]" if lo is not None and hi is not None else "")
 
-    keys = (FI.SUMMARY_MEAN_GO, FI.SUMMARY_GO_WHEN_CAUSE, FI.SUMMARY_GO_WHEN_NOT_CAUSE, FI.SUMMARY_PICKS_RISK,
-            FI.SUMMARY_GAP, FI.SUMMARY_DELTA_CORR, FI.SUMMARY_SAME_ARGMAX)
-    lines = [f"intervention fidelity: {summary[FI.SUMMARY_FRAMES]} Test2 frames, baseline predicts Stop on "
-             f"{summary[FI.SUMMARY_BASELINE_STOP]}",
-             " | ".join(["intervention", "pairs", *keys])]
-    for name, stats in summary[FI.SUMMARY_INTERVENTIONS].items():
-        lines.append(" | ".join([name, str(stats[FI.SUMMARY_PAIRS]), *(cell(stats, k) for k in keys)]))
+    rows = [{"intervention": name, FI.SUMMARY_PAIRS: int(stats[FI.SUMMARY_PAIRS]),  # not a column
+             **{key: cell(stats, key) for key in SUMMARY_STATISTICS}}
+            for name, stats in summary[FI.SUMMARY_INTERVENTIONS].items()]
+    return pd.DataFrame(rows, columns=["intervention", FI.SUMMARY_PAIRS, *SUMMARY_STATISTICS])  # not a column
+
+
+def fidelity_caption(summary: dict) -> str:
+    return (f"intervention fidelity: {summary[FI.SUMMARY_FRAMES]} Test2 frames, baseline predicts Stop on "
+            f"{summary[FI.SUMMARY_BASELINE_STOP]}")
+
+
+def format_fidelity(summary: dict) -> str:
+    """The intervention-fidelity table as text (one row per intervention)."""
+    rows = fidelity_rows(summary)
+    lines = [fidelity_caption(summary), " | ".join(rows.columns)]
+    lines += [" | ".join(str(v) for v in row) for row in rows.itertuples(index=False)]
     return "\n".join(lines)

@@ -2,7 +2,7 @@
 
 - ``regenerate_report(project, out_dir)`` draws the HTML report (and its PNGs)
   into a directory of the user's choice from the current `evaluate`, `score`,
-  `labels` and `frames` artifacts, as the `report` stage does into the store
+  `labels`, `frames` and (where there is one) `fidelity` artifacts, as the `report` stage does into the store
   (stages/report/stage.py) -- no model run.
 - ``run_ablations(raw_catalog, base_dir, names, ...)`` (stages/report/ablations.py)
   trains, scores and evaluates each of the paper's variants and writes Tables 2-5.
@@ -24,8 +24,9 @@ def regenerate_report(project, out_dir: str, samples: int = 6) -> str:
     """Write report.html and fig_*.png under ``out_dir`` from current artifacts; returns the HTML path."""
     from stages.report.stage import render
 
+    fidelity = next(iter(project.readers("fidelity").values()), None)  # fan-in: one artifact or none
     report = render(project.reader("evaluate"), project.readers("score"), project.readers("labels"),
-                    project.readers("frames"), samples)
+                    project.readers("frames"), samples, fidelity)
     os.makedirs(out_dir, exist_ok=True)
     for name, data in report.files().items():
         with open(os.path.join(out_dir, name), "wb") as f:

@@ -33,10 +33,12 @@ import numpy as np
 import pandas as pd
 
 from schemas import evaluation as EV
+from schemas import fidelity as FI
 from schemas import labels as LB
 from schemas import report as RP
 from schemas import scores as SC
 from schemas.hdd_layout import INTENTION_CLASSES, RESPONSE_CLASSES
+from stages.metrics.fidelity import fidelity_caption, fidelity_rows
 from stages.report import paper_tables as PT
 from stages.report.sessions import session_pages, sessions_index_html
 
@@ -196,11 +198,13 @@ def _sample_sections(risk, windows, frame_getter, samples, figs) -> list[str]:
 
 def build_report(tables: dict[str, pd.DataFrame], risk: pd.DataFrame, predictions: pd.DataFrame,
                  windows: pd.DataFrame | None, frame_getter: FrameGetter | None, samples: int = 6,
-                 title: str = "DROID report") -> Report:
+                 title: str = "DROID report", fidelity: dict | None = None) -> Report:
     """Render the report.
 
     tables: EV table name -> DataFrame; risk: all risk_scores rows; predictions:
-    all PREDICTIONS_TABLE rows; windows: the labels windows (for GT boxes and causes).
+    all PREDICTIONS_TABLE rows; windows: the labels windows (for GT boxes and causes);
+    fidelity: the `fidelity` artifact's FIDELITY_SUMMARY (schemas/fidelity.py), where
+    the catalog renders SynthHDD counterfactual clips.
     """
     from stages.report import figures  # matplotlib: only when a report is drawn
 
@@ -255,6 +259,16 @@ def build_report(tables: dict[str, pd.DataFrame], risk: pd.DataFrame, prediction
     parts.append(_table_html(_only(tables.get(EV.FRAME_LEVEL_TABLE), split=EV.SPLIT_TEST), EV.FRAME_LEVEL_TABLE,
                              "Frame-level (RiskBench style): per-object precision/recall/F1 inside Stop frames, "
                              "false-alarm rate on Go frames"))
+
+    parts.append("<h2>Intervention fidelity (SynthHDD counterfactual video)</h2>")
+    if fidelity:
+        parts.append(_table_html(fidelity_rows(fidelity), FI.FIDELITY_TABLE,
+                                 fidelity_caption(fidelity) + "; P(go) after masking vs on the window rendered "
+                                 "without the object (removed) and with the ego re-simulated without it; "
+                                 "95% intervals resampled by session"))
+    else:
+        parts.append("<p><em>no counterfactual clips: a synth source renders them with "
+                     "<code>counterfactual_video</code></em></p>")
 
     parts.append("<h2>Sessions</h2>")
     parts.append(sessions_index_html(risk))

@@ -139,3 +139,29 @@ def test_a_page_per_session_lists_its_windows_and_each_methods_pick():
     assert table[SC.METHOD_CORRELATION].str.split().str[0].tolist() == ["3", "2"]
     assert table[LB.COL_CAUSE].tolist() == ["crossing pedestrian", "congestion"]
     assert "c2" not in page
+
+
+def test_fidelity_section_shows_each_interventions_statistics_with_intervals():
+    from schemas import fidelity as FI
+
+    risk, preds, windows = _inputs()
+    tables = compute_tables(risk, preds, windows, None, "droid")
+    without = H.build_report(tables, risk, preds, windows, None, samples=0)
+    assert 'id="table-fidelity"' not in without.html and "no counterfactual clips" in without.html
+    masking = {FI.SUMMARY_PAIRS: 7, FI.SUMMARY_MEAN_GO: 0.4, FI.SUMMARY_MEAN_GO + FI.SUMMARY_LO: 0.25,
+               FI.SUMMARY_MEAN_GO + FI.SUMMARY_HI: 0.5, FI.SUMMARY_GAP: 0.125}
+    removed = {FI.SUMMARY_PAIRS: 6, FI.SUMMARY_MEAN_GO: 0.75, FI.SUMMARY_GAP: None}
+    summary = {FI.SUMMARY_FRAMES: 3, FI.SUMMARY_BASELINE_STOP: 0.667,
+               FI.SUMMARY_INTERVENTIONS: {FI.INTERVENTION_MASKING: masking, FI.INTERVENTION_REMOVED_VIDEO: removed}}
+    doc = H.build_report(tables, risk, preds, windows, None, samples=0, fidelity=summary).html
+    section = re.search(r'<section id="table-fidelity">(.*?)</section>', doc).group(1)
+    assert "3 Test2 frames, baseline predicts Stop on 0.667" in section
+    rows = re.findall(r"<tr>(.*?)</tr>", section)
+    cells = [re.findall(r"<t[dh]>(.*?)</t[dh]>", row) for row in rows]
+    header = cells[0]
+    by_name = {row[0]: dict(zip(header, row)) for row in cells[1:]}
+    assert list(by_name) == [FI.INTERVENTION_MASKING, FI.INTERVENTION_REMOVED_VIDEO]
+    assert by_name["masking"]["pairs"] == "7" and by_name["masking"]["mean_go"] == "0.400 [0.250, 0.500]"
+    assert by_name["masking"][FI.SUMMARY_GAP] == "0.125"  # no interval where the summary has none
+    assert by_name[FI.INTERVENTION_REMOVED_VIDEO][FI.SUMMARY_GAP] == "—"
+    assert by_name[FI.INTERVENTION_REMOVED_VIDEO][FI.SUMMARY_PICKS_RISK] == "—"  # a statistic it lacks
