@@ -64,3 +64,20 @@ def test_summary_counts_what_the_table_holds(fidelity_run):
         stats = summary[FI.SUMMARY_INTERVENTIONS][name]
         assert stats[FI.SUMMARY_PAIRS] == int(df[column].notna().sum())
         assert np.isclose(stats[FI.SUMMARY_MEAN_GO], df[column].mean(), atol=1e-4)
+
+
+def test_the_report_reads_the_fidelity_summary_where_the_catalog_has_one(fidelity_run, synth_e2e, tmp_path):
+    import re
+
+    from stages.report.cli import regenerate_report
+
+    # the report stage takes the fidelity artifact as an input only where there is one
+    assert ("fidelity", "_all") in fidelity_run.current_node("report").upstream
+    assert not any(name == "fidelity" for name, _ in synth_e2e.project.current_node("report").upstream)
+    summary = fidelity_run.reader("fidelity", "_all").json(FI.FIDELITY_SUMMARY)
+    doc = open(regenerate_report(fidelity_run, str(tmp_path / "report"), samples=0)).read()
+    section = re.search(r'<section id="table-fidelity">(.*?)</section>', doc).group(1)
+    assert f"{CF_FRAMES} Test2 frames" in section
+    rows = [re.findall(r"<td>(.*?)</td>", row) for row in re.findall(r"<tr>(.*?)</tr>", section)[1:]]
+    assert [(row[0], int(row[1])) for row in rows] == \
+        [(name, stats[FI.SUMMARY_PAIRS]) for name, stats in summary[FI.SUMMARY_INTERVENTIONS].items()]
