@@ -82,3 +82,6 @@ SUMMARY_GAP = "gap_to_removed_video"             # mean |P(go) - P(go) removed v
 SUMMARY_DELTA_CORR = "delta_corr_to_removed_video"
 SUMMARY_SAME_ARGMAX = "same_argmax_as_removed_video"
 SUMMARY_LO, SUMMARY_HI = "_lo", "_hi"            # suffixes of a statistic's interval
+# the summary drawn as a table (stages/metrics/fidelity.py fidelity_rows): this column names the
+# intervention, then SUMMARY_PAIRS and one column per statistic
+COL_INTERVENTION = "intervention"

@@ -108,10 +108,10 @@ def fidelity_rows(summary: dict) -> pd.DataFrame:
         lo, hi = stats.get(key + FI.SUMMARY_LO), stats.get(key + FI.SUMMARY_HI)
         return f"{v:.3f}" + (f" [{lo:.3f}, {hi:.3f}]" if lo is not None and hi is not None else "")
 
-    rows = [{"intervention": name, FI.SUMMARY_PAIRS: int(stats[FI.SUMMARY_PAIRS]),  # not a column
+    rows = [{FI.COL_INTERVENTION: name, FI.SUMMARY_PAIRS: int(stats[FI.SUMMARY_PAIRS]),
              **{key: cell(stats, key) for key in SUMMARY_STATISTICS}}
             for name, stats in summary[FI.SUMMARY_INTERVENTIONS].items()]
-    return pd.DataFrame(rows, columns=["intervention", FI.SUMMARY_PAIRS, *SUMMARY_STATISTICS])  # not a column
+    return pd.DataFrame(rows, columns=[FI.COL_INTERVENTION, FI.SUMMARY_PAIRS, *SUMMARY_STATISTICS])
 
 
 def fidelity_caption(summary: dict) -> str:
