@@ -32,7 +32,7 @@ COL_WINDOWS_PER_S = "windows_per_s"  # float64, batch size / step wall time
 COL_AUGMENTED = "augmented"          # int32, windows of the batch with a tracklet removed
 COL_BATCH_SIZE = "batch_size"        # int32
 COL_PLACEBO_HOLES = "placebo_holes"  # int32, windows of the batch with a placebo hole (augment: placebo)
-COL_DECOY_HOLES = "decoy_holes"      # int32, decoy holes cut in the batch (augment: category, category_decoys)
+COL_DECOY_HOLES = "decoy_holes"      # int32, decoy holes cut in the batch (category_decoys, counterfactual_decoys)
 TRAIN_LOG_COLUMNS = (COL_STEP, COL_GLOBAL_STEP, COL_STAGE, COL_LOSS, COL_RESPONSE_LOSS,
                      COL_INTENTION_LOSS, COL_FUTURE_LOSS, COL_LR, COL_WINDOWS_PER_S, COL_AUGMENTED, COL_BATCH_SIZE,
                      COL_PLACEBO_HOLES, COL_DECOY_HOLES)

@@ -84,6 +84,9 @@ class TrainParams:
     category_prob: float = 0.5                 # augment: category, chance of a removal in an eligible Stop window
     category_decoys: bool = False              # augment: category, keep the cause's kind beside decoys of it
     counterfactual_prob: float = 0.5           # augment: counterfactual, chance of a removal in a Stop window
+    # augment: counterfactual, each branch also cuts a decoy of the other branch's object, so Go and Stop
+    # rows cut holes of the same sizes (stages/training/augment.py)
+    counterfactual_decoys: bool = False
     # also fit the rendered counterfactual windows of train sessions (clips of split
     # schemas/synth.py CF_TRAIN_SPLIT: a synth source's `counterfactual_train_frames`), each labelled with
     # its true response (SynthHDD only, beyond the paper; module note)
@@ -162,7 +165,10 @@ def _check_params(p: TrainParams) -> None:
                          f"category_prob={p.category_prob}, counterfactual_prob={p.counterfactual_prob}: "
                          f"must be in [0, 1]")
     from stages.training.augment import RemovalSampling, augment_mode
-    augment_mode(p.augment)  # a clear error for an unknown mode
+    mode = augment_mode(p.augment)  # a clear error for an unknown mode
+    for flag, needs in (("category_decoys", "category"), ("counterfactual_decoys", "counterfactual")):
+        if getattr(p, flag) and mode != needs:
+            raise ValueError(f"train.params.{flag}: true needs augment: {needs} (got augment={p.augment!r})")
     RemovalSampling.from_param(p.removal_sampling)
 
 
@@ -374,7 +380,8 @@ def run(ctx: StageContext) -> dict:
         placebo=augment_mode(p.augment) in ("placebo", "category", "counterfactual"), placebo_prob=p.placebo_prob,
         category=augment_mode(p.augment) == "category", category_prob=p.category_prob,
         counterfactual=augment_mode(p.augment) == "counterfactual", counterfactual_prob=p.counterfactual_prob,
-        category_decoys=p.category_decoys, removal_sampling=RemovalSampling.from_param(p.removal_sampling),
+        category_decoys=p.category_decoys, counterfactual_decoys=p.counterfactual_decoys,
+        removal_sampling=RemovalSampling.from_param(p.removal_sampling),
         intention_loss_weight=p.intention_loss_weight, future_loss_weight=p.future_loss_weight,
         response_class_weights=class_weights,
         num_workers=p.num_workers, checkpoint_every=p.checkpoint_every, amp=p.amp,

@@ -23,7 +23,8 @@ The rows follow the paper exactly:
   stages/training/distill.py), marked as beyond the paper; then, SynthHDD only and marked as
   using synthetic truth, counterfactual-supervised training beside its reference
   (`placebo`: row 8 with placebo holes, the catalogs' default): `counterfactual_masking`
-  (`augment: counterfactual`, Stop windows lose an object by masking, labelled by the truth) and
+  (`augment: counterfactual`, Stop windows lose an object by masking, labelled by the truth),
+  `counterfactual_masking_decoys` (the same, each branch also cutting a decoy of the other's object) and
   `counterfactual_rendered` (placebo plus the rendered `removed` windows of train sessions, the
   synth source's counterfactual_train_frames set by SOURCE_OVERRIDES).  Without a synth source
   in the catalog the SynthHDD-only rows are left out of the default set and are a clear error
@@ -82,10 +83,12 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     # truth, by masking or by rendering the windows without it (stages/training/augment.py, stages/train.py)
     "placebo": {"variant": "droid", "augment": "placebo"},
     "counterfactual_masking": {"variant": "droid", "augment": "counterfactual"},
+    # the same with a decoy of the other branch's object, so Go and Stop rows cut holes of the same sizes
+    "counterfactual_masking_decoys": {"variant": "droid", "augment": "counterfactual", "counterfactual_decoys": True},
     "counterfactual_rendered": {"variant": "droid", "augment": "placebo", "counterfactual_windows": True},
 }
 # ablations that need SynthHDD's counterfactual truth, and what each sets on every synth source
-SYNTH_ONLY = ("counterfactual_masking", "counterfactual_rendered")
+SYNTH_ONLY = ("counterfactual_masking", "counterfactual_masking_decoys", "counterfactual_rendered")
 SOURCE_OVERRIDES: dict[str, dict[str, Any]] = {"counterfactual_rendered": {"counterfactual_train_frames": 60}}
 
 # what every ablation scores: Tables 2-5 read the Test1 predictions and the test2 / test2_mid
@@ -124,6 +127,8 @@ TABLE4_ROWS = (("Random Selection", None, SC.METHOD_RANDOM),
                ("GCN + TRN Head + Placebo Augmentation (beyond the paper)", "placebo", SC.METHOD_CAUSATION),
                ("GCN + TRN Head + Placebo + Counterfactual-supervised Masking (beyond the paper; SynthHDD truth)",
                 "counterfactual_masking", SC.METHOD_CAUSATION),
+               ("GCN + TRN Head + Placebo + Counterfactual-supervised Masking with Decoys (beyond the paper; "
+                "SynthHDD truth)", "counterfactual_masking_decoys", SC.METHOD_CAUSATION),
                ("GCN + TRN Head + Placebo + Rendered Counterfactual Windows (beyond the paper; SynthHDD truth)",
                 "counterfactual_rendered", SC.METHOD_CAUSATION))
 # (row label, augmentation, causal inference, ablation, method)

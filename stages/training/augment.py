@@ -66,6 +66,15 @@ uniformly.  Removing one object is exactly the intervention the ground truth ans
 re-simulated ego without that object alone), so the label is the world's, not a guess.  The
 TRN decoder's future labels of a relabelled row are masked, as for category removals.
 
+Causal objects are mostly the large ones ahead, so a large hole still meant Go (the masking
+variant's hole effect by hole size, README "Counterfactual-supervised training").  With
+``counterfactual_decoys``, a row with a causal object draws one causal object k and, where there
+is one, one non-causal object j, then 50 / 50: remove k (label Go) and cut a decoy of j, or remove
+j (label stays Stop, or no removal where there is no j) and cut a decoy of k.  A decoy is a
+placebo of that object, placed as the category decoys are.  Both branches then cut a hole the
+size of k and, where j exists, one the size of j; only which object is really gone tells the
+label.  Rows without a causal object lose a non-causal one, as without decoys.
+
 Which object a removal takes (`train.params.removal_sampling`, beyond the paper)
 ---------------------------------------------------------------------------------
 Algorithm 1 draws the removed object uniformly among a window's objects, so removals follow the
@@ -303,33 +312,45 @@ def choose_category_interventions(batch: WindowBatch, rng: np.random.Generator, 
     return removals, response, decoy_of
 
 
-def choose_counterfactual_interventions(batch: WindowBatch, rng: np.random.Generator, prob: float
-                                        ) -> tuple[list[list[int]], torch.Tensor]:
-    """Per row, the object to remove (a list of at most one; empty = none) and the row's new
-    response (B,), from the rows' counterfactual truth (module note).  Needs
-    ``batch.object_causal``; Go rows and rows without known truth are left alone.  Draw order is
-    fixed per row (one uniform, then the group where there are two, then the object)."""
+def choose_counterfactual_interventions(batch: WindowBatch, rng: np.random.Generator, prob: float,
+                                        decoys: bool = False
+                                        ) -> tuple[list[list[int]], torch.Tensor, list[list[int]]]:
+    """Per row, the object to remove (a list of at most one; empty = none), the row's new
+    response (B,) and, with ``decoys``, the objects to cut a decoy of (kept in place; empty lists
+    without), from the rows' counterfactual truth (module note).  Needs ``batch.object_causal``;
+    Go rows and rows without known truth are left alone.  Draw order is fixed per row: one
+    uniform, then without decoys the group where there are two and the object; with decoys, where
+    a causal object exists, the causal object, the non-causal one where one exists, the branch."""
     if batch.object_causal is None or batch.object_id is None:
         raise ValueError("augment: counterfactual needs the windows' counterfactual truth (SynthHDD labels "
                          "with a counterfactual table, and graphs with object arrays)")
     response = batch.response.clone()
     removals: list[list[int]] = [[] for _ in range(batch.batch_size)]
+    decoy_of: list[list[int]] = [[] for _ in range(batch.batch_size)]
     object_id = batch.object_id.detach().cpu().numpy()
     causal = batch.object_causal.detach().cpu().numpy()
     for b in range(batch.batch_size):
         if int(batch.response[b]) != LB.RESPONSE_STOP:
             continue
         known = (object_id[b] >= 0) & (causal[b] >= 0)
-        groups = [np.unique(object_id[b][known & (causal[b] == c)]) for c in (1, 0)]   # causal, not causal
-        groups = [g for g in groups if len(g)]
+        causal_ids, other_ids = [np.unique(object_id[b][known & (causal[b] == c)]) for c in (1, 0)]
+        groups = [g for g in (causal_ids, other_ids) if len(g)]
         if not groups or rng.random() >= prob:
+            continue
+        if decoys and len(causal_ids):
+            k = int(causal_ids[int(rng.integers(len(causal_ids)))])
+            j = [int(other_ids[int(rng.integers(len(other_ids)))])] if len(other_ids) else []
+            if rng.random() < 0.5:
+                removals[b], decoy_of[b], response[b] = [k], j, LB.RESPONSE_GO
+            else:
+                removals[b], decoy_of[b] = j, [k]   # the label stays Stop
             continue
         pick = groups[int(rng.integers(len(groups)))] if len(groups) > 1 else groups[0]
         k = int(pick[int(rng.integers(len(pick)))])
         removals[b] = [k]
         was_causal = bool((causal[b][object_id[b] == k] == 1).any())
         response[b] = LB.RESPONSE_GO if was_causal else LB.RESPONSE_STOP
-    return removals, response
+    return removals, response, decoy_of
 
 
 def decoy_holes(batch: WindowBatch, decoy_of: list[list[int]], rng: np.random.Generator

@@ -74,6 +74,7 @@ class LoopSettings:
     category_decoys: bool = False     # the cause's kind kept beside decoys of it (augment.py)
     counterfactual: bool = False      # also removals in Stop windows labelled by SynthHDD truth (augment.py)
     counterfactual_prob: float = 0.5
+    counterfactual_decoys: bool = False  # the removal's other branch cuts a decoy of the same object (augment.py)
     removal_sampling: Any = None      # augment.RemovalSampling; None = Algorithm 1's uniform draw
     intention_loss_weight: float = 1.0
     future_loss_weight: float = 1.0   # TRN decoder forecasts vs the labels of frames t+1..t+dec
@@ -284,20 +285,21 @@ def augment_batch(batch: WindowBatch, settings: LoopSettings, stage: int,
         from stages.training.augment import choose_placebo_holes
         holes, n_holes = choose_placebo_holes(batch, rng, settings.augment_prob, settings.placebo_prob,
                                               settings.removal_sampling)
-    removals = None
+    removals, decoy_of = None, []
     if settings.category:  # also chosen on the untouched batch
-        from stages.training.augment import choose_category_interventions, decoy_holes
+        from stages.training.augment import choose_category_interventions
         removals, new_response, decoy_of = choose_category_interventions(
             batch, rng, settings.category_prob, decoys=settings.category_decoys)
-        if any(decoy_of):
-            decoys, n_decoys = decoy_holes(batch, decoy_of, rng)
-            placebo = torch.full(decoys.shape[:2] + (1, 4), float("nan")) if holes is None \
-                else holes[:, :, None]
-            holes = torch.cat([placebo, decoys], dim=2)          # (B, T, 1 + J, 4)
-            n_holes = int(torch.isfinite(holes).all(-1).any(-1).any(-1).sum())
     if settings.counterfactual:  # chosen on the untouched batch, like the category removals
         from stages.training.augment import choose_counterfactual_interventions
-        removals, new_response = choose_counterfactual_interventions(batch, rng, settings.counterfactual_prob)
+        removals, new_response, decoy_of = choose_counterfactual_interventions(
+            batch, rng, settings.counterfactual_prob, decoys=settings.counterfactual_decoys)
+    if any(decoy_of):
+        from stages.training.augment import decoy_holes
+        decoys, n_decoys = decoy_holes(batch, decoy_of, rng)
+        placebo = torch.full(decoys.shape[:2] + (1, 4), float("nan")) if holes is None else holes[:, :, None]
+        holes = torch.cat([placebo, decoys], dim=2)          # (B, T, 1 + J, 4)
+        n_holes = int(torch.isfinite(holes).all(-1).any(-1).any(-1).sum())
     n_aug = int((track_ids >= 0).sum())
     if n_aug:
         from stages.driver_model.intervention import remove_tracklet

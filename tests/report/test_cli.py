@@ -34,11 +34,13 @@ def test_every_ablation_builds_a_valid_model_config(name):
         assert not cfg.use_spatial and cfg.variant == "gcn_trn"
     # Table 3's reference row is Table 2 row 7: only the full model (and, beyond the paper, its
     # category-aware and single-shot twins) trains with augmentation
-    if name in ("placebo", "counterfactual_masking", "counterfactual_rendered"):   # beyond the paper
-        assert params["augment"] == ("counterfactual" if name == "counterfactual_masking" else "placebo")
+    masking = ("counterfactual_masking", "counterfactual_masking_decoys")
+    if name in ("placebo", *masking, "counterfactual_rendered"):   # beyond the paper
+        assert params["augment"] == ("counterfactual" if name in masking else "placebo")
     else:
         assert params["augment"] is (name in ("droid", "category_balanced", "single_shot"))
     assert params.get("counterfactual_windows", False) is (name == "counterfactual_rendered")
+    assert params.get("counterfactual_decoys", False) is (name == "counterfactual_masking_decoys")
     _check_params(TrainParams(**params))
     assert params.get("removal_sampling", "uniform") == ("balanced" if name == "category_balanced" else "uniform")
     # the single-shot head rides on row 8 alone

@@ -13,7 +13,7 @@ from schemas import labels as LB
 from schemas import train as TR
 from stages import train as train_stage
 from stages.driver_model.windows import WindowDataset, collate, counterfactual_truth, window_refs
-from stages.training.augment import apply_category_interventions, choose_counterfactual_interventions
+from stages.training.augment import apply_category_interventions, choose_counterfactual_interventions, decoy_holes
 from stages.training.fixtures import TRUTH_OBJECT_BASE, DirArtifact, fabricate_clip
 from tests.stages.test_train import _run_script
 
@@ -61,7 +61,8 @@ def test_a_removal_is_labelled_go_exactly_when_the_object_was_causal(clip):
     is_stop = batch.response == LB.RESPONSE_STOP
     picks = {CAUSAL: 0, **{k: 0 for k in NOT_CAUSAL}}
     for seed in range(40):
-        removals, response = choose_counterfactual_interventions(batch, np.random.default_rng(seed), prob=1.0)
+        removals, response, decoy_of = choose_counterfactual_interventions(batch, np.random.default_rng(seed), prob=1.0)
+        assert not any(decoy_of)   # decoys only when asked for
         for b in range(batch.batch_size):
             if not is_stop[b]:
                 assert removals[b] == [] and response[b] == batch.response[b]
@@ -74,7 +75,7 @@ def test_a_removal_is_labelled_go_exactly_when_the_object_was_causal(clip):
     assert abs(picks[CAUSAL] / n - 0.5) < 0.1 and all(abs(picks[k] / n - 0.25) < 0.1 for k in NOT_CAUSAL), picks
     assert NO_TRUTH not in picks
     # the removal cuts the object's pixels (mask 0 in its boxes) and its node; the label follows
-    removals, response = choose_counterfactual_interventions(batch, np.random.default_rng(0), prob=1.0)
+    removals, response, _ = choose_counterfactual_interventions(batch, np.random.default_rng(0), prob=1.0)
     out = apply_category_interventions(batch, removals, response)
     b = int(np.flatnonzero(is_stop.numpy())[0])
     (k,) = removals[b]
@@ -84,8 +85,64 @@ def test_a_removal_is_labelled_go_exactly_when_the_object_was_causal(clip):
     assert float(out.mask[b, t, y1 + 2:y2 - 2, x1 + 2:x2 - 2].max()) == 0.0
     assert torch.equal(out.response, response)
     # prob 0: nothing
-    removals, response = choose_counterfactual_interventions(batch, np.random.default_rng(0), prob=0.0)
+    removals, response, _ = choose_counterfactual_interventions(batch, np.random.default_rng(0), prob=0.0)
     assert not any(removals) and torch.equal(response, batch.response)
+
+
+def _area(boxes):
+    """Mean area (model px) of the finite (T, 4) boxes."""
+    ok = np.isfinite(boxes).all(-1)
+    return float(((boxes[ok, 2] - boxes[ok, 0]) * (boxes[ok, 3] - boxes[ok, 1])).mean())
+
+
+def test_decoys_give_go_and_stop_rows_holes_of_the_same_objects(clip):
+    dataset, refs, _ = clip
+    batch = collate([dataset[i] for i in range(len(refs))])
+    is_stop = batch.response.numpy() == LB.RESPONSE_STOP
+    ids = batch.object_id.numpy()
+    tracked = np.concatenate([batch.node_box.numpy(), batch.object_box.numpy()], axis=2)
+    tracked_ok = np.concatenate([(batch.node_valid & (batch.node_object >= 0)).numpy(), ids >= 0], axis=2)
+    branches = {LB.RESPONSE_GO: 0, LB.RESPONSE_STOP: 0}
+    for seed in range(30):
+        rng = np.random.default_rng(seed)
+        removals, response, decoy_of = choose_counterfactual_interventions(batch, rng, prob=1.0, decoys=True)
+        holes, made = decoy_holes(batch, decoy_of, rng)
+        assert made == sum(len(d) for d in decoy_of) == int(is_stop.sum())   # every decoy found a place here
+        for b in range(batch.batch_size):
+            if not is_stop[b]:
+                assert removals[b] == decoy_of[b] == [] and response[b] == batch.response[b]
+                continue
+            (removed,), (decoy,) = removals[b], decoy_of[b]
+            # one branch removes the causal object and decoys a non-causal one, the other the reverse
+            assert {removed, decoy} & {CAUSAL} and len({removed, decoy} & set(NOT_CAUSAL)) == 1
+            assert int(response[b]) == (LB.RESPONSE_GO if removed == CAUSAL else LB.RESPONSE_STOP)
+            branches[int(response[b])] += 1
+            # the decoy has its object's size and lies over no tracked box in any frame
+            own = batch.object_box[b].numpy()[ids[b] == decoy]
+            assert abs(_area(holes[b, :, 0].numpy()) - _area(own)) < 1.0
+            for t in range(holes.shape[1]):
+                box = holes[b, t, 0].numpy()
+                if not np.isfinite(box).all():
+                    continue
+                other = tracked[b, t][tracked_ok[b, t]]
+                overlap_w = np.minimum(box[2], other[:, 2]) - np.maximum(box[0], other[:, 0])
+                overlap_h = np.minimum(box[3], other[:, 3]) - np.maximum(box[1], other[:, 1])
+                assert not ((overlap_w > 0) & (overlap_h > 0)).any(), (seed, b, t)
+    n = sum(branches.values())
+    assert abs(branches[LB.RESPONSE_GO] / n - 0.5) < 0.1, branches
+
+
+def test_counterfactual_decoys_are_cut_in_training_and_need_their_mode(tmp_path):
+    _, out = _run_script(tmp_path, "cfd", tmp_path / "scratch_cfd",
+                         {"augment": "counterfactual", "counterfactual_prob": 1.0, "counterfactual_decoys": True,
+                          "stage1_iters": 0, "stage2_iters": 3, "_truth": True})
+    log = pq.read_table(out / f"{TR.TRAIN_LOG_TABLE}.parquet").to_pandas()
+    stage2 = log[log[TR.COL_STAGE] == 2]
+    # every fabricated Stop window has a causal and a non-causal object: a batch with one cuts a decoy
+    assert stage2[TR.COL_DECOY_HOLES].sum() > 0, stage2[TR.COL_DECOY_HOLES].tolist()
+    assert (stage2.loc[stage2[TR.COL_DECOY_HOLES] > 0, TR.COL_PLACEBO_HOLES] > 0).all()
+    with pytest.raises(ValueError, match="counterfactual_decoys: true needs augment: counterfactual"):
+        train_stage._check_params(train_stage.TrainParams(augment="placebo", counterfactual_decoys=True))
 
 
 def test_counterfactual_augmentation_trains_and_touches_every_stop_window(tmp_path):
