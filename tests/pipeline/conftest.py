@@ -88,6 +88,8 @@ def start_run():
     import subprocess
 
     def start(toy: Toy, catalog: dict, **kwargs):
+        # cwd: the catalog's base directory (an S3 store keeps its generated sources under it, never the repo)
         return subprocess.Popen([sys.executable, "-c", RUNNER, json.dumps(catalog), toy.module, json.dumps(kwargs)],
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ))
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ),
+                                cwd=str(toy.root))
     return start
