@@ -374,13 +374,13 @@ def run_ablations(raw: Mapping, base_dir: str, names: Sequence[str], out_dir: st
                   echo=print, catalog_scoring: bool = False) -> pd.DataFrame:
     """Train + score + evaluate each named ablation; write ABLATION_TABLE and Tables 2-5 under out_dir.
 
-    Scoring uses ABLATION_SCORE_PARAMS over the catalog's unless ``catalog_scoring``."""
-    import pandas as pd
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
+    The tables are rewritten after every ablation, so a run stopped or failed part way (the
+    benchmark's set takes hours) leaves those of the ablations done so far.  Scoring uses
+    ABLATION_SCORE_PARAMS over the catalog's unless ``catalog_scoring``."""
     from pipeline.api import Project
 
+    if not names:
+        raise click.BadParameter("no ablations to run")
     unknown = [n for n in names if n not in ABLATIONS]
     if unknown:
         raise click.BadParameter(f"unknown ablation(s) {unknown}; known: {', '.join(ABLATIONS)}")
@@ -403,13 +403,32 @@ def run_ablations(raw: Mapping, base_dir: str, names: Sequence[str], out_dir: st
             raise click.ClickException(f"ablation {name!r}: pipeline failed ({failed})")
         results[name] = collect(name, project)
         rows.append(ablation_row(results[name], overrides))
-    table = pd.DataFrame(rows)
+        table = write_tables(rows, results, out_dir)
+    return table
+
+
+def write_tables(rows: Sequence[Mapping], results: Mapping[str, AblationResult], out_dir: str) -> pd.DataFrame:
+    """ABLATION_TABLE (Parquet + CSV) of ``rows`` and Tables 2-5 of ``results`` under out_dir."""
+    import pandas as pd
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pd.DataFrame(list(rows))
     os.makedirs(out_dir, exist_ok=True)
-    pq.write_table(pa.Table.from_pandas(table, preserve_index=False), os.path.join(out_dir, f"{EV.ABLATION_TABLE}.parquet"))
-    table.to_csv(os.path.join(out_dir, f"{EV.ABLATION_TABLE}.csv"), index=False)
+    parquet = pa.BufferOutputStream()
+    pq.write_table(pa.Table.from_pandas(table, preserve_index=False), parquet)
+    _write_whole(os.path.join(out_dir, f"{EV.ABLATION_TABLE}.parquet"), parquet.getvalue().to_pybytes())
+    _write_whole(os.path.join(out_dir, f"{EV.ABLATION_TABLE}.csv"), table.to_csv(index=False).encode())
     tables = paper_tables(results)
     for k, df in tables.items():
-        df.to_csv(os.path.join(out_dir, TABLE_FILES[k]), index=False)
-    with open(os.path.join(out_dir, TEXT_FILE), "w", encoding="utf-8") as f:
-        f.write(tables_text(tables))
+        _write_whole(os.path.join(out_dir, TABLE_FILES[k]), df.to_csv(index=False).encode())
+    _write_whole(os.path.join(out_dir, TEXT_FILE), tables_text(tables).encode("utf-8"))
     return table
+
+
+def _write_whole(path: str, data: bytes) -> None:
+    """Replace ``path`` in one step: a run killed while writing leaves the previous tables intact."""
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "wb") as f:
+        f.write(data)
+    os.replace(tmp, path)

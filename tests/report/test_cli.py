@@ -52,6 +52,9 @@ def test_every_ablation_builds_a_valid_model_config(name):
 def test_unknown_ablation_is_a_clear_error(tmp_path):
     with pytest.raises(click.BadParameter, match="unknown ablation"):
         run_ablations({}, str(tmp_path), ["gcn", "nope"], str(tmp_path / "out"))
+    with pytest.raises(click.BadParameter, match="no ablations to run"):
+        run_ablations({}, str(tmp_path), [], str(tmp_path / "out"))
+    assert not (tmp_path / "out").exists()
 
 
 def test_synthhdd_only_ablations_need_a_synth_source_and_set_its_rendered_frames(tmp_path):
@@ -122,6 +125,25 @@ def test_paper_tables_rows_cells_and_slashes():
     assert t5["congestion mAcc"].iloc[3] == "0.500 [0.400, 0.600]" and t5["congestion Acc0.5"].iloc[3] == "0.600"
     text = tables_text(t)
     assert "Table 5" in text and "Pixel-level Attention" in text
+
+
+def test_tables_are_rewritten_whole_after_each_ablation(tmp_path):
+    """run_ablations writes after every ablation: the second write replaces the first's files,
+    leaving no temporary file beside them."""
+    import pyarrow.parquet as pq
+
+    from schemas import evaluation as EV
+    from stages.report.ablations import TABLE_FILES, TEXT_FILE, write_tables
+    gcn = _result("gcn", "gcn", {"causation": {"all": (0.3, 0.2, 0.4, 50)}})
+    droid = _result("droid", "droid", {"causation": {"all": (0.4, 0.3, 0.5, 50)}})
+    write_tables([{EV.COL_ABLATION: "gcn"}], {"gcn": gcn}, str(tmp_path))
+    assert "8. GCN + TRN Head + Data Augmentation" not in (tmp_path / TEXT_FILE).read_text()
+    write_tables([{EV.COL_ABLATION: "gcn"}, {EV.COL_ABLATION: "droid"}], {"gcn": gcn, "droid": droid}, str(tmp_path))
+    assert list(pq.read_table(tmp_path / f"{EV.ABLATION_TABLE}.parquet").to_pandas()[EV.COL_ABLATION]) == ["gcn", "droid"]
+    assert "5. GCN" in (tmp_path / TEXT_FILE).read_text()
+    assert "8. GCN + TRN Head + Data Augmentation" in (tmp_path / TEXT_FILE).read_text()
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        [f"{EV.ABLATION_TABLE}.parquet", f"{EV.ABLATION_TABLE}.csv", TEXT_FILE, *TABLE_FILES.values()])
 
 
 def test_an_alias_run_fills_the_rows_of_its_twin():

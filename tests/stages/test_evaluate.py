@@ -356,8 +356,17 @@ def test_e2e_ablate_trains_and_evaluates_variants_into_one_table(synth_e2e, tmp_
     # and only the one-frame-per-event sets are scored (conftest.E2E_LATER_SEED_SCORE): the dense
     # set and the strided windows are ten times the interventions and no other table
     catalog["stages"]["score"]["params"].update(windows="test2", frame_stride=0)
-    table = run_ablations(catalog, str(root), ["gcn", "no_augmentation"], str(tmp_path),
-                          echo=lambda *_: None)
+    at_second_start = {}
+
+    def echo(line: str) -> None:  # what a run stopped before the second ablation would leave
+        if line.startswith("[ablate] no_augmentation"):
+            at_second_start["rows"] = list(pq.read_table(tmp_path / f"{EV.ABLATION_TABLE}.parquet")
+                                           .to_pandas()[EV.COL_ABLATION])
+            at_second_start["text"] = (tmp_path / "paper_tables.md").read_text()
+
+    table = run_ablations(catalog, str(root), ["gcn", "no_augmentation"], str(tmp_path), echo=echo)
+    assert at_second_start["rows"] == ["gcn"]
+    assert "5. GCN" in at_second_start["text"] and "7. GCN + TRN Head" not in at_second_start["text"]
     assert list(table[EV.COL_ABLATION]) == ["gcn", "no_augmentation"]
     assert list(table[EV.COL_VARIANT]) == ["gcn", "gcn_trn"]
     assert (table[EV.COL_WINDOWS] > 0).all()
