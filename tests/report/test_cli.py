@@ -127,7 +127,7 @@ def test_paper_tables_rows_cells_and_slashes():
     assert "Table 5" in text and "Pixel-level Attention" in text
 
 
-def test_tables_are_rewritten_whole_after_each_ablation(tmp_path):
+def test_tables_are_rewritten_after_each_ablation_leaving_no_temporary_file(tmp_path):
     """run_ablations writes after every ablation: the second write replaces the first's files,
     leaving no temporary file beside them."""
     import pyarrow.parquet as pq
