@@ -20,6 +20,7 @@ from pipeline.catalog import Catalog, catalog_from_dict, load_catalog
 from pipeline.errors import ClipIdError, PipelineError
 from pipeline.executor import DONE, FAILED, SKIPPED, TaskSpec, default_scratch_root, run_dask, run_sync
 from pipeline.fingerprint import FileIdentity
+from pipeline.local_files import replace_file
 from pipeline.plan import FAILED as STATE_FAILED
 from pipeline.plan import FRESH, MISSING, STALE, Node, Plan, StageGraph, compute_nodes, filter_clips, node_states
 from pipeline.source import SourceEnv
@@ -322,7 +323,4 @@ def _read_json_file(path: str) -> dict:
 
 
 def _write_json_file(path: str, data: Mapping) -> None:
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(data, f, sort_keys=True)
-    os.replace(tmp, path)
+    replace_file(path, json.dumps(data, sort_keys=True).encode("utf-8"))

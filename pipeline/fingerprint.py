@@ -31,6 +31,7 @@ from typing import Any, Callable, Iterable, Mapping, MutableMapping, Sequence
 import fsspec
 
 from pipeline.errors import FingerprintError
+from pipeline.local_files import replace_file
 
 
 # one normaliser per type: (type, fn(value, where) -> plain JSON); looked up along the MRO
@@ -225,11 +226,7 @@ class SourceAnalysis:
             entries = dict(list(self._entries.items())[-4000:])  # bounded: the newest entries
             self._dirty = False
         try:
-            os.makedirs(os.path.dirname(self.path), exist_ok=True)
-            tmp = f"{self.path}.tmp-{os.getpid()}"
-            with open(tmp, "w", encoding="utf-8") as f:
-                json.dump({"version": self.VERSION, "entries": entries}, f)
-            os.replace(tmp, self.path)
+            replace_file(self.path, json.dumps({"version": self.VERSION, "entries": entries}).encode("utf-8"))
         except OSError:
             pass
 

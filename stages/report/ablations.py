@@ -413,22 +413,17 @@ def write_tables(rows: Sequence[Mapping], results: Mapping[str, AblationResult],
     import pyarrow as pa
     import pyarrow.parquet as pq
 
+    from pipeline.local_files import replace_file
+
+    # each file replaced whole: a run killed while writing leaves the previous tables intact
     table = pd.DataFrame(list(rows))
     os.makedirs(out_dir, exist_ok=True)
     parquet = pa.BufferOutputStream()
     pq.write_table(pa.Table.from_pandas(table, preserve_index=False), parquet)
-    _write_whole(os.path.join(out_dir, f"{EV.ABLATION_TABLE}.parquet"), parquet.getvalue().to_pybytes())
-    _write_whole(os.path.join(out_dir, f"{EV.ABLATION_TABLE}.csv"), table.to_csv(index=False).encode())
+    replace_file(os.path.join(out_dir, f"{EV.ABLATION_TABLE}.parquet"), parquet.getvalue().to_pybytes())
+    replace_file(os.path.join(out_dir, f"{EV.ABLATION_TABLE}.csv"), table.to_csv(index=False).encode())
     tables = paper_tables(results)
     for k, df in tables.items():
-        _write_whole(os.path.join(out_dir, TABLE_FILES[k]), df.to_csv(index=False).encode())
-    _write_whole(os.path.join(out_dir, TEXT_FILE), tables_text(tables).encode("utf-8"))
+        replace_file(os.path.join(out_dir, TABLE_FILES[k]), df.to_csv(index=False).encode())
+    replace_file(os.path.join(out_dir, TEXT_FILE), tables_text(tables).encode("utf-8"))
     return table
-
-
-def _write_whole(path: str, data: bytes) -> None:
-    """Replace ``path`` in one step: a run killed while writing leaves the previous tables intact."""
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
