@@ -3,7 +3,8 @@
 A reader, or a run killed while writing, sees the previous file or the new one, never a
 part: the bytes go to a temporary file beside the target, which then replaces it in one
 rename.  Used for the small local files the pipeline rewrites (source caches, the code
-digest cache) and for the tables `pipeline ablate` rewrites after every variant.
+digest cache) and by projects for reports they rewrite in place.  Not for artifacts: the
+store commits those with its own manifest (pipeline/store.py).
 """
 from __future__ import annotations
 

@@ -416,8 +416,7 @@ def write_tables(rows: Sequence[Mapping], results: Mapping[str, AblationResult],
     from pipeline.local_files import replace_file
 
     # each file replaced whole: a run killed while writing leaves the previous tables intact
-    table = pd.DataFrame(list(rows))
-    os.makedirs(out_dir, exist_ok=True)
+    table = pd.DataFrame(list(rows))   # replace_file creates out_dir
     parquet = pa.BufferOutputStream()
     pq.write_table(pa.Table.from_pandas(table, preserve_index=False), parquet)
     replace_file(os.path.join(out_dir, f"{EV.ABLATION_TABLE}.parquet"), parquet.getvalue().to_pybytes())

@@ -17,6 +17,6 @@ def test_a_write_that_fails_keeps_the_old_file_and_removes_its_temporary(tmp_pat
     path = tmp_path / "table.csv"
     path.write_bytes(b"old")
     with pytest.raises(TypeError):
-        replace_file(str(path), "not bytes")   # open(..., "wb").write(str) raises half way
+        replace_file(str(path), "not bytes")   # raises after the temporary file is opened
     assert path.read_bytes() == b"old"
     assert [p.name for p in tmp_path.iterdir()] == ["table.csv"]

@@ -136,6 +136,7 @@ def test_tables_are_rewritten_after_each_ablation_leaving_no_temporary_file(tmp_
     from stages.report.ablations import TABLE_FILES, TEXT_FILE, write_tables
     gcn = _result("gcn", "gcn", {"causation": {"all": (0.3, 0.2, 0.4, 50)}})
     droid = _result("droid", "droid", {"causation": {"all": (0.4, 0.3, 0.5, 50)}})
+    tmp_path = tmp_path / "ablation"      # not there yet: the first write creates it
     write_tables([{EV.COL_ABLATION: "gcn"}], {"gcn": gcn}, str(tmp_path))
     assert "8. GCN + TRN Head + Data Augmentation" not in (tmp_path / TEXT_FILE).read_text()
     write_tables([{EV.COL_ABLATION: "gcn"}, {EV.COL_ABLATION: "droid"}], {"gcn": gcn, "droid": droid}, str(tmp_path))
