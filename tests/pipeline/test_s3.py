@@ -102,10 +102,11 @@ def test_status_on_s3_lists_the_index_not_the_chunks(toy, s3, monkeypatch):
 
     before, status = lists_for_status()
     assert status["slowwrite"][FRESH] == 3 and status["square"][FRESH] == 3
-    # 2,500 more objects inside one artifact (a big Zarr array's chunks)
+    # 1,100 more objects inside one artifact (a big Zarr array's chunks): more than one S3 list
+    # page (1,000 keys), so listing the artifact would cost more requests, not only longer ones
     store = project.store
     art = store.artifact_dir("slowwrite", "a", project.current_node("slowwrite", "a").fingerprint)
-    store.fs.pipe({f"{art}/data.zarr/extra/c/{i}": b"x" for i in range(2500)})
+    store.fs.pipe({f"{art}/data.zarr/extra/c/{i}": b"x" for i in range(1100)})
     after, status = lists_for_status()
     assert status["slowwrite"][FRESH] == 3
     assert after == before, (before, after)

@@ -354,8 +354,10 @@ def test_e2e_ablate_trains_and_evaluates_variants_into_one_table(synth_e2e, tmp_
     # their per-frame scoring path is the cheap one; a few steps draw few frames to compute)
     catalog["stages"]["train"]["params"].update(stage1_iters=1, stage2_iters=2, max_val_windows=16)
     # and only the one-frame-per-event sets are scored (conftest.E2E_LATER_SEED_SCORE): the dense
-    # set and the strided windows are ten times the interventions and no other table
-    catalog["stages"]["score"]["params"].update(windows="test2", frame_stride=0)
+    # set and the strided windows are ten times the interventions and no other table; their
+    # windows alone are predicted (not every Test1 window: a third of this test's time), so
+    # Table 2 has rows over those windows
+    catalog["stages"]["score"]["params"].update(windows="test2", frame_stride=0, predict_all=False)
     at_second_start = {}
 
     def echo(line: str) -> None:  # what a run stopped before the second ablation would leave

@@ -391,7 +391,7 @@ def test_single_shot_stage_distils_a_head_onto_a_saved_model(tmp_path, reference
     saved = str(out_ref / TR.CHECKPOINT_FILE)
     summary, out = _run_script(tmp_path, "single_shot", tmp_path / "scratch_ss", {
         "init_checkpoint": saved, "stage1_iters": 0, "stage2_iters": 0, "single_shot_iters": 12,
-        "single_shot_windows": 5, "model_overrides": {"top_k": 4, "single_shot": True}})
+        "single_shot_windows": 2, "model_overrides": {"top_k": 4, "single_shot": True}})
     ref, got = load_file(saved), load_file(str(out / TR.CHECKPOINT_FILE))
     for name in ref:
         assert torch.equal(ref[name], got[name]), name
@@ -401,9 +401,10 @@ def test_single_shot_stage_distils_a_head_onto_a_saved_model(tmp_path, reference
     assert log[TR.COL_STAGE].tolist() == [3] * 12 and log[TR.COL_STEP].tolist() == list(range(1, 13))
     config, extra = read_metadata(out / TR.CHECKPOINT_FILE)
     facts = extra[TR.EXTRA_SINGLE_SHOT]
-    # the two fabricated train clips hold 2 x 9 windows, Stop every other one: 5 picked, all with objects
-    assert config.single_shot and facts[TR.SINGLE_SHOT_WINDOWS] == 5
-    assert summary[TR.EXTRA_SINGLE_SHOT][TR.SINGLE_SHOT_WINDOWS] == 5
+    # the two fabricated train clips hold 2 x 9 windows, Stop every other one: 2 picked (the teacher is
+    # causal inference, 1 + N forwards a window: most of this test's time), both with objects
+    assert config.single_shot and facts[TR.SINGLE_SHOT_WINDOWS] == 2
+    assert summary[TR.EXTRA_SINGLE_SHOT][TR.SINGLE_SHOT_WINDOWS] == 2
     assert float(got["risk_head.output_scale"]) == pytest.approx(facts[TR.SINGLE_SHOT_TAU])
     assert summary["steps"] == {"stage3": 12}
 
