@@ -19,6 +19,7 @@ apply to the colour frame only.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -276,52 +277,67 @@ def _truth_boxes(p: _Projection, roi) -> list[int]:
 
 
 def _face_rect(pu, pv, size, roi) -> tuple[int, int, int, int] | None:
-    """Pixel rectangle (x0, x1, y0, y1), ends exclusive, of a face in the image; None if empty or outside the ROIs."""
+    """Pixel rectangle (x0, x1, y0, y1), ends exclusive, of a face in the image; None if empty or outside the ROIs.
+    pu, pv: the face's pixel corners and roi the rectangles (x0, y0, x1, y1) as lists of floats
+    (Python scalars: a face has 4 to 8 corners and a frame a few ROIs, where numpy's per-call
+    overhead would dominate)."""
     width, height = size
-    x0, x1 = max(int(np.floor(pu.min())), 0), min(int(np.ceil(pu.max())) + 1, width)
-    y0, y1 = max(int(np.floor(pv.min())), 0), min(int(np.ceil(pv.max())) + 1, height)
+    x0, x1 = max(math.floor(min(pu)), 0), min(math.ceil(max(pu)) + 1, width)
+    y0, y1 = max(math.floor(min(pv)), 0), min(math.ceil(max(pv)) + 1, height)
     if x1 <= x0 or y1 <= y0:
         return None
-    if roi is not None and not ((roi[:, 0] < x1) & (roi[:, 2] > x0) & (roi[:, 1] < y1) & (roi[:, 3] > y0)).any():
+    if roi is not None and not any(r[0] < x1 and r[2] > x0 and r[1] < y1 and r[3] > y0 for r in roi):
         return None
     return x0, x1, y0, y1
 
 
 def _face_inverse_depth(K, n_c: np.ndarray, poly: np.ndarray, rect) -> np.ndarray | None:
     """(h, w) float32 1/z of a face's plane over its rectangle, clamped to the face's depth range; None if edge-on."""
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    # Python floats: the same IEEE double arithmetic as numpy scalars, without their overhead
+    fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
     x0, x1, y0, y1 = rect
     # face plane n.X = d (camera coords): 1/z is affine in (u, v)
     d = float(n_c @ poly[0])
     if abs(d) < 1e-9:
         return None
-    a = n_c[0] / (fx * d)
-    b = n_c[1] / (fy * d)
-    c0 = (n_c[2] - n_c[0] * cx / fx - n_c[1] * cy / fy) / d
+    n0, n1, n2 = n_c.tolist()
+    a = n0 / (fx * d)
+    b = n1 / (fy * d)
+    c0 = (n2 - n0 * cx / fx - n1 * cy / fy) / d
     iz = (np.arange(x0, x1, dtype=np.float32) * np.float32(a))[None, :] + \
          (np.arange(y0, y1, dtype=np.float32) * np.float32(b) + np.float32(c0))[:, None]
     # boundary pixels of thin or edge-on faces extrapolate the plane: clamp
-    # to the face's own depth range
-    izv = 1.0 / poly[:, 2]
-    np.clip(iz, np.float32(izv.min()), np.float32(izv.max()), out=iz)
+    # to the face's own depth range (maximum then minimum: np.clip's result, at less cost per call)
+    izv = [1.0 / z for z in poly[:, 2].tolist()]
+    np.maximum(iz, np.float32(min(izv)), out=iz)
+    np.minimum(iz, np.float32(max(izv)), out=iz)
     return iz
 
 
 def _zbuffer_faces(K, size, pose, boxes: BoxSet, p: _Projection, roi, invz, sem, inst) -> None:
     """Merge the camera-facing faces into the inverse-depth buffer and the semantic / instance maps."""
     nc = p.nw @ pose.R.T                                            # (K, 6, 3) camera normals
+    roi_list = None if roi is None else roi.tolist()
     for k in _truth_boxes(p, roi):
         m = p.keep[k]
-        for f in np.nonzero(p.facing[k])[0]:
-            poly = p.cc[m][_FACES[f]]
-            if p.allfront[m]:
-                pu, pv = p.uv[k, _FACES[f], 0], p.uv[k, _FACES[f], 1]
+        label, instance = boxes.label[m], boxes.inst[m]
+        polys = p.cc[m][_FACES]                                     # (6, 4, 3) camera-frame faces
+        front = bool(p.allfront[m])
+        if front:
+            uvs = p.uv[k][_FACES]                                   # (6, 4, 2) their pixel corners
+            uvs_list = uvs.tolist()
+        for f in np.nonzero(p.facing[k])[0].tolist():
+            poly = polys[f]
+            if front:
+                uv = uvs[f]
+                pu, pv = [c[0] for c in uvs_list[f]], [c[1] for c in uvs_list[f]]
             else:
                 poly = _clip_near(poly)
                 if len(poly) < 3:
                     continue
-                pu, pv = _face_pixels(K, poly)
-            rect = _face_rect(pu, pv, size, roi)
+                uv = np.stack(_face_pixels(K, poly), -1)
+                pu, pv = uv[:, 0].tolist(), uv[:, 1].tolist()
+            rect = _face_rect(pu, pv, size, roi_list)
             if rect is None:
                 continue
             iz = _face_inverse_depth(K, nc[k, f], poly, rect)
@@ -329,13 +345,13 @@ def _zbuffer_faces(K, size, pose, boxes: BoxSet, p: _Projection, roi, invz, sem,
                 continue
             x0, x1, y0, y1 = rect
             mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
-            pts = np.round(np.stack([pu - x0, pv - y0], -1) * 16).astype(np.int32)
+            pts = np.round((uv - np.array([x0, y0], np.float64)) * 16).astype(np.int32)
             cv2.fillConvexPoly(mask, pts, 1, lineType=cv2.LINE_8, shift=4)
             zb = invz[y0:y1, x0:x1]
-            hit = (mask != 0) & (iz > zb)
-            zb[hit] = iz[hit]
-            sem[y0:y1, x0:x1][hit] = boxes.label[m]
-            inst[y0:y1, x0:x1][hit] = boxes.inst[m]
+            hit = mask.view(np.bool_) & (iz > zb)
+            np.copyto(zb, iz, where=hit)
+            np.copyto(sem[y0:y1, x0:x1], label, where=hit)
+            np.copyto(inst[y0:y1, x0:x1], instance, where=hit)
 
 
 def _draw_boxes(K, size, pose, boxes, lamp_bgr, lighting, truth, colour, invz, img, sem, inst, roi=None) -> dict:
