@@ -158,13 +158,12 @@ class Scene:
         W_, H_ = cam.width, cam.height
         vis_size = (W_, H_) if vis_size is None else tuple(vis_size)
         pose = self.pose(frame)
-        rows = self.agent_rows(frame)
+        sl = self._rows(frame)
         cols = SY.BOX_COLUMNS
-        if not len(rows):
+        if sl.stop <= sl.start:
             return pd.DataFrame({c: [] for c in cols})
         Kv = scale_intrinsics(cam.K, (W_, H_), vis_size)
         # projected 3D boxes first: they are the regions where instance pixels matter
-        sl = self._rows(frame)
         proj = {}
         for q in range(sl.start, sl.stop):
             a = self._a
@@ -183,13 +182,15 @@ class Scene:
         # that can touch an agent's box
         inst = render(Kv, vis_size, pose, self.boxes_for(frame, pose), self.lamp_colours(self.time_s(frame)),
                       truth=True, colour=False, ground=False, roi=roi)[SY.INSTANCE]
-        counts = np.bincount(inst.ravel(), minlength=int(rows[SY.COL_INSTANCE_ID].max()) + 1)
+        a = self._a
+        counts = np.bincount(inst.ravel(), minlength=int(a[SY.COL_INSTANCE_ID][sl].max()) + 1)
         out = []
-        for r in rows.itertuples(index=False):
-            iid = int(r.instance_id)
+        # the agents' column arrays, not a DataFrame's rows: pandas' per-row cost was a third of this call
+        for iid, x, y, z in zip(a[SY.COL_INSTANCE_ID][sl].tolist(), a[SY.COL_X][sl].tolist(),
+                                a[SY.COL_Y][sl].tolist(), a[SY.COL_Z][sl].tolist()):
             if iid >= len(counts) or counts[iid] == 0:
                 continue
-            centre = np.array([r.x, r.y, r.z])
+            centre = np.array([x, y, z])
             bb = proj.get(iid)
             if bb is None:
                 continue
@@ -203,11 +204,17 @@ class Scene:
             pc = pose.to_cam(centre)
             out.append((iid, self.cls[iid], cx0, cy0, cx1, cy1, vis, float(trunc),
                         float(pc[2]), float(pc[0]), float(pc[1]), float(pc[2])))
-        df = pd.DataFrame(out, columns=list(cols))
-        for c in (*SY.BOX, SY.COL_VISIBLE_FRACTION, SY.COL_TRUNCATION, SY.COL_DEPTH_M, SY.COL_X, SY.COL_Y, SY.COL_Z):
-            df[c] = df[c].astype(np.float32)
-        df[SY.COL_INSTANCE_ID] = df[SY.COL_INSTANCE_ID].astype(np.int64)
-        return df
+        if not out:
+            df = pd.DataFrame(out, columns=list(cols))
+            for c in (*SY.BOX, SY.COL_VISIBLE_FRACTION, SY.COL_TRUNCATION, SY.COL_DEPTH_M, SY.COL_X, SY.COL_Y, SY.COL_Z):
+                df[c] = df[c].astype(np.float32)
+            df[SY.COL_INSTANCE_ID] = df[SY.COL_INSTANCE_ID].astype(np.int64)
+            return df
+        # one frame built from typed columns (instance_id, class, then the float32 columns)
+        columns = list(zip(*out))
+        data = {cols[0]: np.array(columns[0], np.int64), cols[1]: list(columns[1])}
+        data.update((c, np.array(v, np.float32)) for c, v in zip(cols[2:], columns[2:]))
+        return pd.DataFrame(data)
 
 
 _EDGES = ((0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7))
