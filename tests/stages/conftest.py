@@ -35,8 +35,9 @@ E2E_SYNTH = {"kind": "synth", "sessions": 26, "seed": 0, "size": [320, 180], "fp
              "test_fraction": 0.25, "val_fraction": 0.08}
 # the demo's `mobile` + placebo (README "A pretrained backbone") on 40 + 90 steps of 8 windows
 # instead of its 60 + 150, and at 128 px instead of 160 (training is 60 % of the suite's time;
-# a 128 px frame costs 0.64 of a 160 px one), to keep the suite under 20 minutes; one
-# DataLoader worker process
+# a 128 px frame costs 0.64 of a 160 px one), to keep the suite short; one DataLoader worker
+# process.  30 + 65 steps was tried: seed 0's mean placebo delta on test2_mid was -0.051, outside
+# test_train.PLACEBO_BOUND
 E2E_TRAIN = {"config": "mobile", "augment": "placebo", "num_workers": 1, "stage1_iters": 40, "stage2_iters": 90,
              "model_overrides": {"input_size": 128}}
 # learned properties are asserted for every one of these training seeds (synth_e2e is the first)
