@@ -164,9 +164,9 @@ class Scene:
             return pd.DataFrame({c: [] for c in cols})
         Kv = scale_intrinsics(cam.K, (W_, H_), vis_size)
         # projected 3D boxes first: they are the regions where instance pixels matter
+        a = self._a
         proj = {}
         for q in range(sl.start, sl.stop):
-            a = self._a
             box3 = BoxSet(np.array([[a[SY.COL_X][q], a[SY.COL_Y][q], a[SY.COL_Z][q]]]),
                           np.array([[a[SY.COL_LENGTH][q] / 2, a[SY.COL_WIDTH][q] / 2, a[SY.COL_HEIGHT][q] / 2]]),
                           np.array([a[SY.COL_YAW][q]]),
@@ -182,7 +182,6 @@ class Scene:
         # that can touch an agent's box
         inst = render(Kv, vis_size, pose, self.boxes_for(frame, pose), self.lamp_colours(self.time_s(frame)),
                       truth=True, colour=False, ground=False, roi=roi)[SY.INSTANCE]
-        a = self._a
         counts = np.bincount(inst.ravel(), minlength=int(a[SY.COL_INSTANCE_ID][sl].max()) + 1)
         out = []
         # the agents' column arrays, not a DataFrame's rows: pandas' per-row cost was a third of this call
@@ -204,15 +203,11 @@ class Scene:
             pc = pose.to_cam(centre)
             out.append((iid, self.cls[iid], cx0, cy0, cx1, cy1, vis, float(trunc),
                         float(pc[2]), float(pc[0]), float(pc[1]), float(pc[2])))
-        if not out:
-            df = pd.DataFrame(out, columns=list(cols))
-            for c in (*SY.BOX, SY.COL_VISIBLE_FRACTION, SY.COL_TRUNCATION, SY.COL_DEPTH_M, SY.COL_X, SY.COL_Y, SY.COL_Z):
-                df[c] = df[c].astype(np.float32)
-            df[SY.COL_INSTANCE_ID] = df[SY.COL_INSTANCE_ID].astype(np.int64)
-            return df
-        # one frame built from typed columns (instance_id, class, then the float32 columns)
-        columns = list(zip(*out))
-        data = {cols[0]: np.array(columns[0], np.int64), cols[1]: list(columns[1])}
+        # one frame built from typed columns: instance_id, class (an empty one: object, not the
+        # float64 pandas infers from no values), then the float32 columns
+        columns = list(zip(*out)) if out else [()] * len(cols)
+        data = {cols[0]: np.array(columns[0], np.int64),
+                cols[1]: list(columns[1]) if out else np.array([], object)}
         data.update((c, np.array(v, np.float32)) for c, v in zip(cols[2:], columns[2:]))
         return pd.DataFrame(data)
 
