@@ -28,7 +28,6 @@ only the batch a frame is computed in differs, which changes float32 results by 
 from __future__ import annotations
 
 import hashlib
-import math
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -129,30 +128,27 @@ class FrameFeatureCache:
 
     # -- per frame ---------------------------------------------------------------------
     def _keys(self, batch: WindowBatch, box_scale: float) -> list[list[bytes]]:
-        """A digest of every per-frame input of each (row, frame).  A frame equal to row 0's
-        (the usual case: a removal changes only some frames) reuses row 0's digest."""
+        """A digest of every per-frame input of each (row, frame).
+
+        sha256, which is as trustworthy as any digest and about 3.5x faster than blake2b where
+        the CPU has SHA instructions; a mask without a hole (most cells) is hashed as a marker
+        instead of its 4 bytes a pixel.  Hashing every cell this way is cheaper than finding
+        the cells equal to another first (bench/bench_frame_keys.py)."""
         arrays = [getattr(batch, name).detach().cpu() for name in FRAME_INPUTS]
         tag = f"{batch.frames.shape[2:]}/{box_scale!r}/{self.model.intention_fc.weight.dtype}".encode()
         b, t = batch.frames.shape[:2]
-        as_row0 = torch.ones(max(b - 1, 0), t, dtype=torch.bool)  # (B-1, T): frame equal to row 0's
-        for a in arrays:  # NaN != NaN, as torch.equal
-            equal = a[1:] == a[:1]
-            as_row0 &= equal.reshape(max(b - 1, 0), t, math.prod(equal.shape[2:])).all(-1)
-        keys: list[list[bytes]] = []
-        for i in range(b):
-            row = []
-            for j in range(t):
-                if i and as_row0[i - 1, j]:
-                    row.append(keys[0][j])
-                    continue
-                h = hashlib.blake2b(tag, digest_size=16)
-                for a in arrays:
-                    piece = a[i, j]
-                    h.update(str(piece.dtype).encode())
-                    h.update(piece.contiguous().numpy().tobytes())
-                row.append(h.digest())
-            keys.append(row)
-        return keys
+        cells = [a.reshape(b * t, -1).numpy() for a in arrays]           # (B*T, values of one cell) each
+        dtypes = [str(a.dtype).encode() for a in arrays]
+        mask_at = FRAME_INPUTS.index("mask")
+        no_hole = (cells[mask_at] == 1).all(axis=1).tolist()
+        keys = []
+        for c in range(b * t):
+            h = hashlib.sha256(tag)
+            for k, values in enumerate(cells):
+                h.update(dtypes[k])
+                h.update(b"no hole" if k == mask_at and no_hole[c] else values[c].data)
+            keys.append(h.digest())
+        return [keys[i * t:(i + 1) * t] for i in range(b)]
 
     def _compute(self, batch: WindowBatch, cells: list[tuple[int, int]], box_scale: float) -> list[FrameValues]:
         """The per-frame values of batch cells [(row, frame)], one backbone forward."""

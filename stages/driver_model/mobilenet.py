@@ -238,13 +238,21 @@ class MobileNetV2Backbone(nn.Module):
         order = torch.argsort(torch.cat([clean_idx, holed_idx]))        # back to frame order
         return tuple(torch.cat([p[i] for p in parts])[order] for i in range(4))
 
+    @staticmethod
+    def _frame_key(tag: bytes, frame: torch.Tensor) -> bytes:
+        # sha256: about 3.5x faster than blake2b where the CPU has SHA instructions
+        # (bench/bench_frame_keys.py), and as trustworthy
+        h = hashlib.sha256(tag)
+        h.update(frame.contiguous().numpy().data)
+        return h.digest()
+
     def _clean_frames(self, rows: torch.Tensor, cache: bool) -> tuple[torch.Tensor, torch.Tensor]:
         """roi (N,C,h,w) and pooled top (N,C5,1,1) of hole-free frames."""
         if not cache:
             roi, _, top, _ = self.forward_frames(rows, None)
             return roi, self._pooled(top, None)[0]
         tag = f"{rows.dtype}/{rows.device}/{tuple(rows.shape[1:])}".encode()
-        keys = [hashlib.blake2b(tag + row.cpu().numpy().tobytes(), digest_size=16).digest() for row in rows]
+        keys = [self._frame_key(tag, row) for row in rows.cpu()]
         missing: dict[bytes, int] = {}
         for i, k in enumerate(keys):
             if k not in self._cache and k not in missing:

@@ -162,3 +162,22 @@ def test_a_change_to_any_one_per_frame_input_is_seen():
     # each change moves the frame's ego feature, so the equality above has power
     moved = (ego[1:, 2] - ego[0, 2]).abs().amax(dim=1)
     assert (moved > 1e-4).all(), dict(zip(PER_FRAME_FIELDS, moved.tolist()))
+
+
+@pytest.mark.parametrize("pixel_value", [0.0, 0.999])
+def test_a_mask_with_one_pixel_off_is_a_new_frame(pixel_value):
+    """A hole-free mask is hashed as a marker: a mask that is not whole by a single pixel, at a
+    fractional value too, must still be told apart, in its own frame only."""
+    model = _mobile("ones", seed=3)
+    window = _window(model.config, np.random.default_rng(4))
+    window = WindowBatch(**{**vars(window), "mask": torch.ones_like(window.mask)})
+    mask = window.mask.clone()
+    mask[0, 3, SIZE // 2 + 1, 7] = pixel_value
+    changed = WindowBatch(**{**vars(window), "mask": mask})
+    cache = FrameFeatureCache(model)
+    cache.frame_values(window)
+    before = cache.frames_computed
+    with torch.inference_mode():
+        got, want = cache.outputs(changed), model(changed)
+    assert cache.frames_computed - before == 1
+    torch.testing.assert_close(got.response_logits, want.response_logits, rtol=1e-5, atol=1e-5)
