@@ -39,6 +39,7 @@ from stages.driver_model.frame_features import FRAME_INPUTS, FrameFeatureCache  
 from stages.driver_model.model import build_model  # noqa: E402
 from stages.scoring.droid import _intervention_rows, intervention_scorer  # noqa: E402
 
+SHA256_KEYS = FrameFeatureCache._keys   # the code under measurement, restored after the baseline is patched in
 PER_FRAME = ("frames", "mask", "node_box", "node_valid", "node_track_id", "thing_adj", "stuff_mask", "stuff_adj")
 
 
@@ -111,7 +112,7 @@ def main(argv=None) -> None:
 
     windows = consecutive_windows(cfg, 8 * args.chunks + 1)
     per_window = {}
-    for label, keys in (("sha256", FrameFeatureCache._keys), ("blake2b (old)", blake2b_keys)):
+    for label, keys in (("sha256", SHA256_KEYS), ("blake2b (old)", blake2b_keys)):
         FrameFeatureCache._keys = keys
         try:
             scorer = intervention_scorer(model, "auto", "cpu", 8)
@@ -121,12 +122,10 @@ def main(argv=None) -> None:
                 scorer.predict(model, windows[s:s + 8], "cpu")
             per_window[label] = (time.perf_counter() - t0) / (len(windows) - 1)
         finally:
-            FrameFeatureCache._keys = cache_keys
+            FrameFeatureCache._keys = SHA256_KEYS
         print(f"predictions through the scorer, keys {label:14s}: {1e3 * per_window[label]:6.1f} ms per window")
     print(f"predictions, old / new: {per_window['blake2b (old)'] / per_window['sha256']:4.2f}x")
 
-
-cache_keys = FrameFeatureCache._keys
 
 if __name__ == "__main__":
     main()
