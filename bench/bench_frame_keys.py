@@ -1,14 +1,15 @@
 """What the per-frame caches' content keys cost: `FrameFeatureCache._keys` and the frozen
 MobileNetV2's clean-frame keys, against the blake2b keys they replaced, side by side in one run.
 
-Prints, on one thread:
+Prints process CPU time on one thread (not wall time, so a busy machine disturbs it less):
 - hash throughput of blake2b (the old digest) and sha256 (the new) on 350 KB buffers (one
   cell's frame and mask at 224 px);
 - `_keys` of a prediction chunk (8 consecutive windows of one clip, the score stage's
-  `chunk_size`) and of an intervention batch (1 + 7 removal rows), new and old, median ms;
+  `chunk_size`) and of an intervention batch (1 + 7 removal rows), new and old, median CPU ms;
 - a prediction chunk end to end through the score stage's scorer (`intervention_scorer`,
   auto path: keys, backbone for the one new frame per window, graphs, TRN head), seconds per
-  window with the new keys and with the old ones patched in, and the ratio.
+  window with the new keys and with the old ones patched in, alternating `--rounds` times,
+  and the ratio of the medians.
 
 The keys are content digests, so both give the same reuse (tests/driver_model/
 test_frame_features.py); only the time differs.  Random weights, `mobile` at 160 px, 224 px
@@ -80,9 +81,9 @@ def consecutive_windows(cfg: ModelConfig, n: int) -> list[WindowBatch]:
 def median_ms(fn, reps: int) -> float:
     times = []
     for _ in range(reps):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         fn()
-        times.append(time.perf_counter() - t0)
+        times.append(time.process_time() - t0)
     return 1e3 * statistics.median(times)
 
 
@@ -90,6 +91,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reps", type=int, default=7)
     ap.add_argument("--chunks", type=int, default=6, help="prediction chunks of 8 windows timed end to end")
+    ap.add_argument("--rounds", type=int, default=3, help="alternating end-to-end runs of each")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     torch.set_grad_enabled(False)
@@ -111,21 +113,24 @@ def main(argv=None) -> None:
         print(f"_keys, {label:30s}: sha256 {new:6.1f} ms, blake2b (old) {old:6.1f} ms, old / new {old / new:4.2f}x")
 
     windows = consecutive_windows(cfg, 8 * args.chunks + 1)
-    per_window = {}
-    for label, keys in (("sha256", SHA256_KEYS), ("blake2b (old)", blake2b_keys)):
-        FrameFeatureCache._keys = keys
-        try:
-            scorer = intervention_scorer(model, "auto", "cpu", 8)
-            scorer.predict(model, windows[:1], "cpu")          # the clip's first window: every frame new
-            t0 = time.perf_counter()
-            for s in range(1, len(windows), 8):
-                scorer.predict(model, windows[s:s + 8], "cpu")
-            per_window[label] = (time.perf_counter() - t0) / (len(windows) - 1)
-        finally:
-            FrameFeatureCache._keys = SHA256_KEYS
-        print(f"predictions through the scorer, keys {label:14s}: {1e3 * per_window[label]:6.1f} ms per window")
-    print(f"predictions, old / new: {per_window['blake2b (old)'] / per_window['sha256']:4.2f}x")
-
+    per_window: dict[str, list[float]] = {"sha256": [], "blake2b (old)": []}
+    for _ in range(args.rounds):
+        for label, keys in (("sha256", SHA256_KEYS), ("blake2b (old)", blake2b_keys)):
+            FrameFeatureCache._keys = keys
+            try:
+                scorer = intervention_scorer(model, "auto", "cpu", 8)
+                scorer.predict(model, windows[:1], "cpu")          # the clip's first window: every frame new
+                t0 = time.process_time()
+                for s in range(1, len(windows), 8):
+                    scorer.predict(model, windows[s:s + 8], "cpu")
+                per_window[label].append((time.process_time() - t0) / (len(windows) - 1))
+            finally:
+                FrameFeatureCache._keys = SHA256_KEYS
+    for label, values in per_window.items():
+        print(f"predictions through the scorer, keys {label:14s}: "
+              f"{1e3 * statistics.median(values):6.1f} CPU ms per window (median of {len(values)})")
+    ratio = statistics.median(per_window["blake2b (old)"]) / statistics.median(per_window["sha256"])
+    print(f"predictions, old / new: {ratio:4.2f}x")
 
 if __name__ == "__main__":
     main()
