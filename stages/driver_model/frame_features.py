@@ -130,7 +130,7 @@ class FrameFeatureCache:
     def _keys(self, batch: WindowBatch, box_scale: float) -> list[list[bytes]]:
         """A digest of every per-frame input of each (row, frame).
 
-        sha256, which is as trustworthy as any digest and about 3.5x faster than blake2b where
+        sha256, which is as trustworthy as any digest and 2-4x faster than blake2b where
         the CPU has SHA instructions; a mask without a hole (most cells) is hashed as a marker
         instead of its 4 bytes a pixel.  Hashing every cell this way is cheaper than finding
         the cells equal to another first (bench/bench_frame_keys.py)."""

@@ -240,7 +240,7 @@ class MobileNetV2Backbone(nn.Module):
 
     @staticmethod
     def _frame_key(tag: bytes, frame: torch.Tensor) -> bytes:
-        # sha256: about 3.5x faster than blake2b where the CPU has SHA instructions
+        # sha256: 2-4x faster than blake2b where the CPU has SHA instructions
         # (bench/bench_frame_keys.py), and as trustworthy
         h = hashlib.sha256(tag)
         h.update(frame.contiguous().numpy().data)
