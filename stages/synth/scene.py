@@ -159,9 +159,8 @@ class Scene:
         vis_size = (W_, H_) if vis_size is None else tuple(vis_size)
         pose = self.pose(frame)
         sl = self._rows(frame)
-        cols = SY.BOX_COLUMNS
         if sl.stop <= sl.start:
-            return pd.DataFrame({c: [] for c in cols})
+            return _box_frame([])
         Kv = scale_intrinsics(cam.K, (W_, H_), vis_size)
         # projected 3D boxes first: they are the regions where instance pixels matter
         a = self._a
@@ -177,7 +176,7 @@ class Scene:
         roi = np.array([[b[0] * sx - 1, b[1] * sy - 1, b[2] * sx + 1, b[3] * sy + 1] for b in proj.values()
                         if b is not None and b[2] >= 0 and b[0] <= W_ and b[3] >= 0 and b[1] <= H_])
         if not len(roi):
-            return pd.DataFrame({c: [] for c in cols})
+            return _box_frame([])
         # instance pass only: no ground (it never hides an object standing on it), only faces
         # that can touch an agent's box
         inst = render(Kv, vis_size, pose, self.boxes_for(frame, pose), self.lamp_colours(self.time_s(frame)),
@@ -203,13 +202,17 @@ class Scene:
             pc = pose.to_cam(centre)
             out.append((iid, self.cls[iid], cx0, cy0, cx1, cy1, vis, float(trunc),
                         float(pc[2]), float(pc[0]), float(pc[1]), float(pc[2])))
-        # one frame built from typed columns: instance_id, class (an empty one: object, not the
-        # float64 pandas infers from no values), then the float32 columns
-        columns = list(zip(*out)) if out else [()] * len(cols)
-        data = {cols[0]: np.array(columns[0], np.int64),
-                cols[1]: list(columns[1]) if out else np.array([], object)}
-        data.update((c, np.array(v, np.float32)) for c, v in zip(cols[2:], columns[2:]))
-        return pd.DataFrame(data)
+        return _box_frame(out)
+
+
+def _box_frame(rows: list[tuple]) -> pd.DataFrame:
+    """BOX_COLUMNS from row tuples, typed the same whether or not there are rows: instance_id
+    int64, class pandas' string dtype (not the float64 it infers from no values), the rest float32."""
+    cols = SY.BOX_COLUMNS
+    columns = list(zip(*rows)) if rows else [()] * len(cols)
+    data = {cols[0]: np.array(columns[0], np.int64), cols[1]: pd.Series(list(columns[1]), dtype=str)}
+    data.update((c, np.array(v, np.float32)) for c, v in zip(cols[2:], columns[2:]))
+    return pd.DataFrame(data)
 
 
 _EDGES = ((0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7))

@@ -100,6 +100,23 @@ def test_semantic_and_depth_agree_with_instances(tiny_release):
             assert np.all(depth[sem == LABEL_INDEX["sky"]] == SKY_DEPTH_M)
 
 
+BOX_DTYPES = {"instance_id": "int64", "class": "str", **{c: "float32" for c in (
+    "x1", "y1", "x2", "y2", "visible_fraction", "truncation", "depth_m", "x", "y", "z")}}
+
+
+def test_boxes_of_a_frame_with_nothing_visible_have_the_same_column_types(tiny_release):
+    # an empty frame used to come back as float64 columns, which a concat with the other frames
+    # then re-typed by whatever pandas does with empty frames
+    empty = full = 0
+    for truth in _truth(tiny_release):
+        for f in range(0, truth.n_frames, 7):
+            boxes = truth.boxes(f)
+            assert {c: str(t) for c, t in boxes.dtypes.items()} == BOX_DTYPES, (truth.directory, f)
+            empty += len(boxes) == 0
+            full += len(boxes) > 0
+    assert empty and full
+
+
 def test_render_at_other_size_scales(tiny_release):
     truth = _truth(tiny_release)[0]
     big = truth.render(30, (320, 180))
