@@ -5,8 +5,10 @@ import math
 import os
 
 import numpy as np
+import pandas as pd
 import pytest
 
+from schemas import synth as SY
 from schemas.labelspace import LABEL_INDEX, THING_CLASSES
 from schemas.synth import SKY_DEPTH_M
 from stages.synth import camera as C
@@ -100,8 +102,9 @@ def test_semantic_and_depth_agree_with_instances(tiny_release):
             assert np.all(depth[sem == LABEL_INDEX["sky"]] == SKY_DEPTH_M)
 
 
-BOX_DTYPES = {"instance_id": "int64", "class": "str", **{c: "float32" for c in (
-    "x1", "y1", "x2", "y2", "visible_fraction", "truncation", "depth_m", "x", "y", "z")}}
+# int64 ids, class as pandas types a column of strings ("str" under pandas 3, "object" before), float32 rest
+BOX_DTYPES = {SY.COL_INSTANCE_ID: "int64", SY.COL_CLASS: str(pd.Series(["car"]).dtype),
+              **{c: "float32" for c in SY.BOX_COLUMNS[2:]}}
 
 
 def test_boxes_of_a_frame_with_nothing_visible_have_the_same_column_types(tiny_release):
