@@ -121,7 +121,9 @@ COL_VISIBLE_FRACTION = "visible_fraction"
 COL_TRUNCATION = "truncation"
 COL_DEPTH_M = "depth_m"
 BOX_COLUMNS = (
-    COL_INSTANCE_ID, COL_CLASS, *BOX, COL_VISIBLE_FRACTION, COL_TRUNCATION, COL_DEPTH_M, COL_X, COL_Y, COL_Z,
+    COL_INSTANCE_ID,        # int64
+    COL_CLASS,              # THING_CLASSES name, pandas' string dtype (also for a frame with no rows)
+    *BOX, COL_VISIBLE_FRACTION, COL_TRUNCATION, COL_DEPTH_M, COL_X, COL_Y, COL_Z,  # float32
 )
 
 COL_EVENT_ID = "event_id"

@@ -206,12 +206,12 @@ class Scene:
 
 
 def _box_frame(rows: list[tuple]) -> pd.DataFrame:
-    """BOX_COLUMNS from row tuples, typed the same whether or not there are rows: instance_id
-    int64, class pandas' string dtype (not the float64 it infers from no values), the rest float32."""
+    """BOX_COLUMNS from row tuples in that order, typed as schemas/synth.py says whether or not
+    there are rows (pandas infers float64 from no values)."""
     cols = SY.BOX_COLUMNS
-    columns = list(zip(*rows)) if rows else [()] * len(cols)
-    data = {cols[0]: np.array(columns[0], np.int64), cols[1]: pd.Series(list(columns[1]), dtype=str)}
-    data.update((c, np.array(v, np.float32)) for c, v in zip(cols[2:], columns[2:]))
+    ids, classes, *floats = list(zip(*rows)) if rows else [()] * len(cols)
+    data = {SY.COL_INSTANCE_ID: np.array(ids, np.int64), SY.COL_CLASS: pd.Series(list(classes), dtype=str)}
+    data.update((c, np.array(v, np.float32)) for c, v in zip(cols[2:], floats))
     return pd.DataFrame(data)
 
 
