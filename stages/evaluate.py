@@ -62,6 +62,21 @@ SPLIT_WINDOWS = {EV.SPLIT_VAL: LB.SPLIT_VAL, EV.SPLIT_TEST: LB.SPLIT_TEST1}  # t
 # the methods compared with every other on the same frames (PAIRED_TABLE): the paper's and, where
 # the model has one, the single-shot head (against causal inference and the proximity rules)
 PAIRED_METHODS = (SC.METHOD_CAUSATION, SC.METHOD_CAUSATION_PLACEBO, SC.METHOD_SINGLE_SHOT)
+# the attention read-outs (Table 4's correlation rows) compared with the model-free rules only: whether a
+# read-out beats proximity is what its row asks; against every method the table would grow for no question
+READOUT_METHODS = (SC.METHOD_CORRELATION, SC.METHOD_PIXEL_ATTENTION, SC.METHOD_OBJECT_ATTENTION,
+                   SC.METHOD_DRIVER_ATTENTION)
+RULE_METHODS = (SC.METHOD_RANDOM, SC.METHOD_NEAREST, SC.METHOD_LARGEST_BOX, SC.METHOD_HOLE_VOLUME)
+
+
+def paired_comparisons(methods) -> list[tuple[str, str]]:
+    """(method, baseline) pairs of PAIRED_TABLE among the methods present, in a fixed order."""
+    methods = list(methods)
+    pairs = [(m, o) for m in PAIRED_METHODS if m in methods for o in methods if o != m]
+    pairs += [(m, o) for m in READOUT_METHODS if m in methods for o in RULE_METHODS if o in methods]
+    return pairs
+
+
 I50, I75 = IOU_THRESHOLDS.index(0.5), IOU_THRESHOLDS.index(0.75)
 
 
@@ -345,20 +360,17 @@ def droid_tables(results: dict[tuple[str, str], FrameResults], variant: str, par
                                            EV.COL_METHOD: method, EV.COL_SCENARIO: scenario, EV.COL_THRESHOLD: t,
                                            EV.COL_ACCURACY: float(a), EV.COL_CEILING: float(c),
                                            EV.COL_CHANCE: float(r)})
-                for method in PAIRED_METHODS:
-                    for other in res.correct:
-                        if other == method or method not in res.correct:
-                            continue
-                        if n:
-                            d, lo, hi = BS.paired_difference_interval(summaries[method], summaries[other], rs,
-                                                                      params.level)
-                        else:
-                            d, lo, hi = _nan3(), _nan3(), _nan3()
-                        row = {**{k: v for k, v in key.items()}, EV.COL_METHOD: method, EV.COL_BASELINE: other,
-                               EV.COL_WINDOWS: n, EV.COL_EVENTS: rs.n_groups}
-                        for j, col in enumerate(EV.DIFF_COLUMNS):
-                            row[col], row[col + EV.LO], row[col + EV.HI] = float(d[j]), float(lo[j]), float(hi[j])
-                        paired.append(row)
+                for method, other in paired_comparisons(res.correct):
+                    if n:
+                        d, lo, hi = BS.paired_difference_interval(summaries[method], summaries[other], rs,
+                                                                  params.level)
+                    else:
+                        d, lo, hi = _nan3(), _nan3(), _nan3()
+                    row = {**key, EV.COL_METHOD: method, EV.COL_BASELINE: other,
+                           EV.COL_WINDOWS: n, EV.COL_EVENTS: rs.n_groups}
+                    for j, col in enumerate(EV.DIFF_COLUMNS):
+                        row[col], row[col + EV.LO], row[col + EV.HI] = float(d[j]), float(lo[j]), float(hi[j])
+                    paired.append(row)
     return (pd.DataFrame(rows, columns=list(EV.DROID_COLUMNS)),
             pd.DataFrame(curves, columns=list(EV.DROID_CURVE_COLUMNS)),
             pd.DataFrame(paired, columns=list(EV.PAIRED_COLUMNS)))

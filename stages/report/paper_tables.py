@@ -86,7 +86,8 @@ def table4_blocks(droid: pd.DataFrame, split: str = EV.SPLIT_TEST, set_name: str
 
 def paired_block(paired: pd.DataFrame, split: str = EV.SPLIT_TEST, set_name: str = EV.SET_DEFAULT,
                  subset: str = EV.SUBSET_ALL, scenario: str = EV.SCENARIO_ALL) -> pd.DataFrame:
-    """Causation (and causation_placebo) minus each other method, mAcc with the paired interval."""
+    """Each paired comparison of stages/evaluate.py (causal methods minus every other, attention read-outs
+    minus the model-free rules), mAcc with the paired interval."""
     if paired is None or paired.empty:
         return pd.DataFrame()
     sub = paired[(paired[EV.COL_SPLIT] == split) & (paired[EV.COL_SET] == set_name)
