@@ -161,7 +161,7 @@ def test_attention_read_outs_are_paired_with_the_model_free_rules_only(tables):
     assert big["diff_acc_50"] == pytest.approx(-0.25) and big["diff_macc"] == pytest.approx(-0.25)
     assert big["diff_macc_lo"] <= -0.25 <= big["diff_macc_hi"]
     assert big[EV.COL_WINDOWS] == 4 and big[EV.COL_EVENTS] == 3
-    # a read-out is no method the causal rows are paired against twice, and the mean read-out is no read-out row
+    # causation keeps its one row against correlation, and the mean read-out gets no read-out rows of its own
     assert not (main[EV.COL_METHOD] == SC.METHOD_CORRELATION_MEAN).any()
     assert len(main[(main[EV.COL_METHOD] == SC.METHOD_CAUSATION)
                     & (main[EV.COL_BASELINE] == SC.METHOD_CORRELATION)]) == 1
