@@ -152,14 +152,14 @@ def test_attention_read_outs_are_paired_with_the_model_free_rules_only(tables):
     _, out = _droid(tables)
     paired = out[EV.PAIRED_TABLE]
     main = paired[(paired[EV.COL_SPLIT] == EV.SPLIT_TEST) & (paired[EV.COL_SET] == EV.SET_DEFAULT)
-                  & (paired[EV.COL_SUBSET] == EV.SUBSET_ALL) & (paired[EV.COL_SCENARIO] == "all")]
+                  & (paired[EV.COL_SUBSET] == EV.SUBSET_ALL) & (paired[EV.COL_SCENARIO] == EV.SCENARIO_ALL)]
     cor = main[main[EV.COL_METHOD] == SC.METHOD_CORRELATION].set_index(EV.COL_BASELINE)
     assert set(cor.index) == {SC.METHOD_RANDOM, SC.METHOD_NEAREST, SC.METHOD_LARGEST_BOX, SC.METHOD_HOLE_VOLUME}
     # the rules pick by track order: W200 track 1 (IoU 1, right), W300 track 1 (wrong), W700 track 4 (right);
     # correlation is wrong on W200 (IoU exactly 0.5), the same elsewhere -> -1, 0, 0 (W400 unscored), 0
     big = cor.loc[SC.METHOD_LARGEST_BOX]
-    assert big["diff_acc_50"] == pytest.approx(-0.25) and big["diff_macc"] == pytest.approx(-0.25)
-    assert big["diff_macc_lo"] <= -0.25 <= big["diff_macc_hi"]
+    assert big[EV.COL_DIFF_ACC_50] == pytest.approx(-0.25) and big[EV.COL_DIFF_MACC] == pytest.approx(-0.25)
+    assert big[EV.COL_DIFF_MACC + EV.LO] <= -0.25 <= big[EV.COL_DIFF_MACC + EV.HI]
     assert big[EV.COL_WINDOWS] == 4 and big[EV.COL_EVENTS] == 3
     # causation keeps its one row against correlation, and the mean read-out gets no read-out rows of its own
     assert not (main[EV.COL_METHOD] == SC.METHOD_CORRELATION_MEAN).any()
