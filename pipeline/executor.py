@@ -30,7 +30,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 from pipeline.catalog import StageConfig
 from pipeline.fingerprint import stale_code
-from pipeline.stage import ALL_CLIPS, Clip, Stage, StageContext, usable_cpus
+from pipeline.stage import ALL_CLIPS, Clip, Stage, StageContext, task_threads
 from pipeline.store import Store
 
 log = logging.getLogger("pipeline.executor")
@@ -115,8 +115,9 @@ def execute_task(spec: TaskSpec, *upstream_results: Mapping) -> dict:
                 backend=spec.stage_config.backend, device=spec.stage_config.device,
                 inputs=_inputs(spec, stage), out=writer, scratch=scratch, clip=spec.clip, clips=spec.clips,
                 log=logging.getLogger(f"stages.{spec.stage}"), show_progress=spec.show_progress,
-                # a Dask worker runs one task per core; a fan-in task usually runs alone, so it gets them all
-                threads=usable_cpus() if (spec.in_process or stage.fan_in) else 1,
+                # a Dask worker runs one task per core; a fan-in task usually runs alone, so it gets them
+                # all (or DROID_THREADS of them, where several jobs share the machine)
+                threads=task_threads() if (spec.in_process or stage.fan_in) else 1,
                 code_version=spec.code_version)
             summary = stage.run(ctx) or {}
         except BaseException as exc:  # noqa: BLE001 - recorded, then the run goes on

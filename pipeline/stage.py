@@ -40,6 +40,30 @@ def usable_cpus() -> int:
     except AttributeError:  # macOS, Windows
         return os.cpu_count() or 1
 
+
+# Several jobs sharing one machine (two pipelines side by side, the test suite's xdist workers)
+# each see every core; a task that then runs a thread per core oversubscribes them, and torch's
+# threads spin-wait: two 2-thread trainings on 2 cores did half the steps of two 1-thread ones
+# (bench/bench_threads.py).  This variable caps a task's threads; it never raises them.
+THREADS_ENV = "DROID_THREADS"
+
+
+def task_threads() -> int:
+    """CPU threads an in-process or fan-in task may use: usable_cpus(), or fewer where the
+    environment variable DROID_THREADS (a positive integer) says so."""
+    cpus = usable_cpus()
+    raw = os.environ.get(THREADS_ENV, "").strip()
+    if not raw:
+        return cpus
+    try:
+        cap = int(raw)
+    except ValueError:
+        cap = 0
+    if cap < 1:
+        raise ValueError(f"environment variable {THREADS_ENV}={raw!r}: expected a positive integer "
+                         "(the most CPU threads one task may use), or leave it unset for all usable CPUs")
+    return min(cpus, cap)
+
 # Results-neutral params ("execution knobs") are declared in the params dataclass and left out
 # of the fingerprint, so tuning them never rebuilds a cache.  Policy (tested per knob):
 # EXACT knobs (worker counts, checkpoint cadence, storage chunking) give byte-identical
@@ -175,5 +199,5 @@ class StageContext:
     clips: tuple[Clip, ...] = ()
     log: logging.Logger = field(default_factory=lambda: logging.getLogger("pipeline.stage"))
     show_progress: bool = True
-    threads: int = 1  # CPU threads this task may use (all cores in-process or for a fan-in task)
+    threads: int = 1  # CPU threads this task may use (task_threads() in-process or for a fan-in task)
     code_version: str = ""  # package version + git describe, computed once per run (for provenance columns)

@@ -11,6 +11,15 @@ import pytest
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 
+# Under pytest-xdist every worker sees all the cores, and an in-process pipeline stage sizes its
+# torch threads by them (pipeline.stage.task_threads): two workers training with 2 threads each on
+# 2 cores did half the steps of two with 1 thread each (bench/bench_threads.py).  So each worker
+# gets its share, through the variable the pipeline honours; its subprocesses inherit it.
+_XDIST_WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT") or 1)
+if _XDIST_WORKERS > 1:
+    from pipeline.stage import THREADS_ENV, usable_cpus
+    os.environ.setdefault(THREADS_ENV, str(max(1, usable_cpus() // _XDIST_WORKERS)))
+
 
 def free_port() -> int:
     with socket.socket() as s:

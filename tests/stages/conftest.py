@@ -3,10 +3,11 @@
 synth -> frames .. graphs (sim perception backends) -> labels -> train (the `mobile`
 config on a shorter schedule than its preset) -> score -> evaluate -> report, through
 `Project.from_dict(...).run(scheduler="sync")`, then train -> score -> evaluate again for the
-second training seed on the same perception.  Built once per test session (about 10 minutes
-on a quiet 2-core machine: perception 170 s, each training 165-190 s at 128 px), so the
-expensive part of CI is paid once; under `make test` (pytest-xdist, `--dist loadgroup`) one
-worker builds it and runs the tests that read it while the other runs the rest of the suite.
+second training seed on the same perception.  Built once per test session (about 19 minutes
+on a quiet 2-core machine with one torch thread, as under `make test`: perception 241 s, each
+training 370-410 s at 128 px, each scoring 45-60 s), so the expensive part of CI is paid once;
+under `make test` (pytest-xdist, `--dist loadgroup`) one worker builds it and runs the tests that
+read it while the other runs the rest of the suite (the two finished 50 s apart, README "Tests").
 
 A test that uses it waits for the whole build, which beside another job (`make test` next to
 `make demo`) took over 40 minutes; so those tests get E2E_TIMEOUT_S instead of the suite's
@@ -15,7 +16,7 @@ per-test timeout, which is there to catch hangs only.
 Why the two seeds run one after the other in this process rather than side by side as two
 `pipeline run` processes pinned to one core each: tried, it was no faster (each training took
 720 s side by side; one `mobile` training alone on both cores took about 300 s at 160 px, and
-scoring slowed the same way).
+scoring slowed the same way), and under `make test` the other core is the other worker's.
 
 Why 26 sessions of 20 s rather than fewer, longer ones: held-out accuracy needs
 many different scenes to train on.  On 8 sessions of 30 s the tiny model fits
@@ -94,9 +95,10 @@ def synth_e2e(tmp_path_factory) -> E2ERun:
     import yaml
 
     from pipeline.api import Project
+    from pipeline.stage import task_threads
 
     threads = torch.get_num_threads()
-    torch.set_num_threads(2)
+    torch.set_num_threads(task_threads())
     try:
         root = tmp_path_factory.mktemp("droid_e2e")
         raw = e2e_catalog(root)
@@ -104,7 +106,8 @@ def synth_e2e(tmp_path_factory) -> E2ERun:
         project = Project.from_dict(raw, base_dir=str(root))
         # perception clip by clip on a two-worker Dask cluster on loopback (its sim backends are
         # numpy-bound, one core each: 140 s in this process, see PERCEPTION_WORKERS); train,
-        # score, evaluate and report then in this process, where torch has both cores
+        # score, evaluate and report then in this process, with this worker's share of the cores
+        # (tests/conftest.py: under `make test` one, the other xdist worker has the other)
         report = project.run(until="graphs", scheduler="local", workers=PERCEPTION_WORKERS)
         assert report.ok, report.failures
         report = project.run(until="report", scheduler="sync")
@@ -121,11 +124,12 @@ def synth_e2e_seeds(synth_e2e) -> dict[int, E2ERun]:
     import torch
 
     from pipeline.api import Project
+    from pipeline.stage import task_threads
     from stages.report.ablations import merge_train_params
 
     runs = {E2E_SEEDS[0]: synth_e2e}
     threads = torch.get_num_threads()
-    torch.set_num_threads(2)
+    torch.set_num_threads(task_threads())
     try:
         for seed in E2E_SEEDS[1:]:
             raw = merge_train_params(merge_train_params(synth_e2e.catalog, {"seed": seed}),

@@ -74,7 +74,7 @@ def parse(ctx):
 
 def total(ctx):
     s = sum(float(np.asarray(r.array("squares")[:]).sum()) for r in ctx.inputs["square"].values())
-    ctx.out.write_json("total", {"total": s, "clips": sorted(ctx.inputs["square"])})
+    ctx.out.write_json("total", {"total": s, "clips": sorted(ctx.inputs["square"]), "threads": ctx.threads})
 
 
 def report(ctx):
