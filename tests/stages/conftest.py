@@ -4,8 +4,9 @@ synth -> frames .. graphs (sim perception backends) -> labels -> train (the `mob
 config on a shorter schedule than its preset) -> score -> evaluate -> report, through
 `Project.from_dict(...).run(scheduler="sync")`, then train -> score -> evaluate again for the
 second training seed on the same perception.  Built once per test session (about 19 minutes
-on a quiet 2-core machine with one torch thread, as under `make test`: perception 241 s, each
-training 370-410 s at 128 px, each scoring 45-60 s), so the expensive part of CI is paid once;
+on the slower kind of quiet 2-core machine here with one torch thread, as under `make test`:
+perception 241 s, each training 370-410 s at 128 px, each scoring 45-60 s; under `make test` on
+the faster kind 363 s for the first seed and 199 s for the second), so the expensive part of CI is paid once;
 under `make test` (pytest-xdist, `--dist loadgroup`) one worker builds it and runs the tests that
 read it while the other runs the rest of the suite (the two finished 50 s apart, README "Tests").
 
