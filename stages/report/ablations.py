@@ -20,7 +20,8 @@ The rows follow the paper exactly:
   (causal inference), then this project's proximity baselines and the category-aware
   intervention (`category_balanced`: row 8 with `removal_sampling: balanced`) and the
   single-shot risk head (`single_shot`: row 8 plus the head, stage 3 of
-  stages/training/distill.py), marked as beyond the paper; then, SynthHDD only and marked as
+  stages/training/distill.py, distilled onto row 8's saved model, so `droid` runs first
+  where it is not named), marked as beyond the paper; then, SynthHDD only and marked as
   using synthetic truth, counterfactual-supervised training beside its reference
   (`placebo`: row 8 with placebo holes, the catalogs' default): `counterfactual_masking`
   (`augment: counterfactual`, Stop windows lose an object by masking, labelled by the truth),
@@ -56,6 +57,7 @@ if typing.TYPE_CHECKING:  # pandas is imported where a command runs: declaring t
 
 from schemas import evaluation as EV
 from schemas import scores as SC
+from schemas import train as TR
 from schemas.hdd_layout import TEST2_CAUSES
 
 NO_AUG = {"augment": False}
@@ -76,7 +78,7 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     # beyond the paper (section 7.3.3's proposal): Table 2 row 8 with class-balanced removals
     "category_balanced": {"variant": "droid", "augment": True, "removal_sampling": "balanced"},
     # beyond the paper (sections 7.4 / 8): row 8 plus the single-shot risk head distilled from its causal
-    # inference (stage 3); its causation rows equal row 8's, the head does not change the rest of the model
+    # inference (stage 3, on row 8's saved model: WARM_STARTS); its causation rows equal row 8's
     "single_shot": {"variant": "droid", "augment": True, "model_overrides": {"single_shot": True}},
     # beyond the paper, SynthHDD only (its counterfactual truth): row 8 with placebo holes (the catalogs'
     # default, the reference of the two below), then Stop windows whose object is removed labelled by the
@@ -87,6 +89,12 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "counterfactual_masking_decoys": {"variant": "droid", "augment": "counterfactual", "counterfactual_decoys": True},
     "counterfactual_rendered": {"variant": "droid", "augment": "placebo", "counterfactual_windows": True},
 }
+# ablations that start from another's trained model and run only their own training stage: the
+# single-shot head is built last and draws no random numbers, and stage 3 draws its batches by
+# step (stages/training/distill.py), so distilling it onto row 8's saved model gives the model a
+# full `single_shot` training would, one training fewer
+WARM_STARTS: dict[str, str] = {"single_shot": "droid"}
+WARM_START_PARAMS = {"stage1_iters": 0, "stage2_iters": 0}
 # ablations that need SynthHDD's counterfactual truth, and what each sets on every synth source
 SYNTH_ONLY = ("counterfactual_masking", "counterfactual_masking_decoys", "counterfactual_rendered")
 SOURCE_OVERRIDES: dict[str, dict[str, Any]] = {"counterfactual_rendered": {"counterfactual_train_frames": 60}}
@@ -376,7 +384,9 @@ def run_ablations(raw: Mapping, base_dir: str, names: Sequence[str], out_dir: st
 
     The tables are rewritten after every ablation, so a run stopped or failed part way (the
     benchmark's set takes hours) leaves those of the ablations done so far.  Scoring uses
-    ABLATION_SCORE_PARAMS over the catalog's unless ``catalog_scoring``."""
+    ABLATION_SCORE_PARAMS over the catalog's unless ``catalog_scoring``.  An ablation in
+    WARM_STARTS trains from its base's checkpoint (the base runs first, ablation_order), and
+    its train seconds are its own stage's only."""
     from pipeline.api import Project
 
     if not names:
@@ -389,9 +399,14 @@ def run_ablations(raw: Mapping, base_dir: str, names: Sequence[str], out_dir: st
         raise click.BadParameter(f"ablation(s) {synthetic} train with SynthHDD's counterfactual truth: the catalog "
                                  f"has no synth source")
     results: dict[str, AblationResult] = {}
-    rows = []
-    for name in names:
-        overrides = ABLATIONS[name]
+    projects: dict[str, Any] = {}
+    rows: list[dict] = []
+    table = None
+    for name in ablation_order(names):
+        overrides = dict(ABLATIONS[name])
+        if name in WARM_STARTS:
+            base = projects[WARM_STARTS[name]]   # ablation_order ran it first
+            overrides.update(WARM_START_PARAMS, init_checkpoint=base.reader("train").local_path(TR.CHECKPOINT_FILE))
         catalog = merge_train_params(merge_source_params(raw, SOURCE_OVERRIDES.get(name, {})), overrides)
         if not catalog_scoring:
             catalog = merge_train_params(catalog, ABLATION_SCORE_PARAMS, stage="score")
@@ -401,10 +416,24 @@ def run_ablations(raw: Mapping, base_dir: str, names: Sequence[str], out_dir: st
         if not report.ok:
             failed = ", ".join(f"{r.get('stage')}/{r.get('clip_id')}" for r in report.failures[:5])  # not a column: task results
             raise click.ClickException(f"ablation {name!r}: pipeline failed ({failed})")
+        projects[name] = project
         results[name] = collect(name, project)
         rows.append(ablation_row(results[name], overrides))
         table = write_tables(rows, results, out_dir)
     return table
+
+
+def ablation_order(names: Sequence[str]) -> list[str]:
+    """``names`` in order, each once, with the ablation a warm start needs (WARM_STARTS) run just
+    before it where it is not named earlier: its row is in the tables too."""
+    order: list[str] = []
+    for name in names:
+        base = WARM_STARTS.get(name)
+        if base is not None and base not in order:
+            order.append(base)
+        if name not in order:
+            order.append(name)
+    return order
 
 
 def write_tables(rows: Sequence[Mapping], results: Mapping[str, AblationResult], out_dir: str) -> pd.DataFrame:

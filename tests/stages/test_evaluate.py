@@ -361,9 +361,17 @@ def test_e2e_report_command_regenerates_and_rerun_does_nothing(synth_e2e, tmp_pa
 @pytest.mark.slow
 def test_e2e_ablate_trains_and_evaluates_variants_into_one_table(synth_e2e, tmp_path):
     """Two ablation variants on the e2e store: perception caches are reused, only train,
-    score and evaluate run per variant, and one table comes out."""
-    import pyarrow.parquet as pq
+    score and evaluate run per variant, and one table comes out.  `single_shot` starts from
+    row 8's saved model, so `droid` runs first and gets its own row."""
+    import json
 
+    import pyarrow.parquet as pq
+    import torch
+    from safetensors.torch import load_file
+
+    from pipeline.api import Project
+    from schemas import train as TR
+    from stages.report.ablations import merge_train_params
     from stages.report.cli import run_ablations
 
     project, root = synth_e2e.project, synth_e2e.root
@@ -371,7 +379,8 @@ def test_e2e_ablate_trains_and_evaluates_variants_into_one_table(synth_e2e, tmp_
     catalog = synth_e2e.catalog_copy()
     # a short schedule: this checks the plumbing, not what the variants learn (two graph variants:
     # their per-frame scoring path is the cheap one; a few steps draw few frames to compute)
-    catalog["stages"]["train"]["params"].update(stage1_iters=1, stage2_iters=2, max_val_windows=16)
+    catalog["stages"]["train"]["params"].update(stage1_iters=1, stage2_iters=2, max_val_windows=16,
+                                                single_shot_windows=2, single_shot_iters=3)
     # and only the one-frame-per-event sets are scored (conftest.E2E_LATER_SEED_SCORE): the dense
     # set and the strided windows are ten times the interventions and no other table; their
     # windows alone are predicted (not every Test1 window: a third of this test's time), so
@@ -379,23 +388,38 @@ def test_e2e_ablate_trains_and_evaluates_variants_into_one_table(synth_e2e, tmp_
     catalog["stages"]["score"]["params"].update(windows="test2", frame_stride=0, predict_all=False)
     at_second_start = {}
 
-    def echo(line: str) -> None:  # what a run stopped before the second ablation would leave
+    def echo(line: str) -> None:  # what a run stopped before its last ablation would leave
         if line.startswith("[ablate] no_augmentation"):
             at_second_start["rows"] = list(pq.read_table(tmp_path / f"{EV.ABLATION_TABLE}.parquet")
                                            .to_pandas()[EV.COL_ABLATION])
             at_second_start["text"] = (tmp_path / "paper_tables.md").read_text()
 
-    table = run_ablations(catalog, str(root), ["gcn", "no_augmentation"], str(tmp_path), echo=echo)
-    assert at_second_start["rows"] == ["gcn"]
-    assert "5. GCN" in at_second_start["text"] and "7. GCN + TRN Head" not in at_second_start["text"]
-    assert list(table[EV.COL_ABLATION]) == ["gcn", "no_augmentation"]
-    assert list(table[EV.COL_VARIANT]) == ["gcn", "gcn_trn"]
+    table = run_ablations(catalog, str(root), ["single_shot", "no_augmentation"], str(tmp_path), echo=echo)
+    assert at_second_start["rows"] == ["droid", "single_shot"]
+    assert "8. GCN + TRN Head + Data" in at_second_start["text"] and "7. GCN + TRN Head" not in at_second_start["text"]
+    assert list(table[EV.COL_ABLATION]) == ["droid", "single_shot", "no_augmentation"]
+    assert list(table[EV.COL_VARIANT]) == ["droid", "droid", "gcn_trn"]
     assert (table[EV.COL_WINDOWS] > 0).all()
-    assert table[f"{SC.METHOD_CAUSATION}/{EV.SCENARIO_ALL}/{EV.COL_MACC}"].notna().all()
+    causation = table[f"{SC.METHOD_CAUSATION}/{EV.SCENARIO_ALL}/{EV.COL_MACC}"]
+    assert causation.notna().all() and causation[0] == causation[1]   # single_shot's model is row 8's plus the head
     written = pq.read_table(tmp_path / f"{EV.ABLATION_TABLE}.parquet").to_pandas()
-    assert len(written) == 2 and (written[EV.COL_TRAIN_SECONDS] > 0).all()
+    assert len(written) == 3 and (written[EV.COL_TRAIN_SECONDS] > 0).all()
+    # single_shot ran stage 3 only, on droid's saved model, whose every weight it keeps
+    def checkpoint(row: int) -> str:
+        overrides = json.loads(written[EV.COL_TRAIN_OVERRIDES][row])
+        run = Project.from_dict(merge_train_params(catalog, overrides), base_dir=str(root))
+        return run.reader("train").local_path(TR.CHECKPOINT_FILE)
+
+    overrides = json.loads(written[EV.COL_TRAIN_OVERRIDES][1])
+    assert overrides["stage1_iters"] == 0 and overrides["stage2_iters"] == 0
+    assert overrides["init_checkpoint"] == checkpoint(0)
+    base, distilled = load_file(checkpoint(0)), load_file(checkpoint(1))
+    assert set(distilled) - set(base) and all(k.startswith("risk_head.") for k in set(distilled) - set(base))
+    for name in base:
+        assert torch.equal(base[name], distilled[name]), name
     text = (tmp_path / "paper_tables.md").read_text()
-    assert "5. GCN" in text and "7. GCN + TRN Head" in text        # Table 2 rows of the two runs
+    assert "8. GCN + TRN Head + Data" in text and "7. GCN + TRN Head" in text     # Table 2 rows of the runs
+    assert "Single-shot Risk Head" in text                                        # Table 4: the head's read-out
     assert {c: r.fingerprint for c, r in project.readers("graphs").items()} == graphs_before
 
 

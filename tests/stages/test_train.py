@@ -407,6 +407,14 @@ def test_single_shot_stage_distils_a_head_onto_a_saved_model(tmp_path, reference
     assert summary[TR.EXTRA_SINGLE_SHOT][TR.SINGLE_SHOT_WINDOWS] == 2
     assert float(got["risk_head.output_scale"]) == pytest.approx(facts[TR.SINGLE_SHOT_TAU])
     assert summary["steps"] == {"stage3": 12}
+    # the same head trained in one run from scratch (stages 1, 2 and 3) is the same model, tensor for
+    # tensor: what lets `pipeline ablate` distil `single_shot` onto row 8's saved model (WARM_STARTS)
+    _, out_full = _run_script(tmp_path, "single_shot_full", tmp_path / "scratch_ss_full", {
+        "single_shot_iters": 12, "single_shot_windows": 2, "model_overrides": {"top_k": 4, "single_shot": True}})
+    full = load_file(str(out_full / TR.CHECKPOINT_FILE))
+    assert full.keys() == got.keys()
+    for name in full:
+        assert torch.equal(full[name], got[name]), name
 
 
 def test_placebo_augmentation_cuts_holes_in_training_and_paper_mode_none(tmp_path, reference_run):
