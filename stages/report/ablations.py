@@ -238,6 +238,10 @@ def ablation_row(result: AblationResult, overrides: Mapping) -> dict:
                 EV.COL_RESPONSE_MAP, EV.COL_INTENTION_MAP):
         if col in result.response:
             row[col] = result.response[col]
+    if not _has_intention_head(result.variant):
+        # every model has stage 1's intention classifier, but only these heads use and train it in
+        # stage 2: the number is of no output of the variant, and Table 2 has "/" (the paper's)
+        row[EV.COL_INTENTION_MAP] = float("nan")
     droid = result.droid.set_index([EV.COL_METHOD, EV.COL_SCENARIO]) if len(result.droid) else None
     for method in (SC.METHOD_CAUSATION, SC.METHOD_CORRELATION):
         for scenario in SCENARIOS:

@@ -127,6 +127,17 @@ def test_paper_tables_rows_cells_and_slashes():
     assert "Table 5" in text and "Pixel-level Attention" in text
 
 
+def test_the_ablation_table_has_no_intention_map_for_a_variant_without_an_intention_head():
+    import math
+
+    from schemas import evaluation as EV
+    from stages.report.ablations import ABLATIONS, ablation_row
+    for name, has_head in (("object_attention", False), ("gcn", False), ("i3d_lstm_multihead", True),
+                           ("gcn_trn", True)):
+        row = ablation_row(_result(name, ABLATIONS[name]["variant"], {}), ABLATIONS[name])
+        assert (row[EV.COL_INTENTION_MAP] == 0.3) if has_head else math.isnan(row[EV.COL_INTENTION_MAP]), name
+
+
 def test_tables_are_rewritten_after_each_ablation_leaving_no_temporary_file(tmp_path):
     """run_ablations writes after every ablation: the second write replaces the first's files,
     leaving no temporary file beside them."""
