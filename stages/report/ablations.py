@@ -239,8 +239,8 @@ def ablation_row(result: AblationResult, overrides: Mapping) -> dict:
         if col in result.response:
             row[col] = result.response[col]
     if not _has_intention_head(result.variant):
-        # every model has stage 1's intention classifier, but only these heads use and train it in
-        # stage 2: the number is of no output of the variant, and Table 2 has "/" (the paper's)
+        # every model has stage 1's intention classifier, but only the multi-head and TRN heads use
+        # and train it in stage 2: the number is of no output of the variant (Table 2: "/", the paper's)
         row[EV.COL_INTENTION_MAP] = float("nan")
     droid = result.droid.set_index([EV.COL_METHOD, EV.COL_SCENARIO]) if len(result.droid) else None
     for method in (SC.METHOD_CAUSATION, SC.METHOD_CORRELATION):
@@ -405,7 +405,6 @@ def run_ablations(raw: Mapping, base_dir: str, names: Sequence[str], out_dir: st
     results: dict[str, AblationResult] = {}
     projects: dict[str, Any] = {}
     rows: list[dict] = []
-    table = None
     for name in ablation_order(names):
         overrides = dict(ABLATIONS[name])
         if name in WARM_STARTS:

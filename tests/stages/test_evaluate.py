@@ -386,17 +386,17 @@ def test_e2e_ablate_trains_and_evaluates_variants_into_one_table(synth_e2e, tmp_
     # windows alone are predicted (not every Test1 window: a third of this test's time), so
     # Table 2 has rows over those windows
     catalog["stages"]["score"]["params"].update(windows="test2", frame_stride=0, predict_all=False)
-    at_second_start = {}
+    before_last = {}
 
     def echo(line: str) -> None:  # what a run stopped before its last ablation would leave
         if line.startswith("[ablate] no_augmentation"):
-            at_second_start["rows"] = list(pq.read_table(tmp_path / f"{EV.ABLATION_TABLE}.parquet")
+            before_last["rows"] = list(pq.read_table(tmp_path / f"{EV.ABLATION_TABLE}.parquet")
                                            .to_pandas()[EV.COL_ABLATION])
-            at_second_start["text"] = (tmp_path / "paper_tables.md").read_text()
+            before_last["text"] = (tmp_path / "paper_tables.md").read_text()
 
     table = run_ablations(catalog, str(root), ["single_shot", "no_augmentation"], str(tmp_path), echo=echo)
-    assert at_second_start["rows"] == ["droid", "single_shot"]
-    assert "8. GCN + TRN Head + Data" in at_second_start["text"] and "7. GCN + TRN Head" not in at_second_start["text"]
+    assert before_last["rows"] == ["droid", "single_shot"]
+    assert "8. GCN + TRN Head + Data" in before_last["text"] and "7. GCN + TRN Head" not in before_last["text"]
     assert list(table[EV.COL_ABLATION]) == ["droid", "single_shot", "no_augmentation"]
     assert list(table[EV.COL_VARIANT]) == ["droid", "droid", "gcn_trn"]
     assert (table[EV.COL_WINDOWS] > 0).all()
